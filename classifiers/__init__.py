@@ -1,0 +1,2 @@
+"""Homogeneity classifiers: RBF-SVMs and reference distances, run as ONNX
+(``defectkit.classifiers``)."""

@@ -1,0 +1,56 @@
+"""Shared input validation: one place that fixes dtype, layout and masks."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._errors import InputError
+
+__all__ = ["as_float_image", "combine_mask", "check_same_shape", "default_rng"]
+
+
+def as_float_image(image, *, name: str = "image", ndim: int = 2, dtype=np.float64) -> np.ndarray:
+    """Return ``image`` as a C-contiguous float array of ``ndim`` dimensions.
+
+    Copies only when the dtype or layout must change.
+    """
+    arr = np.asarray(image)
+    if arr.ndim != ndim:
+        raise InputError(name, "shape", f"expected a {ndim}-D array, got shape {arr.shape}")
+    if arr.size == 0:
+        raise InputError(name, "shape", "empty array")
+    if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)
+            or arr.dtype == bool):
+        raise InputError(name, "dtype", f"expected numbers, got {arr.dtype}")
+    return np.ascontiguousarray(arr, dtype=dtype)
+
+
+def combine_mask(data: np.ndarray, mask=None, *, name: str = "mask") -> np.ndarray:
+    """Combine a user mask (True = use) with the finite values of ``data``.
+
+    ``data`` may carry trailing component axes (``(H, W, C)``); a pixel is usable only when
+    every component is finite.
+    """
+    finite = np.isfinite(data)
+    while finite.ndim > 2:
+        finite = finite.all(axis=-1)
+    if mask is None:
+        return finite
+    m = np.asarray(mask)
+    if m.shape != finite.shape:
+        raise InputError(name, "shape", f"mask shape {m.shape} differs from data shape {finite.shape}")
+    return finite & m.astype(bool)
+
+
+def check_same_shape(*arrays_and_names) -> None:
+    """Raise unless all arrays share one shape; pass ``(array, name)`` pairs."""
+    shapes = [(np.shape(a), n) for a, n in arrays_and_names]
+    first, first_name = shapes[0]
+    for s, n in shapes[1:]:
+        if s != first:
+            raise InputError(n, "shape", f"shape {s} differs from {first_name}'s {first}")
+
+
+def default_rng(rng=None) -> np.random.Generator:
+    """``None | int | Generator`` to a Generator, as scikit-image does."""
+    return np.random.default_rng(rng)

@@ -1,0 +1,758 @@
+"""Decoding a capture: which screen point each camera pixel sees.
+
+The decoder fits, per pixel and per fringe period, the phase of the sinusoid the screen
+showed (any set of at least three shifts, by least squares; equal steps use the DFT form),
+after modelling the screen response (``gamma`` or the measured ``response`` table), with
+clipped samples left out. Periods are unwrapped temporally from the coarsest (which spans
+the screen) or from a Gray code, each step checked against the predicted noise, then fused
+by inverse variance. Every pixel gets a reason code (``shared/interfaces.md``); nothing that
+fails a check is reported valid.
+
+Noise floor: with N equally spaced shifts, intensity noise sigma_I and fringe amplitude B,
+the phase noise is ``sigma_phi = sigma_I * sqrt(2 / N) / B`` (DESIGN.md); the fit reaches it
+and ``sigma_xy`` reports it per pixel.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import defaultdict
+
+import numpy as np
+
+from ._errors import CaptureError
+from .capture import Capture, GrayPattern, PhasePattern, UniformPattern
+from .patterns import ScreenResponse, gray_to_binary
+
+__all__ = ["Decoded", "decode", "REASONS", "fit_phase"]
+
+#: Reason codes of ``Decoded.reason`` (interfaces.md).
+REASONS = {
+    0: "ok",
+    1: "no signal",
+    2: "low modulation",
+    3: "saturated",
+    4: "fringe order inconsistent",
+    5: "off the screen",
+    6: "ambiguous",
+}
+OK, NO_SIGNAL, LOW_MODULATION, SATURATED, ORDER, OFF_SCREEN, AMBIGUOUS = range(7)
+
+_TWO_PI = 2.0 * np.pi
+
+
+@dataclasses.dataclass(frozen=True)
+class Decoded:
+    """Decoded screen coordinates of one capture, per camera pixel.
+
+    Attributes
+    ----------
+    screen_xy : (H, W, 2) float64 array
+        Screen coordinate (x, y) seen by each pixel, screen px; NaN where invalid.
+    valid : (H, W) bool array
+        True where every decoded axis passed all checks.
+    reason : (H, W) uint8 array
+        0 ok, 1 no signal, 2 low modulation, 3 saturated, 4 fringe order inconsistent,
+        5 off the screen, 6 ambiguous (:data:`REASONS`).
+    modulation : (H, W, 2) float64 array
+        Fringe amplitude over offset (B/A) of the finest period, per axis (NaN for an axis
+        without phase frames).
+    reflectance : (H, W) float64 array
+        Black-corrected mean grey value over the sequence as a fraction of full scale (the
+        seed's summed grey values, independent of the frame count).
+    sigma_xy : (H, W, 2) float64 array
+        Predicted standard deviation of ``screen_xy``, screen px (NaN where invalid).
+    offset : (H, W) float64 array
+        Black-corrected fringe offset A of the finest period, DN (mean over axes).
+    noise_dn : (H, W) float64 array
+        Intensity noise sigma_I used for the checks, DN.
+    info : dict
+        How it was decoded: periods per axis, the unwrapping route, the noise source.
+    """
+
+    screen_xy: np.ndarray
+    valid: np.ndarray
+    reason: np.ndarray
+    modulation: np.ndarray
+    reflectance: np.ndarray
+    sigma_xy: np.ndarray
+    offset: np.ndarray
+    noise_dn: np.ndarray
+    info: dict
+
+    def arrays(self) -> dict:
+        """The arrays ``defectkit decode --out`` writes."""
+        return {k: getattr(self, k) for k in
+                ("screen_xy", "valid", "reason", "modulation", "reflectance", "sigma_xy", "offset")}
+
+
+# ----------------------------------------------------------------------------- phase fit
+
+@dataclasses.dataclass
+class _PhaseFit:
+    phase: np.ndarray      # (P,) rad in [0, 2pi): theta with v = 0.5 + 0.5 cos(theta + shift)
+    offset: np.ndarray     # (P,) A in DN (not black corrected)
+    amplitude: np.ndarray  # (P,) B in DN (first harmonic as the camera sees it)
+    var_unit: np.ndarray   # (P,) var(theta) / sigma_I**2, 1/DN**2
+    rss: np.ndarray        # (P,) residual sum of squares, DN**2
+    dof: int               # samples minus parameters (per pixel, where nothing clipped)
+    dof_px: np.ndarray     # (P,) per-pixel degrees of freedom
+    saturated: np.ndarray  # (P,) bool: fewer than three usable samples
+    linear: "_PhaseFit | None" = None  # the plain-sinusoid fit, kept beside a response-model fit
+
+
+def _design(shifts: np.ndarray) -> np.ndarray:
+    """Rows ``[1, cos d, -sin d]``: I = A + (B cos t) cos d + (B sin t)(-sin d)."""
+    return np.stack([np.ones_like(shifts), np.cos(shifts), -np.sin(shifts)], axis=1)
+
+
+def _equal_steps(shifts: np.ndarray) -> bool:
+    n = len(shifts)
+    d = np.sort(np.mod(shifts - shifts[0], _TWO_PI))
+    return n >= 3 and bool(np.allclose(d, np.arange(n) * _TWO_PI / n, atol=1e-9))
+
+
+def _projector(shifts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares projector (3, N) and inverse normal matrix (3, 3) of a shift set.
+
+    Equal steps over 2 pi give the DFT weights ``[1, 2 cos d, -2 sin d] / N`` exactly.
+    """
+    D = _design(shifts)
+    if _equal_steps(shifts):
+        n = len(shifts)
+        proj = np.stack([np.full(n, 1.0 / n), 2.0 * np.cos(shifts) / n, -2.0 * np.sin(shifts) / n])
+        minv = np.diag([1.0 / n, 2.0 / n, 2.0 / n])
+        return proj, minv
+    M = D.T @ D
+    if np.linalg.cond(M) > 1e8:
+        raise ValueError("phase shifts do not determine a sinusoid (fewer than 3 distinct shifts)")
+    minv = np.linalg.inv(M)
+    return minv @ D.T, minv
+
+
+def _inv3_sym(m00, m01, m02, m11, m12, m22):
+    """Inverse of stacked symmetric 3x3 matrices by cofactors (vectorised, no Python loop)."""
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        c00 = m11 * m22 - m12 * m12
+        c01 = m02 * m12 - m01 * m22
+        c02 = m01 * m12 - m02 * m11
+        det = m00 * c00 + m01 * c01 + m02 * c02
+        inv_det = 1.0 / det
+        c11 = m00 * m22 - m02 * m02
+        c12 = m01 * m02 - m00 * m12
+        c22 = m00 * m11 - m01 * m01
+        return det, [c00 * inv_det, c01 * inv_det, c02 * inv_det, c11 * inv_det, c12 * inv_det,
+                     c22 * inv_det]
+
+
+def _weighted_linear_fit(X, D, W):
+    """Per-pixel weighted least squares of the linear fringe model.
+
+    X (N, P) samples, D (N, 3) design, W (N, P) 0/1 weights. Returns coefficients (3, P),
+    the inverse normal matrices as 6 unique entries and the determinant.
+    """
+    d0, d1, d2 = D[:, 0:1], D[:, 1:2], D[:, 2:3]
+    m = [np.sum(W * a * b, axis=0) for a, b in
+         ((d0, d0), (d0, d1), (d0, d2), (d1, d1), (d1, d2), (d2, d2))]
+    r = [np.sum(W * d * X, axis=0) for d in (d0, d1, d2)]
+    det, inv = _inv3_sym(*m)
+    i00, i01, i02, i11, i12, i22 = inv
+    coef = np.stack([i00 * r[0] + i01 * r[1] + i02 * r[2],
+                     i01 * r[0] + i11 * r[1] + i12 * r[2],
+                     i02 * r[0] + i12 * r[1] + i22 * r[2]])
+    return coef, inv, det
+
+
+def fit_phase(samples, shifts, *, response: ScreenResponse | None = None, clip_lo=None, clip_hi=None,
+              precision=np.float32, gn_iterations: int = 8) -> _PhaseFit:
+    """Fit ``I_k = a + b r(0.5 + 0.5 cos(theta + shift_k))`` per pixel.
+
+    Parameters
+    ----------
+    samples : (N, P) array
+        Grey values, DN, one row per phase shift.
+    shifts : (N,) array
+        Phase shifts, rad; any set of at least three distinct values.
+    response : ScreenResponse, optional
+        Screen response ``r``; a non-linear one is fitted by Gauss-Newton from the linear
+        (first-harmonic) solution, so an uncorrected gamma does not bias the phase.
+    clip_lo, clip_hi : float, optional
+        Samples at or beyond these DN are clipped and left out; the pixel is refitted with
+        the remaining samples (saturated when fewer than three remain).
+    precision : dtype
+        Accumulation type of the linear projection. float32 loses nothing measurable for
+        8- to 16-bit data (tests compare it with float64); the phase is then formed in
+        float64.
+    """
+    shifts = np.asarray(shifts, dtype=np.float64)
+    n = len(shifts)
+    if n < 3:
+        raise ValueError("at least three phase shifts are needed per period")
+    proj, minv = _projector(shifts)
+    D = _design(shifts)
+    X = np.asarray(samples)
+    P = X.shape[1]
+    Xf = X.astype(precision, copy=False) if X.dtype != precision else X
+    coef = (proj.astype(precision) @ Xf).astype(np.float64)
+    resid = Xf - D.astype(precision) @ coef.astype(precision)
+    rss = np.einsum("ij,ij->j", resid, resid, dtype=np.float64)
+    i00, i01, i02 = minv[0, 0], minv[0, 1], minv[0, 2]
+    i11, i12, i22 = minv[1, 1], minv[1, 2], minv[2, 2]
+    i11 = np.full(P, i11)
+    i12 = np.full(P, i12)
+    i22 = np.full(P, i22)
+    dof_px = np.full(P, n - 3, dtype=np.int64)
+    saturated = np.zeros(P, dtype=bool)
+
+    # Clipped samples: refit only the pixels that have any, with those samples left out.
+    if clip_lo is not None or clip_hi is not None:
+        clipped = np.zeros(X.shape, dtype=bool)
+        if clip_hi is not None:
+            clipped |= X >= clip_hi
+        if clip_lo is not None:
+            clipped |= X <= clip_lo
+        bad = np.flatnonzero(clipped.any(axis=0))
+        if bad.size:
+            W = (~clipped[:, bad]).astype(np.float64)
+            Xb = X[:, bad].astype(np.float64)
+            cb, inv, det = _weighted_linear_fit(Xb, D, W)
+            nuse = W.sum(axis=0)
+            scale = np.maximum(1.0, np.sum(W * D[:, 1:2] ** 2, axis=0))
+            ok = (nuse >= 3) & (np.abs(det) > 1e-6 * scale ** 3) & np.isfinite(det)
+            cb = np.where(ok, cb, np.nan)
+            coef[:, bad] = cb
+            rb = W * (Xb - D @ np.nan_to_num(cb))
+            rss[bad] = np.sum(rb * rb, axis=0)
+            i11[bad] = np.where(ok, inv[3], np.nan)
+            i12[bad] = np.where(ok, inv[4], np.nan)
+            i22[bad] = np.where(ok, inv[5], np.nan)
+            dof_px[bad] = np.maximum(nuse - 3, 0).astype(np.int64)
+            saturated[bad] = ~ok
+    else:
+        clipped = None
+
+    A = coef[0]
+    Bc, Bs = coef[1], coef[2]
+    B = np.hypot(Bc, Bs)
+    theta = np.mod(np.arctan2(Bs, Bc), _TWO_PI)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s, c = np.sin(theta), np.cos(theta)
+        var_unit = (s * s * i11 - 2 * s * c * i12 + c * c * i22) / (B * B)
+
+    linear = _PhaseFit(phase=theta, offset=A, amplitude=B, var_unit=var_unit, rss=rss, dof=n - 3,
+                       dof_px=dof_px, saturated=saturated)
+    if response is None or response.is_linear:
+        return linear
+    theta, A, B, var_unit, rss = _fit_nonlinear(X, shifts, response, theta, A, B, clipped,
+                                                 gn_iterations, var_unit, rss)
+    nonlinear = _PhaseFit(phase=theta, offset=A, amplitude=B, var_unit=var_unit, rss=rss, dof=n - 3,
+                          dof_px=dof_px, saturated=saturated)
+    nonlinear.linear = linear
+    return nonlinear
+
+
+def _fit_nonlinear(X, shifts, response, theta, A, B, clipped, iterations, var_lin, rss_lin):
+    """Gauss-Newton on (a, b, theta) of ``I = a + b g(theta + shift)``, g = r(0.5+0.5cos).
+
+    Starts from the first-harmonic solution; works in pixel blocks to bound memory. Returns
+    the camera-domain offset and first-harmonic amplitude for B/A, as the linear model does.
+    """
+    gbar, h1 = response.fringe_profile()
+    P = X.shape[1]
+    theta_out = theta.copy()
+    var_out = var_lin.copy()
+    rss_out = rss_lin.copy()
+    b_out = B / h1
+    a_out = A - b_out * gbar
+    block = 1 << 18
+    d = shifts[:, None]
+    for start in range(0, P, block):
+        sl = slice(start, min(P, start + block))
+        xb = X[:, sl].astype(np.float64)
+        w = np.ones_like(xb) if clipped is None else (~clipped[:, sl]).astype(np.float64)
+        th, a, b = theta[sl].copy(), a_out[sl].copy(), b_out[sl].copy()
+        good = np.isfinite(th) & np.isfinite(a) & np.isfinite(b) & (b > 0)
+        th, a, b = np.where(good, th, 0.0), np.where(good, a, 0.0), np.where(good, b, 1.0)
+        lam = 1e-9
+        for _ in range(iterations):
+            phi = th[None, :] + d
+            v = 0.5 + 0.5 * np.cos(phi)
+            g = response(v)
+            dg = response.derivative(v) * (-0.5 * np.sin(phi))
+            r = xb - (a + b * g)
+            j0, j1, j2 = np.ones_like(g), g, b * dg
+            m00 = np.sum(w, axis=0) * (1 + lam)
+            m01 = np.sum(w * j1, axis=0)
+            m02 = np.sum(w * j2, axis=0)
+            m11 = np.sum(w * j1 * j1, axis=0) * (1 + lam)
+            m12 = np.sum(w * j1 * j2, axis=0)
+            m22 = np.sum(w * j2 * j2, axis=0) * (1 + lam)
+            r0 = np.sum(w * r, axis=0)
+            r1 = np.sum(w * j1 * r, axis=0)
+            r2 = np.sum(w * j2 * r, axis=0)
+            det, (i00, i01, i02, i11, i12, i22) = _inv3_sym(m00, m01, m02, m11, m12, m22)
+            da = i00 * r0 + i01 * r1 + i02 * r2
+            db = i01 * r0 + i11 * r1 + i12 * r2
+            dt = i02 * r0 + i12 * r1 + i22 * r2
+            step_ok = np.isfinite(da) & np.isfinite(db) & np.isfinite(dt)
+            a = np.where(step_ok, a + da, a)
+            b = np.where(step_ok, b + db, b)
+            th = np.where(step_ok, th + np.clip(dt, -0.5, 0.5), th)
+        phi = th[None, :] + d
+        v = 0.5 + 0.5 * np.cos(phi)
+        g = response(v)
+        dg = response.derivative(v) * (-0.5 * np.sin(phi))
+        r = w * (xb - (a + b * g))
+        j1, j2 = g, b * dg
+        m00, m01, m02 = np.sum(w, 0), np.sum(w * j1, 0), np.sum(w * j2, 0)
+        m11, m12, m22 = np.sum(w * j1 * j1, 0), np.sum(w * j1 * j2, 0), np.sum(w * j2 * j2, 0)
+        _, inv = _inv3_sym(m00, m01, m02, m11, m12, m22)
+        # b < 0 is theta + pi with a positive amplitude.
+        flip = b < 0
+        th = np.where(flip, th + np.pi, th)
+        b = np.abs(b)
+        theta_out[sl] = np.where(good, np.mod(th, _TWO_PI), np.nan)
+        var_out[sl] = np.where(good, inv[5], np.nan)
+        rss_out[sl] = np.where(good, np.sum(r * r, axis=0), np.nan)
+        a_out[sl], b_out[sl] = a, b
+    return theta_out, a_out + b_out * gbar, b_out * h1, var_out, rss_out
+
+
+# ------------------------------------------------------------------------------ noise
+
+def _chi2_median_ratio(dof: np.ndarray) -> np.ndarray:
+    """median(chi2_k) / k, for turning a median of residual variances into sigma**2."""
+    from scipy.stats import chi2
+
+    dof = np.maximum(np.asarray(dof, dtype=np.float64), 1.0)
+    return chi2.median(dof) / dof
+
+
+def _noise_from_residuals(level, rss, dof, usable):
+    """sigma_I(level) from pooled residuals: medians in level bins, interpolated (DN)."""
+    sel = usable & (dof > 0) & np.isfinite(rss) & np.isfinite(level)
+    if np.count_nonzero(sel) < 16:
+        return None
+    s2 = rss[sel] / dof[sel] / _chi2_median_ratio(dof[sel])
+    lv = level[sel]
+    nb = int(min(16, max(1, np.count_nonzero(sel) // 2000)))
+    edges = np.unique(np.quantile(lv, np.linspace(0, 1, nb + 1)))
+    if len(edges) < 2:
+        med = float(np.median(s2))
+        return lambda x: np.full(np.shape(x), med)
+    idx = np.clip(np.searchsorted(edges, lv, side="right") - 1, 0, len(edges) - 2)
+    centres, meds = [], []
+    for i in range(len(edges) - 1):
+        m = idx == i
+        if np.count_nonzero(m) >= 8:
+            centres.append(float(np.median(lv[m])))
+            meds.append(float(np.median(s2[m])))
+    if not centres:
+        med = float(np.median(s2))
+        return lambda x: np.full(np.shape(x), med)
+    # Shot noise makes variance grow with level; keep the fit monotone so a noisy bin
+    # cannot make bright pixels look quieter than dark ones.
+    meds = np.maximum.accumulate(np.array(meds))
+    centres = np.array(centres)
+    return lambda x: np.interp(x, centres, meds)
+
+
+def _noise_spatial(frames) -> float:
+    """sigma_I from one frame's high-pass (MAD of pixel minus its 4-neighbour mean), DN."""
+    f = frames[0].astype(np.float64)
+    if f.shape[0] < 3 or f.shape[1] < 3:
+        return 0.0
+    lap = f[1:-1, 1:-1] - 0.25 * (f[:-2, 1:-1] + f[2:, 1:-1] + f[1:-1, :-2] + f[1:-1, 2:])
+    mad = np.median(np.abs(lap - np.median(lap)))
+    return float(1.4826 * mad / math.sqrt(1.25))
+
+
+# ------------------------------------------------------------------------------ decode
+
+@dataclasses.dataclass
+class _AxisPlan:
+    phases: list            # [(period, [frame idx], [shift])], coarsest first
+    gray: dict | None       # {"stripe": s, "bits": {bit: (idx, idx_inv or None)}}
+
+
+def _plan(capture: Capture) -> tuple[dict, list]:
+    src = capture.path or "capture"
+    phase = defaultdict(list)
+    gray = defaultdict(dict)
+    uniform = []
+    for i, e in enumerate(capture.sequence):
+        if isinstance(e, PhasePattern):
+            phase[(e.axis, e.period_px)].append((i, e.shift_rad))
+        elif isinstance(e, GrayPattern):
+            slot = gray[(e.axis, e.stripe_px)].setdefault(e.bit, [None, None])
+            k = 1 if e.inverted else 0
+            if slot[k] is not None:
+                raise CaptureError(src, f"sequence[{i}]", f"repeats gray bit {e.bit} of axis {e.axis}")
+            slot[k] = i
+        elif isinstance(e, UniformPattern):
+            uniform.append((i, e.level))
+    plans = {}
+    for axis in ("x", "y"):
+        periods = sorted({p for (a, p) in phase if a == axis}, reverse=True)
+        plist = []
+        for p in periods:
+            items = phase[(axis, p)]
+            shifts = np.array([s for _, s in items])
+            if len(items) < 3:
+                raise CaptureError(src, "sequence", f"axis {axis} period {p:g} has {len(items)} phase frames; at least 3 are needed")
+            try:
+                _projector(shifts)
+            except ValueError as exc:
+                raise CaptureError(src, "sequence", f"axis {axis} period {p:g}: {exc}") from None
+            plist.append((float(p), [i for i, _ in items], shifts))
+        stripes = [s for (a, s) in gray if a == axis]
+        if len(stripes) > 1:
+            raise CaptureError(src, "sequence", f"axis {axis} has Gray codes of several stripe widths {sorted(stripes)}")
+        g = None
+        if stripes:
+            bits = gray[(axis, stripes[0])]
+            for b, (i0, i1) in bits.items():
+                if i0 is None:
+                    raise CaptureError(src, "sequence", f"axis {axis} gray bit {b} has only its inverted frame")
+            levels = {lv for _, lv in uniform}
+            if any(i1 is None for i0, i1 in bits.values()) and not ({0.0, 1.0} <= levels):
+                raise CaptureError(src, "sequence",
+                                   f"axis {axis}: gray bits need their inverted frames or white and black uniform frames")
+            present = sorted(bits)
+            if present != list(range(present[0], present[0] + len(present))):
+                raise CaptureError(src, "sequence", f"axis {axis} gray bits {present} are not contiguous")
+            g = {"stripe": float(stripes[0]), "bits": {b: tuple(v) for b, v in bits.items()}}
+        if plist or g:
+            plans[axis] = _AxisPlan(plist, g)
+    if not plans:
+        raise CaptureError(src, "sequence", "holds no phase or gray frames: nothing to decode")
+    return plans, uniform
+
+
+def decode(capture: Capture, *, noise_dn=None, min_snr: float = 5.0, min_signal_snr: float = 5.0,
+           z_order: float = 5.0, fuse: bool = True, linearize: bool = True,
+           max_periods: int | None = None, precision=np.float32) -> Decoded:
+    """Decode a capture into screen coordinates per camera pixel.
+
+    Parameters
+    ----------
+    capture : Capture
+        Frames and sequence (``read_capture`` or built in memory).
+    noise_dn : float or (H, W) array, optional
+        Intensity noise sigma_I, DN. Default: from ``camera.radiometry`` (read, shot and
+        quantisation noise), else estimated from the fit residuals (or spatially when no
+        period has more than three shifts).
+    min_snr : float
+        Least fringe amplitude over noise, B / sigma_I, of the finest period (reason 2).
+    min_signal_snr : float
+        Least black-corrected offset over noise, A / sigma_I (reason 1).
+    z_order : float
+        Unwrapping is trusted only while the reference's predicted error is below
+        ``period / (2 z_order)``, and a step whose residual exceeds ``z_order`` predicted
+        standard deviations is inconsistent (reason 4).
+    fuse : bool
+        Inverse-variance fusion of all unwrapped periods (else the finest alone).
+    linearize : bool
+        Model the screen response (``gamma`` / ``response``); False fits a plain sinusoid.
+    max_periods : int, optional
+        Use only this many periods per axis: the coarsest (needed for unwrapping) and the
+        finest ones after it.
+    precision : dtype
+        Accumulation type of the phase projection.
+
+    Returns
+    -------
+    Decoded
+    """
+    # Degenerate pixels (dark, clipped) give NaN on purpose; every check below treats NaN
+    # as a failure (``~(x >= threshold)``), so the floating-point warnings carry no news.
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        return _decode(capture, noise_dn=noise_dn, min_snr=min_snr, min_signal_snr=min_signal_snr,
+                       z_order=z_order, fuse=fuse, linearize=linearize, max_periods=max_periods,
+                       precision=precision)
+
+
+def _decode(capture, *, noise_dn, min_snr, min_signal_snr, z_order, fuse, linearize, max_periods,
+            precision):
+    plans, uniform = _plan(capture)
+    frames = capture.frames
+    F, H, W = frames.shape
+    P = H * W
+    flat = frames.reshape(F, P)
+    meta = capture.meta
+    rad = meta.camera.radiometry
+    black = float(rad.black_dn) if rad is not None else 0.0
+    full = capture.full_scale
+    sat = capture.saturation_dn
+    response = ScreenResponse.from_screen(meta.screen) if linearize else ScreenResponse()
+    clip_lo = 0 if black > 0.5 else None  # a zero below a positive black level is clipped
+    screen_size = {"x": meta.screen.size_px[0], "y": meta.screen.size_px[1]}
+
+    # Fit every period once.
+    fits = {}
+    for axis, plan in plans.items():
+        chosen = plan.phases
+        if max_periods is not None and len(chosen) > max_periods:
+            chosen = [chosen[0]] + chosen[len(chosen) - (max_periods - 1):] if max_periods > 1 else [chosen[-1]]
+            plan.phases = chosen
+        for p, idx, shifts in chosen:
+            X = flat[idx]
+            fits[(axis, p)] = fit_phase(X, shifts, response=response, clip_lo=clip_lo, clip_hi=sat,
+                                        precision=precision)
+
+    # The response model is kept only where the frames follow it: a station that shows
+    # patterns pre-compensated for its screen's response delivers plain sinusoids, whose
+    # residuals under the response model are far larger than under the linear one.
+    response_model = "linear" if response.is_linear else "response"
+    alt = [f for f in fits.values() if f.linear is not None]
+    if alt and any(f.dof > 0 for f in alt):
+        rss_resp = rss_lin = 0.0
+        for f in alt:
+            amp = f.linear.amplitude
+            # Judge on pixels with fringes; dark background fits either model.
+            lit = np.isfinite(amp) & (amp > 0.2 * np.nanpercentile(amp, 99)) & np.isfinite(f.rss)
+            if f.dof > 0 and np.count_nonzero(lit):
+                rss_resp += float(np.median(f.rss[lit]))
+                rss_lin += float(np.median(f.linear.rss[lit]))
+        if rss_lin < rss_resp:
+            response_model = "linear (frames are sinusoidal: the stated response does not fit them)"
+            fits = {k: (f.linear if f.linear is not None else f) for k, f in fits.items()}
+
+    # Noise model sigma_I(pixel), DN.
+    level = np.zeros(P)
+    nfit = 0
+    for f in fits.values():
+        level += np.nan_to_num(f.offset - black)
+        nfit += 1
+    level = level / max(nfit, 1)
+    q2 = 1.0 / 12.0
+    if noise_dn is not None:
+        sigma = np.broadcast_to(np.asarray(noise_dn, dtype=np.float64), (H, W)).reshape(P).copy()
+        noise_source = "given"
+    elif rad is not None and (rad.read_noise_dn > 0 or rad.e_per_dn):
+        shot = np.maximum(level, 0.0) / rad.e_per_dn if rad.e_per_dn else 0.0
+        sigma = np.sqrt(rad.read_noise_dn ** 2 + shot + q2) * np.ones(P)
+        noise_source = "radiometry"
+    else:
+        rss = np.zeros(P)
+        dof = np.zeros(P)
+        for f in fits.values():
+            ok = np.isfinite(f.rss)
+            rss += np.where(ok, f.rss, 0.0)
+            dof += np.where(ok, f.dof_px, 0)
+        model = _noise_from_residuals(level, rss, dof, level > 0)
+        if model is not None:
+            sigma = np.sqrt(np.maximum(model(level), 0.0) + q2)
+            noise_source = "residuals"
+        else:
+            sigma = np.full(P, math.hypot(_noise_spatial(frames), math.sqrt(q2)))
+            noise_source = "spatial"
+    sigma = np.maximum(sigma, math.sqrt(q2))
+
+    reason = np.zeros(P, dtype=np.uint8)
+
+    def flag(mask, code):
+        m = mask & (reason == 0)
+        reason[m] = code
+
+    # Reflectance and signal over the whole sequence.
+    mean = np.zeros(P)
+    for k in range(F):
+        mean += flat[k]
+    mean /= F
+    reflectance = (mean - black) / max(full - black, 1.0)
+
+    screen_xy = np.full((P, 2), np.nan)
+    sigma_xy = np.full((P, 2), np.nan)
+    modulation = np.full((P, 2), np.nan)
+    offsets = []
+    info = {"axes": {}, "noise": noise_source, "black_dn": black, "response_model": response_model}
+
+    signal_level = np.full(P, np.inf)
+    for f in fits.values():
+        signal_level = np.minimum(signal_level, f.offset - black)
+    if not fits:
+        signal_level = mean - black
+    # A pixel clipped in most shifts has plenty of light: call it saturated, not dark.
+    for f in fits.values():
+        flag(f.saturated, SATURATED)
+    flag(~(signal_level >= min_signal_snr * sigma), NO_SIGNAL)
+
+    ai = {"x": 0, "y": 1}
+    for axis, plan in plans.items():
+        j = ai[axis]
+        S = screen_size[axis]
+        axis_info = {"periods": [p for p, _, _ in plan.phases], "route": None}
+        if plan.phases:
+            finest = fits[(axis, plan.phases[-1][0])]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                modulation[:, j] = finest.amplitude / (finest.offset - black)
+            offsets.append(finest.offset - black)
+            flag(~(finest.amplitude >= min_snr * sigma), LOW_MODULATION)
+
+        c_ref, s_ref, fused_num, fused_den = None, None, None, None
+        phases = list(plan.phases)
+        gray_spans = plan.gray is not None and _gray_span(plan.gray) >= S
+        phase_spans = bool(phases) and phases[0][0] >= S
+        if plan.gray is not None and (gray_spans or not phase_spans):
+            c_ref, s_ref = _gray_reference(plan.gray, flat, uniform, sigma)
+            if not gray_spans:
+                flag(np.ones(P, dtype=bool), AMBIGUOUS)
+            axis_info["route"] = f"gray (stripe {plan.gray['stripe']:g} px, bits {sorted(plan.gray['bits'])})"
+            if phases:
+                p0 = phases[0][0]
+                f0 = fits[(axis, p0)]
+                c0, s0, bad = _gray_to_phase(plan.gray, flat, uniform, c_ref, f0, p0, sigma, z_order)
+                flag(bad, ORDER)
+                phases = phases[1:]
+                c_ref, s_ref = c0, s0
+                fused_num, fused_den = c0 / s0 ** 2, 1.0 / s0 ** 2
+        elif phases:
+            p0 = phases[0][0]
+            if p0 < S:
+                flag(np.ones(P, dtype=bool), AMBIGUOUS)
+                axis_info["route"] = f"ambiguous: coarsest period {p0:g} px < screen {S} px and no Gray code"
+            else:
+                axis_info["route"] = f"temporal unwrapping from period {p0:g} px"
+            f0 = fits[(axis, p0)]
+            lo = (S - 1) / 2.0 - p0 / 2.0
+            c_ref = lo + np.mod(f0.phase * p0 / _TWO_PI - lo, p0)
+            s_ref = np.sqrt(f0.var_unit) * sigma * p0 / _TWO_PI
+            fused_num, fused_den = c_ref / s_ref ** 2, 1.0 / s_ref ** 2
+            phases = phases[1:]
+
+        for p, _, _ in phases:
+            f = fits[(axis, p)]
+            s_i = np.sqrt(f.var_unit) * sigma * p / _TWO_PI
+            c_wr = f.phase * p / _TWO_PI
+            m = np.rint((c_ref - c_wr) / p)
+            c_i = c_wr + m * p
+            resid = c_i - c_ref
+            with np.errstate(invalid="ignore"):
+                unreliable = ~(z_order * s_ref < p / 2.0)
+                inconsistent = ~(np.abs(resid) <= z_order * np.hypot(s_ref, s_i))
+            flag(unreliable | inconsistent, ORDER)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                if fuse:
+                    fused_num = fused_num + c_i / s_i ** 2
+                    fused_den = fused_den + 1.0 / s_i ** 2
+                    c_ref = fused_num / fused_den
+                    s_ref = 1.0 / np.sqrt(fused_den)
+                else:
+                    c_ref, s_ref = c_i, s_i
+
+        with np.errstate(invalid="ignore"):
+            flag(~np.isfinite(c_ref) | ~np.isfinite(s_ref), LOW_MODULATION)
+            flag(~((c_ref >= -0.5) & (c_ref <= S - 0.5)), OFF_SCREEN)
+        screen_xy[:, j] = c_ref
+        sigma_xy[:, j] = s_ref
+        info["axes"][axis] = axis_info
+
+    valid = reason == 0
+    screen_xy[~valid] = np.nan
+    sigma_xy[~valid] = np.nan
+    offset = np.mean(offsets, axis=0) if offsets else mean - black
+    return Decoded(
+        screen_xy=screen_xy.reshape(H, W, 2),
+        valid=valid.reshape(H, W),
+        reason=reason.reshape(H, W),
+        modulation=modulation.reshape(H, W, 2),
+        reflectance=reflectance.reshape(H, W),
+        sigma_xy=sigma_xy.reshape(H, W, 2),
+        offset=np.asarray(offset, dtype=np.float64).reshape(H, W),
+        noise_dn=sigma.reshape(H, W),
+        info=info,
+    )
+
+
+# ------------------------------------------------------------------------------ Gray code
+
+def _gray_margins(gray, flat, uniform, sigma):
+    """Per bit: signed margin (bit 1 positive) in units of its noise, (n_bits, P)."""
+    bits = sorted(gray["bits"])
+    white = [i for i, lv in uniform if lv == 1.0]
+    black = [i for i, lv in uniform if lv == 0.0]
+    thr = None
+    if white and black:
+        thr = 0.5 * (flat[white].astype(np.float64).mean(0) + flat[black].astype(np.float64).mean(0))
+    margins = []
+    for b in bits:
+        i0, i1 = gray["bits"][b]
+        x0 = flat[i0].astype(np.float64)
+        if i1 is not None:
+            margins.append((x0 - flat[i1]) / (np.sqrt(2.0) * sigma))
+        else:
+            margins.append((x0 - thr) / sigma)
+    return bits, np.array(margins)
+
+
+def _gray_code_index(bits, margins, stripe):
+    """Code index and effective stripe from the (contiguous) bits present."""
+    b_lo = bits[0]
+    if bits != list(range(b_lo, b_lo + len(bits))):
+        raise ValueError(f"gray bits {bits} are not contiguous")
+    g = np.zeros(margins.shape[1], dtype=np.int64)
+    for k, b in enumerate(bits):
+        g |= (margins[k] > 0).astype(np.int64) << (b - b_lo)
+    return gray_to_binary(g), stripe * 2 ** b_lo
+
+
+def _gray_span(gray) -> float:
+    """Screen extent the Gray code numbers uniquely, px."""
+    bits = sorted(gray["bits"])
+    return gray["stripe"] * 2 ** bits[0] * 2 ** len(bits)
+
+
+def _gray_reference(gray, flat, uniform, sigma):
+    bits, margins = _gray_margins(gray, flat, uniform, sigma)
+    k, s_eff = _gray_code_index(bits, margins, gray["stripe"])
+    c = (k + 0.5) * s_eff
+    return c, np.full(c.shape, s_eff / math.sqrt(12.0))
+
+
+def _gray_to_phase(gray, flat, uniform, c_ref, f0, p0, sigma, z_order):
+    """Unwrap the coarsest phase period from the Gray code.
+
+    Stripes of at most half the period: rounding from the stripe centre (the error bound
+    s/2 plus the blur at a boundary stays below p/2). Stripes equal to the period (code
+    boundaries at the phase wraps, the common design): the phase gives the position within
+    the period; near a wrap the boundary whose flipping bit is weaker is the one the pixel
+    is at, and the phase picks the side.
+    """
+    bits, margins = _gray_margins(gray, flat, uniform, sigma)
+    k, s_eff = _gray_code_index(bits, margins, gray["stripe"])
+    s0 = np.sqrt(f0.var_unit) * sigma * p0 / _TWO_PI
+    cw = f0.phase * p0 / _TWO_PI
+    bad = np.zeros(flat.shape[1], dtype=bool)
+    if s_eff <= p0 / 2.0 * (1 + 1e-9):
+        m = np.rint((c_ref - cw) / p0)
+        c = cw + m * p0
+        with np.errstate(invalid="ignore"):
+            bad |= ~(np.abs(c - c_ref) <= s_eff / 2.0 + z_order * s0 + 0.25 * (p0 - s_eff))
+        return c, s0, bad
+    if abs(s_eff - p0) <= 1e-9 * p0:
+        absm = np.abs(margins)
+
+        def boundary_bit_margin(code):
+            # Bit that flips between code-1 and code: its lowest set bit (Gray property).
+            code = np.maximum(code, 1)
+            low = (code & -code).astype(np.int64)
+            bit = np.log2(low).astype(np.int64)
+            bit = np.clip(bit, 0, len(bits) - 1)
+            return absm[bit, np.arange(code.size)]
+
+        mL = boundary_bit_margin(k)           # left boundary of stripe k
+        mR = boundary_bit_margin(k + 1)       # right boundary of stripe k
+        strongest = absm.max(axis=0)
+        f = cw / p0                            # in [0, 1)
+        m = k.astype(np.float64).copy()
+        near_left = f < 0.25
+        near_right = f > 0.75
+        weakR = (mR < mL) & (mR < 0.5 * strongest)
+        weakL = (mL < mR) & (mL < 0.5 * strongest)
+        m = np.where(near_left & weakR, k + 1, m)
+        m = np.where(near_right & weakL, k - 1, m)
+        return cw + m * p0, s0, bad
+    bad[:] = True
+    return np.full(flat.shape[1], np.nan), s0, bad

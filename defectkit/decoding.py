@@ -16,6 +16,7 @@ and ``sigma_xy`` reports it per pixel.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections import defaultdict
 
@@ -101,6 +102,47 @@ class _PhaseFit:
     saturated: np.ndarray  # (P,) bool: fewer than three usable samples
     linear: "_PhaseFit | None" = None  # the plain-sinusoid fit, kept beside a response-model fit
 
+    _ARRAYS = ("phase", "offset", "amplitude", "var_unit", "rss", "dof_px", "saturated")
+
+    @classmethod
+    def empty_like(cls, f: "_PhaseFit", size: int) -> "_PhaseFit":
+        # Only the phase needs float64 (screen px = phase * period / 2 pi); the statistics
+        # are stored in float32, which halves the memory touched per pixel.
+        dtypes = {"phase": np.float64, "dof_px": np.int16, "saturated": bool}
+        out = cls(**{k: np.empty(size, dtype=dtypes.get(k, np.float32)) for k in cls._ARRAYS}, dof=f.dof)
+        if f.linear is not None:
+            out.linear = cls.empty_like(f.linear, size)
+        return out
+
+    def store(self, sl: slice, f: "_PhaseFit") -> None:
+        for k in self._ARRAYS:
+            getattr(self, k)[sl] = getattr(f, k)
+        if self.linear is not None:
+            self.linear.store(sl, f.linear)
+
+    def view(self, sl: slice) -> "_PhaseFit":
+        out = _PhaseFit(**{k: getattr(self, k)[sl] for k in self._ARRAYS}, dof=self.dof)
+        out.linear = None if self.linear is None else self.linear.view(sl)
+        return out
+
+
+#: Pixels per block of the elementwise passes: temporaries stay in cache, and memory use is
+#: bounded whatever the image size.
+_BLOCK = 1 << 15
+
+
+def _fit_blocks(flat, idx, shifts, **kwargs) -> _PhaseFit:
+    """:func:`fit_phase` over column blocks of ``flat[idx]`` without copying the group."""
+    P = flat.shape[1]
+    out = None
+    for start in range(0, P, _BLOCK):
+        sl = slice(start, min(P, start + _BLOCK))
+        f = fit_phase(flat[idx, sl], shifts, **kwargs)
+        if out is None:
+            out = _PhaseFit.empty_like(f, P)
+        out.store(sl, f)
+    return out
+
 
 def _design(shifts: np.ndarray) -> np.ndarray:
     """Rows ``[1, cos d, -sin d]``: I = A + (B cos t) cos d + (B sin t)(-sin d)."""
@@ -118,6 +160,12 @@ def _projector(shifts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     Equal steps over 2 pi give the DFT weights ``[1, 2 cos d, -2 sin d] / N`` exactly.
     """
+    return _projector_cached(tuple(float(x) for x in shifts))
+
+
+@functools.lru_cache(maxsize=64)
+def _projector_cached(shifts: tuple) -> tuple[np.ndarray, np.ndarray]:
+    shifts = np.array(shifts)
     D = _design(shifts)
     if _equal_steps(shifts):
         n = len(shifts)
@@ -165,7 +213,7 @@ def _weighted_linear_fit(X, D, W):
 
 
 def fit_phase(samples, shifts, *, response: ScreenResponse | None = None, clip_lo=None, clip_hi=None,
-              precision=np.float32, gn_iterations: int = 8) -> _PhaseFit:
+              precision=np.float32, gn_iterations: int = 8, need_rss: bool = True) -> _PhaseFit:
     """Fit ``I_k = a + b r(0.5 + 0.5 cos(theta + shift_k))`` per pixel.
 
     Parameters
@@ -184,6 +232,9 @@ def fit_phase(samples, shifts, *, response: ScreenResponse | None = None, clip_l
         Accumulation type of the linear projection. float32 loses nothing measurable for
         8- to 16-bit data (tests compare it with float64); the phase is then formed in
         float64.
+    need_rss : bool
+        Compute the residual sum of squares (for noise estimation and model choice); the
+        response-model fit always does.
     """
     shifts = np.asarray(shifts, dtype=np.float64)
     n = len(shifts)
@@ -193,52 +244,60 @@ def fit_phase(samples, shifts, *, response: ScreenResponse | None = None, clip_l
     D = _design(shifts)
     X = np.asarray(samples)
     P = X.shape[1]
-    Xf = X.astype(precision, copy=False) if X.dtype != precision else X
-    coef = (proj.astype(precision) @ Xf).astype(np.float64)
-    resid = Xf - D.astype(precision) @ coef.astype(precision)
-    rss = np.einsum("ij,ij->j", resid, resid, dtype=np.float64)
-    i00, i01, i02 = minv[0, 0], minv[0, 1], minv[0, 2]
-    i11, i12, i22 = minv[1, 1], minv[1, 2], minv[2, 2]
-    i11 = np.full(P, i11)
-    i12 = np.full(P, i12)
-    i22 = np.full(P, i22)
+    Xf = X if X.dtype == precision else X.astype(precision)
+    coef = proj.astype(precision) @ Xf                      # (3, P): A, B cos t, B sin t
+    if need_rss:
+        resid = Xf - D.astype(precision) @ coef
+        rss = np.einsum("ij,ij->j", resid, resid, dtype=np.float64)
+        del resid
+    else:
+        rss = np.full(P, np.nan)
+    del Xf
     dof_px = np.full(P, n - 3, dtype=np.int64)
     saturated = np.zeros(P, dtype=bool)
+    A = coef[0].astype(np.float64)
+    B2 = (coef[1] * coef[1] + coef[2] * coef[2]).astype(np.float64)
+    B = np.sqrt(B2)
+    theta = np.arctan2(coef[2], coef[1]).astype(np.float64)
+    theta[theta < 0] += _TWO_PI
+    if minv[1, 2] == 0.0 and minv[1, 1] == minv[2, 2]:
+        var_unit = minv[1, 1] / B2                          # equal steps: 2 / (N B^2)
+    else:
+        s_, c_ = np.sin(theta), np.cos(theta)
+        var_unit = (s_ * s_ * minv[1, 1] - 2 * s_ * c_ * minv[1, 2] + c_ * c_ * minv[2, 2]) / (B * B)
 
     # Clipped samples: refit only the pixels that have any, with those samples left out.
-    if clip_lo is not None or clip_hi is not None:
-        clipped = np.zeros(X.shape, dtype=bool)
+    clipped = None
+    any_clipped = np.zeros(P, dtype=bool)
+    if clip_hi is not None:
+        any_clipped |= X.max(axis=0) >= clip_hi
+    if clip_lo is not None:
+        any_clipped |= X.min(axis=0) <= clip_lo
+    bad = np.flatnonzero(any_clipped)
+    if bad.size:
+        Xb = X[:, bad].astype(np.float64)
+        cl = np.zeros(Xb.shape, dtype=bool)
         if clip_hi is not None:
-            clipped |= X >= clip_hi
+            cl |= Xb >= clip_hi
         if clip_lo is not None:
-            clipped |= X <= clip_lo
-        bad = np.flatnonzero(clipped.any(axis=0))
-        if bad.size:
-            W = (~clipped[:, bad]).astype(np.float64)
-            Xb = X[:, bad].astype(np.float64)
-            cb, inv, det = _weighted_linear_fit(Xb, D, W)
-            nuse = W.sum(axis=0)
-            scale = np.maximum(1.0, np.sum(W * D[:, 1:2] ** 2, axis=0))
-            ok = (nuse >= 3) & (np.abs(det) > 1e-6 * scale ** 3) & np.isfinite(det)
-            cb = np.where(ok, cb, np.nan)
-            coef[:, bad] = cb
-            rb = W * (Xb - D @ np.nan_to_num(cb))
-            rss[bad] = np.sum(rb * rb, axis=0)
-            i11[bad] = np.where(ok, inv[3], np.nan)
-            i12[bad] = np.where(ok, inv[4], np.nan)
-            i22[bad] = np.where(ok, inv[5], np.nan)
-            dof_px[bad] = np.maximum(nuse - 3, 0).astype(np.int64)
-            saturated[bad] = ~ok
-    else:
-        clipped = None
-
-    A = coef[0]
-    Bc, Bs = coef[1], coef[2]
-    B = np.hypot(Bc, Bs)
-    theta = np.mod(np.arctan2(Bs, Bc), _TWO_PI)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s, c = np.sin(theta), np.cos(theta)
-        var_unit = (s * s * i11 - 2 * s * c * i12 + c * c * i22) / (B * B)
+            cl |= Xb <= clip_lo
+        W = (~cl).astype(np.float64)
+        cb, inv, det = _weighted_linear_fit(Xb, D, W)
+        nuse = W.sum(axis=0)
+        scale = np.maximum(1.0, np.sum(W * D[:, 1:2] ** 2, axis=0))
+        ok = (nuse >= 3) & (np.abs(det) > 1e-6 * scale ** 3) & np.isfinite(det)
+        cb = np.where(ok, cb, np.nan)
+        rb = W * (Xb - D @ np.nan_to_num(cb))
+        rss[bad] = np.sum(rb * rb, axis=0)
+        Bb = np.hypot(cb[1], cb[2])
+        tb = np.mod(np.arctan2(cb[2], cb[1]), _TWO_PI)
+        sb, cbs = np.sin(tb), np.cos(tb)
+        A[bad], B[bad], theta[bad] = cb[0], Bb, tb
+        var_unit[bad] = np.where(ok, (sb * sb * inv[3] - 2 * sb * cbs * inv[4] + cbs * cbs * inv[5]) / (Bb * Bb),
+                                 np.nan)
+        dof_px[bad] = np.maximum(nuse - 3, 0).astype(np.int64)
+        saturated[bad] = ~ok
+        clipped = (bad, cl)
 
     linear = _PhaseFit(phase=theta, offset=A, amplitude=B, var_unit=var_unit, rss=rss, dof=n - 3,
                        dof_px=dof_px, saturated=saturated)
@@ -270,7 +329,11 @@ def _fit_nonlinear(X, shifts, response, theta, A, B, clipped, iterations, var_li
     for start in range(0, P, block):
         sl = slice(start, min(P, start + block))
         xb = X[:, sl].astype(np.float64)
-        w = np.ones_like(xb) if clipped is None else (~clipped[:, sl]).astype(np.float64)
+        w = np.ones_like(xb)
+        if clipped is not None:
+            bad, cl = clipped
+            inside = (bad >= sl.start) & (bad < sl.stop)
+            w[:, bad[inside] - sl.start] = (~cl[:, inside]).astype(np.float64)
         th, a, b = theta[sl].copy(), a_out[sl].copy(), b_out[sl].copy()
         good = np.isfinite(th) & np.isfinite(a) & np.isfinite(b) & (b > 0)
         th, a, b = np.where(good, th, 0.0), np.where(good, a, 0.0), np.where(good, b, 1.0)
@@ -484,90 +547,162 @@ def _decode(capture, *, noise_dn, min_snr, min_signal_snr, z_order, fuse, linear
     rad = meta.camera.radiometry
     black = float(rad.black_dn) if rad is not None else 0.0
     full = capture.full_scale
-    sat = capture.saturation_dn
     response = ScreenResponse.from_screen(meta.screen) if linearize else ScreenResponse()
-    clip_lo = 0 if black > 0.5 else None  # a zero below a positive black level is clipped
     screen_size = {"x": meta.screen.size_px[0], "y": meta.screen.size_px[1]}
+    for plan in plans.values():
+        if max_periods is not None and len(plan.phases) > max_periods:
+            # Keep the coarsest (it makes the coordinate absolute) and the finest others.
+            ph = plan.phases
+            plan.phases = [ph[0]] + ph[len(ph) - (max_periods - 1):] if max_periods > 1 else [ph[-1]]
 
-    # Fit every period once.
-    fits = {}
-    for axis, plan in plans.items():
-        chosen = plan.phases
-        if max_periods is not None and len(chosen) > max_periods:
-            chosen = [chosen[0]] + chosen[len(chosen) - (max_periods - 1):] if max_periods > 1 else [chosen[-1]]
-            plan.phases = chosen
-        for p, idx, shifts in chosen:
-            X = flat[idx]
-            fits[(axis, p)] = fit_phase(X, shifts, response=response, clip_lo=clip_lo, clip_hi=sat,
-                                        precision=precision)
+    have_radiometry = rad is not None and (rad.read_noise_dn > 0 or bool(rad.e_per_dn))
+    # Residuals are needed only to estimate the noise or to choose the response model; then
+    # the fits are kept for a second pass, else each block is fitted and judged at once.
+    two_pass = (noise_dn is None and not have_radiometry) or not response.is_linear
+    fit_kwargs = dict(response=response, clip_lo=0 if black > 0.5 else None,  # 0 below black: clipped
+                      clip_hi=capture.saturation_dn, precision=precision, need_rss=two_pass)
 
-    # The response model is kept only where the frames follow it: a station that shows
-    # patterns pre-compensated for its screen's response delivers plain sinusoids, whose
-    # residuals under the response model are far larger than under the linear one.
-    response_model = "linear" if response.is_linear else "response"
-    alt = [f for f in fits.values() if f.linear is not None]
-    if alt and any(f.dof > 0 for f in alt):
-        rss_resp = rss_lin = 0.0
-        for f in alt:
-            amp = f.linear.amplitude
-            # Judge on pixels with fringes; dark background fits either model.
-            lit = np.isfinite(amp) & (amp > 0.2 * np.nanpercentile(amp, 99)) & np.isfinite(f.rss)
-            if f.dof > 0 and np.count_nonzero(lit):
-                rss_resp += float(np.median(f.rss[lit]))
-                rss_lin += float(np.median(f.linear.rss[lit]))
-        if rss_lin < rss_resp:
-            response_model = "linear (frames are sinusoidal: the stated response does not fit them)"
-            fits = {k: (f.linear if f.linear is not None else f) for k, f in fits.items()}
+    def fit_block(sl):
+        return {(axis, p): fit_phase(flat[idx, sl], shifts, **fit_kwargs)
+                for axis, plan in plans.items() for p, idx, shifts in plan.phases}
 
-    # Noise model sigma_I(pixel), DN.
-    level = np.zeros(P)
-    nfit = 0
-    for f in fits.values():
-        level += np.nan_to_num(f.offset - black)
-        nfit += 1
-    level = level / max(nfit, 1)
     q2 = 1.0 / 12.0
+    noise_source = "given" if noise_dn is not None else "radiometry" if have_radiometry else None
+    given = None
     if noise_dn is not None:
-        sigma = np.broadcast_to(np.asarray(noise_dn, dtype=np.float64), (H, W)).reshape(P).copy()
-        noise_source = "given"
-    elif rad is not None and (rad.read_noise_dn > 0 or rad.e_per_dn):
-        shot = np.maximum(level, 0.0) / rad.e_per_dn if rad.e_per_dn else 0.0
-        sigma = np.sqrt(rad.read_noise_dn ** 2 + shot + q2) * np.ones(P)
-        noise_source = "radiometry"
-    else:
-        rss = np.zeros(P)
-        dof = np.zeros(P)
-        for f in fits.values():
-            ok = np.isfinite(f.rss)
-            rss += np.where(ok, f.rss, 0.0)
-            dof += np.where(ok, f.dof_px, 0)
-        model = _noise_from_residuals(level, rss, dof, level > 0)
-        if model is not None:
-            sigma = np.sqrt(np.maximum(model(level), 0.0) + q2)
-            noise_source = "residuals"
+        given = np.broadcast_to(np.asarray(noise_dn, dtype=np.float64), (H, W)).reshape(P)
+    response_model = "linear" if response.is_linear else "response"
+    level_model = None
+    fits_all = None
+    if two_pass:
+        fits_all = {}
+        for start in range(0, P, _BLOCK):
+            sl = slice(start, min(P, start + _BLOCK))
+            for k, f in fit_block(sl).items():
+                if k not in fits_all:
+                    fits_all[k] = _PhaseFit.empty_like(f, P)
+                fits_all[k].store(sl, f)
+        if not response.is_linear and _prefers_linear(fits_all):
+            response_model = "linear (frames are sinusoidal: the stated response does not fit them)"
+            fits_all = {k: (f.linear if f.linear is not None else f) for k, f in fits_all.items()}
+        if noise_source is None:
+            level = _level(fits_all, black, P)
+            rss = np.zeros(P)
+            dof = np.zeros(P)
+            for f in fits_all.values():
+                ok = np.isfinite(f.rss)
+                rss += np.where(ok, f.rss, 0.0)
+                dof += np.where(ok, f.dof_px, 0)
+            level_model = _noise_from_residuals(level, rss, dof, level > 0)
+            noise_source = "residuals" if level_model is not None else "spatial"
+            spatial = math.hypot(_noise_spatial(frames), math.sqrt(q2)) if level_model is None else None
+            if level_model is None:
+                level_model = lambda x: np.full(np.shape(x), spatial ** 2)  # noqa: E731
+
+    def sigma_block(fb, sl):
+        if given is not None:
+            sig = given[sl].astype(np.float64)
         else:
-            sigma = np.full(P, math.hypot(_noise_spatial(frames), math.sqrt(q2)))
-            noise_source = "spatial"
-    sigma = np.maximum(sigma, math.sqrt(q2))
+            level = _level(fb, black, sl.stop - sl.start)
+            if noise_source == "radiometry":
+                shot = np.maximum(level, 0.0) / rad.e_per_dn if rad.e_per_dn else 0.0
+                sig = np.sqrt(rad.read_noise_dn ** 2 + shot + q2)
+            else:
+                sig = np.sqrt(np.maximum(level_model(level), 0.0) + q2)
+        return np.maximum(sig, math.sqrt(q2))
+
+    # Reflectance over the whole sequence; float32 sums of up to 256 16-bit frames are exact.
+    mean = np.sum(flat, axis=0, dtype=np.float32 if F <= 256 else np.float64).astype(np.float64) / F
+    reflectance = (mean - black) / max(full - black, 1.0)
 
     reason = np.zeros(P, dtype=np.uint8)
+    screen_xy = np.full((P, 2), np.nan)
+    sigma_xy = np.full((P, 2), np.nan)
+    modulation = np.full((P, 2), np.nan)
+    offset = np.zeros(P)
+    sigma = np.zeros(P)
+    opts = dict(black=black, min_snr=min_snr, min_signal_snr=min_signal_snr, z_order=z_order, fuse=fuse,
+                screen_size=screen_size)
+
+    def run_block(start):
+        sl = slice(start, min(P, start + _BLOCK))
+        fb = fit_block(sl) if fits_all is None else {k: f.view(sl) for k, f in fits_all.items()}
+        sigma[sl] = sigma_block(fb, sl)
+        _judge_block(plans, fb, flat[:, sl], uniform, sigma[sl], mean[sl],
+                     out=(reason[sl], screen_xy[sl], sigma_xy[sl], modulation[sl], offset[sl]), **opts)
+
+    for start in range(0, P, _BLOCK):
+        run_block(start)
+
+    info = {"axes": {axis: {"periods": [p for p, _, _ in plan.phases], "route": _route(plan, screen_size[axis])}
+                     for axis, plan in plans.items()},
+            "noise": noise_source, "black_dn": black, "response_model": response_model}
+    valid = reason == 0
+    return Decoded(
+        screen_xy=screen_xy.reshape(H, W, 2),
+        valid=valid.reshape(H, W),
+        reason=reason.reshape(H, W),
+        modulation=modulation.reshape(H, W, 2),
+        reflectance=reflectance.reshape(H, W),
+        sigma_xy=sigma_xy.reshape(H, W, 2),
+        offset=offset.reshape(H, W),
+        noise_dn=sigma.reshape(H, W),
+        info=info,
+    )
+
+
+def _level(fits, black, size):
+    """Mean black-corrected fringe offset over all periods, DN: the level noise depends on."""
+    level = np.zeros(size)
+    for f in fits.values():
+        level += np.nan_to_num(f.offset - black)
+    return level / max(len(fits), 1)
+
+
+def _prefers_linear(fits) -> bool:
+    """True when plain sinusoids fit the frames better than the stated screen response.
+
+    A station that shows patterns pre-compensated for its screen's response delivers plain
+    sinusoids, whose residuals under the response model are far larger than under the
+    linear one. Judged on pixels with fringes (dark background fits either model); with no
+    residual degrees of freedom (three shifts) the stated response is kept.
+    """
+    rss_resp = rss_lin = 0.0
+    judged = False
+    for f in fits.values():
+        if f.linear is None or f.dof <= 0:
+            continue
+        amp = f.linear.amplitude
+        lit = np.isfinite(amp) & (amp > 0.2 * np.nanpercentile(amp, 99)) & np.isfinite(f.rss)
+        if np.count_nonzero(lit):
+            rss_resp += float(np.median(f.rss[lit]))
+            rss_lin += float(np.median(f.linear.rss[lit]))
+            judged = True
+    return judged and rss_lin < rss_resp
+
+
+def _route(plan: _AxisPlan, S: int) -> str:
+    """How an axis is made absolute, for ``Decoded.info``."""
+    phases = plan.phases
+    gray_spans = plan.gray is not None and _gray_span(plan.gray) >= S
+    phase_spans = bool(phases) and phases[0][0] >= S
+    if plan.gray is not None and (gray_spans or not phase_spans):
+        r = f"gray (stripe {plan.gray['stripe']:g} px, bits {sorted(plan.gray['bits'])})"
+        return r if gray_spans else f"ambiguous: {r} spans {_gray_span(plan.gray):g} px < screen {S} px"
+    if phase_spans:
+        return f"temporal unwrapping from period {phases[0][0]:g} px"
+    return f"ambiguous: coarsest period {phases[0][0]:g} px < screen {S} px and no Gray code"
+
+
+def _judge_block(plans, fits, flat, uniform, sigma, mean, *, out, black, min_snr, min_signal_snr, z_order,
+                 fuse, screen_size):
+    """Checks, unwrapping and fusion for one block of pixels, written into ``out`` views."""
+    reason, screen_xy, sigma_xy, modulation, offset = out
+    P = sigma.shape[0]
 
     def flag(mask, code):
         m = mask & (reason == 0)
         reason[m] = code
-
-    # Reflectance and signal over the whole sequence.
-    mean = np.zeros(P)
-    for k in range(F):
-        mean += flat[k]
-    mean /= F
-    reflectance = (mean - black) / max(full - black, 1.0)
-
-    screen_xy = np.full((P, 2), np.nan)
-    sigma_xy = np.full((P, 2), np.nan)
-    modulation = np.full((P, 2), np.nan)
-    offsets = []
-    info = {"axes": {}, "noise": noise_source, "black_dn": black, "response_model": response_model}
 
     signal_level = np.full(P, np.inf)
     for f in fits.values():
@@ -579,15 +714,13 @@ def _decode(capture, *, noise_dn, min_snr, min_signal_snr, z_order, fuse, linear
         flag(f.saturated, SATURATED)
     flag(~(signal_level >= min_signal_snr * sigma), NO_SIGNAL)
 
-    ai = {"x": 0, "y": 1}
+    offsets = []
     for axis, plan in plans.items():
-        j = ai[axis]
+        j = {"x": 0, "y": 1}[axis]
         S = screen_size[axis]
-        axis_info = {"periods": [p for p, _, _ in plan.phases], "route": None}
         if plan.phases:
             finest = fits[(axis, plan.phases[-1][0])]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                modulation[:, j] = finest.amplitude / (finest.offset - black)
+            modulation[:, j] = finest.amplitude / (finest.offset - black)
             offsets.append(finest.offset - black)
             flag(~(finest.amplitude >= min_snr * sigma), LOW_MODULATION)
 
@@ -599,7 +732,6 @@ def _decode(capture, *, noise_dn, min_snr, min_signal_snr, z_order, fuse, linear
             c_ref, s_ref = _gray_reference(plan.gray, flat, uniform, sigma)
             if not gray_spans:
                 flag(np.ones(P, dtype=bool), AMBIGUOUS)
-            axis_info["route"] = f"gray (stripe {plan.gray['stripe']:g} px, bits {sorted(plan.gray['bits'])})"
             if phases:
                 p0 = phases[0][0]
                 f0 = fits[(axis, p0)]
@@ -608,62 +740,47 @@ def _decode(capture, *, noise_dn, min_snr, min_signal_snr, z_order, fuse, linear
                 phases = phases[1:]
                 c_ref, s_ref = c0, s0
                 fused_num, fused_den = c0 / s0 ** 2, 1.0 / s0 ** 2
-        elif phases:
+        else:
             p0 = phases[0][0]
             if p0 < S:
                 flag(np.ones(P, dtype=bool), AMBIGUOUS)
-                axis_info["route"] = f"ambiguous: coarsest period {p0:g} px < screen {S} px and no Gray code"
-            else:
-                axis_info["route"] = f"temporal unwrapping from period {p0:g} px"
             f0 = fits[(axis, p0)]
             lo = (S - 1) / 2.0 - p0 / 2.0
-            c_ref = lo + np.mod(f0.phase * p0 / _TWO_PI - lo, p0)
-            s_ref = np.sqrt(f0.var_unit) * sigma * p0 / _TWO_PI
-            fused_num, fused_den = c_ref / s_ref ** 2, 1.0 / s_ref ** 2
+            c0 = f0.phase * (p0 / _TWO_PI)                 # in [0, p0): wrap into [lo, lo + p0)
+            c_ref = np.where(c0 >= lo + p0, c0 - p0, c0)
+            s_ref = np.sqrt(f0.var_unit) * sigma * (p0 / _TWO_PI)
+            fused_den = 1.0 / s_ref ** 2
+            fused_num = c_ref * fused_den
             phases = phases[1:]
 
         for p, _, _ in phases:
             f = fits[(axis, p)]
-            s_i = np.sqrt(f.var_unit) * sigma * p / _TWO_PI
-            c_wr = f.phase * p / _TWO_PI
-            m = np.rint((c_ref - c_wr) / p)
-            c_i = c_wr + m * p
-            resid = c_i - c_ref
-            with np.errstate(invalid="ignore"):
-                unreliable = ~(z_order * s_ref < p / 2.0)
-                inconsistent = ~(np.abs(resid) <= z_order * np.hypot(s_ref, s_i))
-            flag(unreliable | inconsistent, ORDER)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                if fuse:
-                    fused_num = fused_num + c_i / s_i ** 2
-                    fused_den = fused_den + 1.0 / s_i ** 2
-                    c_ref = fused_num / fused_den
-                    s_ref = 1.0 / np.sqrt(fused_den)
-                else:
-                    c_ref, s_ref = c_i, s_i
+            s_i = np.sqrt(f.var_unit) * sigma * (p / _TWO_PI)
+            c_wr = f.phase * (p / _TWO_PI)
+            c_i = c_wr + np.rint((c_ref - c_wr) / p) * p
+            # A reference too uncertain to place this period's fringe order, or a step that
+            # disagrees with it beyond the predicted noise: the order cannot be trusted.
+            d = c_i - c_ref
+            bad = ~(z_order * s_ref < p / 2.0) | ~(d * d <= (z_order * z_order) * (s_ref * s_ref + s_i * s_i))
+            flag(bad, ORDER)
+            if fuse:
+                w = 1.0 / (s_i * s_i)
+                fused_num = fused_num + c_i * w
+                fused_den = fused_den + w
+                c_ref = fused_num / fused_den
+                s_ref = 1.0 / np.sqrt(fused_den)
+            else:
+                c_ref, s_ref = c_i, s_i
 
-        with np.errstate(invalid="ignore"):
-            flag(~np.isfinite(c_ref) | ~np.isfinite(s_ref), LOW_MODULATION)
-            flag(~((c_ref >= -0.5) & (c_ref <= S - 0.5)), OFF_SCREEN)
+        flag(~np.isfinite(c_ref) | ~np.isfinite(s_ref), LOW_MODULATION)
+        flag(~((c_ref >= -0.5) & (c_ref <= S - 0.5)), OFF_SCREEN)
         screen_xy[:, j] = c_ref
         sigma_xy[:, j] = s_ref
-        info["axes"][axis] = axis_info
 
-    valid = reason == 0
-    screen_xy[~valid] = np.nan
-    sigma_xy[~valid] = np.nan
-    offset = np.mean(offsets, axis=0) if offsets else mean - black
-    return Decoded(
-        screen_xy=screen_xy.reshape(H, W, 2),
-        valid=valid.reshape(H, W),
-        reason=reason.reshape(H, W),
-        modulation=modulation.reshape(H, W, 2),
-        reflectance=reflectance.reshape(H, W),
-        sigma_xy=sigma_xy.reshape(H, W, 2),
-        offset=np.asarray(offset, dtype=np.float64).reshape(H, W),
-        noise_dn=sigma.reshape(H, W),
-        info=info,
-    )
+    offset[:] = np.mean(offsets, axis=0) if offsets else mean - black
+    bad = reason != 0
+    screen_xy[bad] = np.nan
+    sigma_xy[bad] = np.nan
 
 
 # ------------------------------------------------------------------------------ Gray code

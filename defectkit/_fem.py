@@ -1,0 +1,154 @@
+"""Galerkin finite elements for ``Laplace f = div q`` with natural boundary (seed eq. 13-18).
+
+P1 triangles on the masked pixel grid (scikit-fem): the weak form ``∫ grad f . grad v =
+∫ q . grad v`` for all test functions ``v`` is the Euler-Lagrange equation of eq. 13 and
+satisfies the Neumann condition of eq. 18 without imposing it. The Galerkin projection
+smooths implicitly, which the seed credits with its robustness to disturbed normal fields.
+Adaptive refinement splits the triangles where the local misfit ``||grad f_h - q||`` is
+largest, with ``q`` interpolated bilinearly between pixel centres.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["solve_fem", "mesh_from_mask"]
+
+
+def mesh_from_mask(mask, spacing):
+    """Triangles over the masked pixel centres: two per full 2x2 block, one per block of three.
+
+    Returns vertex coordinates ``(2, N)`` (x along columns, y along rows, in spacing units),
+    triangles ``(3, T)`` and the pixel index of every vertex ``(N,)``.
+    """
+    H, W = mask.shape
+    dx, dy = spacing
+    idx = -np.ones((H, W), dtype=np.int64)
+    ii, jj = np.nonzero(mask)
+    idx[ii, jj] = np.arange(ii.size)
+    a = idx[:-1, :-1]
+    b = idx[:-1, 1:]
+    c = idx[1:, :-1]
+    d = idx[1:, 1:]
+    tris = []
+    full = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0)
+    tris.append(np.stack([a[full], b[full], d[full]]))
+    tris.append(np.stack([a[full], d[full], c[full]]))
+    # Blocks with exactly three pixels: one triangle keeps the mask's boundary pixels.
+    three = ((a >= 0).astype(int) + (b >= 0) + (c >= 0) + (d >= 0)) == 3
+    for missing, tri in (((a < 0), (b, d, c)), ((b < 0), (a, d, c)), ((c < 0), (a, b, d)), ((d < 0), (a, b, c))):
+        sel = three & missing
+        tris.append(np.stack([t[sel] for t in tri]))
+    t = np.concatenate(tris, axis=1)
+    p = np.stack([jj * dx, ii * dy]).astype(np.float64)
+    return p, t, np.stack([ii, jj], axis=1)
+
+
+def _bilinear_grid(field, x, y, spacing):
+    """Bilinear interpolation of a pixel-centre field at coordinates (spacing units)."""
+    H, W = field.shape
+    u = x / spacing[0]
+    v = y / spacing[1]
+    u0 = np.clip(np.floor(u).astype(int), 0, W - 2 if W > 1 else 0)
+    v0 = np.clip(np.floor(v).astype(int), 0, H - 2 if H > 1 else 0)
+    u1 = np.minimum(u0 + 1, W - 1)
+    v1 = np.minimum(v0 + 1, H - 1)
+    fu = np.clip(u - u0, 0, 1)
+    fv = np.clip(v - v0, 0, 1)
+    return (field[v0, u0] * (1 - fu) * (1 - fv) + field[v0, u1] * fu * (1 - fv)
+            + field[v1, u0] * (1 - fu) * fv + field[v1, u1] * fu * fv)
+
+
+def solve_pinned(A, b, labels):
+    """Solve a singular Neumann system: one node of each connected piece is pinned, then
+    each piece is shifted to zero mean (the constant is the prior's business)."""
+    from scipy.sparse.linalg import spsolve
+
+    n = A.shape[0]
+    _, first = np.unique(labels, return_index=True)
+    keep = np.ones(n, dtype=bool)
+    keep[first] = False
+    z = np.zeros(n)
+    if keep.any():
+        A = A.tocsr()
+        z[keep] = spsolve(A[keep][:, keep].tocsc(), b[keep])
+    for c in np.unique(labels):
+        sel = labels == c
+        z[sel] -= z[sel].mean()
+    return z
+
+
+def _solve_on(mesh, gxv, gyv):
+    from scipy.sparse.csgraph import connected_components
+    from skfem import Basis, BilinearForm, ElementTriP1, LinearForm
+    from skfem.helpers import dot, grad
+
+    basis = Basis(mesh, ElementTriP1())
+
+    @BilinearForm
+    def a(u, v, _):
+        return dot(grad(u), grad(v))
+
+    @LinearForm
+    def rhs(v, w):
+        return w["gx"] * grad(v)[0] + w["gy"] * grad(v)[1]
+
+    A = a.assemble(basis)
+    b = rhs.assemble(basis, gx=basis.interpolate(gxv), gy=basis.interpolate(gyv))
+    return basis, solve_pinned(A, b, connected_components(A, directed=False)[1])
+    return basis, z
+
+
+def solve_fem(gx, gy, mask, spacing, *, refine: int = 0, fraction: float = 0.1):
+    """Heights at the pixel centres from the P1 Galerkin solve, optionally refined.
+
+    Parameters
+    ----------
+    gx, gy : (H, W) arrays
+        Slopes, zero outside ``mask``.
+    mask : (H, W) bool array
+    spacing : (dx, dy)
+    refine : int
+        Rounds of adaptive refinement: each splits the ``fraction`` of triangles with the
+        largest misfit ``||grad f_h - q||_{L2(T)}``.
+    """
+    from skfem import MeshTri
+
+    p, t, pix = mesh_from_mask(mask, spacing)
+    H, W = mask.shape
+    out = np.full((H, W), np.nan)
+    if t.shape[1] == 0:
+        return out
+    used = np.unique(t)
+    # Drop vertices no triangle uses (isolated pixels); they get the LSQ value below.
+    remap = -np.ones(p.shape[1], dtype=np.int64)
+    remap[used] = np.arange(used.size)
+    mesh = MeshTri(p[:, used], remap[t])
+    n_orig = used.size
+    for _ in range(refine + 1):
+        gxv = _bilinear_grid(gx, mesh.p[0], mesh.p[1], spacing)
+        gyv = _bilinear_grid(gy, mesh.p[0], mesh.p[1], spacing)
+        basis, z = _solve_on(mesh, gxv, gyv)
+        if _ == refine:
+            break
+        eta = _element_misfit(basis, z, gxv, gyv)
+        k = max(1, int(fraction * eta.size))
+        marked = np.argsort(eta)[-k:]
+        mesh = mesh.refined(marked)
+    ii, jj = pix[used, 0], pix[used, 1]
+    out[ii, jj] = z[:n_orig]
+    return out
+
+
+def _element_misfit(basis, z, gxv, gyv):
+    """Per triangle, ``||grad f_h - q||`` in L2 (the refinement indicator)."""
+    from skfem import Functional
+    from skfem.helpers import grad
+
+    @Functional
+    def misfit(w):
+        gu = grad(w["z"])
+        return (gu[0] - w["gx"]) ** 2 + (gu[1] - w["gy"]) ** 2
+
+    return np.sqrt(misfit.elemental(basis, z=basis.interpolate(z), gx=basis.interpolate(gxv),
+                                    gy=basis.interpolate(gyv)))

@@ -1,0 +1,467 @@
+"""From decoded screen coordinates to surface normals, slopes and points (seed eq. 1-9).
+
+A decoded screen point fixes a surface normal only once the surface point is known
+(eq. 2: the measured normal field ``n_m(x)`` is defined everywhere in the volume), and the
+surface only up to a one-parameter family; the capture's ``prior`` selects it. Normals
+follow the law of reflection, ``n ∝ r̂ - ŝ``, pointing out of the surface toward the camera
+(DESIGN.md; the seed's eq. 1 writes the opposite sign).
+
+For curved parts the prior plane is only a start: normals -> slopes in the part frame ->
+heights (integrated with each pixel's true footprint on the part) -> sight rays
+re-intersected -> normals, until the height change is below tolerance (the non-linear
+problem, eq. 5 and 9).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ._errors import InputError
+from .capture import Camera, Capture, PlanePrior, PointPrior, Screen
+
+__all__ = [
+    "PartFrame",
+    "NormalField",
+    "sight_rays",
+    "project_points",
+    "screen_to_camera",
+    "camera_to_screen",
+    "reflection_normals",
+    "measured_normals",
+    "part_frame",
+    "intersect_plane",
+    "normals_from_decoded",
+    "normal_disparity",
+    "two_view_surface",
+]
+
+
+# ----------------------------------------------------------------------------- camera
+
+def sight_rays(camera: Camera, pixels=None) -> np.ndarray:
+    """Undistorted sight-ray directions with unit z (``[x/z, y/z, 1]``), camera frame.
+
+    Parameters
+    ----------
+    camera : Camera
+        OpenCV intrinsics ``K`` and distortion ``dist``.
+    pixels : (..., 2) array, optional
+        Image points (u, v) = (column, row), px. Default: every pixel centre, ``(H, W, 2)``.
+
+    Returns
+    -------
+    (..., 3) float64 array
+        Directions with z = 1 (multiply by a depth to get a point at that depth).
+    """
+    if pixels is None:
+        v, u = np.mgrid[0:camera.height, 0:camera.width].astype(np.float64)
+        pixels = np.stack([u, v], axis=-1)
+    px = np.asarray(pixels, dtype=np.float64)
+    shape = px.shape[:-1]
+    pts = px.reshape(-1, 2)
+    K = camera.K_array
+    dist = camera.dist_array
+    if np.any(dist != 0):
+        import cv2
+
+        # Iterative undistortion converges badly for strong distortion with the default
+        # 5 iterations; ask for more and a tight epsilon.
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
+        und = cv2.undistortPointsIter(pts.reshape(-1, 1, 2), K, dist, None, None, crit).reshape(-1, 2)
+    else:
+        und = np.stack([(pts[:, 0] - K[0, 2] - K[0, 1] * (pts[:, 1] - K[1, 2]) / K[1, 1]) / K[0, 0],
+                        (pts[:, 1] - K[1, 2]) / K[1, 1]], axis=1)
+    out = np.concatenate([und, np.ones((und.shape[0], 1))], axis=1)
+    return out.reshape(shape + (3,))
+
+
+def project_points(camera: Camera, points) -> np.ndarray:
+    """Camera-frame points (..., 3) mm to image pixels (..., 2), with distortion."""
+    p = np.asarray(points, dtype=np.float64)
+    shape = p.shape[:-1]
+    flat = p.reshape(-1, 3)
+    dist = camera.dist_array
+    K = camera.K_array
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if np.any(dist != 0):
+            import cv2
+
+            out, _ = cv2.projectPoints(flat.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, dist)
+            out = out.reshape(-1, 2)
+            out[flat[:, 2] <= 0] = np.nan
+        else:
+            x, y = flat[:, 0] / flat[:, 2], flat[:, 1] / flat[:, 2]
+            out = np.stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]], axis=1)
+            out[flat[:, 2] <= 0] = np.nan
+    return out.reshape(shape + (2,))
+
+
+# ----------------------------------------------------------------------------- screen
+
+def screen_to_camera(screen: Screen, screen_xy) -> np.ndarray:
+    """Screen px (..., 2) to camera-frame points (..., 3) mm: ``R @ [x px, y py, 0] + t``."""
+    xy = np.asarray(screen_xy, dtype=np.float64)
+    local = np.stack([xy[..., 0] * screen.pitch_mm[0], xy[..., 1] * screen.pitch_mm[1]], axis=-1)
+    R = screen.R_array
+    return local[..., 0:1] * R[:, 0] + local[..., 1:2] * R[:, 1] + screen.t_array
+
+
+def camera_to_screen(screen: Screen, points) -> np.ndarray:
+    """Camera-frame points on the screen plane (..., 3) mm back to screen px (..., 2)."""
+    local = (np.asarray(points, dtype=np.float64) - screen.t_array) @ screen.R_array
+    return np.stack([local[..., 0] / screen.pitch_mm[0], local[..., 1] / screen.pitch_mm[1]], axis=-1)
+
+
+# ----------------------------------------------------------------------------- normals
+
+def _unit(v):
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return v / n
+
+
+def reflection_normals(points, screen_points) -> np.ndarray:
+    """Normals by the law of reflection for hypothesised surface points (seed eq. 1-2).
+
+    Parameters
+    ----------
+    points : (..., 3) array
+        Surface points x, camera frame, mm (the camera centre is the origin).
+    screen_points : (..., 3) array
+        Screen points l seen by reflection at x, camera frame, mm.
+
+    Returns
+    -------
+    (..., 3) float64 array
+        Unit normals ``(r̂ - ŝ) / ||r̂ - ŝ||`` with ŝ = x/|x| and r̂ = (l - x)/|l - x|;
+        they point toward the camera.
+    """
+    x = np.asarray(points, dtype=np.float64)
+    l = np.asarray(screen_points, dtype=np.float64)
+    return _unit(_unit(l - x) - _unit(x))
+
+
+def measured_normals(points, decoded_screen_xy, camera: Camera, screen: Screen) -> np.ndarray:
+    """The measured normal field ``n_m(x)`` anywhere in the volume (seed eq. 2).
+
+    Each point is projected into the camera, the decoded screen coordinate is read there
+    (bilinear interpolation of the ``(H, W, 2)`` map), and the normal is the one a mirror at
+    that point would need to show that screen point.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    uv = project_points(camera, pts)
+    xy = _bilinear(decoded_screen_xy, uv)
+    return reflection_normals(pts, screen_to_camera(screen, xy))
+
+
+def _bilinear(field, uv):
+    """Sample an (H, W, C) field at float pixel positions (..., 2); NaN outside or invalid."""
+    f = np.asarray(field, dtype=np.float64)
+    H, W = f.shape[:2]
+    u, v = uv[..., 0], uv[..., 1]
+    inside = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (v >= 0) & (u <= W - 1) & (v <= H - 1)
+    u0 = np.clip(np.floor(np.where(inside, u, 0)), 0, max(W - 2, 0)).astype(int)
+    v0 = np.clip(np.floor(np.where(inside, v, 0)), 0, max(H - 2, 0)).astype(int)
+    du = (np.where(inside, u, 0) - u0)[..., None]
+    dv = (np.where(inside, v, 0) - v0)[..., None]
+    u1 = np.minimum(u0 + 1, W - 1)
+    v1 = np.minimum(v0 + 1, H - 1)
+    out = (f[v0, u0] * (1 - du) * (1 - dv) + f[v0, u1] * du * (1 - dv)
+           + f[v1, u0] * (1 - du) * dv + f[v1, u1] * du * dv)
+    out[~inside] = np.nan
+    return out
+
+
+# ----------------------------------------------------------------------------- prior
+
+@dataclasses.dataclass(frozen=True)
+class PartFrame:
+    """The part frame of capture-format.md: origin on the surface, z along the prior normal.
+
+    ``x_cam = origin + R @ x_part`` (mm); the columns of ``R`` are the part axes.
+    """
+
+    origin: np.ndarray
+    R: np.ndarray
+
+    @property
+    def normal(self) -> np.ndarray:
+        return self.R[:, 2]
+
+    def to_part(self, points_cam) -> np.ndarray:
+        return (np.asarray(points_cam, dtype=np.float64) - self.origin) @ self.R
+
+    def to_camera(self, points_part) -> np.ndarray:
+        return np.asarray(points_part, dtype=np.float64) @ self.R.T + self.origin
+
+    def vectors_to_part(self, vectors_cam) -> np.ndarray:
+        return np.asarray(vectors_cam, dtype=np.float64) @ self.R
+
+
+def part_frame(prior, camera: Camera | None = None) -> PartFrame:
+    """The part frame of a plane or point prior (capture-format.md)."""
+    if isinstance(prior, PointPrior):
+        if camera is None:
+            raise InputError("prior", "pixel", "a point prior needs the camera to place its point")
+        ray = sight_rays(camera, np.array(prior.pixel, dtype=np.float64))
+        origin = ray * prior.z_mm
+    elif isinstance(prior, PlanePrior):
+        origin = np.array(prior.point, dtype=np.float64)
+    else:
+        raise InputError("prior", "type", "capture has no prior: deflectometry alone cannot fix the surface")
+    z = np.array(prior.normal, dtype=np.float64)
+    z /= np.linalg.norm(z)
+    if np.dot(z, origin) >= 0:
+        raise InputError("prior", "normal", "must point toward the camera (normal . point < 0)")
+    xa = np.array(prior.x_axis if prior.x_axis is not None else (1.0, 0.0, 0.0), dtype=np.float64)
+    x = xa - np.dot(xa, z) * z
+    if np.linalg.norm(x) < 1e-9:
+        raise InputError("prior", "x_axis", "is parallel to the prior normal")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return PartFrame(origin=origin, R=np.stack([x, y, z], axis=1))
+
+
+def intersect_plane(rays, point, normal) -> np.ndarray:
+    """Points where rays from the camera centre meet a plane (NaN where parallel or behind)."""
+    d = np.asarray(rays, dtype=np.float64)
+    n = np.asarray(normal, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = np.dot(point, n) / (d @ n)
+    lam = np.where(lam > 0, lam, np.nan)
+    return d * lam[..., None]
+
+
+# ----------------------------------------------------------------------------- normal field
+
+@dataclasses.dataclass(frozen=True)
+class NormalField:
+    """Surface normals of one measuring field and the surface they were evaluated on.
+
+    Attributes
+    ----------
+    normal : (H, W, 3) float64 array
+        Unit normals, camera frame, toward the camera; NaN where invalid.
+    position : (H, W, 3) float64 array
+        Surface points, camera frame, mm.
+    valid : (H, W) bool array
+    slopes : (H, W, 2) float64 array
+        ``dh/dx, dh/dy`` in the part frame (dimensionless).
+    height : (H, W) float64 array
+        Part-frame height, mm (zero at the prior's point).
+    frame : PartFrame
+    iterations : int
+        Refinement iterations run (0: normals on the prior surface only).
+    final_change_mm : float
+        Largest height change of the last iteration, mm.
+    """
+
+    normal: np.ndarray
+    position: np.ndarray
+    valid: np.ndarray
+    slopes: np.ndarray
+    height: np.ndarray
+    frame: PartFrame
+    iterations: int
+    final_change_mm: float
+
+    def arrays(self) -> dict:
+        """The arrays ``defectkit normals --out`` writes."""
+        return {"normal": self.normal, "position": self.position, "valid": self.valid,
+                "slopes": self.slopes, "height": self.height}
+
+
+def slopes_from_normals(normals_part) -> np.ndarray:
+    """Part-frame slopes ``(dh/dx, dh/dy) = (-n_x / n_z, -n_y / n_z)`` (seed eq. 4-5)."""
+    n = np.asarray(normals_part, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.stack([-n[..., 0] / n[..., 2], -n[..., 1] / n[..., 2]], axis=-1)
+
+
+def footprint_gradients(slopes, xy_part, mask) -> tuple[np.ndarray, np.ndarray]:
+    """Height gradients along image columns and rows from part-frame slopes.
+
+    The camera-to-part grid is not uniform (perspective, tilt, curvature), so the slopes
+    ``dh/dx, dh/dy`` are carried onto the pixel grid through each pixel's true footprint:
+    ``dh/du = h_x x_u + h_y y_u`` and ``dh/dv = h_x x_v + h_y y_v``, with the part
+    coordinates' own derivatives along the grid. Integrating these with unit spacing gives
+    the height at each pixel's surface point.
+    """
+    x = np.where(mask, xy_part[..., 0], np.nan)
+    y = np.where(mask, xy_part[..., 1], np.nan)
+    xu, xv = _grid_gradient(x)
+    yu, yv = _grid_gradient(y)
+    gu = slopes[..., 0] * xu + slopes[..., 1] * yu
+    gv = slopes[..., 0] * xv + slopes[..., 1] * yv
+    return gu, gv
+
+
+def _grid_gradient(f):
+    """Central differences along columns and rows, one-sided at edges and next to NaN."""
+    gu = np.full(f.shape, np.nan)
+    gv = np.full(f.shape, np.nan)
+    if f.shape[1] >= 2:
+        fwd = f[:, 1:] - f[:, :-1]
+        c = 0.5 * (fwd[:, 1:] + fwd[:, :-1])
+        gu[:, 1:-1] = c
+        gu[:, 0] = fwd[:, 0]
+        gu[:, -1] = fwd[:, -1]
+        # Where a central difference hits NaN, fall back to the one-sided one.
+        gu[:, 1:-1] = np.where(np.isnan(c), np.where(np.isnan(fwd[:, 1:]), fwd[:, :-1], fwd[:, 1:]), c)
+    if f.shape[0] >= 2:
+        fwd = f[1:] - f[:-1]
+        c = 0.5 * (fwd[1:] + fwd[:-1])
+        gv[1:-1] = np.where(np.isnan(c), np.where(np.isnan(fwd[1:]), fwd[:-1], fwd[1:]), c)
+        gv[0] = fwd[0]
+        gv[-1] = fwd[-1]
+    return gu, gv
+
+
+def normals_from_decoded(capture: Capture, decoded, *, refine: bool = True, tol_mm: float = 1e-5,
+                         max_iter: int = 30, method: str = "auto") -> NormalField:
+    """Normals, slopes, heights and surface points of a decoded capture.
+
+    Parameters
+    ----------
+    capture : Capture
+        For the camera, screen and prior.
+    decoded : Decoded
+        ``defectkit.decode(capture)``.
+    refine : bool
+        Iterate normals -> heights -> re-intersected sight rays (the non-linear problem,
+        seed eq. 5 / 9) until the largest height change is below ``tol_mm``. Without it the
+        normals are those of the prior surface.
+    tol_mm : float
+        Convergence tolerance on the height change, mm.
+    max_iter : int
+        Most refinement iterations.
+    method : str
+        Integrator for the refinement (``defectkit.reconstruct.integrate``); ``"auto"``
+        takes DCT for a full rectangle and sparse least squares for masked fields.
+    """
+    from . import reconstruct
+
+    cam, scr = capture.camera, capture.screen
+    frame = part_frame(capture.prior, cam)
+    rays = sight_rays(cam)
+    valid = np.asarray(decoded.valid, dtype=bool)
+    if not valid.any():
+        raise InputError(capture.path or "capture", "decode", "no valid pixel: nothing to compute normals on")
+    screen_pts = screen_to_camera(scr, decoded.screen_xy)
+    n_hat = frame.normal
+    pts = intersect_plane(rays, frame.origin, n_hat)
+    valid = valid & np.isfinite(pts).all(axis=-1)
+    origin_uv = project_points(cam, frame.origin)
+    d_dot_n = rays @ n_hat
+    p_dot_n = float(np.dot(frame.origin, n_hat))
+    if method == "auto":
+        method = "dct" if valid.all() else "lsq"
+
+    height = np.where(valid, 0.0, np.nan)
+    change = np.inf
+    it = 0
+    normal = reflection_normals(pts, screen_pts)
+    if refine:
+        for it in range(1, max_iter + 1):
+            xy_part = frame.to_part(pts)[..., :2]
+            slopes = slopes_from_normals(frame.vectors_to_part(normal))
+            ok = valid & np.isfinite(slopes).all(axis=-1)
+            gu, gv = footprint_gradients(slopes, xy_part, ok)
+            new_h = reconstruct.integrate(gu, gv, ok, method=method, spacing=(1.0, 1.0))
+            new_h = new_h - _height_at(new_h, origin_uv, ok)
+            change = float(np.nanmax(np.abs(new_h - height)[ok]))
+            height = new_h
+            valid = ok
+            lam = (height + p_dot_n) / d_dot_n
+            pts = rays * lam[..., None]
+            normal = reflection_normals(pts, screen_pts)
+            if change < tol_mm:
+                break
+    else:
+        change = 0.0
+    part_pts = frame.to_part(pts)
+    slopes = slopes_from_normals(frame.vectors_to_part(normal))
+    normal = np.where(valid[..., None], normal, np.nan)
+    pts = np.where(valid[..., None], pts, np.nan)
+    slopes = np.where(valid[..., None], slopes, np.nan)
+    height = np.where(valid, part_pts[..., 2], np.nan)
+    return NormalField(normal=normal, position=pts, valid=valid, slopes=slopes, height=height, frame=frame,
+                       iterations=it, final_change_mm=change)
+
+
+def _height_at(h, uv, mask) -> float:
+    """Height at the prior's pixel (bilinear); the mean where that pixel is not measured."""
+    if np.all(np.isfinite(uv)):
+        val = _bilinear(np.where(mask, h, np.nan)[..., None], np.asarray(uv)[None])[0, 0]
+        if np.isfinite(val):
+            return float(val)
+    return float(np.nanmean(np.where(mask, h, np.nan)))
+
+
+# ----------------------------------------------------------------------------- two views
+
+def normal_disparity(points, view1, view2) -> np.ndarray:
+    """Normal disparity ``d(x) = ||n_m1(x) - n_m2(x)||`` of two captures at world points.
+
+    Parameters
+    ----------
+    points : (..., 3) array
+        Points in the common (part / world) frame, mm.
+    view1, view2 : tuple (Capture, Decoded)
+        Two captures of one part with ``pose`` blocks (``x_world = R @ x_cam + t``).
+
+    Returns
+    -------
+    (...) array
+        ``||n1 - n2||`` (seed §4.7, fig. 5); NaN where a view does not see the point.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    normals = []
+    for cap, dec in (view1, view2):
+        if cap.meta.pose is None:
+            raise InputError(cap.path or "capture", "pose", "two-view regularisation needs each capture's pose")
+        R = np.array(cap.meta.pose.R, dtype=np.float64)
+        t = np.array(cap.meta.pose.t, dtype=np.float64)
+        local = (pts - t) @ R                       # world -> this camera
+        n_cam = measured_normals(local, dec.screen_xy, cap.camera, cap.screen)
+        normals.append(n_cam @ R.T)                 # back to the world frame
+    return np.linalg.norm(normals[0] - normals[1], axis=-1)
+
+
+def two_view_surface(view1, view2, pixels, depths) -> tuple[np.ndarray, np.ndarray]:
+    """Surface points where two views' measured normals agree best (seed §4.7).
+
+    For each pixel of view 1, candidate points along its sight ray at the given depths
+    (camera-1 z, mm) are scored by the normal disparity; the minimum is refined by a
+    parabola through its neighbours.
+
+    Returns
+    -------
+    points : (N, 3) array
+        World-frame surface points (NaN where no depth has both views).
+    disparity : (N, D) array
+        The disparity along each ray.
+    """
+    cap1, _ = view1
+    rays = sight_rays(cap1.camera, np.asarray(pixels, dtype=np.float64))
+    depths = np.asarray(depths, dtype=np.float64)
+    cand = rays[:, None, :] * depths[None, :, None]
+    R = np.array(cap1.meta.pose.R, dtype=np.float64)
+    t = np.array(cap1.meta.pose.t, dtype=np.float64)
+    world = cand @ R.T + t
+    disp = normal_disparity(world, view1, view2)
+    best = np.full(len(rays), np.nan)
+    for i, d in enumerate(disp):
+        if not np.isfinite(d).any():
+            continue
+        k = int(np.nanargmin(d))
+        z = depths[k]
+        if 0 < k < len(depths) - 1 and np.isfinite(d[k - 1]) and np.isfinite(d[k + 1]):
+            den = d[k - 1] - 2 * d[k] + d[k + 1]
+            if den > 0:
+                z = depths[k] + 0.5 * (d[k - 1] - d[k + 1]) / den * (depths[k + 1] - depths[k])
+        best[i] = z
+    pts = rays * best[:, None]
+    return pts @ R.T + t, disp

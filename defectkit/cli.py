@@ -74,6 +74,40 @@ def decode(capture: Path = typer.Argument(..., help="capture folder (capture-for
     typer.echo(f"decoded {int(dec.valid.sum())} of {n} pixels valid ({100.0 * dec.valid.mean():.1f} %) -> {out}")
 
 
+@app.command()
+def normals(capture: Path = typer.Argument(..., help="capture folder (capture-format.md)"),
+            out: Path = typer.Option(..., "--out", help="output .npz"),
+            refine: bool = typer.Option(True, help="re-intersect sight rays with the integrated surface")):
+    """Surface normals (camera frame, toward the camera) and surface points, as .npz."""
+    from . import decoding, geometry, io
+
+    _check_out(out, suffix=".npz")
+    cap = _guard(io.read_capture, capture)
+    dec = _guard(decoding.decode, cap)
+    nf = _guard(geometry.normals_from_decoded, cap, dec, refine=refine)
+    _save_npz(out, nf.arrays())
+    typer.echo(f"normals for {int(nf.valid.sum())} pixels, {nf.iterations} refinement iterations "
+               f"(last change {nf.final_change_mm * 1e3:.3g} µm) -> {out}")
+
+
+@app.command()
+def reconstruct(capture: Path = typer.Argument(..., help="capture folder (capture-format.md)"),
+                out: Path = typer.Option(..., "--out", help="output .npz"),
+                method: str = typer.Option("dct", help="integrator: dct, fc, lsq or fem")):
+    """Part-frame heights (mm) and surface points from a capture, as .npz."""
+    from . import io
+    from . import reconstruct as rec
+
+    _check_out(out, suffix=".npz")
+    if method not in rec.METHODS:
+        _fail(f"--method: unknown method {method!r}; choose one of {', '.join(rec.METHODS)}")
+    cap = _guard(io.read_capture, capture)
+    result = _guard(rec.from_capture, cap, method=method)
+    _save_npz(out, result.arrays())
+    h = result.height[result.valid]
+    typer.echo(f"heights for {h.size} pixels, range {(h.max() - h.min()) * 1e3:.3g} µm -> {out}")
+
+
 def main(argv=None) -> None:
     """Entry point of the ``defectkit`` console script (exit status as documented above)."""
     app(args=argv, prog_name="defectkit")

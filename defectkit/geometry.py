@@ -69,7 +69,12 @@ def sight_rays(camera: Camera, pixels=None) -> np.ndarray:
         # Iterative undistortion converges badly for strong distortion with the default
         # 5 iterations; ask for more and a tight epsilon.
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
-        und = cv2.undistortPointsIter(pts.reshape(-1, 1, 2), K, dist, None, None, crit).reshape(-1, 2)
+        src = pts.reshape(-1, 1, 2)
+        if hasattr(cv2, "undistortPointsIter"):      # OpenCV 4
+            und = cv2.undistortPointsIter(src, K, dist, None, None, crit)
+        else:                                         # OpenCV 5 folded the criteria in
+            und = cv2.undistortPoints(src, K, dist, None, None, criteria=crit)
+        und = und.reshape(-1, 2)
     else:
         und = np.stack([(pts[:, 0] - K[0, 2] - K[0, 1] * (pts[:, 1] - K[1, 2]) / K[1, 1]) / K[0, 0],
                         (pts[:, 1] - K[1, 2]) / K[1, 1]], axis=1)
@@ -458,10 +463,11 @@ def two_view_surface(view1, view2, pixels, depths) -> tuple[np.ndarray, np.ndarr
             continue
         k = int(np.nanargmin(d))
         z = depths[k]
-        if 0 < k < len(depths) - 1 and np.isfinite(d[k - 1]) and np.isfinite(d[k + 1]):
-            den = d[k - 1] - 2 * d[k] + d[k + 1]
+        q = d * d        # d is V-shaped at its zero; its square is a parabola there
+        if 0 < k < len(depths) - 1 and np.isfinite(q[k - 1]) and np.isfinite(q[k + 1]):
+            den = q[k - 1] - 2 * q[k] + q[k + 1]
             if den > 0:
-                z = depths[k] + 0.5 * (d[k - 1] - d[k + 1]) / den * (depths[k + 1] - depths[k])
+                z = depths[k] + 0.5 * (q[k - 1] - q[k + 1]) / den * (depths[k + 1] - depths[k])
         best[i] = z
     pts = rays * best[:, None]
     return pts @ R.T + t, disp

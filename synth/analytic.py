@@ -73,3 +73,45 @@ def capture_from_screen_xy(screen_xy, sequence, *, camera: dict, screen: dict, s
     irr = irr * np.asarray(albedo, dtype=np.float64) + np.asarray(ambient, dtype=np.float64)
     frames = sensor.expose(irr, rng=rng, noise=noise)
     return Capture(frames=frames, meta=meta, truth=truth)
+
+
+def render_mirror(station: dict, surface, sequence, *, sensor: Sensor, supersample: int = 2, albedo=1.0,
+                  ambient=0.0, extent_mm=None, rng=None, noise: bool = True, defects=(), defect_mask=None,
+                  station_name: str | None = None) -> Capture:
+    """A perfect mirror in sharp focus through a pinhole: exact tracing, then the sensor.
+
+    Parameters
+    ----------
+    station : dict
+        ``camera``, ``screen`` and ``prior`` blocks (``defectkit.synth.station``).
+    surface : Surface
+        Part-frame height field (``defectkit.synth.surfaces``).
+    sequence : list
+        Pattern entries.
+    supersample : int
+        ``n x n`` rays per pixel footprint; the frames average them, the truth is traced at
+        the pixel centre (capture-format.md).
+    """
+    from ..capture import Camera, PlanePrior, PointPrior, Screen
+    from ..geometry import part_frame
+    from .mirror import footprint_offsets, trace_mirror
+
+    cam = Camera(**station["camera"])
+    scr = Screen(**station["screen"])
+    pr = station["prior"]
+    prior = (PlanePrior if pr["type"] == "plane" else PointPrior)(**pr)
+    frame = part_frame(prior, cam)
+    v, u = np.mgrid[0:cam.height, 0:cam.width].astype(np.float64)
+    centre = np.stack([u, v], axis=-1)
+    truth_trace = trace_mirror(cam, scr, frame, surface, extent_mm=extent_mm)
+    subs = [truth_trace.screen_xy] if supersample <= 1 else [
+        trace_mirror(cam, scr, frame, surface, pixels=centre + off, extent_mm=extent_mm).screen_xy
+        for off in footprint_offsets(supersample)]
+    h, w = cam.height, cam.width
+    mask = np.zeros((h, w), np.uint8) if defect_mask is None else np.asarray(defect_mask, np.uint8)
+    nan = ~np.isfinite(truth_trace.screen_xy).all(axis=-1)
+    truth = Truth(screen_xy=truth_trace.screen_xy, normal=truth_trace.normal, position=truth_trace.position,
+                  defect_mask=np.where(nan, 0, mask).astype(np.uint8), defects=tuple(defects))
+    return capture_from_screen_xy(np.stack(subs), sequence, camera=station["camera"], screen=station["screen"],
+                                  sensor=sensor, albedo=albedo, ambient=ambient, prior=pr, rng=rng, noise=noise,
+                                  truth=truth, station=station_name)

@@ -24,6 +24,7 @@ reproduced exactly and smooth surfaces to second order.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -46,8 +47,10 @@ def _edges(mask):
 
 def _edge_targets(gx, gy, spacing):
     dx, dy = spacing
-    bx = dx * 0.5 * (gx[:, :-1] + gx[:, 1:])
-    by = dy * 0.5 * (gy[:-1, :] + gy[1:, :])
+    bx = gx[:, :-1] + gx[:, 1:]
+    bx *= 0.5 * dx
+    by = gy[:-1, :] + gy[1:, :]
+    by *= 0.5 * dy
     return bx, by
 
 
@@ -77,20 +80,26 @@ def _laplacian_apply(z, ex, ey, wx=None, wy=None):
     return out
 
 
-def _dct_poisson(rhs):
-    """Solve the Neumann grid Laplacian ``L z = rhs`` exactly (DCT-II), zero mean."""
-    from scipy.fft import dctn, idctn
-
-    H, W = rhs.shape
+@functools.lru_cache(maxsize=8)
+def _dct_eigenvalues(H: int, W: int) -> np.ndarray:
+    """Inverse eigenvalues of the Neumann grid Laplacian in the DCT-II basis (0 for the mean)."""
     lam_y = 2.0 - 2.0 * np.cos(np.pi * np.arange(H) / H)
     lam_x = 2.0 - 2.0 * np.cos(np.pi * np.arange(W) / W)
     denom = lam_y[:, None] + lam_x[None, :]
     denom[0, 0] = 1.0
-    # rhs = D^T b, while L = D^T D is positive: solve L z = rhs.
-    c = dctn(rhs, type=2, norm="ortho", workers=-1)
-    c /= denom
-    c[0, 0] = 0.0
-    return idctn(c, type=2, norm="ortho", workers=-1)
+    inv = 1.0 / denom
+    inv[0, 0] = 0.0
+    inv.flags.writeable = False
+    return inv
+
+
+def _dct_poisson(rhs):
+    """Solve the Neumann grid Laplacian ``L z = rhs`` exactly (DCT-II), zero mean."""
+    from scipy.fft import dctn, idctn
+
+    c = dctn(rhs, type=2, norm="ortho", workers=-1, overwrite_x=True)
+    c *= _dct_eigenvalues(*rhs.shape)
+    return idctn(c, type=2, norm="ortho", workers=-1, overwrite_x=True)
 
 
 # ----------------------------------------------------------------------------- solvers
@@ -114,9 +123,16 @@ def _solve_fc(gx, gy, spacing):
 def _solve_dct(gx, gy, mask, spacing, tol=1e-10, maxiter=500):
     bx, by = _edge_targets(gx, gy, spacing)
     ex, ey = _edges(mask)
-    rhs = _divergence(bx, by, ex, ey, mask.shape)
     if mask.all():
+        # D^T b on the full grid, written in place: at 1 MP each extra temporary costs
+        # about as much as the DCT itself.
+        rhs = np.zeros(mask.shape)
+        rhs[:, 1:] = bx
+        rhs[:, :-1] -= bx
+        rhs[1:, :] += by
+        rhs[:-1, :] -= by
         return _dct_poisson(rhs), 0
+    rhs = _divergence(bx, by, ex, ey, mask.shape)
     # Masked problem, L_mask z = D^T b, by preconditioned CG: the full-grid DCT solve is
     # a spectrally close preconditioner where holes are small. Pixels outside the mask are
     # decoupled (identity rows) so the operator stays symmetric positive semi-definite.
@@ -144,8 +160,122 @@ def _solve_dct(gx, gy, mask, spacing, tol=1e-10, maxiter=500):
     return z.reshape(H, W), info
 
 
+class _EdgeSystem:
+    """The masked grid Laplacian ``D^T W D`` with a fixed sparsity pattern.
+
+    Built once; new edge weights only refill its values.
+    """
+
+    def __init__(self, mask, ex, ey):
+        import scipy.sparse as sp
+
+        H, W = mask.shape
+        idx = -np.ones((H, W), dtype=np.int64)
+        self.n = int(mask.sum())
+        idx[mask] = np.arange(self.n)
+        ia = np.concatenate([idx[:, :-1][ex], idx[:-1, :][ey]])
+        ib = np.concatenate([idx[:, 1:][ex], idx[1:, :][ey]])
+        self.ex, self.ey = ex, ey
+        rows = np.concatenate([ia, ib, ia, ib])
+        cols = np.concatenate([ia, ib, ib, ia])
+        m = len(ia)
+        # CSR with duplicates summed; remember where each edge's four entries land.
+        coo = sp.coo_matrix((np.arange(1, 4 * m + 1, dtype=np.float64), (rows, cols)), shape=(self.n, self.n))
+        self._pattern = coo.tocsr()
+        self._pattern.sum_duplicates()
+        order = np.lexsort((cols, rows))
+        key = rows[order] * self.n + cols[order]
+        uniq, inverse = np.unique(key, return_inverse=True)
+        self._slot = np.empty(4 * m, dtype=np.int64)
+        self._slot[order] = inverse
+        self._m = m
+
+    def matrix(self, wx=None, wy=None):
+        import scipy.sparse as sp
+
+        w = np.ones(self._m) if wx is None else np.concatenate([wx[self.ex], wy[self.ey]])
+        vals = np.concatenate([w, w, -w, -w])
+        data = np.bincount(self._slot, weights=vals, minlength=self._pattern.nnz)
+        A = sp.csr_matrix((data, self._pattern.indices, self._pattern.indptr), shape=(self.n, self.n))
+        return A
+
+    def solve(self, A, b, x0=None, tol=1e-10):
+        import pyamg
+        import scipy.sparse as sp
+
+        # Classical (Ruge-Stuben) AMG: ~15 CG iterations at 1 MP where smoothed
+        # aggregation stalls; the tiny shift only makes the singular Laplacian definite.
+        # Re-weighted systems get their own hierarchy: one built for uniform weights
+        # preconditions a system with cut edges poorly.
+        ml = pyamg.ruge_stuben_solver(A + sp.identity(self.n) * 1e-12 * A.diagonal().mean(), max_coarse=50)
+        return ml.solve(b, x0=x0, tol=tol, accel="cg", maxiter=200)
+
+
+def _components(mask):
+    from scipy import ndimage
+
+    lab, n = ndimage.label(mask)
+    return lab, n
+
+
+def _zero_mean_per_component(z, lab):
+    for c in np.unique(lab):
+        sel = lab == c
+        z[sel] -= z[sel].mean()
+    return z
+
+
+def _solve_lsq(gx, gy, mask, spacing, robust=False, robust_iter=6):
+    bx, by = _edge_targets(gx, gy, spacing)
+    ex, ey = _edges(mask)
+    labels, _ = _components(mask)
+    lab = labels[mask]
+    try:
+        system = _EdgeSystem(mask, ex, ey)
+    except ImportError:  # pragma: no cover - pyamg is a declared dependency
+        system = None
+    wx = wy = None
+    z = np.full(mask.shape, np.nan)
+    zv = None
+    for it in range(robust_iter if robust else 1):
+        rhs = _divergence(bx if wx is None else wx * bx, by if wy is None else wy * by, ex, ey, mask.shape)[mask]
+        if system is not None:
+            A = system.matrix(wx, wy)
+            # Later IRLS rounds start from the last heights; they need less precision.
+            zv = system.solve(A, rhs, x0=zv, tol=1e-10 if (it == 0 or not robust) else 1e-4)
+        else:  # pragma: no cover
+            from ._fem import solve_pinned
+
+            A, _ = _sparse_system(mask, ex, ey, wx, wy)
+            zv = solve_pinned(A, rhs, lab)
+        zv = _zero_mean_per_component(zv, lab)
+        z = np.full(mask.shape, np.nan)
+        z[mask] = zv
+        if robust:
+            # Cauchy weights on edge residuals, scale from their MAD: an outlier slope or a
+            # depth jump only loosens the edges next to it.
+            rx = (z[:, 1:] - z[:, :-1]) - bx
+            ry = (z[1:, :] - z[:-1, :]) - by
+            res = np.concatenate([rx[ex], ry[ey]])
+            typical = np.median(np.abs(np.concatenate([bx[ex], by[ey]]))) + 1e-300
+            # The scale never falls below 1e-6 of the typical edge: exact data would
+            # otherwise get random, vanishing weights that cut the grid apart.
+            sc = max(1.4826 * float(np.median(np.abs(res))), 1e-6 * typical)
+            c = 2.385 * sc
+            nwx = np.maximum(1.0 / (1.0 + (np.nan_to_num(rx) / c) ** 2), 1e-6)
+            nwy = np.maximum(1.0 / (1.0 + (np.nan_to_num(ry) / c) ** 2), 1e-6)
+            if wx is not None:
+                change = max(np.max(np.abs(nwx - wx)[ex], initial=0), np.max(np.abs(nwy - wy)[ey], initial=0))
+                wx, wy = nwx, nwy
+                if change < 1e-3:
+                    break
+            else:
+                wx, wy = nwx, nwy
+    return z
+
+
 def _sparse_system(mask, ex, ey, wx=None, wy=None):
-    """Weighted masked Laplacian as a sparse matrix over the valid pixels."""
+    """Weighted masked Laplacian as a sparse matrix (the fallback without pyamg)."""
     import scipy.sparse as sp
 
     H, W = mask.shape
@@ -161,62 +291,6 @@ def _sparse_system(mask, ex, ey, wx=None, wy=None):
     n = int(mask.sum())
     A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
     return A, idx
-
-
-def _components(mask):
-    from scipy import ndimage
-
-    lab, n = ndimage.label(mask)
-    return lab, n
-
-
-def _solve_sparse(A, rhs, mask, labels, ncomp):
-    """Solve a singular masked Laplacian: pin each component's mean to zero."""
-    import scipy.sparse as sp
-
-    n = A.shape[0]
-    lab = labels[mask] - 1
-    b = rhs[mask]
-    try:
-        import pyamg
-
-        ml = pyamg.smoothed_aggregation_solver(A + sp.identity(n) * 1e-12 * A.diagonal().mean(),
-                                               symmetry="symmetric", max_coarse=50)
-        z = ml.solve(b, tol=1e-12, accel="cg", maxiter=500)
-        for c in range(ncomp):
-            z[lab == c] -= z[lab == c].mean()
-        return z
-    except ImportError:  # pragma: no cover - pyamg is a declared dependency of [reconstruct]
-        from ._fem import solve_pinned
-
-        return solve_pinned(A, b, lab)
-
-
-def _solve_lsq(gx, gy, mask, spacing, robust=False, robust_iter=10):
-    bx, by = _edge_targets(gx, gy, spacing)
-    ex, ey = _edges(mask)
-    labels, ncomp = _components(mask)
-    wx = wy = None
-    z = np.full(mask.shape, np.nan)
-    for it in range(robust_iter if robust else 1):
-        A, _ = _sparse_system(mask, ex, ey, wx, wy)
-        rhs = _divergence(bx if wx is None else wx * bx, by if wy is None else wy * by, ex, ey, mask.shape)
-        z = np.full(mask.shape, np.nan)
-        z[mask] = _solve_sparse(A, rhs, mask, labels, ncomp)
-        if robust:
-            # Cauchy weights on edge residuals, scale from their MAD: an outlier slope only
-            # bends the edges next to it.
-            rx = (z[:, 1:] - z[:, :-1]) - bx
-            ry = (z[1:, :] - z[:-1, :]) - by
-            res = np.concatenate([rx[ex], ry[ey]])
-            typical = np.median(np.abs(np.concatenate([bx[ex], by[ey]]))) + 1e-300
-            # The scale never falls below 1e-6 of the typical edge: exact data would
-            # otherwise get random, vanishing weights that cut the grid apart.
-            s = max(1.4826 * float(np.median(np.abs(res))), 1e-6 * typical)
-            c = 2.385 * s
-            wx = np.maximum(1.0 / (1.0 + (np.nan_to_num(rx) / c) ** 2), 1e-6)
-            wy = np.maximum(1.0 / (1.0 + (np.nan_to_num(ry) / c) ** 2), 1e-6)
-    return z
 
 
 # ----------------------------------------------------------------------------- public
@@ -296,8 +370,9 @@ def integrate(gx, gy, mask=None, *, method: str = "dct", spacing=(1.0, 1.0), ret
     if not (dx > 0 and dy > 0 and np.isfinite(dx) and np.isfinite(dy)):
         raise InputError("spacing", "", f"must be positive and finite, got {spacing}")
     sp = (dx, dy)
-    gx0 = np.where(m, gx, 0.0)
-    gy0 = np.where(m, gy, 0.0)
+    full = bool(m.all())
+    gx0 = gx if full else np.where(m, gx, 0.0)
+    gy0 = gy if full else np.where(m, gy, 0.0)
     if method == "fc":
         z = _solve_fc(gx0, gy0, sp)
     elif method == "dct":
@@ -319,17 +394,21 @@ def integrate(gx, gy, mask=None, *, method: str = "dct", spacing=(1.0, 1.0), ret
                 both = sel & np.isfinite(z)
                 shift = float(np.mean(z[both] - zl[both])) if both.any() else 0.0
                 z[sel & gap] = zl[sel & gap] + shift
-    z = np.where(m, z, np.nan)
-    labels, n = _components(m)
-    for c in range(1, n + 1):
-        sel = labels == c
-        z[sel] -= z[sel].mean()
+    if full:
+        z -= z.mean()
+    else:
+        z = np.where(m, z, np.nan)
+        labels, n = _components(m)
+        for c in range(1, n + 1):
+            sel = labels == c
+            z[sel] -= z[sel].mean()
     if return_residual:
         return z, _residual_map(np.where(m, z, 0.0), gx0, gy0, m, sp)
     return z
 
 
-def integrate_normals(normals, mask=None, *, K=None, method: str = "lsq", return_residual: bool = False):
+def integrate_normals(normals, mask=None, *, K=None, method: str = "lsq", robust: bool = True,
+                      return_residual: bool = False):
     """Depth along the optical axis from a camera-frame normal map.
 
     Parameters
@@ -347,6 +426,10 @@ def integrate_normals(normals, mask=None, *, K=None, method: str = "lsq", return
     method : {'lsq', 'dct', 'fc', 'fem'}
         Integrator; ``lsq`` (the default) handles the object masks of camera normal maps
         exactly and fast.
+    robust : bool
+        Cauchy-weighted IRLS (``lsq``; the default, recommended for camera normal maps):
+        edges across depth discontinuities, whose slopes do not explain the jump, lose
+        their weight instead of bending both sides. Six re-weightings.
 
     Returns
     -------
@@ -364,8 +447,7 @@ def integrate_normals(normals, mask=None, *, K=None, method: str = "lsq", return
         with np.errstate(divide="ignore", invalid="ignore"):
             gu = -n[..., 0] / n[..., 2]
             gv = -n[..., 1] / n[..., 2]
-        out = integrate(gu, gv, m, method=method, return_residual=return_residual)
-        return out
+        return integrate(gu, gv, m, method=method, robust=robust, return_residual=return_residual)
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3) or not np.isfinite(K).all():
         raise InputError("K", "", "must be a finite 3 x 3 matrix")
@@ -377,7 +459,7 @@ def integrate_normals(normals, mask=None, *, K=None, method: str = "lsq", return
         gu = -n[..., 0] / (K[0, 0] * nq)
         gv = -n[..., 1] / (K[1, 1] * nq)
     m = m & np.isfinite(gu) & np.isfinite(gv) & (nq < 0)
-    res = integrate(gu, gv, m, method=method, return_residual=return_residual)
+    res = integrate(gu, gv, m, method=method, robust=robust, return_residual=return_residual)
     logz = res[0] if return_residual else res
     depth = np.exp(logz)
     return (depth, res[1]) if return_residual else depth

@@ -1,0 +1,135 @@
+"""Integrators: speed against error, on synthetic fields and on public benchmark data.
+
+Two parts, one run:
+
+1. ``--size`` x ``--size`` (default 1024) slopes of a smooth analytic surface: time and
+   RMS height error of each method, beside the cost of one 2-D DCT of the same size
+   (the DCT Poisson solve is two of them plus a division; goal <= 5x one DCT).
+2. DiLiGenT normal maps (``shared/data/normal-integration/bini_diligent``) through
+   ``integrate_normals`` (perspective, the recommended default), scored with BiNI's
+   metric (median scaling, mean absolute depth error, mm), beside BiNI's published errors.
+
+Run: ``python benchmarks/bench_reconstruct.py [--size 1024] [--data ../shared/data]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from defectkit.reconstruct import integrate, integrate_normals
+
+BINI_PUBLISHED = {"bear": 0.334, "buddha": 1.098, "cat": 0.074, "cow": 0.058, "goblet": 9.018,
+                  "harvest": 1.838, "pot1": 0.635, "pot2": 0.220, "reading": 0.257}
+
+
+def timed(fn, repeat=1):
+    best, out = np.inf, None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def synthetic(n):
+    h = 40.0 / (n - 1)
+    y, x = np.mgrid[0:n, 0:n].astype(np.float64) * h
+    z = 0.05 * np.sin(x / 6.0) * np.cos(y / 9.0) + 0.002 * (x - 20) ** 2
+    gx = 0.05 / 6.0 * np.cos(x / 6.0) * np.cos(y / 9.0) + 0.004 * (x - 20)
+    gy = -0.05 / 9.0 * np.sin(x / 6.0) * np.sin(y / 9.0)
+    return z, gx, gy, h
+
+
+def part_synthetic(n, repeat):
+    from scipy.fft import dctn
+
+    z, gx, gy, h = synthetic(n)
+    ref = z - z.mean()
+    t_dct, _ = timed(lambda: dctn(gx, type=2, norm="ortho", workers=-1), repeat)
+    rows = [("one 2-D DCT-II (baseline)", t_dct, None)]
+    for method, kw in (("dct", {}), ("fc", {}), ("lsq", {}), ("fem", {})):
+        if method == "fem" and n > 512:
+            # P1 assembly is O(n^2) too, but its direct solve on 1 MP takes minutes: time it
+            # at 512^2 and say so.
+            zz, ggx, ggy, hh = synthetic(512)
+            t, out = timed(lambda: integrate(ggx, ggy, method="fem", spacing=(hh, hh)))
+            err = np.sqrt(np.mean((out - (zz - zz.mean())) ** 2))
+            rows.append(("fem (512 x 512)", t, err))
+            continue
+        t, out = timed(lambda: integrate(gx, gy, method=method, spacing=(h, h), **kw), repeat)
+        rows.append((method, t, np.sqrt(np.mean((out - ref) ** 2))))
+    print(f"## {n} x {n} synthetic slopes (heights up to {np.ptp(z):.3f} mm, spacing {h * 1e3:.1f} µm)\n")
+    print("| method | time (s) | ratio to one DCT | RMS height error (µm) |")
+    print("|---|---|---|---|")
+    for name, t, err in rows:
+        e = "" if err is None else f"{err * 1e3:.4f}"
+        print(f"| {name} | {t:.3f} | {t / t_dct:.1f} | {e} |")
+    print()
+
+
+def load_diligent(folder: Path):
+    import cv2
+
+    n = cv2.imread(str(folder / "normal_map.png"), cv2.IMREAD_UNCHANGED)[..., ::-1].astype(np.float64)
+    n = n / 65535.0 * 2.0 - 1.0
+    # BiNI's data: x right, y up, z toward the camera; ours (OpenCV): x right, y down, z forward.
+    n[..., 1] *= -1
+    n[..., 2] *= -1
+    mask = cv2.imread(str(folder / "mask.png"), cv2.IMREAD_UNCHANGED)
+    mask = (mask[..., 0] if mask.ndim == 3 else mask) > 0
+    K = np.loadtxt(folder / "K.txt")
+    depth = np.load(folder / "depth_gt.npz")["depth_gt"].astype(np.float64)
+    return n, mask, K, depth
+
+
+def bini_error(est, gt, mask):
+    sel = mask & np.isfinite(gt) & np.isfinite(est)
+    s = np.nanmedian(gt[sel] / est[sel])
+    return float(np.nanmean(np.abs(s * est[sel] - gt[sel])))
+
+
+def part_diligent(data: Path, methods):
+    root = data / "normal-integration" / "bini_diligent"
+    if not root.is_dir():
+        print(f"(DiLiGenT data not found at {root}; part 2 skipped)")
+        return
+    print("## DiLiGenT (perspective `integrate_normals`, BiNI's metric: mean |s est - gt|, mm)\n")
+    print("`lsq` is the default (robust, discontinuity-preserving); `dct` the plain Poisson solve.\n")
+    head = " | ".join(f"{m} error (mm) | {m} time (s)" for m in methods)
+    print(f"| object | BiNI published (mm) | {head} |")
+    print("|---|---|" + "---|---|" * len(methods))
+    totals = {m: [0.0, 0.0] for m in methods}
+    for obj in BINI_PUBLISHED:
+        n, mask, K, gt = load_diligent(root / obj)
+        cells = []
+        for m in methods:
+            robust = m == "lsq"
+            t, depth = timed(lambda: integrate_normals(n, mask, K=K, method=m, robust=robust))
+            e = bini_error(depth, gt, mask)
+            totals[m][0] += e
+            totals[m][1] += t
+            cells.append(f"{e:.3f} | {t:.2f}")
+        print(f"| {obj} | {BINI_PUBLISHED[obj]:.3f} | " + " | ".join(cells) + " |")
+    k = len(BINI_PUBLISHED)
+    cells = " | ".join(f"{totals[m][0] / k:.3f} | {totals[m][1]:.2f} (all nine)" for m in methods)
+    print(f"| **mean** | {np.mean(list(BINI_PUBLISHED.values())):.3f} | {cells} |")
+    print()
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=1024)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
+    ap.add_argument("--methods", default="lsq,dct")
+    args = ap.parse_args(argv)
+    part_synthetic(args.size, args.repeat)
+    part_diligent(args.data, args.methods.split(","))
+
+
+if __name__ == "__main__":
+    main()

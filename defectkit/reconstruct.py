@@ -509,3 +509,125 @@ def from_capture(capture, *, method: str = "dct", decoded=None, refine: bool = T
     _, residual = integrate(gu, gv, nf.valid, method="lsq" if not nf.valid.all() else method,
                             return_residual=True)
     return Reconstruction(height=nf.height, position=nf.position, valid=nf.valid, residual=residual, normals=nf)
+
+
+# ----------------------------------------------------------------------------- implicit, fusion
+
+from ._implicit import ImplicitSurface, implicit_surface  # noqa: E402  (the §4.6 solver)
+
+
+@dataclasses.dataclass(frozen=True)
+class FusedSurface:
+    """Several measuring fields fused into one surface (seed §5, fig. 8).
+
+    Attributes
+    ----------
+    x, y : 1-D arrays
+        Grid lines of the fused map in the world part frame (the first capture's part frame
+        carried into the world by its pose), mm.
+    height : (ny, nx) array
+        Fused height, mm (NaN where no field reaches).
+    count : (ny, nx) int array
+        Fields contributing per grid point.
+    field_heights : list of (ny, nx) arrays
+        Each field's heights after its offset was fixed.
+    offsets_mm : list of float
+        Height offset each field needed in the last round (0 for the first).
+    rounds : int
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    height: np.ndarray
+    count: np.ndarray
+    field_heights: list
+    offsets_mm: list
+    rounds: int
+
+
+def _world_frame(capture, frame):
+    R = np.array(capture.meta.pose.R, dtype=np.float64)
+    t = np.array(capture.meta.pose.t, dtype=np.float64)
+    return R @ frame.origin + t, R @ frame.R
+
+
+def fuse(captures, *, decoded=None, grid_mm: float = 0.25, rounds: int = 3, tol_mm: float = 1e-4) -> FusedSurface:
+    """Fuse overlapping measuring fields of one part into one height map.
+
+    Each capture (with its ``pose``, ``x_world = R x_cam + t``) is reconstructed with its
+    own prior; the overlaps then fix every field's constant relative to the first (least
+    squares over all overlapping pairs), each field's prior point is moved by that offset
+    along the world normal and the field is solved again, until the offsets fall below
+    ``tol_mm``. This is the stereo regularisation of §4.7 applied to whole fields: the
+    overlap, not each field's prior, selects the surface from the solution family.
+    """
+    from scipy.interpolate import griddata
+
+    from .decoding import decode
+    from .geometry import normals_from_decoded, part_frame
+
+    caps = list(captures)
+    if len(caps) < 2:
+        raise InputError("captures", "", "fusion needs at least two captures")
+    for c in caps:
+        if c.meta.pose is None:
+            raise InputError(c.path or "capture", "pose", "fusion needs each capture's pose")
+    decs = list(decoded) if decoded is not None else [decode(c) for c in caps]
+    f0 = part_frame(caps[0].prior, caps[0].camera)
+    origin_w, axes_w = _world_frame(caps[0], f0)
+    priors = [c.prior for c in caps]
+    offsets = [0.0] * len(caps)
+    grids = None
+    for rnd in range(1, rounds + 1):
+        pts = []
+        for c, d, pr in zip(caps, decs, priors):
+            cap_k = type(c)(frames=c.frames, meta=c.meta.model_copy(update={"prior": pr}), truth=c.truth, path=c.path)
+            nf = normals_from_decoded(cap_k, d)
+            R = np.array(c.meta.pose.R)
+            t = np.array(c.meta.pose.t)
+            w = nf.position[nf.valid] @ R.T + t
+            pts.append((w - origin_w) @ axes_w)
+        if grids is None:
+            allp = np.concatenate(pts)
+            x = np.arange(allp[:, 0].min(), allp[:, 0].max() + grid_mm / 2, grid_mm)
+            y = np.arange(allp[:, 1].min(), allp[:, 1].max() + grid_mm / 2, grid_mm)
+            grids = np.meshgrid(x, y)
+        H = [griddata(p[:, :2], p[:, 2], tuple(grids), method="linear") for p in pts]
+        # Offsets d_k minimising sum over overlapping pairs of (H_k + d_k - H_j - d_j)^2, d_0 = 0.
+        n = len(H)
+        rows, rhs = [], []
+        for i in range(n):
+            for j in range(i + 1, n):
+                both = np.isfinite(H[i]) & np.isfinite(H[j])
+                if np.count_nonzero(both) < 10:
+                    continue
+                r = np.zeros(n)
+                r[i], r[j] = 1.0, -1.0
+                rows.append(r * np.sqrt(both.sum()))
+                rhs.append(float(np.mean(H[j][both] - H[i][both])) * np.sqrt(both.sum()))
+        anchor = np.zeros(n)
+        anchor[0] = 1e3
+        A = np.array(rows + [anchor])
+        if np.linalg.matrix_rank(A) < n:
+            raise InputError("captures", "pose", "the fields do not overlap into one connected surface")
+        d = np.linalg.lstsq(A, np.array(rhs + [0.0]), rcond=None)[0]
+        offsets = [float(v) for v in d]
+        if max(abs(v) for v in offsets) < tol_mm or rnd == rounds:
+            H = [h + dk for h, dk in zip(H, offsets)]
+            break
+        # Move each field's prior point along the world normal by its offset, then resolve.
+        new = []
+        for c, pr, dk in zip(caps, priors, offsets):
+            R = np.array(c.meta.pose.R)
+            shift_cam = R.T @ (axes_w[:, 2] * dk)
+            if pr.type == "plane":
+                new.append(pr.model_copy(update={"point": tuple(np.array(pr.point) + shift_cam)}))
+            else:
+                new.append(pr.model_copy(update={"z_mm": pr.z_mm + float(shift_cam[2])}))
+        priors = new
+    stack = np.stack(H)
+    count = np.isfinite(stack).sum(axis=0)
+    with np.errstate(invalid="ignore"):
+        fused = np.where(count > 0, np.nansum(stack, axis=0) / np.maximum(count, 1), np.nan)
+    return FusedSurface(x=grids[0][0], y=grids[1][:, 0], height=fused, count=count, field_heights=H,
+                        offsets_mm=offsets, rounds=rnd)

@@ -71,6 +71,25 @@ def part_synthetic(n, repeat):
     print()
 
 
+def part_convergence():
+    """RMS error of a smooth bump at three spacings and the observed order per method."""
+    print("## Convergence order (Gaussian bump on 4 x 4 mm, RMS height error)\n")
+    print("| method | n = 33 | n = 65 | n = 129 | observed order |")
+    print("|---|---|---|---|---|")
+    for method in ("dct", "lsq", "fem", "fc"):
+        errs = []
+        for n in (33, 65, 129):
+            h = 4.0 / (n - 1)
+            y, x = np.mgrid[0:n, 0:n].astype(np.float64) * h
+            e = np.exp(-((x - 2.1) ** 2 + (y - 1.9) ** 2) / 0.5)
+            gx, gy = -2 * (x - 2.1) / 0.5 * e, -2 * (y - 1.9) / 0.5 * e
+            out = integrate(gx, gy, method=method, spacing=(h, h))
+            errs.append(float(np.sqrt(np.mean((out - (e - e.mean())) ** 2))))
+        order = np.log2(errs[1] / errs[2])
+        print(f"| {method} | {errs[0]:.2e} | {errs[1]:.2e} | {errs[2]:.2e} | {order:.2f} |")
+    print()
+
+
 def load_diligent(folder: Path):
     import cv2
 
@@ -128,6 +147,7 @@ def main(argv=None):
     ap.add_argument("--methods", default="lsq,dct")
     args = ap.parse_args(argv)
     part_synthetic(args.size, args.repeat)
+    part_convergence()
     part_diligent(args.data, args.methods.split(","))
 
 

@@ -1,2 +1,24 @@
-"""Features of decoded deflectometric fields: inclination, curvature, AR residuals, LBP,
-co-occurrence and reflectance (``defectkit.features``)."""
+"""Features of decoded deflectometric fields (seed §4.1-4.3).
+
+Geometric features from the normal field (inclination, curvature), reflectance features
+(reflectance sum, fringe modulation), and homogeneity statistics (AR-model residuals,
+local binary patterns, co-occurrence/Haralick features), as dense maps and per-tile
+matrices under a versioned :class:`FeatureSpec`. Nothing here needs Mitsuba.
+"""
+
+from .ar import ARModel, ar_residual, fit_ar, local_contrast, local_energy, neighbourhood
+from .curvature import Curvature, curvature, curvature_scales
+from .extract import (FAMILIES, FEATURES_VERSION, FeatureMaps, FeatureSpec, TileFeatures, extract, feature_maps,
+                      robust_z, tile_features)
+from .inclination import Inclination, inclination
+from .reference import ReferencePattern, RingDescriptor, ring_descriptor
+from .texture import GLCM_PROPERTIES, glcm_properties, glcm_tiles, lbp_histograms, quantize
+from .transformers import FamilySelector, ReferenceDistance, RobustZScaler
+
+__all__ = [
+    "ARModel", "Curvature", "FAMILIES", "FEATURES_VERSION", "FamilySelector", "FeatureMaps", "FeatureSpec",
+    "GLCM_PROPERTIES", "Inclination", "ReferenceDistance", "ReferencePattern", "RingDescriptor", "RobustZScaler",
+    "TileFeatures", "ar_residual", "curvature", "curvature_scales", "extract", "feature_maps", "fit_ar",
+    "glcm_properties", "glcm_tiles", "inclination", "lbp_histograms", "local_contrast", "local_energy",
+    "neighbourhood", "quantize", "ring_descriptor", "robust_z", "tile_features",
+]

@@ -1,0 +1,86 @@
+"""Shared helpers of the feature extractors: masked smoothing, grid derivatives, tiling."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from defectkit._errors import InputError
+
+__all__ = ["masked_gaussian", "grid_jacobian", "tile_index", "check_field"]
+
+
+def check_field(image, mask=None, *, name="image"):
+    """Float64 copy-free view of a 2-D field and its usable mask (finite and ``mask``)."""
+    arr = np.asarray(image, dtype=np.float64)
+    if arr.ndim != 2:
+        raise InputError(name, "shape", f"expected a 2-D field, got shape {arr.shape}")
+    m = np.isfinite(arr)
+    if mask is not None:
+        mm = np.asarray(mask, dtype=bool)
+        if mm.shape != arr.shape:
+            raise InputError("mask", "shape", f"shape {mm.shape} differs from {name}'s {arr.shape}")
+        m &= mm
+    return arr, m
+
+
+def masked_gaussian(image, mask, sigma_px: float):
+    """Normalised convolution: a Gaussian average over valid pixels only (NaN elsewhere).
+
+    ``sigma_px`` <= 0 returns the field unchanged (masked). Invalid pixels never leak
+    into valid ones, and no NaN appears inside the mask.
+    """
+    from scipy.ndimage import gaussian_filter
+
+    img = np.where(mask, image, 0.0)
+    if sigma_px <= 0:
+        return np.where(mask, img, np.nan)
+    w = gaussian_filter(mask.astype(np.float64), sigma_px, mode="constant")
+    s = gaussian_filter(img, sigma_px, mode="constant")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = s / w
+    return np.where(mask & (w > 1e-12), out, np.nan)
+
+
+def _diff(f, axis):
+    """Central differences, one-sided at edges and next to NaN."""
+    f = np.moveaxis(f, axis, -1)
+    out = np.full(f.shape, np.nan)
+    if f.shape[-1] >= 2:
+        fwd = f[..., 1:] - f[..., :-1]
+        c = 0.5 * (fwd[..., 1:] + fwd[..., :-1])
+        out[..., 1:-1] = np.where(np.isnan(c), np.where(np.isnan(fwd[..., 1:]), fwd[..., :-1], fwd[..., 1:]), c)
+        out[..., 0] = fwd[..., 0]
+        out[..., -1] = fwd[..., -1]
+    return np.moveaxis(out, -1, axis)
+
+
+def grid_gradient(f):
+    """``(df/du, df/dv)``: derivatives along columns and rows, per pixel."""
+    return _diff(f, 1), _diff(f, 0)
+
+
+def grid_jacobian(xy):
+    """Inverse Jacobian of the pixel grid -> part-frame map, for the chain rule.
+
+    ``xy`` (H, W, 2) part coordinates of every pixel (mm). Returns ``inv`` (H, W, 2, 2) with
+    ``[f_x, f_y] = [f_u, f_v] @ inv``, so derivatives respect each pixel's true footprint.
+    """
+    xu, xv = grid_gradient(xy[..., 0])
+    yu, yv = grid_gradient(xy[..., 1])
+    det = xu * yv - xv * yu
+    with np.errstate(invalid="ignore", divide="ignore"):
+        inv = np.stack([np.stack([yv / det, -yu / det], -1), np.stack([-xv / det, xu / det], -1)], -2)
+    return inv
+
+
+def tile_index(shape, tile: int):
+    """Tile number of every pixel (row-major over whole tiles; -1 in the ragged border),
+    the tile grid shape and each tile's bounding box ``(u0, v0, u1, v1)``."""
+    H, W = shape
+    ny, nx = H // tile, W // tile
+    v, u = np.mgrid[0:H, 0:W]
+    ti, tj = v // tile, u // tile
+    idx = np.where((ti < ny) & (tj < nx), ti * nx + tj, -1)
+    jj, ii = np.meshgrid(np.arange(nx), np.arange(ny))
+    boxes = np.stack([jj.ravel() * tile, ii.ravel() * tile, jj.ravel() * tile + tile, ii.ravel() * tile + tile], 1)
+    return idx, (ny, nx), boxes

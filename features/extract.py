@@ -1,0 +1,243 @@
+"""Dense feature maps and per-tile feature matrices, under a versioned ``FeatureSpec``.
+
+What limits detection on real surfaces is the good surface itself (orange peel, waviness),
+not the decoder's noise (DESIGN.md): every map is therefore a robust z-score against the
+field's own statistics (median and MAD over the valid pixels), at band-passes sized to
+the defect scale, before tile statistics are taken. Modulation and reflectance carry the
+defects that geometry misses (sub-pixel scratches, matte spots).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from defectkit._errors import InputError
+
+from ._utils import tile_index
+from .ar import ar_residual, fit_ar, local_contrast, local_energy
+from .curvature import curvature
+from .inclination import inclination
+from .texture import GLCM_PROPERTIES, glcm_properties, glcm_tiles, lbp_histograms, quantize
+
+__all__ = ["FEATURES_VERSION", "FAMILIES", "FeatureSpec", "FeatureMaps", "TileFeatures", "feature_maps",
+           "tile_features", "extract", "robust_z"]
+
+#: Bumped whenever a feature's definition changes; models record it and refuse others.
+FEATURES_VERSION = 1
+FAMILIES = ("inclination", "curvature", "ar", "lbp", "glcm", "reflectance")
+
+
+class FeatureSpec(BaseModel):
+    """Which features, with which parameters (recorded in every model card).
+
+    Scales are part-frame mm; ``tile_px`` is the tile edge in camera pixels.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    version: Literal[1] = FEATURES_VERSION
+    tile_px: int = Field(32, ge=4, le=1024)
+    families: tuple[Literal["inclination", "curvature", "ar", "lbp", "glcm", "reflectance"], ...] = FAMILIES
+    scales_mm: tuple[float, ...] = (0.0, 0.6, 1.5)
+    highpass_mm: float = Field(2.0, gt=0)
+    ar_order: int = Field(1, ge=1, le=3)
+    ar_kind: Literal["causal", "noncausal"] = "noncausal"
+    energy_sigma_px: float = Field(2.0, gt=0)
+    lbp_radii: tuple[int, ...] = (1, 2)
+    glcm_levels: int = Field(16, ge=2, le=64)
+    glcm_distances: tuple[int, ...] = (1, 2)
+    glcm_angles_deg: tuple[float, ...] = (0.0, 45.0, 90.0, 135.0)
+    glcm_range_z: float = Field(4.0, gt=0)
+    # Least scale of each robust z-score: a texture-free surface must not turn the
+    # measurement's last digits into huge scores. Physical resolutions, not tuning.
+    floor_curvature_per_mm: float = Field(2e-5, gt=0)
+    floor_inclination_rad: float = Field(5e-6, gt=0)
+    floor_reflectance: float = Field(2e-3, gt=0)
+
+    def fingerprint(self) -> str:
+        """sha256 of the canonical JSON of the spec (what a model card pins)."""
+        return hashlib.sha256(json.dumps(self.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()
+
+
+def robust_z(field, mask=None, *, floor: float = 0.0) -> np.ndarray:
+    """``(f - median) / max(1.4826 MAD, floor)`` over the valid pixels.
+
+    A constant field with no floor gives 0 everywhere.
+    """
+    f = np.asarray(field, dtype=np.float64)
+    m = np.isfinite(f) if mask is None else (np.asarray(mask, bool) & np.isfinite(f))
+    if not m.any():
+        return np.full(f.shape, np.nan)
+    med = np.median(f[m])
+    scale = max(1.4826 * float(np.median(np.abs(f[m] - med))), floor)
+    if not scale > 0:
+        return np.where(m, 0.0, np.nan)
+    return np.where(m, (f - med) / scale, np.nan)
+
+
+@dataclasses.dataclass(frozen=True)
+class FeatureMaps:
+    """Dense per-pixel maps (robust z-scores against the field), NaN outside the mask.
+
+    ``maps`` keys: ``incl_dev`` (relative inclination), ``curv_s{scale}`` (mean curvature),
+    ``curvedness_s{scale}``, ``ar_energy``, ``contrast``, ``reflectance``, ``modulation``;
+    ``raw`` holds the same maps in physical units (rad, 1/mm, fraction).
+    """
+
+    maps: dict
+    raw: dict
+    mask: np.ndarray
+
+
+def _scale_key(s: float) -> str:
+    return f"{s:g}"
+
+
+def feature_maps(decoded, normals, *, spec: FeatureSpec | None = None) -> FeatureMaps:
+    """Every dense map ``spec`` names, from a decoded capture and its normal field."""
+    spec = spec or FeatureSpec()
+    mask = np.asarray(normals.valid, dtype=bool) & np.isfinite(normals.slopes).all(axis=-1)
+    xy = normals.frame.to_part(normals.position)[..., :2]
+    raw, maps = {}, {}
+    fam = set(spec.families)
+    need_curv = fam & {"curvature", "ar", "lbp", "glcm"}
+    if "inclination" in fam:
+        inc = inclination(normals.slopes, xy=xy, mask=mask, highpass_mm=spec.highpass_mm)
+        raw["incl_dev"] = inc.deviation_magnitude
+    if need_curv:
+        for s in spec.scales_mm:
+            c = curvature(normals.slopes, xy=xy, mask=mask, sigma_mm=s)
+            raw[f"curv_s{_scale_key(s)}"] = c.mean
+            raw[f"curvedness_s{_scale_key(s)}"] = c.curvedness
+    base = raw.get(f"curv_s{_scale_key(spec.scales_mm[0])}") if need_curv else None
+    if "ar" in fam:
+        model = fit_ar(base, mask, max_order=spec.ar_order, kind=spec.ar_kind)
+        res = ar_residual(base, model, mask)
+        raw["ar_energy"] = local_energy(res, spec.energy_sigma_px)
+        raw["contrast"] = local_contrast(base, mask, spec.energy_sigma_px)
+    if "reflectance" in fam:
+        raw["reflectance"] = np.where(mask, decoded.reflectance, np.nan)
+        mod = np.nanmin(decoded.modulation, axis=-1) if np.isfinite(decoded.modulation).any() else \
+            np.full(mask.shape, np.nan)
+        raw["modulation"] = np.where(mask, mod, np.nan)
+    fc, fi, fr = spec.floor_curvature_per_mm, spec.floor_inclination_rad, spec.floor_reflectance
+    floors = {"incl_dev": fi, "ar_energy": fc * fc, "contrast": fc, "reflectance": fr, "modulation": fr}
+    for k, v in raw.items():
+        maps[k] = robust_z(v, mask, floor=floors.get(k, fc))
+    return FeatureMaps(maps=maps, raw=raw, mask=mask)
+
+
+@dataclasses.dataclass(frozen=True)
+class TileFeatures:
+    """One feature vector per tile.
+
+    Attributes
+    ----------
+    X : (n_tiles, n_features) float64 array
+        Finite everywhere: a tile without valid pixels gets zeros and ``valid_fraction`` 0.
+    names : tuple of str
+    boxes : (n_tiles, 4) int array
+        ``(u0, v0, u1, v1)`` pixel bounds of each tile.
+    grid : (ny, nx)
+    valid_fraction : (n_tiles,) array
+    spec : FeatureSpec
+    """
+
+    X: np.ndarray
+    names: tuple
+    boxes: np.ndarray
+    grid: tuple
+    valid_fraction: np.ndarray
+    spec: FeatureSpec
+
+
+def _tile_view(a, tile):
+    H, W = a.shape
+    ny, nx = H // tile, W // tile
+    return a[:ny * tile, :nx * tile].reshape(ny, tile, nx, tile).transpose(0, 2, 1, 3).reshape(ny * nx, tile * tile)
+
+
+def _tile_stats(z, tile, stats):
+    v = _tile_view(z, tile)
+    ok = np.isfinite(v)
+    cnt = ok.sum(axis=1)
+    vz = np.where(ok, v, 0.0)
+    out = {}
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = vz.sum(axis=1) / cnt
+        for s in stats:
+            if s == "mean":
+                out[s] = mean
+            elif s == "std":
+                out[s] = np.sqrt(np.maximum((vz * vz).sum(axis=1) / cnt - mean * mean, 0.0))
+            elif s == "max":
+                out[s] = np.where(ok, v, -np.inf).max(axis=1)
+            elif s == "min":
+                out[s] = np.where(ok, v, np.inf).min(axis=1)
+            elif s == "absmax":
+                out[s] = np.where(ok, np.abs(v), -np.inf).max(axis=1)
+    for s in out:
+        out[s] = np.where(cnt > 0, out[s], 0.0)
+    return out
+
+
+def tile_features(fmaps: FeatureMaps, *, spec: FeatureSpec | None = None) -> TileFeatures:
+    """Per-tile statistics of the maps, LBP histograms and GLCM properties."""
+    spec = spec or FeatureSpec()
+    t = spec.tile_px
+    H, W = fmaps.mask.shape
+    if H < t or W < t:
+        raise InputError("spec", "tile_px", f"tiles of {t} px do not fit a {W} x {H} field")
+    _, grid, boxes = tile_index((H, W), t)
+    cols, names = [], []
+
+    def add(key, stats):
+        st = _tile_stats(fmaps.maps[key], t, stats)
+        for s in stats:
+            cols.append(st[s])
+            names.append(f"{key}_{s}")
+
+    fam = set(spec.families)
+    if "inclination" in fam:
+        add("incl_dev", ("mean", "max"))
+    if "curvature" in fam:
+        for s in spec.scales_mm:
+            add(f"curv_s{_scale_key(s)}", ("min", "max", "std"))
+            add(f"curvedness_s{_scale_key(s)}", ("max",))
+    if "ar" in fam:
+        add("ar_energy", ("mean", "max"))
+        add("contrast", ("max",))
+    base_key = f"curv_s{_scale_key(spec.scales_mm[0])}"
+    if "lbp" in fam:
+        h, n = lbp_histograms(fmaps.maps[base_key], fmaps.mask, t, radii=spec.lbp_radii)
+        cols += list(h.T)
+        names += n
+    if "glcm" in fam:
+        r = spec.glcm_range_z
+        q = quantize(fmaps.maps[base_key], fmaps.mask, spec.glcm_levels, lo=-r, hi=r)
+        P = glcm_tiles(q, t, spec.glcm_levels, distances=spec.glcm_distances,
+                       angles=tuple(np.deg2rad(spec.glcm_angles_deg)))
+        props = glcm_properties(P)
+        for p in GLCM_PROPERTIES:
+            for di, d in enumerate(spec.glcm_distances):
+                cols.append(props[p][:, di, :].mean(axis=1))   # mean over angles: rotation-robust
+                names.append(f"glcm_{p}_d{d}")
+    if "reflectance" in fam:
+        add("reflectance", ("mean", "min"))
+        add("modulation", ("mean", "min"))
+    X = np.stack(cols, axis=1) if cols else np.zeros((grid[0] * grid[1], 0))
+    X = np.nan_to_num(X, nan=0.0, posinf=0.0, neginf=0.0)
+    vf = _tile_view(fmaps.mask.astype(np.float64), t).mean(axis=1)
+    return TileFeatures(X=X, names=tuple(names), boxes=boxes, grid=grid, valid_fraction=vf, spec=spec)
+
+
+def extract(decoded, normals, *, spec: FeatureSpec | None = None) -> TileFeatures:
+    """Tile feature matrix of one capture (``feature_maps`` then ``tile_features``)."""
+    spec = spec or FeatureSpec()
+    return tile_features(feature_maps(decoded, normals, spec=spec), spec=spec)

@@ -1,0 +1,68 @@
+"""Inclination: part-frame slopes, their magnitude, and their deviation from a local
+reference (a high-pass at a scale in mm), so waviness is separated from local defects."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ._utils import check_field, grid_jacobian, masked_gaussian
+
+__all__ = ["Inclination", "inclination"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Inclination:
+    """Inclination maps, NaN outside the valid mask.
+
+    Attributes
+    ----------
+    slope : (H, W, 2) array
+        ``dh/dx, dh/dy`` in the part frame.
+    magnitude : (H, W) array
+        Inclination angle ``arctan |grad h|``, rad.
+    deviation : (H, W, 2) array
+        Slopes minus their local reference (Gaussian of ``highpass_mm``).
+    deviation_magnitude : (H, W) array
+        ``|deviation|``, rad (small-angle): the relative inclination of seed §4.3.
+    """
+
+    slope: np.ndarray
+    magnitude: np.ndarray
+    deviation: np.ndarray
+    deviation_magnitude: np.ndarray
+
+
+def _px_per_mm(xy, mask):
+    inv = grid_jacobian(np.where(mask[..., None], xy, np.nan))
+    det = np.abs(inv[..., 0, 0] * inv[..., 1, 1] - inv[..., 0, 1] * inv[..., 1, 0])
+    v = np.sqrt(np.nanmedian(det)) if np.isfinite(det).any() else np.nan
+    return float(v) if np.isfinite(v) else 1.0
+
+
+def inclination(slopes, *, xy=None, mask=None, highpass_mm: float = 2.0) -> Inclination:
+    """Slopes, inclination and the local deviation (a band separated at ``highpass_mm``).
+
+    Parameters
+    ----------
+    slopes : (H, W, 2) array
+        Part-frame slopes (``NormalField.slopes``).
+    xy : (H, W, 2) array, optional
+        Part-frame pixel positions, mm (for the mm scale); pixel units without it.
+    highpass_mm : float
+        Sigma of the local reference, mm. Waviness longer than this stays in the reference.
+    """
+    s = np.asarray(slopes, dtype=np.float64)
+    p, m = check_field(s[..., 0], mask, name="slopes")
+    q, mq = check_field(s[..., 1], mask, name="slopes")
+    m &= mq
+    scale = _px_per_mm(np.asarray(xy, dtype=np.float64), m) if xy is not None else 1.0
+    sig = highpass_mm * scale
+    dp = p - masked_gaussian(p, m, sig)
+    dq = q - masked_gaussian(q, m, sig)
+    mag = np.arctan(np.hypot(p, q))
+    dev = np.stack([dp, dq], -1)
+    f = lambda a: np.where(m if a.ndim == 2 else m[..., None], a, np.nan)  # noqa: E731
+    return Inclination(slope=f(np.stack([p, q], -1)), magnitude=f(mag), deviation=f(dev),
+                       deviation_magnitude=f(np.hypot(dp, dq)))

@@ -1,0 +1,135 @@
+"""Texture statistics per tile: local binary patterns and co-occurrence (Haralick) features.
+
+Both are computed once on the whole image and histogrammed per tile with one ``bincount``,
+instead of calling scikit-image tile by tile (seed §4.2: LBPs compare signs of feature
+differences; co-occurrence matrices give second-order statistics).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._utils import tile_index
+
+__all__ = ["lbp_histograms", "quantize", "glcm_tiles", "glcm_properties", "GLCM_PROPERTIES"]
+
+GLCM_PROPERTIES = ("contrast", "dissimilarity", "homogeneity", "energy", "correlation", "ASM", "entropy")
+
+
+def lbp_histograms(image, mask, tile: int, *, radii=(1, 2, 3), resolution: float = 0.25) -> tuple[np.ndarray, list]:
+    """Rotation-invariant uniform LBP histograms per tile.
+
+    ``P = 8 R`` neighbours at radius ``R`` (scikit-image's ``method='uniform'``, P + 2
+    codes). Pixels outside the mask are left out of the histograms; each histogram is
+    normalised to sum 1 (all zeros for a tile with no valid pixel).
+
+    Returns ``(n_tiles, sum(P + 2))`` and the feature names.
+    """
+    from skimage.feature import local_binary_pattern
+
+    img = np.asarray(image, dtype=np.float64)
+    m = np.asarray(mask, dtype=bool) & np.isfinite(img)
+    fill = np.where(m, img, np.nanmedian(img[m]) if m.any() else 0.0)
+    # Integer levels of ``resolution``: differences below it count as equal, so the
+    # codes do not flicker on the last digits of a float field.
+    fill = np.clip(np.rint(fill / resolution), -32000, 32000).astype(np.int32)
+    idx, (ny, nx), _ = tile_index(img.shape, tile)
+    nt = ny * nx
+    hists, names = [], []
+    for R in radii:
+        P = 8 * R
+        codes = local_binary_pattern(fill, P, R, method="uniform").astype(np.int64)
+        # A code whose circle reaches an invalid pixel is not a texture sample.
+        from scipy.ndimage import binary_erosion
+
+        ok = binary_erosion(m, iterations=R, border_value=0) & (idx >= 0)
+        key = idx[ok] * (P + 2) + codes[ok]
+        h = np.bincount(key, minlength=nt * (P + 2)).reshape(nt, P + 2).astype(np.float64)
+        s = h.sum(axis=1, keepdims=True)
+        hists.append(np.divide(h, s, out=np.zeros_like(h), where=s > 0))
+        names += [f"lbp_r{R}_u{c}" for c in range(P + 2)]
+    return np.concatenate(hists, axis=1), names
+
+
+def quantize(image, mask, levels: int, *, lo: float, hi: float) -> np.ndarray:
+    """Grey levels 0..levels-1 over a fixed range ``[lo, hi]`` (clipped); -1 where invalid."""
+    img = np.asarray(image, dtype=np.float64)
+    q = np.floor((img - lo) / (hi - lo) * levels)
+    q = np.clip(np.nan_to_num(q, nan=0), 0, levels - 1).astype(np.int64)
+    return np.where(np.asarray(mask, bool) & np.isfinite(img), q, -1)
+
+
+def _offset(distance, angle):
+    # scikit-image's convention: the neighbour of (r, c) is (r + round(sin a d), c + round(cos a d)).
+    return int(round(np.sin(angle) * distance)), int(round(np.cos(angle) * distance))
+
+
+def glcm_tiles(q, tile: int, levels: int, *, distances=(1,), angles=(0.0,), symmetric=True, normed=True):
+    """Grey-level co-occurrence matrices of every tile, ``(n_tiles, L, L, nd, na)``.
+
+    Equal to ``skimage.feature.graycomatrix`` on each tile alone: pairs are counted only
+    when both pixels lie in the same tile and are valid (``q >= 0``).
+    """
+    H, W = q.shape
+    idx, (ny, nx), _ = tile_index(q.shape, tile)
+    nt = ny * nx
+    L = levels
+    out = np.zeros((nt, L, L, len(distances), len(angles)))
+    for di, d in enumerate(distances):
+        for ai, a in enumerate(angles):
+            dr, dc = _offset(d, a)
+            r0, r1 = max(0, -dr), H - max(0, dr)
+            c0, c1 = max(0, -dc), W - max(0, dc)
+            i = q[r0:r1, c0:c1]
+            j = q[r0 + dr:r1 + dr, c0 + dc:c1 + dc]
+            ti = idx[r0:r1, c0:c1]
+            tj = idx[r0 + dr:r1 + dr, c0 + dc:c1 + dc]
+            ok = (i >= 0) & (j >= 0) & (ti >= 0) & (ti == tj)
+            key = (ti[ok] * L + i[ok]) * L + j[ok]
+            cnt = np.bincount(key, minlength=nt * L * L).reshape(nt, L, L).astype(np.float64)
+            if symmetric:
+                cnt = cnt + cnt.transpose(0, 2, 1)
+            if normed:
+                s = cnt.sum(axis=(1, 2), keepdims=True)
+                cnt = np.divide(cnt, s, out=np.zeros_like(cnt), where=s > 0)
+            out[..., di, ai] = cnt
+    return out
+
+
+def glcm_properties(P, props=GLCM_PROPERTIES) -> dict:
+    """Haralick properties of (normed) GLCMs ``(n, L, L, nd, na)`` -> ``{prop: (n, nd, na)}``.
+
+    Formulas as ``skimage.feature.graycoprops``; a constant tile (zero variance) has
+    correlation 1, as there; a tile without pairs has all properties 0 (correlation 1).
+    """
+    n, L = P.shape[0], P.shape[1]
+    I, J = np.ogrid[0:L, 0:L]
+    I = I[None, :, :, None, None].astype(np.float64)
+    J = J[None, :, :, None, None].astype(np.float64)
+    out = {}
+    for prop in props:
+        if prop == "contrast":
+            out[prop] = np.sum(P * (I - J) ** 2, axis=(1, 2))
+        elif prop == "dissimilarity":
+            out[prop] = np.sum(P * np.abs(I - J), axis=(1, 2))
+        elif prop == "homogeneity":
+            out[prop] = np.sum(P / (1.0 + (I - J) ** 2), axis=(1, 2))
+        elif prop in ("energy", "ASM"):
+            asm = np.sum(P * P, axis=(1, 2))
+            out[prop] = np.sqrt(asm) if prop == "energy" else asm
+        elif prop == "correlation":
+            mi = np.sum(I * P, axis=(1, 2), keepdims=True)
+            mj = np.sum(J * P, axis=(1, 2), keepdims=True)
+            si = np.sqrt(np.sum(P * (I - mi) ** 2, axis=(1, 2)))
+            sj = np.sqrt(np.sum(P * (J - mj) ** 2, axis=(1, 2)))
+            cov = np.sum(P * (I - mi) * (J - mj), axis=(1, 2))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                corr = cov / (si * sj)
+            out[prop] = np.where((si < 1e-15) | (sj < 1e-15), 1.0, corr)
+        elif prop == "entropy":
+            # natural logarithm, as scikit-image
+            lg = np.log(np.where(P > 0, P, 1.0))
+            out[prop] = -np.sum(P * lg, axis=(1, 2))
+        else:
+            raise ValueError(f"unknown GLCM property {prop!r}")
+    return out

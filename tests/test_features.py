@@ -1,0 +1,327 @@
+"""Features against analytic truth, scikit-image, and the scikit-learn contract."""
+
+from __future__ import annotations
+
+import numpy as np
+import pydantic
+import pytest
+from numpy.testing import assert_allclose
+from sklearn.utils.estimator_checks import parametrize_with_checks
+
+import defectkit
+from defectkit.features import (
+    FamilySelector,
+    FeatureSpec,
+    ReferenceDistance,
+    ReferencePattern,
+    RobustZScaler,
+    ar_residual,
+    curvature,
+    extract,
+    feature_maps,
+    fit_ar,
+    glcm_properties,
+    glcm_tiles,
+    inclination,
+    lbp_histograms,
+    local_contrast,
+    local_energy,
+    ring_descriptor,
+    robust_z,
+)
+from defectkit.features.texture import GLCM_PROPERTIES
+from defectkit.synth.surfaces import Cylinder, GaussianDent, Plane, Saddle, Sphere
+
+
+def part_grid(h=80, w=100, dx=0.2):
+    v, u = np.mgrid[0:h, 0:w].astype(float)
+    return np.stack([(u - w / 2) * dx, -(v - h / 2) * dx], -1)      # part y up, as seen
+
+
+def slopes_of(surface, xy):
+    gx, gy = surface.gradient(xy[..., 0], xy[..., 1])
+    return np.stack([gx, gy], -1)
+
+
+# ---------------------------------------------------------------------------- curvature
+
+@pytest.mark.parametrize("R", [100.0, 800.0])
+def test_sphere_curvature(R):
+    xy = part_grid()
+    c = curvature(slopes_of(Sphere(R), xy), xy=xy)
+    assert_allclose(c.mean[5:-5, 5:-5], 1 / R, rtol=1e-4, atol=0)
+    assert_allclose(c.gaussian[5:-5, 5:-5], 1 / R ** 2, rtol=1e-4, atol=0)
+    concave = curvature(slopes_of(Sphere(R, concave=True), xy), xy=xy)
+    assert_allclose(concave.mean[5:-5, 5:-5], -1 / R, rtol=1e-4, atol=0)
+
+
+def test_cylinder_principal_curvatures():
+    xy = part_grid()
+    c = curvature(slopes_of(Cylinder(50.0), xy), xy=xy)
+    assert_allclose(c.k1[5:-5, 5:-5], 1 / 50.0, rtol=1e-3, atol=0)
+    assert_allclose(c.k2[5:-5, 5:-5], 0.0, rtol=0, atol=1e-9)
+    assert_allclose(c.mean[5:-5, 5:-5], 0.5 / 50.0, rtol=1e-3, atol=0)
+
+
+def test_saddle_has_negative_gaussian_curvature():
+    xy = part_grid()
+    c = curvature(slopes_of(Saddle(80.0), xy), xy=xy)
+    assert_allclose(c.gaussian[40, 50], -1 / 80.0 ** 2, rtol=1e-3, atol=0)
+    assert np.all(c.gaussian[30:50, 40:60] < 0)
+    assert_allclose(c.mean[40, 50], 0.0, rtol=0, atol=1e-9)
+
+
+def test_mm_scaling_and_non_uniform_grid():
+    """The same surface on grids of 0.1 and 0.3 mm, and on a distorted grid: same 1/mm."""
+    s = Sphere(200.0)
+    for xy in (part_grid(dx=0.1), part_grid(dx=0.3)):
+        assert_allclose(np.nanmedian(curvature(slopes_of(s, xy), xy=xy).mean), 1 / 200, rtol=1e-4, atol=0)
+    xy = part_grid(dx=0.2)
+    warped = xy * (1 + 0.002 * xy[..., :1]) + 0.01 * xy[..., ::-1] ** 2 / 10   # keystone-like, smooth
+    c = curvature(slopes_of(s, warped), xy=warped)
+    assert_allclose(np.nanmedian(c.mean), 1 / 200, rtol=2e-3, atol=0)
+    # A uniform spacing gives the same as the equivalent xy grid.
+    dx = 0.2
+    cu = curvature(slopes_of(s, xy), spacing=(dx, -dx))
+    assert_allclose(cu.mean, curvature(slopes_of(s, xy), xy=xy).mean, rtol=1e-9, atol=1e-12)
+
+
+def test_curvature_of_decoded_capture():
+    """Through decode and normals, the part-frame footprint gives 1/R in 1/mm."""
+    from defectkit.geometry import normals_from_decoded
+    from defectkit.patterns import phase_sequence
+    from defectkit.sensor import Sensor
+    from defectkit.synth.analytic import render_mirror
+    from defectkit.synth.station import mirror_station
+
+    st = mirror_station(128, 96)
+    sensor = Sensor(bit_depth=8, full_well_dn=200.0, black_dn=5.0, e_per_dn=None, read_noise_dn=1.0)
+    cap = render_mirror(st, Sphere(500.0), phase_sequence((2048, 256, 32), steps=8), sensor=sensor, rng=1)
+    nf = normals_from_decoded(cap, defectkit.decode(cap))
+    xy = nf.frame.to_part(nf.position)[..., :2]
+    c = curvature(nf.slopes, xy=xy, mask=nf.valid, sigma_mm=1.0)
+    assert_allclose(np.nanmedian(c.mean), 1 / 500.0, rtol=0.02, atol=0)
+
+
+def test_constant_nan_and_masked_inputs():
+    xy = part_grid()
+    flat = curvature(np.zeros(xy.shape), xy=xy)
+    assert_allclose(flat.mean, 0.0, rtol=0, atol=1e-15)
+    sl = slopes_of(Sphere(100.0), xy)
+    sl[20:30, 20:30] = np.nan
+    mask = np.ones(xy.shape[:2], bool)
+    mask[:, :10] = False
+    c = curvature(sl, xy=xy, mask=mask, sigma_mm=0.5)
+    ok = mask & np.isfinite(sl).all(-1)
+    assert np.isnan(c.mean[~ok]).all()
+    # Smoothing never leaks NaN into valid pixels; derivatives next to holes stay finite.
+    assert np.isfinite(c.mean[ok]).mean() > 0.99
+    assert_allclose(robust_z(np.full((5, 5), 3.0)), 0.0, rtol=0, atol=0)
+    assert np.isnan(robust_z(np.full((3, 3), np.nan))).all()
+
+
+def test_inclination_highpass_separates_waviness():
+    xy = part_grid(120, 160, 0.1)
+    wavy = Plane(0.01, 0.0) + GaussianDent((0.0, 0.0), 0.3, 2.0)
+    gx, gy = wavy.gradient(xy[..., 0], xy[..., 1])
+    # add a long waviness (period 40 mm) to the slopes
+    gx = gx + 2e-4 * np.cos(2 * np.pi * xy[..., 0] / 40.0)
+    inc = inclination(np.stack([gx, gy], -1), xy=xy, highpass_mm=1.0)
+    assert_allclose(np.nanmedian(inc.magnitude), np.arctan(0.01), rtol=0.05, atol=0)
+    far = np.hypot(xy[..., 0], xy[..., 1]) > 3.0
+    near = np.hypot(xy[..., 0], xy[..., 1]) < 0.5
+    assert np.nanmax(inc.deviation_magnitude[far & (np.abs(xy[..., 0]) < 6)]) < 2e-5
+    assert np.nanmax(inc.deviation_magnitude[near]) > 1e-3
+
+
+# ---------------------------------------------------------------------------- AR
+
+def ar_texture(h, w, coef, sigma, rng):
+    e = rng.normal(0, sigma, (h, w))
+    x = np.zeros((h, w))
+    a, b, c = coef
+    for i in range(1, h):
+        row = x[i]
+        up = x[i - 1]
+        for j in range(1, w):
+            row[j] = a * row[j - 1] + b * up[j] + c * up[j - 1] + e[i, j]
+    return x
+
+
+def test_ar_residual_energy_equals_driving_noise():
+    rng = np.random.default_rng(0)
+    x = ar_texture(160, 160, (0.5, 0.4, -0.2), 0.5, rng)
+    model = fit_ar(x[20:, 20:], max_order=2, kind="causal")
+    assert model.order == 1                      # BIC picks the generating order
+    res = ar_residual(x[20:, 20:], model)
+    assert_allclose(np.nanmean(res ** 2), 0.25, rtol=0.05, atol=0)
+    assert_allclose(np.nanmedian(local_energy(res)), 0.25, rtol=0.15, atol=0)
+    assert_allclose(model.noise_var, 0.25, rtol=0.08, atol=0)
+
+
+def test_ar_flags_inhomogeneity_and_constant_region():
+    rng = np.random.default_rng(1)
+    x = ar_texture(120, 120, (0.5, 0.4, -0.2), 0.5, rng)
+    spot = x.copy()
+    spot[60, 60] += 4.0                           # a pit: no neighbour predicts it
+    model = fit_ar(spot, max_order=1, kind="noncausal")
+    res = ar_residual(spot, model)
+    sigma = 1.4826 * np.nanmedian(np.abs(res))
+    assert abs(res[60, 60]) > 5 * sigma
+    assert np.nanmax(np.abs(np.delete(res.ravel(), 60 * 120 + 60))) < abs(res[60, 60])
+    # A 6 x 6 plateau: its interior is predicted well, so the AR energy barely rises, but
+    # the contrast feature it is paired with does.
+    block = x.copy()
+    block[60:66, 60:66] += 4.0
+    e_block = local_energy(ar_residual(block, fit_ar(block, max_order=1, kind="noncausal")))
+    contrast = local_contrast(block)
+    assert np.nanmax(e_block[55:70, 55:70]) < 5 * np.nanmedian(e_block)
+    assert np.nanmax(contrast[55:70, 55:70]) > 2.5 * np.nanmedian(contrast)
+    const = np.full((40, 40), 2.5)
+    m = fit_ar(const, max_order=1)
+    assert_allclose(ar_residual(const, m)[1:-1, 1:-1], 0.0, rtol=0, atol=1e-12)
+
+
+# ---------------------------------------------------------------------------- LBP, GLCM
+
+def test_lbp_invariant_to_90_degree_rotation():
+    rng = np.random.default_rng(2)
+    img = rng.normal(size=(64, 64))
+    m = np.ones_like(img, bool)
+    h0, _ = lbp_histograms(img, m, 64, radii=(1, 2), resolution=1e-3)
+    h1, _ = lbp_histograms(np.rot90(img), m, 64, radii=(1, 2), resolution=1e-3)
+    assert_allclose(h0, h1, rtol=0, atol=1e-12)
+    assert_allclose(h0.sum(), 2.0, rtol=0, atol=1e-12)          # two radii, each normalised
+
+
+def test_glcm_equals_scikit_image_on_random_tiles():
+    from skimage.feature import graycomatrix, graycoprops
+
+    rng = np.random.default_rng(3)
+    L, t = 8, 16
+    img = rng.integers(0, L, (48, 64))
+    img[:16, :16] = 3                                            # a constant tile
+    d, a = (1, 2), (0, np.pi / 4, np.pi / 2, 3 * np.pi / 4)
+    P = glcm_tiles(img, t, L, distances=d, angles=a)
+    props = glcm_properties(P)
+    k = 0
+    for ti in range(3):
+        for tj in range(4):
+            sub = img[ti * t:(ti + 1) * t, tj * t:(tj + 1) * t].astype(np.uint8)
+            g = graycomatrix(sub, d, a, levels=L, symmetric=True, normed=True)
+            assert_allclose(P[k], g, rtol=0, atol=1e-12)
+            for p in GLCM_PROPERTIES:
+                assert_allclose(props[p][k], graycoprops(g, p), rtol=1e-10, atol=1e-12)
+            k += 1
+    assert_allclose(props["correlation"][0], 1.0, rtol=0, atol=0)   # constant tile: defined
+
+
+# ---------------------------------------------------------------------------- reference matching
+
+def _pattern_maps(surface, xy):
+    sl = slopes_of(surface, xy)
+    c = curvature(sl, xy=xy, sigma_mm=0.1)
+    inc = inclination(sl, xy=xy, highpass_mm=2.0)
+    return c.mean, inc.deviation_magnitude
+
+
+class _Ridge:
+    """An elongated emblem-like bump (an ellipse-shaped Gaussian), rotatable."""
+
+    def __init__(self, angle_deg):
+        self.a = np.deg2rad(angle_deg)
+
+    def _r(self, x, y):
+        c, s = np.cos(self.a), np.sin(self.a)
+        return c * x + s * y, -s * x + c * y
+
+    def gradient(self, x, y):
+        u, v = self._r(x, y)
+        e = 3e-3 * np.exp(-(u ** 2 / (2 * 1.5 ** 2) + v ** 2 / (2 * 0.4 ** 2)))
+        gu, gv = -u / 1.5 ** 2 * e, -v / 0.4 ** 2 * e
+        c, s = np.cos(self.a), np.sin(self.a)
+        return c * gu - s * gv, s * gu + c * gv
+
+
+def test_reference_matcher_accepts_rotated_pattern_rejects_dent():
+    xy = part_grid(120, 120, 0.05)
+    ref_c, ref_i = _pattern_maps(_Ridge(0.0), xy)
+    ref = ReferencePattern(ring_descriptor(ref_c, ref_i, (0.0, 0.0), xy, radius_mm=2.5))
+    rot_c, rot_i = _pattern_maps(_Ridge(30.0), xy)
+    d_rot = ref.distance(ring_descriptor(rot_c, rot_i, (0.0, 0.0), xy, radius_mm=2.5))
+    dent_c, dent_i = _pattern_maps(GaussianDent((0.0, 0.0), 0.8, 3.0), xy)
+    d_dent = ref.distance(ring_descriptor(dent_c, dent_i, (0.0, 0.0), xy, radius_mm=2.5))
+    assert ref.matches(ring_descriptor(rot_c, rot_i, (0.0, 0.0), xy, radius_mm=2.5))
+    assert not ref.matches(ring_descriptor(dent_c, dent_i, (0.0, 0.0), xy, radius_mm=2.5))
+    assert d_dent > 3 * d_rot
+
+
+# ---------------------------------------------------------------------------- spec, extract
+
+def test_feature_spec_round_trip_and_strictness():
+    spec = FeatureSpec(tile_px=16, scales_mm=(0.0, 1.0))
+    back = FeatureSpec.model_validate_json(spec.model_dump_json())
+    assert back == spec and back.fingerprint() == spec.fingerprint()
+    assert FeatureSpec().fingerprint() != spec.fingerprint()
+    with pytest.raises(pydantic.ValidationError):
+        FeatureSpec(tile_px=16, colour="red")
+    with pytest.raises(pydantic.ValidationError):
+        FeatureSpec(families=("curvature", "magic"))
+
+
+@pytest.fixture(scope="module")
+def dented_capture():
+    from defectkit.geometry import normals_from_decoded
+    from defectkit.patterns import phase_sequence
+    from defectkit.sensor import Sensor
+    from defectkit.synth.analytic import render_mirror
+    from defectkit.synth.station import mirror_station
+
+    st = mirror_station(192, 160)
+    sensor = Sensor(bit_depth=8, full_well_dn=200.0, black_dn=5.0, e_per_dn=None, read_noise_dn=1.0)
+    cap = render_mirror(st, Sphere(2000.0) + GaussianDent((5.0, 3.0), 0.8, 3.0),
+                        phase_sequence((2048, 256, 32), steps=8), sensor=sensor, rng=3)
+    dec = defectkit.decode(cap)
+    return cap, dec, normals_from_decoded(cap, dec)
+
+
+def test_extract_finds_the_dent_tile(dented_capture):
+    from defectkit.geometry import project_points
+
+    cap, dec, nf = dented_capture
+    spec = FeatureSpec(tile_px=32)
+    tf = extract(dec, nf, spec=spec)
+    assert tf.X.shape == (len(tf.boxes), len(tf.names)) and np.isfinite(tf.X).all()
+    assert len(set(tf.names)) == len(tf.names)
+    u, v = project_points(cap.camera, nf.frame.to_camera(np.array([5.0, 3.0, 0.0])))
+    col = tf.names.index("curv_s0.6_min")
+    k = int(np.argmin(tf.X[:, col]))
+    u0, v0, u1, v1 = tf.boxes[k]
+    assert u0 - 8 <= u <= u1 + 8 and v0 - 8 <= v <= v1 + 8
+
+
+def test_extract_families_and_masked_field(dented_capture):
+    cap, dec, nf = dented_capture
+    spec = FeatureSpec(tile_px=32, families=("curvature", "glcm"))
+    nf2 = type(nf)(**{**nf.__dict__, "valid": nf.valid & (np.arange(nf.valid.shape[1])[None] > 100)})
+    tf = extract(dec, nf2, spec=spec)
+    assert all(n.startswith(("curv", "glcm")) for n in tf.names)
+    assert np.isfinite(tf.X).all()
+    empty = tf.valid_fraction == 0
+    assert empty.any() and np.all(tf.X[empty][:, [i for i, n in enumerate(tf.names) if n.startswith("curv")]] == 0)
+    fm = feature_maps(dec, nf2, spec=spec)
+    assert np.isnan(fm.maps["curv_s0"][:, :90]).all()
+
+
+@parametrize_with_checks([RobustZScaler(), FamilySelector(), ReferenceDistance(), ReferenceDistance(metric="rbf", trim=0.0)])
+def test_sklearn_contract(estimator, check):
+    check(estimator)
+
+
+def test_reference_distance_orders_outliers():
+    rng = np.random.default_rng(4)
+    good = rng.normal(size=(300, 5))
+    est = ReferenceDistance(metric="rbf").fit(good)
+    d_good = est.transform(rng.normal(size=(50, 5)))
+    d_bad = est.transform(rng.normal(size=(50, 5)) + 6.0)
+    assert d_bad.min() > d_good.max()

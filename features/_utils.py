@@ -23,22 +23,50 @@ def check_field(image, mask=None, *, name="image"):
     return arr, m
 
 
+def _gaussian(a, sigma):
+    import cv2
+
+    k = 2 * int(4.0 * sigma + 0.5) + 1
+    return cv2.GaussianBlur(a, (k, k), sigma, borderType=cv2.BORDER_CONSTANT)
+
+
 def masked_gaussian(image, mask, sigma_px: float):
     """Normalised convolution: a Gaussian average over valid pixels only (NaN elsewhere).
 
     ``sigma_px`` <= 0 returns the field unchanged (masked). Invalid pixels never leak
-    into valid ones, and no NaN appears inside the mask.
+    into valid ones, and no NaN appears inside the mask. Wide kernels (sigma >= 6 px) run
+    on an area-averaged grid decimated by ``sigma / 3`` and are interpolated back: the
+    result is smooth at that scale, so this costs nothing visible and saves most of the
+    time of a 1 MP field.
     """
-    from scipy.ndimage import gaussian_filter
+    import cv2
 
     img = np.where(mask, image, 0.0)
     if sigma_px <= 0:
         return np.where(mask, img, np.nan)
-    w = gaussian_filter(mask.astype(np.float64), sigma_px, mode="constant")
-    s = gaussian_filter(img, sigma_px, mode="constant")
+    w = mask.astype(np.float64)
+    H, W = img.shape
+    f = int(sigma_px // 3) if sigma_px >= 6 else 1
+    if f > 1 and min(H, W) // f >= 4:
+        hs, ws = H // f, W // f
+        # Box means of f x f blocks (the decimation's own blur, variance (f^2 - 1) / 12 px^2).
+        sm = img[:hs * f, :ws * f].reshape(hs, f, ws, f).mean(axis=(1, 3))
+        wm = w[:hs * f, :ws * f].reshape(hs, f, ws, f).mean(axis=(1, 3))
+        sig_c = np.sqrt(max(sigma_px ** 2 - (f * f - 1) / 12.0, 0.25)) / f
+        sc = _gaussian(sm, sig_c)
+        wc = _gaussian(wm, sig_c)
+        # Coarse sample (i, j) sits at fine pixel f*i + (f-1)/2: map it back exactly.
+        xs = ((np.arange(W) - (f - 1) / 2.0) / f).astype(np.float32)
+        ys = ((np.arange(H) - (f - 1) / 2.0) / f).astype(np.float32)
+        mx, my = np.meshgrid(xs, ys)
+        s = cv2.remap(sc, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        ww = cv2.remap(wc, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    else:
+        s = _gaussian(img, sigma_px)
+        ww = _gaussian(w, sigma_px)
     with np.errstate(invalid="ignore", divide="ignore"):
-        out = s / w
-    return np.where(mask & (w > 1e-12), out, np.nan)
+        out = s / ww
+    return np.where(mask & (ww > 1e-12), out, np.nan)
 
 
 def _diff(f, axis):

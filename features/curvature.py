@@ -42,7 +42,7 @@ class Curvature:
     curvedness: np.ndarray
 
 
-def curvature(slopes, *, xy=None, spacing=None, mask=None, sigma_mm: float = 0.0) -> Curvature:
+def curvature(slopes, *, xy=None, spacing=None, mask=None, sigma_mm: float = 0.0, jacobian=None) -> Curvature:
     """Curvatures from part-frame slopes.
 
     Parameters
@@ -57,6 +57,8 @@ def curvature(slopes, *, xy=None, spacing=None, mask=None, sigma_mm: float = 0.0
     mask : (H, W) bool array, optional
     sigma_mm : float
         Gaussian smoothing of the slopes before differentiation, mm (the scale).
+    jacobian : (H, W, 2, 2) array, optional
+        ``grid_jacobian(xy)`` computed once for several calls on one field.
     """
     s = np.asarray(slopes, dtype=np.float64)
     p, m = check_field(s[..., 0], mask, name="slopes")
@@ -72,9 +74,12 @@ def curvature(slopes, *, xy=None, spacing=None, mask=None, sigma_mm: float = 0.0
     xy = np.asarray(xy, dtype=np.float64)
     m &= np.isfinite(xy).all(axis=-1)
     # Pixels per mm, for turning the scale into a filter width.
-    inv = grid_jacobian(np.where(m[..., None], xy, np.nan))
-    px_per_mm = np.sqrt(np.nanmedian(np.abs(inv[..., 0, 0] * inv[..., 1, 1] - inv[..., 0, 1] * inv[..., 1, 0])))
-    sig_px = float(sigma_mm * px_per_mm) if np.isfinite(px_per_mm) else 0.0
+    inv = grid_jacobian(np.where(m[..., None], xy, np.nan)) if jacobian is None else jacobian
+    sig_px = 0.0
+    if sigma_mm > 0:
+        det = np.abs(inv[..., 0, 0] * inv[..., 1, 1] - inv[..., 0, 1] * inv[..., 1, 0])
+        px_per_mm = np.sqrt(np.nanmedian(det)) if np.isfinite(det).any() else np.nan
+        sig_px = float(sigma_mm * px_per_mm) if np.isfinite(px_per_mm) else 0.0
     p = masked_gaussian(p, m, sig_px)
     q = masked_gaussian(q, m, sig_px)
     pu, pv = grid_gradient(p)
@@ -98,9 +103,10 @@ def curvature(slopes, *, xy=None, spacing=None, mask=None, sigma_mm: float = 0.0
     disc = np.sqrt(np.maximum(mean * mean - gauss, 0.0))
     k1, k2 = mean + disc, mean - disc
     curved = np.sqrt(0.5 * (k1 * k1 + k2 * k2))
-    ok = m & np.isfinite(mean) & np.isfinite(gauss)
-    f = lambda a: np.where(ok, a, np.nan)  # noqa: E731
-    return Curvature(mean=f(mean), gaussian=f(gauss), k1=f(k1), k2=f(k2), curvedness=f(curved))
+    bad = ~(m & np.isfinite(mean) & np.isfinite(gauss))
+    for a in (mean, gauss, k1, k2, curved):
+        a[bad] = np.nan
+    return Curvature(mean=mean, gaussian=gauss, k1=k1, k2=k2, curvedness=curved)
 
 
 def curvature_scales(slopes, scales_mm, **kwargs) -> dict:

@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from defectkit._errors import InputError
 
-from ._utils import tile_index
+from ._utils import grid_jacobian, tile_index
 from .ar import ar_residual, fit_ar, local_contrast, local_energy
 from .curvature import curvature
 from .inclination import inclination
@@ -104,15 +104,17 @@ def feature_maps(decoded, normals, *, spec: FeatureSpec | None = None) -> Featur
     spec = spec or FeatureSpec()
     mask = np.asarray(normals.valid, dtype=bool) & np.isfinite(normals.slopes).all(axis=-1)
     xy = normals.frame.to_part(normals.position)[..., :2]
+    jac = grid_jacobian(np.where(mask[..., None], xy, np.nan))    # once for every map
     raw, maps = {}, {}
     fam = set(spec.families)
     need_curv = fam & {"curvature", "ar", "lbp", "glcm"}
     if "inclination" in fam:
-        inc = inclination(normals.slopes, xy=xy, mask=mask, highpass_mm=spec.highpass_mm)
+        inc = inclination(normals.slopes, xy=xy, mask=mask, highpass_mm=spec.highpass_mm, jacobian=jac)
         raw["incl_dev"] = inc.deviation_magnitude
     if need_curv:
-        for s in spec.scales_mm:
-            c = curvature(normals.slopes, xy=xy, mask=mask, sigma_mm=s)
+        # Texture families read only the base scale; every scale only for "curvature".
+        for s in (spec.scales_mm if "curvature" in fam else spec.scales_mm[:1]):
+            c = curvature(normals.slopes, xy=xy, mask=mask, sigma_mm=s, jacobian=jac)
             raw[f"curv_s{_scale_key(s)}"] = c.mean
             raw[f"curvedness_s{_scale_key(s)}"] = c.curvedness
     base = raw.get(f"curv_s{_scale_key(spec.scales_mm[0])}") if need_curv else None

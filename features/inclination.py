@@ -34,14 +34,14 @@ class Inclination:
     deviation_magnitude: np.ndarray
 
 
-def _px_per_mm(xy, mask):
-    inv = grid_jacobian(np.where(mask[..., None], xy, np.nan))
+def _px_per_mm(xy, mask, inv=None):
+    inv = grid_jacobian(np.where(mask[..., None], xy, np.nan)) if inv is None else inv
     det = np.abs(inv[..., 0, 0] * inv[..., 1, 1] - inv[..., 0, 1] * inv[..., 1, 0])
     v = np.sqrt(np.nanmedian(det)) if np.isfinite(det).any() else np.nan
     return float(v) if np.isfinite(v) else 1.0
 
 
-def inclination(slopes, *, xy=None, mask=None, highpass_mm: float = 2.0) -> Inclination:
+def inclination(slopes, *, xy=None, mask=None, highpass_mm: float = 2.0, jacobian=None) -> Inclination:
     """Slopes, inclination and the local deviation (a band separated at ``highpass_mm``).
 
     Parameters
@@ -52,12 +52,14 @@ def inclination(slopes, *, xy=None, mask=None, highpass_mm: float = 2.0) -> Incl
         Part-frame pixel positions, mm (for the mm scale); pixel units without it.
     highpass_mm : float
         Sigma of the local reference, mm. Waviness longer than this stays in the reference.
+    jacobian : (H, W, 2, 2) array, optional
+        ``grid_jacobian(xy)``, when already computed for the field.
     """
     s = np.asarray(slopes, dtype=np.float64)
     p, m = check_field(s[..., 0], mask, name="slopes")
     q, mq = check_field(s[..., 1], mask, name="slopes")
     m &= mq
-    scale = _px_per_mm(np.asarray(xy, dtype=np.float64), m) if xy is not None else 1.0
+    scale = _px_per_mm(np.asarray(xy, dtype=np.float64), m, jacobian) if xy is not None else 1.0
     sig = highpass_mm * scale
     dp = p - masked_gaussian(p, m, sig)
     dq = q - masked_gaussian(q, m, sig)

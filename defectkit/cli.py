@@ -108,6 +108,25 @@ def reconstruct(capture: Path = typer.Argument(..., help="capture folder (captur
     typer.echo(f"heights for {h.size} pixels, range {(h.max() - h.min()) * 1e3:.3g} µm -> {out}")
 
 
+@app.command()
+def synth(out: Path = typer.Option(..., "--out", help="dataset folder to create"),
+          n: int = typer.Option(..., "--n", help="number of captures"),
+          seed: int = typer.Option(0, "--seed", help="master seed: same seed, same bytes"),
+          config: Path = typer.Option(None, "--config", help="distribution file (JSON/YAML)"),
+          scheduler: str = typer.Option(None, "--scheduler", help="dask://HOST:PORT"),
+          workers: int = typer.Option(None, "--workers", help="local processes (default: CPU count)"),
+          print_config: bool = typer.Option(False, "--print-config", help="print the distribution and exit")):
+    """Synthesise a labelled dataset of captures (Mitsuba where the scene needs it)."""
+    from .synth import dataset
+
+    dist = _guard(dataset.load_distribution, config) if config is not None else dataset.default_distribution()
+    if print_config:
+        typer.echo(dist.model_dump_json(indent=2))
+        return
+    folder = _guard(dataset.generate, out, n, seed=seed, dist=dist, workers=workers, scheduler=scheduler)
+    typer.echo(f"{n} captures and manifest.jsonl -> {folder}")
+
+
 def main(argv=None) -> None:
     """Entry point of the ``defectkit`` console script (exit status as documented above)."""
     app(args=argv, prog_name="defectkit")

@@ -495,7 +495,7 @@ def _plan(capture: Capture) -> tuple[dict, list]:
 
 def decode(capture: Capture, *, noise_dn=None, min_snr: float = 5.0, min_signal_snr: float = 5.0,
            z_order: float = 5.0, fuse: bool = True, linearize: bool = True,
-           max_periods: int | None = None, precision=np.float32) -> Decoded:
+           max_periods: int | None = None, precision=np.float32, min_snr_unwrap: float = 3.0) -> Decoded:
     """Decode a capture into screen coordinates per camera pixel.
 
     Parameters
@@ -510,6 +510,9 @@ def decode(capture: Capture, *, noise_dn=None, min_snr: float = 5.0, min_signal_
         Least fringe amplitude over noise, B / sigma_I, of the finest period (reason 2).
     min_signal_snr : float
         Least black-corrected offset over noise, A / sigma_I (reason 1).
+    min_snr_unwrap : float
+        Least B / sigma_I of every period used (reason 2): below it a period's phase errors
+        are no longer Gaussian and fringe orders through it cannot be trusted.
     z_order : float
         Unwrapping is trusted only while the reference's predicted error is below
         ``period / (2 z_order)``, and a step whose residual exceeds ``z_order`` predicted
@@ -533,11 +536,11 @@ def decode(capture: Capture, *, noise_dn=None, min_snr: float = 5.0, min_signal_
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         return _decode(capture, noise_dn=noise_dn, min_snr=min_snr, min_signal_snr=min_signal_snr,
                        z_order=z_order, fuse=fuse, linearize=linearize, max_periods=max_periods,
-                       precision=precision)
+                       precision=precision, min_snr_unwrap=min_snr_unwrap)
 
 
 def _decode(capture, *, noise_dn, min_snr, min_signal_snr, z_order, fuse, linearize, max_periods,
-            precision):
+            precision, min_snr_unwrap):
     plans, uniform = _plan(capture)
     frames = capture.frames
     F, H, W = frames.shape
@@ -599,14 +602,23 @@ def _decode(capture, *, noise_dn, min_snr, min_signal_snr, z_order, fuse, linear
             if level_model is None:
                 level_model = lambda x: np.full(np.shape(x), spatial ** 2)  # noqa: E731
 
+    # The stated radiometry is a floor, not a promise: flicker, vibration or model misfit
+    # add noise the sensor model does not know. Check it against the fit residuals on a
+    # sample of lit pixels and inflate it when the data are noisier.
+    noise_factor = 1.0
+    if noise_source == "radiometry" and not two_pass:
+        noise_factor = _radiometry_check(flat, plans, fit_kwargs, rad, black, q2)
+        if noise_factor > 1.0:
+            noise_source = f"radiometry x {noise_factor:.2f} (residuals exceed it)"
+
     def sigma_block(fb, sl):
         if given is not None:
             sig = given[sl].astype(np.float64)
         else:
             level = _level(fb, black, sl.stop - sl.start)
-            if noise_source == "radiometry":
+            if noise_source.startswith("radiometry"):
                 shot = np.maximum(level, 0.0) / rad.e_per_dn if rad.e_per_dn else 0.0
-                sig = np.sqrt(rad.read_noise_dn ** 2 + shot + q2)
+                sig = np.sqrt(rad.read_noise_dn ** 2 + shot + q2) * noise_factor
             else:
                 sig = np.sqrt(np.maximum(level_model(level), 0.0) + q2)
         return np.maximum(sig, math.sqrt(q2))
@@ -622,7 +634,7 @@ def _decode(capture, *, noise_dn, min_snr, min_signal_snr, z_order, fuse, linear
     offset = np.zeros(P)
     sigma = np.zeros(P)
     opts = dict(black=black, min_snr=min_snr, min_signal_snr=min_signal_snr, z_order=z_order, fuse=fuse,
-                screen_size=screen_size)
+                screen_size=screen_size, min_snr_unwrap=min_snr_unwrap)
 
     def run_block(start):
         sl = slice(start, min(P, start + _BLOCK))
@@ -649,6 +661,35 @@ def _decode(capture, *, noise_dn, min_snr, min_signal_snr, z_order, fuse, linear
         noise_dn=sigma.reshape(H, W),
         info=info,
     )
+
+
+def _radiometry_check(flat, plans, fit_kwargs, rad, black, q2, n_sample: int = 16384) -> float:
+    """Ratio (>= 1) by which the fit residuals exceed the radiometric noise model.
+
+    Fitted on an evenly spaced sample of pixels; only pixels with fringes count, and only
+    a clear excess (above 1.3 in standard deviation) changes anything.
+    """
+    P = flat.shape[1]
+    if not any(len(idx) > 3 for plan in plans.values() for _, idx, _ in plan.phases):
+        return 1.0
+    cols = np.unique(np.linspace(0, P - 1, min(P, n_sample)).astype(np.int64))
+    kw = dict(fit_kwargs, need_rss=True)
+    ratios = []
+    for plan in plans.values():
+        for _, idx, shifts in plan.phases:
+            if len(idx) <= 3:
+                continue
+            f = fit_phase(flat[np.ix_(idx, cols)], shifts, **kw)
+            level = np.maximum(f.offset - black, 0.0)
+            pred = rad.read_noise_dn ** 2 + (level / rad.e_per_dn if rad.e_per_dn else 0.0 * level) + q2
+            lit = np.isfinite(f.rss) & (f.dof_px > 0) & (f.amplitude > 3.0 * np.sqrt(pred)) & ~f.saturated
+            if np.count_nonzero(lit) >= 32:
+                r = f.rss[lit] / f.dof_px[lit] / pred[lit] / _chi2_median_ratio(f.dof_px[lit])
+                ratios.append(float(np.median(r)))
+    if not ratios:
+        return 1.0
+    k = float(np.sqrt(np.median(ratios)))
+    return k if k > 1.3 else 1.0
 
 
 def _level(fits, black, size):
@@ -695,7 +736,7 @@ def _route(plan: _AxisPlan, S: int) -> str:
 
 
 def _judge_block(plans, fits, flat, uniform, sigma, mean, *, out, black, min_snr, min_signal_snr, z_order,
-                 fuse, screen_size):
+                 fuse, screen_size, min_snr_unwrap):
     """Checks, unwrapping and fusion for one block of pixels, written into ``out`` views."""
     reason, screen_xy, sigma_xy, modulation, offset = out
     P = sigma.shape[0]
@@ -753,6 +794,10 @@ def _judge_block(plans, fits, flat, uniform, sigma, mean, *, out, black, min_snr
             fused_num = c_ref * fused_den
             phases = phases[1:]
 
+        for p, _, _ in plan.phases:
+            # A period too weak to carry its own phase cannot carry the fringe order either:
+            # its errors are not the Gaussian ones the order checks assume.
+            flag(~(fits[(axis, p)].amplitude >= min_snr_unwrap * sigma), LOW_MODULATION)
         for p, _, _ in phases:
             f = fits[(axis, p)]
             s_i = np.sqrt(f.var_unit) * sigma * (p / _TWO_PI)

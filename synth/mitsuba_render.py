@@ -170,9 +170,12 @@ def _build(mi, scene, station, surface, frame, spp, bsdf, divisor=1):
     F = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, e], -1).reshape(-1, 3)])
     mesh = mi.Mesh("part", vertex_count=P.shape[0], face_count=F.shape[0], has_vertex_normals=True)
     params = mi.traverse(mesh)
-    params["vertex_positions"] = mi.Float(P.astype(np.float32).ravel())
-    params["faces"] = mi.UInt32(F.astype(np.uint32).ravel())
-    params["vertex_normals"] = mi.Float(N.astype(np.float32).ravel())
+    # The buffers' own types: dynamic arrays in JIT variants and in scalar ones alike
+    # (mi.Float is a plain float in scalar_rgb).
+    FloatBuf, IndexBuf = type(params["vertex_positions"]), type(params["faces"])
+    params["vertex_positions"] = FloatBuf(P.astype(np.float32).ravel())
+    params["faces"] = IndexBuf(F.astype(np.uint32).ravel())
+    params["vertex_normals"] = FloatBuf(N.astype(np.float32).ravel())
     params.update()
     mesh.set_bsdf(mi.load_dict(bsdf))
     d["part"] = mesh

@@ -1,0 +1,212 @@
+"""Models as ONNX files with a JSON model card, run by onnxruntime.
+
+A model directory holds ``model.onnx`` and ``model.json``. The card records the feature
+spec (and its fingerprint and version), the feature names, the decision threshold and
+how it was chosen, held-back metrics, the training manifest's hash, the ONNX file's
+sha256 and the package versions. :func:`load` refuses a directory without a card, a card
+whose spec the installed features cannot honour, and an ONNX file whose hash differs
+(edited or truncated). Pickles and joblib files are never loaded.
+
+Loading needs only onnxruntime; exporting (``export_model``) needs skl2onnx.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+from typing import Literal, Optional
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict
+
+from defectkit._errors import InputError
+
+__all__ = ["ModelCard", "OnnxModel", "load", "export_model", "sha256_file", "MODEL_FORMAT"]
+
+MODEL_FORMAT = "defectkit.model/1"
+
+
+class ModelCard(BaseModel):
+    """The content of ``model.json``."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    format: Literal["defectkit.model/1"] = MODEL_FORMAT
+    name: str
+    kind: Literal["supervised", "one_class"]
+    onnx_file: str = "model.onnx"
+    onnx_sha256: str
+    output: str                      # ONNX output the score comes from
+    score_rule: Literal["one_minus_first_probability", "negate"]
+    classes: tuple[str, ...] = ()
+    feature_spec: dict
+    feature_spec_sha256: str
+    features_version: int
+    feature_names: tuple[str, ...]
+    threshold: float
+    threshold_rule: str
+    min_valid_fraction: float = 0.5
+    training_manifest_sha256: Optional[str] = None
+    metrics: dict = {}
+    packages: dict = {}
+    created: str = ""
+    command: str = ""
+
+
+def sha256_file(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@dataclasses.dataclass(frozen=True)
+class OnnxModel:
+    """A loaded, verified model: ``score(X)`` -> inhomogeneity per tile (higher = worse)."""
+
+    card: ModelCard
+    path: Path
+    session: object
+
+    @property
+    def spec(self):
+        from defectkit.features import FeatureSpec
+
+        return FeatureSpec.model_validate(self.card.feature_spec)
+
+    @property
+    def sha256(self) -> str:
+        return self.card.onnx_sha256
+
+    def _run(self, X):
+        X = np.ascontiguousarray(X, dtype=np.float32)
+        if X.ndim != 2 or X.shape[1] != len(self.card.feature_names):
+            raise InputError(str(self.path), "feature_names",
+                             f"model expects {len(self.card.feature_names)} features, got shape {X.shape}")
+        name = self.session.get_inputs()[0].name
+        outs = self.session.run(None, {name: X})
+        by_name = {o.name: v for o, v in zip(self.session.get_outputs(), outs)}
+        return by_name
+
+    def score(self, X) -> np.ndarray:
+        out = self._run(X)[self.card.output]
+        if self.card.score_rule == "negate":
+            return -np.asarray(out, dtype=np.float64).ravel()
+        return 1.0 - np.asarray(out, dtype=np.float64)[:, 0]
+
+    def classify(self, X):
+        """Scores and, for supervised models, the most probable defect class per tile."""
+        out = self._run(X)
+        if self.card.kind != "supervised":
+            return self.score(X), np.array(["inhomogeneous"] * len(X), dtype=object)
+        proba = np.asarray(out[self.card.output], dtype=np.float64)
+        score = 1.0 - proba[:, 0]
+        cls = np.array(self.card.classes, dtype=object)[1 + np.argmax(proba[:, 1:], axis=1)] \
+            if proba.shape[1] > 1 else np.array(["defect"] * len(X), dtype=object)
+        return score, cls
+
+    def check_names(self, names) -> None:
+        if tuple(names) != tuple(self.card.feature_names):
+            raise InputError(str(self.path / "model.json"), "feature_names",
+                             "differ from the features extracted with its spec (installed features changed)")
+
+
+def load(model_dir) -> OnnxModel:
+    """Load and verify a model directory (card, checksum, feature spec), run with onnxruntime."""
+    import pydantic
+
+    from defectkit.features import FEATURES_VERSION, FeatureSpec
+
+    d = Path(model_dir)
+    card_path = d / "model.json"
+    if not d.is_dir():
+        raise InputError(str(d), "", "no such model directory")
+    if not card_path.is_file():
+        raise InputError(str(card_path), "", "missing: a model needs its card")
+    try:
+        card = ModelCard.model_validate(json.loads(card_path.read_text(encoding="utf-8")))
+    except json.JSONDecodeError as exc:
+        raise InputError(str(card_path), "", f"invalid JSON at line {exc.lineno}: {exc.msg}") from None
+    except pydantic.ValidationError as exc:
+        e = exc.errors()[0]
+        raise InputError(str(card_path), ".".join(map(str, e["loc"])), e["msg"]) from None
+    if card.features_version != FEATURES_VERSION:
+        raise InputError(str(card_path), "features_version",
+                         f"is {card.features_version}; the installed features are version {FEATURES_VERSION}")
+    try:
+        spec = FeatureSpec.model_validate(card.feature_spec)
+    except pydantic.ValidationError as exc:
+        e = exc.errors()[0]
+        raise InputError(str(card_path), "feature_spec." + ".".join(map(str, e["loc"])),
+                         f"not understood by the installed features: {e['msg']}") from None
+    if spec.fingerprint() != card.feature_spec_sha256:
+        raise InputError(str(card_path), "feature_spec_sha256", "does not match the feature spec it records")
+    onnx_path = d / card.onnx_file
+    if not onnx_path.is_file():
+        raise InputError(str(onnx_path), "", "missing (named by model.json onnx_file)")
+    if sha256_file(onnx_path) != card.onnx_sha256:
+        raise InputError(str(onnx_path), "", "sha256 differs from model.json: the file was edited or truncated")
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.inter_op_num_threads = 1
+    try:
+        sess = ort.InferenceSession(str(onnx_path), sess_options=opts, providers=["CPUExecutionProvider"])
+    except Exception as exc:
+        raise InputError(str(onnx_path), "", f"onnxruntime cannot load it ({type(exc).__name__})") from None
+    names = [o.name for o in sess.get_outputs()]
+    if card.output not in names:
+        raise InputError(str(card_path), "output", f"{card.output!r} is not an output of the ONNX graph ({names})")
+    return OnnxModel(card=card, path=d, session=sess)
+
+
+def _package_versions() -> dict:
+    import importlib.metadata as md
+
+    out = {}
+    for p in ("defectkit", "numpy", "scikit-learn", "scikit-image", "onnxruntime", "skl2onnx", "onnx", "mitsuba"):
+        try:
+            out[p] = md.version(p)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def export_model(estimator, out_dir, *, kind, spec, feature_names, threshold, threshold_rule, name="model",
+                 classes=(), metrics=None, manifest_sha256=None, command="", overwrite=False) -> Path:
+    """Convert a fitted scikit-learn pipeline to ONNX and write the model directory.
+
+    ``kind='supervised'``: a classifier with ``predict_proba`` whose first class is
+    ``good``; the score is ``1 - P(good)``. ``kind='one_class'``: a pipeline whose ONNX
+    ``scores`` output is the SVM decision (positive inside); the score is its negation.
+    """
+    import datetime
+
+    from skl2onnx import to_onnx
+
+    out = Path(out_dir)
+    if (out / "model.json").exists() and not overwrite:
+        raise InputError(str(out / "model.json"), "", "exists already; refusing to overwrite it")
+    out.mkdir(parents=True, exist_ok=True)
+    sample = np.zeros((1, len(feature_names)), dtype=np.float32)
+    if kind == "supervised":
+        onx = to_onnx(estimator, sample, target_opset=17, options={"zipmap": False})
+        output, rule = "probabilities", "one_minus_first_probability"
+    else:
+        onx = to_onnx(estimator, sample, target_opset=17)
+        output, rule = "scores", "negate"
+    path = out / "model.onnx"
+    path.write_bytes(onx.SerializeToString())
+    card = ModelCard(name=name, kind=kind, onnx_sha256=sha256_file(path), output=output, score_rule=rule,
+                     classes=tuple(classes), feature_spec=spec.model_dump(mode="json"),
+                     feature_spec_sha256=spec.fingerprint(), features_version=spec.version,
+                     feature_names=tuple(feature_names), threshold=float(threshold), threshold_rule=threshold_rule,
+                     training_manifest_sha256=manifest_sha256, metrics=metrics or {}, packages=_package_versions(),
+                     created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                     command=command)
+    (out / "model.json").write_text(card.model_dump_json(indent=1) + "\n", encoding="utf-8")
+    return out

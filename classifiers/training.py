@@ -1,0 +1,319 @@
+"""Offline training, teach-in and evaluation of homogeneity classifiers.
+
+Training data are synthesised captures (``defectkit synth``): each is decoded, its
+normals computed, its tile features extracted with a recorded ``FeatureSpec``, and each
+tile labelled from the truth mask: ``good`` when neither it nor its neighbours touch a
+defect, the defect's type when enough of its pixels lie on one, and left out otherwise
+(a tile that grazes a defect is neither, and would only teach noise).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from defectkit._errors import InputError
+
+__all__ = ["capture_tiles", "dataset_tiles", "train", "teach", "evaluate", "tile_labels", "DEFAULT_SPEC"]
+
+
+def _default_spec():
+    from defectkit.features import FeatureSpec
+
+    return FeatureSpec(tile_px=16, scales_mm=(0.0, 0.5, 1.2), highpass_mm=1.5)
+
+
+DEFAULT_SPEC = None  # built lazily (importing features at module import is not needed)
+
+
+def tile_labels(truth, tf, *, min_pixels: int = 3, min_fraction: float = 0.02):
+    """Per tile: label (-1 ignore, 0 good, k >= 1 the defect index) and the defect type."""
+    t = tf.spec.tile_px
+    ny, nx = tf.grid
+    m = truth.defect_mask[:ny * t, :nx * t]
+    blocks = m.reshape(ny, t, nx, t).transpose(0, 2, 1, 3).reshape(ny * nx, t * t)
+    n_def = len(truth.defects)
+    counts = np.stack([(blocks == k).sum(axis=1) for k in range(1, n_def + 1)], axis=1) if n_def else \
+        np.zeros((ny * nx, 0), int)
+    any_def = (blocks > 0).any(axis=1).reshape(ny, nx)
+    from scipy.ndimage import binary_dilation
+
+    near = binary_dilation(any_def, structure=np.ones((3, 3), bool)).ravel()
+    label = np.where(near, -1, 0)
+    types = np.array(["good"] * (ny * nx), dtype=object)
+    if n_def:
+        best = counts.argmax(axis=1)
+        bc = counts.max(axis=1)
+        strong = bc >= max(min_pixels, min_fraction * t * t)
+        label = np.where(strong, best + 1, label)
+        for i in np.flatnonzero(strong):
+            types[i] = truth.defects[best[i]]["type"]
+        types[label == -1] = "ignore"
+    return label, types
+
+
+def capture_tiles(capture, spec):
+    """Decode, normals and tile features of one capture: ``(TileFeatures, decoded, normals)``."""
+    import defectkit
+    from defectkit.features import extract
+    from defectkit.geometry import normals_from_decoded
+
+    dec = defectkit.decode(capture)
+    nf = normals_from_decoded(capture, dec)
+    return extract(dec, nf, spec=spec), dec, nf
+
+
+def _manifest(dataset):
+    d = Path(dataset)
+    man = d / "manifest.jsonl"
+    if not man.is_file():
+        raise InputError(str(man), "", "missing: a dataset is a folder written by 'defectkit synth'")
+    rows = [json.loads(x) for x in man.read_text(encoding="utf-8").splitlines() if x.strip()]
+    if not rows:
+        raise InputError(str(man), "", "lists no capture")
+    return d, rows, hashlib.sha256(man.read_bytes()).hexdigest()
+
+
+def dataset_tiles(dataset, spec, *, progress=None):
+    """Tile features and labels of every capture of a dataset.
+
+    Returns a dict with ``X`` (n, f), ``types`` (n,) object, ``capture`` (n,) ids, ``valid``
+    (n,) valid fractions, ``names``, the manifest rows and its sha256.
+    """
+    import defectkit
+    from tqdm import tqdm
+
+    d, rows, sha = _manifest(dataset)
+    Xs, types, cap_ids, vf = [], [], [], []
+    names = None
+    for r in tqdm(rows, desc="features", unit="capture", disable=None if progress is None else not progress):
+        cap = defectkit.read_capture(d / r["path"])
+        if cap.truth is None:
+            raise InputError(str(d / r["path"]), "truth.npz", "missing: training needs labelled captures")
+        try:
+            tf, _, _ = capture_tiles(cap, spec)
+        except InputError:
+            continue          # a capture with no valid pixel teaches nothing
+        label, ty = tile_labels(cap.truth, tf)
+        keep = (label >= 0) & (tf.valid_fraction >= 0.5)
+        Xs.append(tf.X[keep])
+        types.append(ty[keep])
+        cap_ids.append(np.full(int(keep.sum()), r["id"]))
+        vf.append(tf.valid_fraction[keep])
+        names = tf.names
+    if names is None:
+        raise InputError(str(d), "", "no capture gave features")
+    return {"X": np.concatenate(Xs), "types": np.concatenate(types), "capture": np.concatenate(cap_ids),
+            "valid": np.concatenate(vf), "names": names, "rows": rows, "sha256": sha}
+
+
+def _split(ids, frac=0.25, seed=0):
+    u = np.unique(ids)
+    rng = np.random.default_rng(seed)
+    held = set(rng.choice(u, size=max(1, int(round(frac * len(u)))), replace=False).tolist())
+    return np.array([i in held for i in ids])
+
+
+def _threshold_for(scores, is_good, false_call_rate):
+    good = scores[is_good]
+    return float(np.quantile(good, 1 - false_call_rate)) if good.size else 0.5
+
+
+def train(dataset, out, *, spec=None, false_call_rate: float = 0.01, seed: int = 0, name: str = "model",
+          progress=None, overwrite: bool = False, command: str = "") -> Path:
+    """Train the supervised RBF-SVM (good vs each defect type) and export it as ONNX.
+
+    Hyper-parameters (C, gamma) by grouped cross-validation over captures; probabilities
+    calibrated with ``CalibratedClassifierCV(SVC(), ensemble=False)``; the threshold on
+    ``1 - P(good)`` is the ``1 - false_call_rate`` quantile of held-back good tiles.
+    """
+    from sklearn.calibration import CalibratedClassifierCV
+    from sklearn.metrics import roc_auc_score
+    from sklearn.model_selection import GridSearchCV, GroupKFold
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+    from sklearn.svm import SVC
+
+    from .model import export_model
+
+    spec = spec or _default_spec()
+    t0 = time.perf_counter()
+    data = dataset_tiles(dataset, spec, progress=progress)
+    X, types, caps = data["X"], data["types"], data["capture"]
+    classes = ["good"] + sorted(set(types) - {"good"})
+    if len(classes) < 2:
+        raise InputError(str(dataset), "manifest.jsonl", "has no defective tiles to learn from")
+    y = np.array([classes.index(t) for t in types])
+    held = _split(caps, seed=seed)
+    Xtr, ytr, gtr = X[~held], y[~held], caps[~held]
+    n_groups = len(np.unique(gtr))
+    grid = GridSearchCV(make_pipeline(StandardScaler(), SVC(kernel="rbf", class_weight="balanced")),
+                        {"svc__C": [1.0, 10.0], "svc__gamma": ["scale", 0.3 / X.shape[1]]},
+                        cv=GroupKFold(n_splits=min(3, n_groups)), scoring="balanced_accuracy", n_jobs=1)
+    grid.fit(Xtr, ytr, groups=gtr)
+    best = grid.best_params_
+    svc = SVC(kernel="rbf", class_weight="balanced", C=best["svc__C"], gamma=best["svc__gamma"])
+    model = make_pipeline(StandardScaler(), CalibratedClassifierCV(svc, ensemble=False, cv=3))
+    model.fit(Xtr, ytr)
+    proba = model.predict_proba(X[held])
+    score = 1.0 - proba[:, 0]
+    yh = y[held]
+    thr = _threshold_for(score, yh == 0, false_call_rate)
+    metrics = {"held_back_tiles": int(held.sum()), "train_tiles": int((~held).sum()),
+               "held_back_captures": int(len(np.unique(caps[held]))),
+               "cv_balanced_accuracy": float(grid.best_score_), "C": best["svc__C"], "gamma": str(best["svc__gamma"])}
+    if len(np.unique(yh > 0)) == 2:
+        metrics["tile_roc_auc"] = float(roc_auc_score(yh > 0, score))
+    pred = np.where(score > thr, 1 + np.argmax(proba[:, 1:], axis=1), 0)
+    metrics["tile_false_call_rate"] = float(np.mean(pred[yh == 0] > 0)) if (yh == 0).any() else None
+    metrics["recall_per_type"] = {c: float(np.mean(pred[yh == k] > 0)) for k, c in enumerate(classes) if k and (yh == k).any()}
+    metrics["class_accuracy_per_type"] = {c: float(np.mean(pred[yh == k] == k)) for k, c in enumerate(classes)
+                                          if k and (yh == k).any()}
+    metrics["n_support_vectors"] = int(model[-1].calibrated_classifiers_[0].estimator.n_support_.sum())
+    metrics["train_seconds"] = round(time.perf_counter() - t0, 1)
+    return export_model(model, out, kind="supervised", spec=spec, feature_names=data["names"], threshold=thr,
+                        threshold_rule=f"the {1 - false_call_rate:.3f} quantile of 1 - P(good) over held-back good "
+                                       "tiles (a tile false-call rate of {false_call_rate})".replace(
+                                           "{false_call_rate}", str(false_call_rate)),
+                        name=name, classes=classes, metrics=metrics, manifest_sha256=data["sha256"],
+                        command=command, overwrite=overwrite)
+
+
+def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str = "teach-in",
+          overwrite: bool = False, command: str = "") -> Path:
+    """Fit a one-class reference model on a station's own good captures.
+
+    The threshold is set by cross-fitting: each capture's tiles are scored by a model fitted
+    without that capture, and the threshold is the ``1 - false_call_rate`` quantile of those
+    scores, so the false-call rate holds for new parts, not only for the teach-in set.
+    """
+    import defectkit
+    from sklearn.pipeline import Pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    from .homogeneity import OneClassHomogeneity
+    from .model import export_model
+
+    if not 0 < false_call_rate < 1:
+        raise InputError("--false-call-rate", "", "must be between 0 and 1")
+    paths = [Path(c) for c in captures]
+    if len(paths) < 2:
+        raise InputError("captures", "", "teach-in needs at least two good captures")
+    spec = spec or _default_spec()
+    Xs, names = [], None
+    for p in paths:
+        tf, _, _ = capture_tiles(defectkit.read_capture(p), spec)
+        Xs.append(tf.X[tf.valid_fraction >= 0.5])
+        names = tf.names
+    held_scores = []
+    for i in range(len(Xs)):
+        rest = np.concatenate([x for j, x in enumerate(Xs) if j != i])
+        m = OneClassHomogeneity(false_call_rate=false_call_rate).fit(rest)
+        held_scores.append(m.decision_function(Xs[i]))
+    thr = float(np.quantile(np.concatenate(held_scores), 1 - false_call_rate))
+    X = np.concatenate(Xs)
+    est = OneClassHomogeneity(false_call_rate=false_call_rate).fit(X)
+    scaler = StandardScaler()
+    scaler.mean_ = est.center_
+    scaler.scale_ = est.scale_
+    scaler.var_ = est.scale_ ** 2
+    scaler.n_features_in_ = X.shape[1]
+    scaler.n_samples_seen_ = X.shape[0]
+    pipe = Pipeline([("scale", scaler), ("svm", est.svm_)])
+    metrics = {"teach_captures": len(paths), "teach_tiles": int(X.shape[0]),
+               "cross_fitted_false_call_rate_target": false_call_rate}
+    return export_model(pipe, out, kind="one_class", spec=spec, feature_names=names, threshold=thr,
+                        threshold_rule=f"the {1 - false_call_rate:.3f} quantile of leave-one-capture-out scores of "
+                                       "the good captures", name=name, metrics=metrics, command=command,
+                        overwrite=overwrite)
+
+
+def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:
+    """Image- and pixel-level metrics of a model on a labelled dataset; JSON and PNG plots."""
+    import defectkit
+    from sklearn.metrics import average_precision_score, precision_recall_curve, roc_auc_score, roc_curve
+    from tqdm import tqdm
+
+    from .model import load
+
+    model = load(model_dir)
+    spec = model.spec
+    d, rows, sha = _manifest(dataset)
+    img_scores, img_truth, pix_s, pix_t, lat = [], [], [], [], []
+    per_type = {}
+    for r in tqdm(rows, desc="evaluate", unit="capture", disable=None if progress is None else not progress):
+        cap = defectkit.read_capture(d / r["path"])
+        t0 = time.perf_counter()
+        tf, _, _ = capture_tiles(cap, spec)
+        model.check_names(tf.names)
+        s = model.score(tf.X)
+        lat.append(time.perf_counter() - t0)
+        s = np.where(tf.valid_fraction >= model.card.min_valid_fraction, s, -np.inf)
+        img_scores.append(float(np.max(s)))
+        img_truth.append(0 if r["good"] else 1)
+        t = spec.tile_px
+        ny, nx = tf.grid
+        smap = np.repeat(np.repeat(s.reshape(ny, nx), t, 0), t, 1)
+        m = cap.truth.defect_mask[:ny * t, :nx * t]
+        valid = np.isfinite(smap)
+        pix_s.append(smap[valid][::7])
+        pix_t.append((m[valid] > 0)[::7])
+        for k, dd in enumerate(cap.truth.defects, start=1):
+            hit = bool(np.any(smap[m == k] > model.card.threshold)) if (m == k).any() else False
+            size = dd.get("radius_mm", dd.get("width_mm", dd.get("length_mm", 0.0)))
+            depth = dd.get("depth_um", dd.get("height_um", 0.0))
+            per_type.setdefault(dd["type"], []).append((hit, size, depth))
+    img_scores = np.array(img_scores)
+    img_truth = np.array(img_truth)
+    finite = np.isfinite(img_scores)
+    ps, pt = np.concatenate(pix_s), np.concatenate(pix_t)
+    res = {"model": model.card.name, "model_sha256": model.sha256, "dataset_manifest_sha256": sha,
+           "captures": len(rows), "threshold": model.card.threshold}
+    if len(np.unique(img_truth[finite])) == 2:
+        res["image_roc_auc"] = float(roc_auc_score(img_truth[finite], img_scores[finite]))
+    if len(np.unique(pt)) == 2:
+        fin = np.isfinite(ps)
+        res["pixel_roc_auc"] = float(roc_auc_score(pt[fin], ps[fin]))
+        res["pixel_average_precision"] = float(average_precision_score(pt[fin], ps[fin]))
+    good = img_truth == 0
+    res["false_alarm_rate"] = float(np.mean(img_scores[good] > model.card.threshold)) if good.any() else None
+    res["image_recall"] = float(np.mean(img_scores[~good] > model.card.threshold)) if (~good).any() else None
+    res["recall_per_type"] = {k: float(np.mean([h for h, _, _ in v])) for k, v in per_type.items()}
+    bins = {}
+    for k, v in per_type.items():
+        for h, size, depth in v:
+            key = f"{k}, depth {'< 3' if depth < 3 else '3-6' if depth < 6 else '>= 6'} µm"
+            bins.setdefault(key, []).append(h)
+    res["recall_per_type_and_depth"] = {k: {"recall": float(np.mean(v)), "n": len(v)} for k, v in sorted(bins.items())}
+    res["latency_ms_per_capture"] = {"median": float(np.median(lat) * 1e3), "p95": float(np.percentile(lat, 95) * 1e3)}
+    if out is not None:
+        o = Path(out)
+        o.mkdir(parents=True, exist_ok=True)
+        (o / "evaluation.json").write_text(json.dumps(res, indent=1) + "\n", encoding="utf-8")
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(1, 2, figsize=(9, 4))
+        if "image_roc_auc" in res:
+            fpr, tpr, _ = roc_curve(img_truth[finite], img_scores[finite])
+            ax[0].plot(fpr, tpr, label=f"image AUC {res['image_roc_auc']:.3f}")
+        if "pixel_roc_auc" in res:
+            fin = np.isfinite(ps)
+            fpr, tpr, _ = roc_curve(pt[fin], ps[fin])
+            ax[0].plot(fpr, tpr, label=f"pixel AUC {res['pixel_roc_auc']:.3f}")
+            pr, rc, _ = precision_recall_curve(pt[fin], ps[fin])
+            ax[1].plot(rc, pr)
+        ax[0].plot([0, 1], [0, 1], "k:", lw=0.8)
+        ax[0].set(xlabel="false-positive rate", ylabel="true-positive rate", title="ROC")
+        ax[0].legend(loc="lower right")
+        ax[1].set(xlabel="recall", ylabel="precision", title="pixel precision-recall")
+        fig.tight_layout()
+        fig.savefig(o / "roc_pr.png", dpi=110)
+        plt.close(fig)
+    return res

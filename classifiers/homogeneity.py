@@ -4,8 +4,8 @@ good surface?
 Each estimator is fitted on defect-free tiles (a learning region of the part, or a
 predefined sample) and scores new tiles with ``decision_function``: **higher = less
 homogeneous**. ``predict`` returns 1 (inhomogeneous) where the score exceeds
-``threshold_``, which ``fit`` sets so that a fraction ``false_call_rate`` of the reference
-tiles would be called.
+``threshold_``, which ``fit`` sets from 5-fold held-out scores of the references so that
+a fraction ``false_call_rate`` of new good tiles is called.
 
 - :class:`OneClassHomogeneity`: a one-class RBF-SVM (the decision boundary of the good
   surface's feature distribution);
@@ -40,10 +40,21 @@ class _Reference(BaseEstimator):
     def _scaled(self, X):
         return (X - self.center_) / self.scale_
 
-    def _set_threshold(self, Xs):
-        scores = self._score(Xs)
-        q = 1.0 - float(self.false_call_rate)
-        self.threshold_ = float(np.quantile(scores, q)) if scores.size else 0.0
+    def _held_out_scores(self, Xs, folds=5):
+        """Scores of every reference sample by a model fitted without it (K-fold): a
+        model scores its own training samples too kindly, so a threshold taken from them
+        would call more new good tiles than ``false_call_rate``."""
+        n = Xs.shape[0]
+        if n < 4 * folds:
+            return self._score(Xs)
+        order = np.arange(n) % folds
+        out = np.empty(n)
+        for k in range(folds):
+            test = order == k
+            sub = self.__class__(**self.get_params())
+            sub._fit_scaled(Xs[~test])
+            out[test] = sub._score(Xs[test])
+        return out
 
     def fit(self, X, y=None):
         X = validate_data(self, X, dtype=np.float64)
@@ -51,7 +62,8 @@ class _Reference(BaseEstimator):
             raise ValueError("false_call_rate must be in (0, 1)")
         Xs = self._scale_fit(X)
         self._fit_scaled(Xs)
-        self._set_threshold(Xs)
+        held = self._held_out_scores(Xs)
+        self.threshold_ = float(np.quantile(held, 1.0 - float(self.false_call_rate)))
         return self
 
     def decision_function(self, X):

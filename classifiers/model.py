@@ -192,13 +192,20 @@ def export_model(estimator, out_dir, *, kind, spec, feature_names, threshold, th
     if (out / "model.json").exists() and not overwrite:
         raise InputError(str(out / "model.json"), "", "exists already; refusing to overwrite it")
     out.mkdir(parents=True, exist_ok=True)
+    import warnings
+
     sample = np.zeros((1, len(feature_names)), dtype=np.float32)
-    if kind == "supervised":
-        onx = to_onnx(estimator, sample, target_opset=17, options={"zipmap": False})
-        output, rule = "probabilities", "one_minus_first_probability"
-    else:
-        onx = to_onnx(estimator, sample, target_opset=17)
-        output, rule = "scores", "negate"
+    with warnings.catch_warnings():
+        # skl2onnx 1.20 reads SVC.probA_, which scikit-learn 1.9 deprecates; the converter
+        # does not use it for our calibrated (probability=False) SVC.
+        warnings.filterwarnings("ignore", category=FutureWarning, message=".*probA_.*")
+        warnings.filterwarnings("ignore", category=FutureWarning, message=".*probB_.*")
+        if kind == "supervised":
+            onx = to_onnx(estimator, sample, target_opset=17, options={"zipmap": False})
+            output, rule = "probabilities", "one_minus_first_probability"
+        else:
+            onx = to_onnx(estimator, sample, target_opset=17)
+            output, rule = "scores", "negate"
     path = out / "model.onnx"
     path.write_bytes(onx.SerializeToString())
     card = ModelCard(name=name, kind=kind, onnx_sha256=sha256_file(path), output=output, score_rule=rule,

@@ -10,6 +10,7 @@ Importing defectkit loads neither Mitsuba nor matplotlib nor training code.
 from ._errors import CaptureError, DefectkitError, InputError
 from .capture import Capture, CaptureMeta, Truth
 from .decoding import REASONS, Decoded, decode
+from .inspection import Verdict, inspect
 from .io import read_capture, write_capture
 
 __version__ = "0.1.0"
@@ -23,8 +24,10 @@ __all__ = [
     "InputError",
     "REASONS",
     "Truth",
+    "Verdict",
     "__version__",
     "decode",
+    "inspect",
     "read_capture",
     "write_capture",
 ]

@@ -127,6 +127,97 @@ def synth(out: Path = typer.Option(..., "--out", help="dataset folder to create"
     typer.echo(f"{n} captures and manifest.jsonl -> {folder}")
 
 
+@app.command()
+def train(dataset: Path = typer.Argument(..., help="dataset folder written by 'defectkit synth'"),
+          out: Path = typer.Option(..., "--out", help="model directory to create"),
+          false_call_rate: float = typer.Option(0.01, "--false-call-rate", help="tile false-call rate of the threshold"),
+          name: str = typer.Option("model", "--name", help="model name in its card")):
+    """Train the RBF-SVM classifier on a synthesised dataset; write model.onnx + model.json."""
+    import sys
+
+    from .classifiers import training
+
+    folder = _guard(training.train, dataset, out, false_call_rate=false_call_rate, name=name,
+                    command=" ".join(["defectkit"] + sys.argv[1:]))
+    typer.echo(f"model -> {folder}")
+
+
+@app.command()
+def teach(captures: list[Path] = typer.Argument(..., help="capture folders of good parts"),
+          out: Path = typer.Option(..., "--out", help="model directory to create"),
+          false_call_rate: float = typer.Option(..., "--false-call-rate", help="target false-call rate per tile")):
+    """Teach in a reference (one-class) model on a station's own good captures."""
+    from .classifiers import training
+
+    folder = _guard(training.teach, captures, out, false_call_rate=false_call_rate)
+    typer.echo(f"teach-in model -> {folder}")
+
+
+@app.command()
+def evaluate(dataset: Path = typer.Argument(..., help="labelled dataset folder"),
+             model: Path = typer.Option(..., "--model", help="model directory"),
+             out: Path = typer.Option(None, "--out", help="folder for evaluation.json and plots")):
+    """Image- and pixel-level metrics of a model on a labelled dataset (JSON + PNG)."""
+    import json
+
+    from .classifiers import training
+
+    out = out or (Path(dataset) / "evaluation")
+    res = _guard(training.evaluate, dataset, model, out)
+    typer.echo(json.dumps({k: res[k] for k in ("image_roc_auc", "pixel_roc_auc", "false_alarm_rate",
+                                               "image_recall") if k in res}))
+    typer.echo(f"evaluation -> {out}")
+
+
+def _run_inspect(capture, model, zones, json_out, score_map, report, deadline_ms):
+    from . import inspection
+
+    v = inspection.inspect(capture, model=model, zones=zones, deadline_ms=deadline_ms)
+    doc = inspection.verdict_json(v)
+    if json_out is not None:
+        Path(json_out).write_text(doc + "\n", encoding="utf-8")
+    if score_map is not None and v.score_map is not None:
+        _save_npz(Path(score_map), {"score": v.score_map})
+    if report is not None:
+        from .report import write_report
+
+        write_report(v, report)
+    return v, doc
+
+
+@app.command()
+def inspect(capture: Path = typer.Argument(..., help="capture folder"),
+            model: Path = typer.Option(None, "--model", help="model directory (default: the shipped one)"),
+            zones: Path = typer.Option(None, "--zones", help="zones file (JSON)"),
+            json_out: Path = typer.Option(None, "--json", help="write the verdict JSON here"),
+            score_map: Path = typer.Option(None, "--score-map", help="write the score map (.npz)"),
+            report: Path = typer.Option(None, "--report", help="write an HTML report"),
+            deadline_ms: float = typer.Option(None, "--deadline-ms", help="answer error: timeout after this")):
+    """Inspect one capture: exit 0 pass, 1 fail, 2 error (the part could not be judged)."""
+    for p, suffix in ((score_map, ".npz"), (report, ".html"), (json_out, ".json")):
+        if p is not None:
+            _check_out(p, suffix=suffix)
+    v, doc = _run_inspect(capture, model, zones, json_out, score_map, report, deadline_ms)
+    if json_out is None:
+        typer.echo(doc)
+    if v.verdict == "error":
+        typer.echo(f"defectkit: {capture}: error: {v.reason}", err=True)
+        raise typer.Exit(2)
+    typer.echo(f"{capture}: {v.verdict}: {v.reason}", err=json_out is None)
+    raise typer.Exit(0 if v.verdict == "pass" else 1)
+
+
+@app.command()
+def demo(out: Path = typer.Option(Path("defectkit-demo"), "--out", help="folder for captures, verdicts, reports")):
+    """Synthesise a good and a dented part, inspect both with the shipped model, report."""
+    from .demo import run_demo
+
+    results = _guard(run_demo, out)
+    for name, v in results.items():
+        typer.echo(f"{name}: {v.verdict}: {v.reason}")
+    typer.echo(f"reports -> {out}")
+
+
 def main(argv=None) -> None:
     """Entry point of the ``defectkit`` console script (exit status as documented above)."""
     app(args=argv, prog_name="defectkit")

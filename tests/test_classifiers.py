@@ -1,0 +1,211 @@
+"""Classifiers: the scikit-learn contract, ONNX parity, training, teach-in and bad models."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from sklearn.utils.estimator_checks import parametrize_with_checks
+from typer.testing import CliRunner
+
+import defectkit
+from defectkit.classifiers import EuclideanDistance, OneClassHomogeneity, RBFDistance, TrimmedDistance, load
+from defectkit.cli import app
+
+
+@parametrize_with_checks([OneClassHomogeneity(), RBFDistance(), TrimmedDistance(), EuclideanDistance()])
+def test_sklearn_contract(estimator, check):
+    check(estimator)
+
+
+@pytest.mark.parametrize("cls", [OneClassHomogeneity, RBFDistance, TrimmedDistance, EuclideanDistance])
+def test_scores_rank_outliers_and_honour_false_call_rate(cls):
+    rng = np.random.default_rng(0)
+    ref = rng.normal(size=(800, 6))
+    est = cls(false_call_rate=0.05).fit(ref)
+    good = est.decision_function(rng.normal(size=(2000, 6)))
+    bad = est.decision_function(rng.normal(size=(200, 6)) + 4.0)
+    assert np.median(bad) > np.percentile(good, 99)
+    # On new good samples the false-call rate is near its target.
+    assert_allclose(np.mean(good > est.threshold_), 0.05, rtol=0, atol=0.04)
+    assert set(np.unique(est.predict(np.vstack([ref[:5], ref[:5] + 9])))) <= {0, 1}
+
+
+def _tiny_dataset(tmp_path, n=24, seed=0, types=("dent",)):
+    from defectkit.synth.dataset import DefectChoice, Distribution, generate
+
+    dist = Distribution(width=96, height=72, materials=({"type": "mirror"},), good_fraction=0.4, max_defects=1,
+                        defects=tuple(DefectChoice(type=t, radius_mm=(1.0, 1.8), depth_um=(4.0, 8.0),
+                                                   width_mm=(0.4, 0.6)) for t in types),
+                        orange_peel_um=(0.05, 0.15), waviness_um=(0.0, 0.5), field_mm=(30.0, 32.0))
+    return generate(tmp_path / f"ds{seed}", n, seed=seed, dist=dist, workers=2, progress=False)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    from defectkit.classifiers import training
+
+    tmp = tmp_path_factory.mktemp("train")
+    ds = _tiny_dataset(tmp, n=24, seed=1, types=("dent", "scratch"))
+    model_dir = training.train(ds, tmp / "model", progress=False)
+    return ds, model_dir, tmp
+
+
+@pytest.mark.slow
+def test_training_separates_dents_and_scratches(trained):
+    from defectkit.classifiers import training
+
+    ds, model_dir, tmp = trained
+    card = json.loads((model_dir / "model.json").read_text())
+    assert card["classes"][0] == "good" and {"dent", "scratch"} <= set(card["classes"])
+    assert card["metrics"]["tile_roc_auc"] > 0.9
+    test = _tiny_dataset(tmp, n=16, seed=7, types=("dent", "scratch"))
+    res = training.evaluate(test, model_dir, tmp / "eval", progress=False)
+    assert res["image_roc_auc"] > 0.85
+    assert (tmp / "eval" / "roc_pr.png").stat().st_size > 1000
+    print("per-class recall:", card["metrics"]["recall_per_type"], card["metrics"]["class_accuracy_per_type"])
+    acc = card["metrics"]["class_accuracy_per_type"]
+    assert min(acc.values()) > 0.5          # dents and scratches are told apart
+
+
+@pytest.mark.slow
+def test_onnx_agrees_with_scikit_learn(trained):
+    from defectkit.classifiers import training
+    from defectkit.features import FeatureSpec
+
+    ds, model_dir, tmp = trained
+    model = load(model_dir)
+    data = training.dataset_tiles(ds, FeatureSpec.model_validate(model.card.feature_spec), progress=False)
+    X = data["X"]
+    s_onnx = model.score(X)
+    # Rebuild the scikit-learn side: the same training run, deterministic.
+    m2 = training.train(ds, tmp / "model2", progress=False)
+    assert json.loads((m2 / "model.json").read_text())["onnx_sha256"] == model.card.onnx_sha256
+    import onnxruntime  # noqa: F401  (the ONNX path is what stations run)
+    from sklearn.calibration import CalibratedClassifierCV  # noqa: F401
+
+    # Parity against scikit-learn on the exported pipeline itself.
+    est = _refit_pipeline(ds, model.card)
+    s_skl = 1.0 - est.predict_proba(X)[:, 0]
+    assert np.max(np.abs(s_onnx - s_skl)) <= 1e-4
+    away = np.abs(s_skl - model.card.threshold) > 1e-3
+    assert np.array_equal((s_onnx > model.card.threshold)[away], (s_skl > model.card.threshold)[away])
+
+
+def _refit_pipeline(ds, card):
+    """The exact scikit-learn pipeline ``train`` exports (same data, split and parameters)."""
+    from sklearn.calibration import CalibratedClassifierCV
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+    from sklearn.svm import SVC
+
+    from defectkit.classifiers import training
+    from defectkit.features import FeatureSpec
+
+    data = training.dataset_tiles(ds, FeatureSpec.model_validate(card.feature_spec), progress=False)
+    classes = list(card.classes)
+    y = np.array([classes.index(t) for t in data["types"]])
+    held = training._split(data["capture"], seed=0)
+    g = card.metrics["gamma"]
+    svc = SVC(kernel="rbf", class_weight="balanced", C=card.metrics["C"], gamma=g if g == "scale" else float(g))
+    est = make_pipeline(StandardScaler(), CalibratedClassifierCV(svc, ensemble=False, cv=3))
+    return est.fit(data["X"][~held], y[~held])
+
+
+@pytest.mark.slow
+def test_teach_in_on_good_parts(tmp_path):
+    from defectkit.synth import Scene, render
+
+    folders = []
+    for i in range(4):
+        sc = Scene.model_validate({"camera": {"width": 96, "height": 72}, "seed": i,
+                                   "textures": [{"type": "orange_peel", "amplitude_um": 0.1, "scale_mm": 1.0,
+                                                 "seed": i}]})
+        f = tmp_path / f"good{i}"
+        defectkit.write_capture(f, render(sc).capture)
+        folders.append(str(f))
+    res = CliRunner().invoke(app, ["teach", *folders, "--out", str(tmp_path / "t"), "--false-call-rate", "0.05"])
+    assert res.exit_code == 0, res.output
+    model = load(tmp_path / "t")
+    assert model.card.kind == "one_class"
+    dent = Scene.model_validate({"camera": {"width": 96, "height": 72}, "seed": 9,
+                                 "textures": [{"type": "orange_peel", "amplitude_um": 0.1, "scale_mm": 1.0, "seed": 9}],
+                                 "defects": [{"type": "dent", "center_mm": [2.0, 1.0], "radius_mm": 1.2,
+                                              "depth_um": 6.0}]})
+    from defectkit.classifiers.training import capture_tiles
+
+    tf, _, _ = capture_tiles(render(dent).capture, model.spec)
+    s = model.score(tf.X)
+    assert s.max() > model.card.threshold
+
+
+# ---------------------------------------------------------------- bad models
+
+def _write_fake_model(tmp_path):
+    """A real, small one-class model exported through the same code path."""
+    from sklearn.pipeline import Pipeline
+    from sklearn.preprocessing import StandardScaler
+    from sklearn.svm import OneClassSVM
+
+    from defectkit.classifiers.model import export_model
+    from defectkit.features import FeatureSpec
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(100, 4)).astype(np.float32)
+    pipe = Pipeline([("s", StandardScaler()), ("svm", OneClassSVM(gamma="scale"))]).fit(X)
+    spec = FeatureSpec()
+    d = export_model(pipe, tmp_path / "m", kind="one_class", spec=spec, feature_names=["a", "b", "c", "d"],
+                     threshold=0.0, threshold_rule="test")
+    return d, pipe, X
+
+
+def test_one_class_onnx_parity(tmp_path):
+    d, pipe, X = _write_fake_model(tmp_path)
+    m = load(d)
+    assert_allclose(m.score(X), -pipe.decision_function(X), rtol=0, atol=1e-4)
+
+
+def test_model_without_card_is_refused(tmp_path):
+    d, _, _ = _write_fake_model(tmp_path)
+    (d / "model.json").unlink()
+    with pytest.raises(defectkit.InputError, match="missing: a model needs its card"):
+        load(d)
+
+
+def test_card_with_foreign_feature_spec_is_refused(tmp_path):
+    d, _, _ = _write_fake_model(tmp_path)
+    card = json.loads((d / "model.json").read_text())
+    card["features_version"] = 99
+    (d / "model.json").write_text(json.dumps(card))
+    with pytest.raises(defectkit.InputError, match="features_version"):
+        load(d)
+    card["features_version"] = 1
+    card["feature_spec"]["wavelet_levels"] = 3
+    (d / "model.json").write_text(json.dumps(card))
+    with pytest.raises(defectkit.InputError, match="feature_spec"):
+        load(d)
+
+
+@pytest.mark.parametrize("damage", ["edit", "truncate"])
+def test_edited_or_truncated_onnx_is_refused(tmp_path, damage):
+    d, _, _ = _write_fake_model(tmp_path)
+    data = bytearray((d / "model.onnx").read_bytes())
+    if damage == "edit":
+        data[len(data) // 2] ^= 0xFF
+    else:
+        data = data[: len(data) // 2]
+    (d / "model.onnx").write_bytes(bytes(data))
+    with pytest.raises(defectkit.InputError, match="sha256 differs"):
+        load(d)
+
+
+def test_evaluate_cli_refuses_bad_model_with_one_line(tmp_path):
+    d, _, _ = _write_fake_model(tmp_path)
+    (d / "model.json").write_text("{broken")
+    (tmp_path / "ds").mkdir()
+    (tmp_path / "ds" / "manifest.jsonl").write_text('{"id": 0, "path": "x", "good": true}\n')
+    res = CliRunner().invoke(app, ["evaluate", str(tmp_path / "ds"), "--model", str(d)])
+    assert res.exit_code == 2
+    assert len(res.stderr.strip().splitlines()) == 1 and "model.json" in res.stderr

@@ -9,8 +9,19 @@
   path never imports it.
 """
 
-from .homogeneity import EuclideanDistance, OneClassHomogeneity, RBFDistance, TrimmedDistance
 from .model import ModelCard, OnnxModel, load
+
+_ESTIMATORS = ("EuclideanDistance", "OneClassHomogeneity", "RBFDistance", "TrimmedDistance")
+
+
+def __getattr__(name):
+    # The estimators pull in scikit-learn's SVM code; the inline path (load + score via
+    # onnxruntime) must not pay for it, so they are imported on first use.
+    if name in _ESTIMATORS:
+        from . import homogeneity
+
+        return getattr(homogeneity, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = ["EuclideanDistance", "ModelCard", "OneClassHomogeneity", "OnnxModel", "RBFDistance", "TrimmedDistance",
            "default_model_dir", "load"]

@@ -1,0 +1,213 @@
+"""Inline inspection: found and located defects, zones, fail-safety, CLI, report, demo."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import defectkit
+from defectkit.cli import app
+from defectkit.geometry import intersect_plane, part_frame, project_points, sight_rays
+from defectkit.zones import ZonesFile, rasterize_zones
+
+runner = CliRunner()
+
+
+def scene(defects=(), seed=0, **kw):
+    from defectkit.synth import Scene
+
+    base = {"camera": {"width": 128, "height": 96, "field_mm": 36.0},
+            "part": {"shape": "sphere", "radius_mm": 2000.0, "size_mm": [50.0, 38.0]},
+            "textures": [{"type": "orange_peel", "amplitude_um": 0.1, "scale_mm": 1.2, "seed": 4}],
+            "sensor": {"bit_depth": 8, "full_well_dn": 200.0, "read_noise_dn": 0.8},
+            "defects": list(defects), "seed": seed}
+    base.update(kw)
+    return Scene.model_validate(base)
+
+
+def rendered(defects=(), seed=0, **kw):
+    from defectkit.synth import render
+
+    return render(scene(defects, seed, **kw)).capture
+
+
+@pytest.fixture(scope="module")
+def good_capture():
+    return rendered(seed=21)
+
+
+def test_good_part_passes(good_capture):
+    v = defectkit.inspect(good_capture)
+    assert v.verdict == "pass", v.reason
+    assert v.defects == [] and v.zones[0]["verdict"] == "pass"
+    assert set(v.timing_ms) >= {"read", "decode", "normals", "features", "classify", "zones", "total"}
+    doc = v.to_json()
+    assert doc["format"] == "defectkit.verdict/1" and doc["model"]["sha256"]
+    assert len(doc["provenance"]["capture_sha256"]) == 64
+
+
+@pytest.mark.parametrize("depth_um, centre", [(2.5, (4.0, 3.0)), (4.0, (-6.0, -2.0)), (8.0, (2.0, -5.0))])
+def test_dent_found_located_and_depth_within_20_percent(depth_um, centre):
+    radius = 1.2
+    cap = rendered([{"type": "dent", "center_mm": list(centre), "radius_mm": radius, "depth_um": depth_um}], seed=3)
+    v = defectkit.inspect(cap)
+    assert v.verdict == "fail", v.reason
+    frame = part_frame(cap.prior, cap.camera)
+    true_uv = project_points(cap.camera, frame.to_camera(np.array([centre[0], centre[1], 0.0])))
+    px_per_mm = cap.camera.K[0][0] / 500.0          # focal length over distance
+    best = min(v.defects, key=lambda d: np.hypot(d["centroid_px"][0] - true_uv[0], d["centroid_px"][1] - true_uv[1]))
+    dist_mm = np.hypot(best["centroid_px"][0] - true_uv[0], best["centroid_px"][1] - true_uv[1]) / px_per_mm
+    assert dist_mm <= radius
+    assert best["depth_um"] == pytest.approx(depth_um, rel=0.2)
+    assert best["class"] in ("dent", "crater", "pore")
+
+
+def test_zone_polygon_lands_within_one_pixel(good_capture):
+    cap = good_capture
+    poly = [[-9.0, -6.5], [11.0, -7.0], [8.0, 9.0], [-7.5, 6.0]]
+    zf = ZonesFile.model_validate({"zones": [{"name": "z", "class": "A", "polygon_mm": poly}]})
+    label, _ = rasterize_zones(zf, cap)
+    # Truth: each pixel's ray meets the prior plane at a part-frame point; is it inside?
+    frame = part_frame(cap.prior, cap.camera)
+    pts = frame.to_part(intersect_plane(sight_rays(cap.camera), frame.origin, frame.normal))[..., :2]
+    from matplotlib.path import Path as MPath
+
+    inside = MPath(np.array(poly)).contains_points(pts.reshape(-1, 2)).reshape(label.shape)
+    wrong = (label == 1) != inside
+    # Every disagreement lies within one pixel of the true boundary.
+    from scipy import ndimage
+
+    edge = inside ^ ndimage.binary_erosion(inside)
+    near = ndimage.binary_dilation(edge | (inside ^ ndimage.binary_dilation(inside)), iterations=1)
+    assert inside.sum() > 1000
+    assert not (wrong & ~near).any()
+
+
+def test_zones_judge_where_the_defect_is():
+    cap = rendered([{"type": "dent", "center_mm": [4.0, 3.0], "radius_mm": 1.2, "depth_um": 4.0}], seed=3)
+    tolerant = {"zones": [{"name": "hidden", "class": "C", "polygon_mm": [[0, 0], [10, 0], [10, 8], [0, 8]],
+                           "rules": {"max_area_mm2": 50.0, "max_depth_um": 10.0}}],
+                "default": {"name": "visible", "class": "A"}}
+    v = defectkit.inspect(cap, zones=ZonesFile.model_validate(tolerant))
+    assert v.verdict == "pass", v.reason
+    assert v.defects and v.defects[0]["zone"] == "hidden" and v.defects[0]["severity"] == "tolerated"
+    strict = {"zones": [{"name": "hidden", "class": "C", "polygon_mm": [[0, 0], [10, 0], [10, 8], [0, 8]],
+                         "rules": {"max_area_mm2": 50.0, "max_depth_um": 2.0}}]}
+    v = defectkit.inspect(cap, zones=ZonesFile.model_validate(strict))
+    assert v.verdict == "fail" and "depth" in v.defects[0]["why"]
+    imperceptible = {"zones": [], "default": {"name": "A", "class": "A", "rules": {"perceptibility": 1e6}}}
+    assert defectkit.inspect(cap, zones=ZonesFile.model_validate(imperceptible)).verdict == "pass"
+
+
+# ------------------------------------------------------------------ fail-safety
+
+def _meta(cap, **update):
+    return cap.meta.model_copy(update=update)
+
+
+def test_corrupted_captures_never_pass(good_capture, tmp_path):
+    cap = good_capture
+    bad = {
+        "black": defectkit.Capture(frames=np.zeros_like(cap.frames), meta=cap.meta),
+        "saturated": defectkit.Capture(frames=np.full_like(cap.frames, 255), meta=cap.meta),
+        "shuffled": defectkit.Capture(frames=cap.frames[np.random.default_rng(0).permutation(len(cap.frames))],
+                                      meta=cap.meta),
+        "half dark": defectkit.Capture(frames=np.where(np.arange(128)[None, None] < 80, 0, cap.frames).astype(np.uint8),
+                                       meta=cap.meta),
+        "no prior": defectkit.Capture(frames=cap.frames, meta=_meta(cap, prior=None)),
+    }
+    for name, c in bad.items():
+        v = defectkit.inspect(c)
+        assert v.verdict == "error", (name, v.verdict, v.reason)
+        assert v.reason
+    # Motion: the second half of the sequence is shifted by 3 px.
+    moved = cap.frames.copy()
+    moved[12:] = np.roll(moved[12:], 3, axis=2)
+    v = defectkit.inspect(defectkit.Capture(frames=moved, meta=cap.meta))
+    assert v.verdict != "pass"
+
+
+def test_cli_exit_codes_and_files(good_capture, tmp_path):
+    good = tmp_path / "good"
+    defectkit.write_capture(good, good_capture)
+    out = tmp_path / "v.json"
+    res = runner.invoke(app, ["inspect", str(good), "--json", str(out), "--score-map", str(tmp_path / "s.npz"),
+                              "--report", str(tmp_path / "r.html")])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(out.read_text())
+    assert doc["verdict"] == "pass" and doc["capture"] == str(good)
+    with np.load(tmp_path / "s.npz") as d:
+        assert d["score"].shape == (96, 128)
+    html = (tmp_path / "r.html").read_text()
+    assert html.count("data:image/png;base64,") >= 5
+    dented = tmp_path / "dented"
+    defectkit.write_capture(dented, rendered([{"type": "dent", "center_mm": [4.0, 3.0], "radius_mm": 1.2,
+                                               "depth_um": 4.0}], seed=3))
+    res = runner.invoke(app, ["inspect", str(dented)])
+    assert res.exit_code == 1
+    # Truncated frames: exit 2, one line, no traceback.
+    data = (good / "frames.tif").read_bytes()
+    (good / "frames.tif").write_bytes(data[: len(data) // 2])
+    res = runner.invoke(app, ["inspect", str(good)])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    assert "error" in res.stderr and "frames.tif" in res.stderr
+    res = runner.invoke(app, ["inspect", str(dented), "--zones", str(tmp_path / "nope.json")])
+    assert res.exit_code == 2 and "nope.json" in res.stderr
+
+
+def test_deadline_gives_timeout(good_capture):
+    v = defectkit.inspect(good_capture, deadline_ms=0.001)
+    assert v.verdict == "error" and v.reason.startswith("timeout")
+
+
+def test_inline_path_imports_no_heavy_code(tmp_path, good_capture):
+    folder = tmp_path / "c"
+    defectkit.write_capture(folder, good_capture)
+    code = ("import sys, defectkit; v = defectkit.inspect(sys.argv[1]); "
+            "bad = [m for m in ('mitsuba', 'drjit', 'matplotlib', 'skl2onnx', 'onnx.helper', "
+            "'defectkit.classifiers.training', 'defectkit.synth.mitsuba_render', 'sklearn.svm') if m in sys.modules]; "
+            "print(v.verdict, ','.join(bad))")
+    out = subprocess.run([sys.executable, "-c", code, str(folder)], capture_output=True, text=True, check=True)
+    verdict, _, bad = out.stdout.strip().partition(" ")
+    assert verdict == "pass" and bad == ""
+
+
+def test_demo_runs(tmp_path):
+    res = runner.invoke(app, ["demo", "--out", str(tmp_path / "d")])
+    assert res.exit_code == 0, res.output
+    assert "good: pass" in res.output and "dented: fail" in res.output
+    for f in ("good.report.html", "dented.report.html", "good.verdict.json", "zones.json"):
+        assert (tmp_path / "d" / f).exists()
+    res = runner.invoke(app, ["demo", "--out", str(tmp_path / "d")])
+    assert res.exit_code == 2 and "earlier demo" in res.stderr
+
+
+@pytest.mark.slow
+def test_report_renders_in_headless_chromium(tmp_path, good_capture):
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("chromium not installed (Debian package 'chromium'); .ci/run installs it")
+    from defectkit.report import write_report
+
+    v = defectkit.inspect(good_capture)
+    page = write_report(v, tmp_path / "r.html")
+    # Count images that decoded (naturalWidth > 0) by dumping the DOM after a script runs.
+    probe = tmp_path / "probe.html"
+    probe.write_text(page.read_text().replace("</body>", "<script>document.title = 'loaded:' + "
+                     "[...document.images].filter(i => i.complete && i.naturalWidth > 0).length + '/' + "
+                     "document.images.length;</script></body>"))
+    out = subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                          "--disable-component-update", "--disable-sync", "--no-first-run",
+                          f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom", probe.as_uri()],
+                         capture_output=True, text=True, timeout=120)
+    import re
+
+    m = re.search(r"<title>loaded:(\d+)/(\d+)</title>", out.stdout)
+    assert m, out.stderr[-500:]
+    assert m.group(1) == m.group(2) and int(m.group(2)) >= 5

@@ -118,18 +118,24 @@ def _split(ids, frac=0.25, seed=0):
     return np.array([i in held for i in ids])
 
 
-def _threshold_for(scores, is_good, false_call_rate):
-    good = scores[is_good]
-    return float(np.quantile(good, 1 - false_call_rate)) if good.size else 0.5
+def _threshold_for(scores, is_good, caps, good_caps, false_call_rate):
+    """Threshold for a part-level false-call rate: a good part is called when any of its
+    tiles is, so the rate is set on each held-back good capture's largest tile score (a
+    tile-level rate would be multiplied by the number of tiles per part)."""
+    per_part = [scores[(caps == c) & is_good].max() for c in good_caps if np.any((caps == c) & is_good)]
+    if not per_part:
+        return 0.5
+    return float(np.quantile(np.array(per_part), 1 - false_call_rate, method="higher"))
 
 
-def train(dataset, out, *, spec=None, false_call_rate: float = 0.01, seed: int = 0, name: str = "model",
+def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int = 0, name: str = "model",
           progress=None, overwrite: bool = False, command: str = "") -> Path:
     """Train the supervised RBF-SVM (good vs each defect type) and export it as ONNX.
 
     Hyper-parameters (C, gamma) by grouped cross-validation over captures; probabilities
     calibrated with ``CalibratedClassifierCV(SVC(), ensemble=False)``; the threshold on
-    ``1 - P(good)`` is the ``1 - false_call_rate`` quantile of held-back good tiles.
+    ``1 - P(good)`` gives a part-level false-call rate ``false_call_rate`` on held-back good
+    captures (each part judged by its worst tile).
     """
     from sklearn.calibration import CalibratedClassifierCV
     from sklearn.metrics import roc_auc_score
@@ -162,7 +168,9 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.01, seed: int =
     proba = model.predict_proba(X[held])
     score = 1.0 - proba[:, 0]
     yh = y[held]
-    thr = _threshold_for(score, yh == 0, false_call_rate)
+    good_rows = {r["id"] for r in data["rows"] if r["good"]}
+    held_good = [c for c in np.unique(caps[held]) if c in good_rows]
+    thr = _threshold_for(score, yh == 0, caps[held], held_good, false_call_rate)
     metrics = {"held_back_tiles": int(held.sum()), "train_tiles": int((~held).sum()),
                "held_back_captures": int(len(np.unique(caps[held]))),
                "cv_balanced_accuracy": float(grid.best_score_), "C": best["svc__C"], "gamma": str(best["svc__gamma"])}
@@ -176,9 +184,9 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.01, seed: int =
     metrics["n_support_vectors"] = int(model[-1].calibrated_classifiers_[0].estimator.n_support_.sum())
     metrics["train_seconds"] = round(time.perf_counter() - t0, 1)
     return export_model(model, out, kind="supervised", spec=spec, feature_names=data["names"], threshold=thr,
-                        threshold_rule=f"the {1 - false_call_rate:.3f} quantile of 1 - P(good) over held-back good "
-                                       "tiles (a tile false-call rate of {false_call_rate})".replace(
-                                           "{false_call_rate}", str(false_call_rate)),
+                        threshold_rule=(f"the {1 - false_call_rate:.3f} quantile (upper) of the largest tile score "
+                                        f"1 - P(good) of each of {len(held_good)} held-back good captures: a "
+                                        f"part-level false-call rate of {false_call_rate}"),
                         name=name, classes=classes, metrics=metrics, manifest_sha256=data["sha256"],
                         command=command, overwrite=overwrite)
 

@@ -130,7 +130,7 @@ def synth(out: Path = typer.Option(..., "--out", help="dataset folder to create"
 @app.command()
 def train(dataset: Path = typer.Argument(..., help="dataset folder written by 'defectkit synth'"),
           out: Path = typer.Option(..., "--out", help="model directory to create"),
-          false_call_rate: float = typer.Option(0.01, "--false-call-rate", help="tile false-call rate of the threshold"),
+          false_call_rate: float = typer.Option(0.02, "--false-call-rate", help="part-level false-call rate of the threshold"),
           name: str = typer.Option("model", "--name", help="model name in its card")):
     """Train the RBF-SVM classifier on a synthesised dataset; write model.onnx + model.json."""
     import sys

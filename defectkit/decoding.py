@@ -272,7 +272,15 @@ def fit_phase(samples, shifts, *, response: ScreenResponse | None = None, clip_l
     if clip_hi is not None:
         any_clipped |= X.max(axis=0) >= clip_hi
     if clip_lo is not None:
+        lo_all = X.max(axis=0) <= clip_lo
         any_clipped |= X.min(axis=0) <= clip_lo
+        # Black in every shift: a dark pixel (no signal), not one to refit.
+        if lo_all.any():
+            any_clipped &= ~lo_all
+            for a in (A, B, theta, var_unit):
+                a[lo_all] = np.nan
+            rss[lo_all] = np.nan
+            dof_px[lo_all] = 0
     bad = np.flatnonzero(any_clipped)
     if bad.size:
         Xb = X[:, bad].astype(np.float64)

@@ -361,8 +361,9 @@ def normals_from_decoded(capture: Capture, decoded, *, refine: bool = True, tol_
     origin_uv = project_points(cam, frame.origin)
     d_dot_n = rays @ n_hat
     p_dot_n = float(np.dot(frame.origin, n_hat))
-    if method == "auto":
-        method = "dct" if valid.all() else "lsq"
+    # DCT Poisson: exact on a full field, preconditioned CG on masked ones (fast when the
+    # mask is most of the field); sparse LSQ is the fallback when CG does not converge.
+    method = "dct" if method == "auto" else method
 
     height = np.where(valid, 0.0, np.nan)
     change = np.inf

@@ -82,6 +82,45 @@ def capture_sha256(capture) -> str:
     return h.hexdigest()
 
 
+def _motion_px(capture) -> float:
+    """Largest significant image shift (px) between the mean images of the phase groups.
+
+    Every period of every axis shows the same part at the same mean level (the fringe
+    offset), so their mean images must coincide; a camera or part that moved between
+    groups shifts them. The global translation is the least-squares (Lucas-Kanade) fit of
+    ``A_j - A_0 = grad A_0 . d`` over the field; it counts only when it exceeds five times
+    its own standard error, so a field without structure is never called moving.
+    """
+    groups = {}
+    for i, e in enumerate(capture.sequence):
+        if e.type == "phase":
+            groups.setdefault((e.axis, e.period_px), []).append(i)
+    if len(groups) < 2:
+        return 0.0
+    means = [capture.frames[idx].astype(np.float64).mean(axis=0) for idx in groups.values()]
+    ref = means[0]
+    if min(ref.shape) < 8:
+        return 0.0
+    gy, gx = np.gradient(ref)
+    core = (slice(2, -2), slice(2, -2))
+    gx, gy = gx[core], gy[core]
+    M = np.array([[np.sum(gx * gx), np.sum(gx * gy)], [np.sum(gx * gy), np.sum(gy * gy)]])
+    if np.linalg.det(M) <= 1e-9 * (np.trace(M) ** 2 + 1e-300):
+        return 0.0
+    Minv = np.linalg.inv(M)
+    worst = 0.0
+    for m in means[1:]:
+        diff = (m - ref)[core]
+        b = np.array([np.sum(gx * diff), np.sum(gy * diff)])
+        d = Minv @ b
+        resid = diff - gx * d[0] - gy * d[1]
+        s2 = np.mean(resid * resid)
+        se = np.sqrt(np.maximum(np.diag(Minv) * s2, 0.0))
+        if np.all(np.isfinite(d)) and np.any(np.abs(d) > 5 * se):
+            worst = max(worst, float(np.hypot(*d)))
+    return worst
+
+
 def _health(capture, dec) -> str | None:
     """Why the capture cannot be judged, or None: exposure, focus, motion."""
     sat = capture.saturation_dn
@@ -103,6 +142,9 @@ def _health(capture, dec) -> str | None:
     del valid_any
     if np.mean(dec.reason[lit] == 4) > 0.25:
         return "motion or vibration between frames: fringe orders disagree between periods"
+    shift = _motion_px(capture)
+    if shift > 0.5:
+        return f"motion between frames: the periods' mean images are {shift:.1f} px apart"
     return None
 
 

@@ -376,7 +376,10 @@ def integrate(gx, gy, mask=None, *, method: str = "dct", spacing=(1.0, 1.0), ret
     if method == "fc":
         z = _solve_fc(gx0, gy0, sp)
     elif method == "dct":
-        z, _ = _solve_dct(gx0, gy0, m, sp)
+        z, info = _solve_dct(gx0, gy0, m, sp)
+        if info != 0:
+            # CG did not converge (a mask far from its bounding rectangle): exact sparse LSQ.
+            z = _solve_lsq(gx0, gy0, m, sp)
     elif method == "lsq":
         z = _solve_lsq(gx0, gy0, m, sp, robust=robust)
     else:

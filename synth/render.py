@@ -141,6 +141,11 @@ def render(scene: Scene, renderer: str = "auto", *, rng=None, variant: str | Non
                                      sensor=sensor, albedo=albedo, prior=station["prior"], rng=rng, truth=truth,
                                      station="defectkit.synth analytic")
         return Rendered(cap, "analytic", why, None, time.perf_counter() - t0, len(subs))
+    try:
+        import mitsuba  # noqa: F401
+    except ImportError:
+        raise InputError("scene", "material", f"this scene needs Mitsuba 3 ({why}): pip install 'defectkit[synth]'") \
+            from None
     from .mitsuba_render import render_irradiance
 
     irr, var, n = render_irradiance(scene, station, surface, frame, spp=spp, seed=scene.seed, variant=variant)

@@ -126,11 +126,15 @@ def test_corrupted_captures_never_pass(good_capture, tmp_path):
         v = defectkit.inspect(c)
         assert v.verdict == "error", (name, v.verdict, v.reason)
         assert v.reason
-    # Motion: the second half of the sequence is shifted by 3 px.
-    moved = cap.frames.copy()
-    moved[12:] = np.roll(moved[12:], 3, axis=2)
-    v = defectkit.inspect(defectkit.Capture(frames=moved, meta=cap.meta))
-    assert v.verdict != "pass"
+    # Motion: the y-axis half of the sequence shifted by 1 and 3 px. Motion shows only where
+    # the image has structure, here the part's edges inside the field.
+    edged = rendered(seed=5, part={"shape": "sphere", "radius_mm": 2000.0, "size_mm": [30.0, 22.0]})
+    assert defectkit.inspect(edged).verdict == "pass"
+    for shift in (1, 3):
+        moved = edged.frames.copy()
+        moved[12:] = np.roll(moved[12:], shift, axis=2)
+        v = defectkit.inspect(defectkit.Capture(frames=moved, meta=edged.meta))
+        assert v.verdict == "error" and "motion" in v.reason, (shift, v.reason)
 
 
 def test_cli_exit_codes_and_files(good_capture, tmp_path):

@@ -177,7 +177,8 @@ def test_inline_path_imports_no_heavy_code(tmp_path, good_capture):
             "bad = [m for m in ('mitsuba', 'drjit', 'matplotlib', 'skl2onnx', 'onnx.helper', "
             "'defectkit.classifiers.training', 'defectkit.synth.mitsuba_render', 'sklearn.svm') if m in sys.modules]; "
             "print(v.verdict, ','.join(bad))")
-    out = subprocess.run([sys.executable, "-c", code, str(folder)], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code, str(folder)], capture_output=True, text=True, check=True,
+                         cwd=tmp_path)  # not the repo root: its defectkit/ lacks the mapped subpackages
     verdict, _, bad = out.stdout.strip().partition(" ")
     assert verdict == "pass" and bad == ""
 

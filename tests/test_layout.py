@@ -42,11 +42,11 @@ def test_models_has_init():
     assert Path(defectkit.models.__file__).name == "__init__.py"
 
 
-def test_import_is_light():
+def test_import_is_light(tmp_path):
     """Importing defectkit loads no Mitsuba, matplotlib or training code."""
     import subprocess
 
     code = ("import sys, defectkit; bad=[m for m in ('mitsuba','drjit','matplotlib','skl2onnx','onnx')"
             " if m in sys.modules]; print(','.join(bad))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=tmp_path)
     assert out.stdout.strip() == ""

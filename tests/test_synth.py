@@ -35,9 +35,10 @@ def small(**kw):
     return Scene.model_validate(base)
 
 
-def test_mitsuba_not_imported_by_synth_package():
+def test_mitsuba_not_imported_by_synth_package(tmp_path):
     code = "import sys, defectkit.synth; print('mitsuba' in sys.modules or 'drjit' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    # From a neutral folder: the repo root's defectkit/ lacks the mapped subpackages.
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=tmp_path)
     assert out.stdout.strip() == "False"
 
 

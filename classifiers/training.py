@@ -272,7 +272,11 @@ def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:
         pix_t.append((m[valid] > 0)[::7])
         for k, dd in enumerate(cap.truth.defects, start=1):
             hit = bool(np.any(smap[m == k] > model.card.threshold)) if (m == k).any() else False
-            size = dd.get("radius_mm", dd.get("width_mm", dd.get("length_mm", 0.0)))
+            # The defect's size: radius or sigma; a scratch's length, a sag's length.
+            if dd["type"] == "scratch":
+                size = float(np.hypot(dd["end_mm"][0] - dd["start_mm"][0], dd["end_mm"][1] - dd["start_mm"][1]))
+            else:
+                size = dd.get("radius_mm", dd.get("length_mm", 0.0))
             depth = dd.get("depth_um", dd.get("height_um", 0.0))
             per_type.setdefault(dd["type"], []).append((hit, size, depth))
     img_scores = np.array(img_scores)
@@ -291,12 +295,15 @@ def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:
     res["false_alarm_rate"] = float(np.mean(img_scores[good] > model.card.threshold)) if good.any() else None
     res["image_recall"] = float(np.mean(img_scores[~good] > model.card.threshold)) if (~good).any() else None
     res["recall_per_type"] = {k: float(np.mean([h for h, _, _ in v])) for k, v in per_type.items()}
-    bins = {}
+    bins, sbins = {}, {}
     for k, v in per_type.items():
         for h, size, depth in v:
             key = f"{k}, depth {'< 3' if depth < 3 else '3-6' if depth < 6 else '>= 6'} µm"
             bins.setdefault(key, []).append(h)
+            skey = f"{k}, size {'< 1' if size < 1 else '1-2' if size < 2 else '>= 2'} mm"
+            sbins.setdefault(skey, []).append(h)
     res["recall_per_type_and_depth"] = {k: {"recall": float(np.mean(v)), "n": len(v)} for k, v in sorted(bins.items())}
+    res["recall_per_type_and_size"] = {k: {"recall": float(np.mean(v)), "n": len(v)} for k, v in sorted(sbins.items())}
     res["latency_ms_per_capture"] = {"median": float(np.median(lat) * 1e3), "p95": float(np.percentile(lat, 95) * 1e3)}
     if out is not None:
         o = Path(out)

@@ -218,6 +218,26 @@ def demo(out: Path = typer.Option(Path("defectkit-demo"), "--out", help="folder 
     typer.echo(f"reports -> {out}")
 
 
+@app.command()
+def plan(station: Path = typer.Argument(..., help="station plan file (JSON)"),
+         plot: Path = typer.Option(None, "--plot", help="PNG of resolution against range over d")):
+    """Predict slope noise, inclination range, field, modulation and the smallest dent."""
+    from . import plan as planning
+
+    st = _guard(planning.load_station, station)
+    result = _guard(planning.plan, st)
+    typer.echo(result.table())
+    rows = planning.sweep_distance(st)
+    typer.echo("\nscreen distance d (mm) | slope noise (µrad) | inclination range (± mrad) | field (mm)")
+    for r in rows:
+        typer.echo(f"{r['distance_mm']:>22.0f} | {r['sigma_slope_urad']:>18.2f} | {r['range_mrad']:>26.1f} | "
+                   f"{r['field_mm']:.1f}")
+    if plot is not None:
+        _check_out(plot, suffix=".png")
+        planning.plot_sweep(rows, plot)
+        typer.echo(f"plot -> {plot}")
+
+
 def main(argv=None) -> None:
     """Entry point of the ``defectkit`` console script (exit status as documented above)."""
     app(args=argv, prog_name="defectkit")

@@ -225,6 +225,8 @@ def render_irradiance(scene, station, surface, frame, *, spp=None, seed=0, varia
 
     var = variant or choose_variant()
     mi.set_variant(var)
+    # The multi-jitter sampler rounds sample counts to a grid and says so every render.
+    mi.set_log_level(mi.LogLevel.Error)
     spp = int(spp or scene.spp)
     W, H = station["camera"]["size"]
     seq, bases, recipe, (r0, rs) = _textures(scene, station)

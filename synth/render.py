@@ -79,6 +79,27 @@ def _truth(scene, cam, scr, frame, surface):
     return tr, hit, xy, mask
 
 
+def _screen_blocks_view(cam, scr, positions) -> float:
+    """Fraction of sight rays that cross the screen rectangle before reaching the part."""
+    from defectkit.geometry import camera_to_screen
+
+    p = positions.reshape(-1, 3)
+    p = p[np.isfinite(p).all(axis=1)]
+    if p.size == 0:
+        return 0.0
+    n = scr.R_array[:, 2]
+    t = scr.t_array
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = (t @ n) / (p @ n)              # ray x = lam * p meets the screen plane
+    front = (lam > 0) & (lam < 1)
+    if not front.any():
+        return 0.0
+    xy = camera_to_screen(scr, p[front] * lam[front, None])
+    W, H = scr.size_px
+    inside = (xy[:, 0] >= -0.5) & (xy[:, 0] <= W - 0.5) & (xy[:, 1] >= -0.5) & (xy[:, 1] <= H - 0.5)
+    return float(inside.sum()) / len(p)
+
+
 def _defect_list(scene):
     out = []
     for d in scene.defects:
@@ -120,6 +141,11 @@ def render(scene: Scene, renderer: str = "auto", *, rng=None, variant: str | Non
     if hit.mean() < 0.05:
         raise InputError("scene", "screen", f"the camera sees the screen in only {100 * hit.mean():.1f} % of its "
                                             "pixels through the part: check distances, tilt and sizes")
+    blocked = _screen_blocks_view(cam, scr, tr.position)
+    if blocked > 0.0:
+        raise InputError("scene", "screen.distance_mm",
+                         f"the screen stands in the camera's line of sight to the part ({100 * blocked:.0f} % of "
+                         "the pixels): move it farther or tilt the part more")
     rng = np.random.default_rng(scene.seed if rng is None else rng)
     sensor = scene.sensor_model()
     seq = scene.pattern_sequence()

@@ -18,16 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
+from _common import timed  # noqa: E402  (benchmarks/ is the script's folder)
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-def timed(fn, repeat=3):
-    best, out = np.inf, None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
 
 
 def main(argv=None):
@@ -82,8 +77,8 @@ def main(argv=None):
         d = export_model(model, tmp / f"m{n}", kind="supervised", spec=spec, feature_names=data["names"],
                          threshold=0.5, threshold_rule="bench", classes=classes)
         onnx_model = load(d)
-        t_skl, s_skl = timed(lambda: 1 - model.predict_proba(Xf)[:, 0])
-        t_onnx, s_onnx = timed(lambda: onnx_model.score(Xf))
+        t_skl, s_skl = timed(lambda: 1 - model.predict_proba(Xf)[:, 0], 3)
+        t_onnx, s_onnx = timed(lambda: onnx_model.score(Xf), 3)
         print(f"| {len(sub)} | {nsv} | {auc:.3f} | {t_skl * 1e3:.1f} | {t_onnx * 1e3:.1f} | "
               f"{t_skl / t_onnx:.1f}x | {np.max(np.abs(s_skl - s_onnx)):.1e} |")
 

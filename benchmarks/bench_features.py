@@ -20,6 +20,8 @@ import warnings
 
 import numpy as np
 
+from _common import timed  # noqa: E402  (benchmarks/ is the script's folder)
+
 from defectkit.features import FeatureSpec, feature_maps, tile_features
 from defectkit.features.extract import FAMILIES
 from defectkit.features.texture import GLCM_PROPERTIES, quantize
@@ -53,13 +55,6 @@ def field(n, rng):
     return _Decoded(refl, mod), nf
 
 
-def timed(fn, repeat=1):
-    best, out = np.inf, None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
 
 
 def naive_lbp(z, mask, tile, radii):

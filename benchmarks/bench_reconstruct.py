@@ -20,19 +20,14 @@ from pathlib import Path
 
 import numpy as np
 
+from _common import timed  # noqa: E402  (benchmarks/ is the script's folder)
+
 from defectkit.reconstruct import integrate, integrate_normals
 
 BINI_PUBLISHED = {"bear": 0.334, "buddha": 1.098, "cat": 0.074, "cow": 0.058, "goblet": 9.018,
                   "harvest": 1.838, "pot1": 0.635, "pot2": 0.220, "reading": 0.257}
 
 
-def timed(fn, repeat=1):
-    best, out = np.inf, None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
 
 
 def synthetic(n):

@@ -22,30 +22,32 @@ MATERIALS = {"mirror": {"type": "mirror"}, "rough conductor (alpha 0.001)": {"ty
 
 
 def scene(n, material, spp, **kw):
-    gain = 1.0 / (0.04 + 0.16 * 0.2) if material["type"] == "paint" else 1.0
-    sensor = dict(QUIET16, full_well_dn=QUIET16["full_well_dn"] * gain)
+    sensor = dict(QUIET16)      # 16 bits leave paint's ~7 % return far above quantisation
     return Scene.model_validate({"camera": {"width": n, "height": n}, "material": material, "spp": spp,
                                  "sensor": sensor, "sequence": {"periods_px": [2048, 256, 32], "steps": 4},
                                  **kw})
 
 
 def phase_error_px(r):
-    d = defectkit.decode(r.capture, noise_dn=1.0, z_order=1e6, min_snr=0, min_snr_unwrap=0)
+    # Noise-free 16-bit frames: tell the decoder the render's own noise level (about 1 % of
+    # the signal at low spp), so its checks neither reject everything nor accept order errors.
+    d = defectkit.decode(r.capture, noise_dn=0.01 * float(np.median(r.capture.frames)))
     e = d.screen_xy - r.capture.truth.screen_xy
-    return float(np.sqrt(np.nanmean(e ** 2)))
+    return float(np.sqrt(np.nanmean(e ** 2))), float(d.valid.mean())
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[256, 512])
     ap.add_argument("--variant", default=None)
+    ap.add_argument("--errors-only", action="store_true", help="only the spp-against-error table")
     args = ap.parse_args(argv)
     var = args.variant or choose_variant()
     frames = 26   # 4-step x 3 periods x 2 axes + black + white
     print(f"# bench_synth (Mitsuba variant {var}; {frames} frames per capture)\n")
     print("| size | material | renderer | spp | s / capture | s / frame | ratio to analytic | renders |")
     print("|---|---|---|---|---|---|---|---|")
-    for n in args.sizes:
+    for n in ([] if args.errors_only else args.sizes):
         t_an = None
         for name, mat in MATERIALS.items():
             for renderer in (["analytic", "mitsuba"] if mat["type"] == "mirror" else ["mitsuba"]):
@@ -57,14 +59,16 @@ def main(argv=None):
     print()
     n = min(args.sizes)
     print(f"## Samples per pixel against the renderer's screen-coordinate error ({n}², noise-free sensor)\n")
-    print("| material | spp | s / capture | RMS error vs exact truth (screen px) |")
-    print("|---|---|---|---|")
+    print("| material | spp | s / capture | RMS error vs exact truth (screen px) | valid |")
+    print("|---|---|---|---|---|")
     r = render(scene(n, MATERIALS["mirror"], 1), "analytic")
-    print(f"| mirror, analytic (4 rays per pixel footprint) | - | {r.seconds:.2f} | {phase_error_px(r):.4f} |")
+    e, v = phase_error_px(r)
+    print(f"| mirror, analytic (4 rays per pixel footprint) | - | {r.seconds:.2f} | {e:.4f} | {v:.3f} |")
     for name, mat in MATERIALS.items():
         for spp in (4, 16, 64):
             r = render(scene(n, mat, spp), "mitsuba", variant=var)
-            print(f"| {name} | {spp} | {r.seconds:.2f} | {phase_error_px(r):.4f} |")
+            e, v = phase_error_px(r)
+            print(f"| {name} | {spp} | {r.seconds:.2f} | {e:.4f} | {v:.3f} |")
 
 
 if __name__ == "__main__":

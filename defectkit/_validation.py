@@ -54,3 +54,52 @@ def check_same_shape(*arrays_and_names) -> None:
 def default_rng(rng=None) -> np.random.Generator:
     """``None | int | Generator`` to a Generator, as scikit-image does."""
     return np.random.default_rng(rng)
+
+
+def field_path(loc, *, skip=()) -> str:
+    """A pydantic error location as the dotted field a user reads: ``zones[0].polygon_mm``."""
+    parts = []
+    for item in loc:
+        if item in skip:
+            continue
+        if isinstance(item, int):
+            parts.append(f"[{item}]")
+        else:
+            parts.append(("." if parts else "") + str(item))
+    return "".join(parts)
+
+
+def load_document(path, model, *, source: str | None = None, text: str | None = None, skip=()):
+    """Read a JSON (or, by suffix, YAML) file and validate it with a pydantic ``model``.
+
+    Every failure becomes one :class:`InputError` naming the file and the field.
+    """
+    import json
+    from pathlib import Path
+
+    import pydantic
+
+    src = source or str(path)
+    if text is None:
+        try:
+            text = Path(path).read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise InputError(src, "", "no such file") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(src, "", f"cannot be read ({exc})") from None
+    try:
+        if src.endswith((".yaml", ".yml")):
+            import yaml
+
+            doc = yaml.safe_load(text)
+        else:
+            doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(src, "", f"invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+    except Exception as exc:
+        raise InputError(src, "", f"cannot be parsed ({type(exc).__name__}: {exc})") from None
+    try:
+        return model.model_validate(doc)
+    except pydantic.ValidationError as exc:
+        e = exc.errors()[0]
+        raise InputError(src, field_path(e["loc"], skip=skip), e["msg"].removeprefix("Value error, ")) from None

@@ -269,10 +269,11 @@ def fit_phase(samples, shifts, *, response: ScreenResponse | None = None, clip_l
     # Clipped samples: refit only the pixels that have any, with those samples left out.
     clipped = None
     any_clipped = np.zeros(P, dtype=bool)
+    xmax = X.max(axis=0) if (clip_hi is not None or clip_lo is not None) else None
     if clip_hi is not None:
-        any_clipped |= X.max(axis=0) >= clip_hi
+        any_clipped |= xmax >= clip_hi
     if clip_lo is not None:
-        lo_all = X.max(axis=0) <= clip_lo
+        lo_all = xmax <= clip_lo
         any_clipped |= X.min(axis=0) <= clip_lo
         # Black in every shift: a dark pixel (no signal), not one to refit.
         if lo_all.any():
@@ -671,16 +672,18 @@ def _decode(capture, *, noise_dn, min_snr, min_signal_snr, z_order, fuse, linear
     )
 
 
-def _radiometry_check(flat, plans, fit_kwargs, rad, black, q2, n_sample: int = 16384) -> float:
+def _radiometry_check(flat, plans, fit_kwargs, rad, black, q2, runs: int = 8, run: int = 512) -> float:
     """Ratio (>= 1) by which the fit residuals exceed the radiometric noise model.
 
-    Fitted on an evenly spaced sample of pixels; only pixels with fringes count, and only
+    Fitted on ``runs`` contiguous runs of ``run`` pixels spread over the field (contiguous
+    runs are cheap to gather from a large stack); only pixels with fringes count, and only
     a clear excess (above 1.3 in standard deviation) changes anything.
     """
     P = flat.shape[1]
     if not any(len(idx) > 3 for plan in plans.values() for _, idx, _ in plan.phases):
         return 1.0
-    cols = np.unique(np.linspace(0, P - 1, min(P, n_sample)).astype(np.int64))
+    starts = np.linspace(0, max(P - run, 0), runs).astype(np.int64)
+    cols = np.unique(np.concatenate([np.arange(s0, min(P, s0 + run)) for s0 in starts]))
     kw = dict(fit_kwargs, need_rss=True)
     ratios = []
     for plan in plans.values():
@@ -814,7 +817,8 @@ def _judge_block(plans, fits, flat, uniform, sigma, mean, *, out, black, min_snr
             # A reference too uncertain to place this period's fringe order, or a step that
             # disagrees with it beyond the predicted noise: the order cannot be trusted.
             d = c_i - c_ref
-            bad = ~(z_order * s_ref < p / 2.0) | ~(d * d <= (z_order * z_order) * (s_ref * s_ref + s_i * s_i))
+            v_ref = s_ref * s_ref
+            bad = ~(v_ref < (p / (2.0 * z_order)) ** 2) | ~(d * d <= (z_order * z_order) * (v_ref + s_i * s_i))
             flag(bad, ORDER)
             if fuse:
                 w = 1.0 / (s_i * s_i)
@@ -830,7 +834,7 @@ def _judge_block(plans, fits, flat, uniform, sigma, mean, *, out, black, min_snr
         screen_xy[:, j] = c_ref
         sigma_xy[:, j] = s_ref
 
-    offset[:] = np.mean(offsets, axis=0) if offsets else mean - black
+    offset[:] = (sum(offsets) / len(offsets)) if offsets else mean - black
     bad = reason != 0
     screen_xy[bad] = np.nan
     sigma_xy[bad] = np.nan

@@ -17,15 +17,12 @@ builds stations): a tilt delta turns the reflected ray by 2 delta, so a screen d
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-
-from ._errors import InputError
 
 __all__ = ["Station", "Plan", "plan", "load_station", "sweep_distance"]
 
@@ -196,21 +193,10 @@ def sweep_distance(station: Station, factors=None) -> list[dict]:
 
 
 def load_station(path) -> Station:
-    import pydantic
+    """Read a station plan file; errors name the file and the field."""
+    from ._validation import load_document
 
-    src = str(path)
-    try:
-        doc = json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(src, "", "no such file") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(src, "", f"invalid JSON at line {exc.lineno}: {exc.msg}") from None
-    try:
-        return Station.model_validate(doc)
-    except pydantic.ValidationError as exc:
-        e = exc.errors()[0]
-        field = ".".join(str(x) if not isinstance(x, int) else f"[{x}]" for x in e["loc"]).replace(".[", "[")
-        raise InputError(src, field, e["msg"].removeprefix("Value error, ")) from None
+    return load_document(path, Station)
 
 
 def plot_sweep(rows, path) -> Path:

@@ -9,7 +9,6 @@ camera -> lens distortion), so the customer's drawing lands where the part is.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated, Literal, Optional, Union
 
@@ -87,21 +86,11 @@ def default_zones() -> ZonesFile:
 
 
 def load_zones(path) -> ZonesFile:
-    import pydantic
+    """Read a zones file; mask paths are resolved beside it. Errors name file and field."""
+    from ._validation import load_document
 
     src = str(path)
-    try:
-        doc = json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(src, "", "no such file") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(src, "", f"invalid JSON at line {exc.lineno}: {exc.msg}") from None
-    try:
-        z = ZonesFile.model_validate(doc)
-    except pydantic.ValidationError as exc:
-        e = exc.errors()[0]
-        field = ".".join(str(x) if not isinstance(x, int) else f"[{x}]" for x in e["loc"]).replace(".[", "[")
-        raise InputError(src, field, e["msg"].removeprefix("Value error, ")) from None
+    z = load_document(path, ZonesFile)
     base = Path(path).parent
     zones = []
     for i, zone in enumerate(z.zones):

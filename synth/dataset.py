@@ -89,22 +89,10 @@ def default_distribution() -> Distribution:
 
 
 def load_distribution(path) -> Distribution:
-    import pydantic
+    """Read a distribution file (JSON or YAML); errors name the file and the field."""
+    from defectkit._validation import load_document
 
-    src = str(path)
-    try:
-        raw = Path(path).read_text(encoding="utf-8")
-        doc = __import__("yaml").safe_load(raw) if src.endswith((".yml", ".yaml")) else json.loads(raw)
-    except FileNotFoundError:
-        raise InputError(src, "", "no such file") from None
-    except Exception as exc:
-        raise InputError(src, "", f"cannot be parsed ({type(exc).__name__}: {exc})") from None
-    try:
-        return Distribution.model_validate(doc)
-    except pydantic.ValidationError as exc:
-        e = exc.errors()[0]
-        field = ".".join(str(x) if not isinstance(x, int) else f"[{x}]" for x in e["loc"]).replace(".[", "[")
-        raise InputError(src, field, e["msg"].removeprefix("Value error, ")) from None
+    return load_document(path, Distribution)
 
 
 def _pick(rng, choices):

@@ -8,14 +8,10 @@ file and the field.
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 from typing import Annotated, Literal, Optional, Union
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
-
-from defectkit._errors import InputError
 
 __all__ = ["Scene", "load_scene", "CameraSpec", "ScreenSpec", "PartSpec", "MaterialSpec", "SensorSpec",
            "SequenceSpec", "DEFECT_TYPES"]
@@ -247,32 +243,9 @@ class Scene(_M):
         return a
 
 
-def _field_of(loc) -> str:
-    return ".".join(str(x) if not isinstance(x, int) else f"[{x}]" for x in loc).replace(".[", "[")
-
-
 def load_scene(path=None, *, text: str | None = None, source: str = "scene") -> Scene:
     """Read a scene from a JSON or YAML file (or text); errors name the file and the field."""
-    import pydantic
+    from defectkit._validation import load_document
 
-    src = str(path) if path is not None else source
-    if text is None:
-        try:
-            text = Path(path).read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise InputError(src, "", "no such file") from None
-    try:
-        if src.endswith((".yaml", ".yml")):
-            import yaml
-
-            raw = yaml.safe_load(text)
-        else:
-            raw = json.loads(text)
-    except Exception as exc:
-        raise InputError(src, "", f"cannot be parsed ({type(exc).__name__}: {exc})") from None
-    try:
-        return Scene.model_validate(raw)
-    except pydantic.ValidationError as exc:
-        e = exc.errors()[0]
-        msg = e["msg"].removeprefix("Value error, ")
-        raise InputError(src, _field_of([x for x in e["loc"] if x not in DEFECT_TYPES]), msg) from None
+    return load_document(path, Scene, source=str(path) if path is not None else source, text=text,
+                         skip=DEFECT_TYPES)

@@ -132,7 +132,7 @@ def test_bad_scene_files(tmp_path):
     with pytest.raises(defectkit.InputError, match="camera.zoom"):
         load_scene(p)
     p.write_text("{not json")
-    with pytest.raises(defectkit.InputError, match="cannot be parsed"):
+    with pytest.raises(defectkit.InputError, match=r"s\.json: invalid JSON at line 1"):
         load_scene(p)
     y = tmp_path / "s.yaml"
     y.write_text("part:\n  shape: sphere\n  radius_mm: 900\n")

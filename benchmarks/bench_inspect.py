@@ -23,6 +23,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=1024)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--plot", default=None, help="PNG of the time per stage")
     args = ap.parse_args(argv)
     n = args.size
     sc = Scene.model_validate({
@@ -49,6 +50,19 @@ def main(argv=None):
     print(f"| floor with a float32 copy of the stack | {floor_copy * 1e3:.1f} | {floor_copy / floor:.1f} |")
     for k, v in best.timing_ms.items():
         print(f"| {k} | {v:.1f} | {v / 1e3 / floor:.1f} |")
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        stages = [k for k in best.timing_ms if k != "total"]
+        fig, ax = plt.subplots(figsize=(5.5, 3.2))
+        ax.barh(stages, [best.timing_ms[k] / (floor * 1e3) for k in stages])
+        ax.set_xlabel("time per stage / decode floor (same run)")
+        ax.set_title(f"inline inspection, {n} x {n}, 48 frames")
+        fig.tight_layout()
+        fig.savefig(args.plot, dpi=110)
 
 
 def _t(fn):

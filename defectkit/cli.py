@@ -238,6 +238,22 @@ def plan(station: Path = typer.Argument(..., help="station plan file (JSON)"),
         typer.echo(f"plot -> {plot}")
 
 
+@app.command()
+def bench(quick: bool = typer.Option(False, "--quick", help="small sizes: a few minutes on 2 cores"),
+          out: Path = typer.Option(Path("benchmarks-report/benchmarks.md"), "--out", help="report (.md)"),
+          scripts: Path = typer.Option(None, "--scripts", help="benchmarks/ folder (default: ./benchmarks)")):
+    """Run the benchmarks and write one report with its plots (every figure from this run)."""
+    from . import bench as benching
+
+    if out.suffix != ".md":
+        _fail(f"{out}: --out: must end in .md")
+    report = _guard(benching.run_benchmarks, out, quick=quick, scripts=scripts)
+    failed = report.read_text(encoding="utf-8").count("**failed**")
+    typer.echo(f"report -> {report}" + (f" ({failed} benchmark(s) failed)" if failed else ""))
+    if failed:
+        raise typer.Exit(1)
+
+
 def main(argv=None) -> None:
     """Entry point of the ``defectkit`` console script (exit status as documented above)."""
     app(args=argv, prog_name="defectkit")

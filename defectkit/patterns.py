@@ -14,7 +14,7 @@ import numpy as np
 from .capture import GrayPattern, PhasePattern, Screen, UniformPattern
 
 __all__ = ["ScreenResponse", "displayed_value", "screen_radiance", "gray_code", "gray_to_binary",
-           "phase_sequence"]
+           "phase_sequence", "pixel_aperture"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,11 +115,29 @@ def displayed_value(entry, screen_xy, *, pixelated: bool = False) -> np.ndarray:
     raise TypeError(f"unknown pattern entry {entry!r}")
 
 
-def screen_radiance(sequence, screen_xy, response: ScreenResponse, *, pixelated: bool = False) -> np.ndarray:
+def pixel_aperture(screen_xy, fill_factor: float) -> np.ndarray:
+    """1 where a screen point lies on a pixel's emitting area, 0 in the gaps between.
+
+    A square aperture of area ``fill_factor`` (0 < f <= 1) centred on every pixel centre.
+    """
+    xy = np.asarray(screen_xy, dtype=np.float64)
+    half = 0.5 * np.sqrt(fill_factor)
+    fx = xy[..., 0] - np.floor(xy[..., 0] + 0.5)
+    fy = xy[..., 1] - np.floor(xy[..., 1] + 0.5)
+    return ((np.abs(fx) <= half) & (np.abs(fy) <= half)).astype(np.float64)
+
+
+def screen_radiance(sequence, screen_xy, response: ScreenResponse, *, pixelated: bool = False,
+                    fill_factor: float | None = None) -> np.ndarray:
     """Relative radiance ``r(v)`` emitted toward each camera pixel, ``(F, H, W)``.
 
     ``screen_xy`` is what each camera pixel sees by reflection, ``(H, W, 2)`` screen px.
+    With ``fill_factor`` the screen holds each pixel's value over its emitting aperture
+    and is dark between apertures (implies ``pixelated``).
     """
+    if fill_factor is not None and fill_factor < 1.0:
+        ap = pixel_aperture(screen_xy, fill_factor)
+        return np.stack([response(displayed_value(e, screen_xy, pixelated=True)) * ap for e in sequence])
     return np.stack([response(displayed_value(e, screen_xy, pixelated=pixelated)) for e in sequence])
 
 

@@ -66,8 +66,9 @@ def capture_from_screen_xy(screen_xy, sequence, *, camera: dict, screen: dict, s
     })
     response = ScreenResponse.from_screen(meta.screen)
     irr = np.zeros((len(sequence),) + samples.shape[1:3])
+    ff = meta.screen.fill_factor
     for s in samples:
-        r = screen_radiance(meta.sequence, s, response, pixelated=pixelated)
+        r = screen_radiance(meta.sequence, s, response, pixelated=pixelated, fill_factor=ff)
         irr += np.nan_to_num(r, nan=0.0)
     irr /= len(samples)
     irr = irr * np.asarray(albedo, dtype=np.float64) + np.asarray(ambient, dtype=np.float64)

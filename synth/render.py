@@ -123,6 +123,9 @@ def render(scene: Scene, renderer: str = "auto", *, rng=None, variant: str | Non
     """
     if renderer not in RENDERERS:
         raise InputError("renderer", "", f"unknown renderer {renderer!r}; choose one of {', '.join(RENDERERS)}")
+    if scene.screen.fill_factor is not None and scene.screen.fill_factor < 1 and choose_renderer(scene)[0] == "mitsuba":
+        raise InputError("scene", "screen.fill_factor", "is modelled by the exact renderer only (a mirror through "
+                                                        "a pinhole); Mitsuba's screen is a continuous emitter")
     auto, why = choose_renderer(scene)
     if renderer == "auto":
         renderer = auto

@@ -261,3 +261,23 @@ def test_dask_local_cluster(tmp_path):
     h1 = [json.loads(x)["sha256"] for x in (out / "manifest.jsonl").read_text().splitlines()]
     h2 = [json.loads(x)["sha256"] for x in (local / "manifest.jsonl").read_text().splitlines()]
     assert h1 == h2
+
+
+def test_screen_fill_factor_darkens_and_still_decodes():
+    """Pixel apertures of 50 % area: the screen emits half as much on average (over a
+    footprint spanning several screen pixels), and the decoder tolerates the pixelation."""
+    full = render(small(sensor=LOWNOISE12, supersample=4))
+    half = render(small(sensor=LOWNOISE12, supersample=4, screen={"fill_factor": 0.5}))
+    from defectkit.patterns import pixel_aperture
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 100, (20000, 2))
+    assert abs(pixel_aperture(pts, 0.5).mean() - 0.5) < 0.02
+    d_full = defectkit.decode(full.capture)
+    d_half = defectkit.decode(half.capture)
+    assert d_half.valid.mean() > 0.9
+    ratio = np.nanmedian(d_half.offset) / np.nanmedian(d_full.offset)
+    assert 0.3 < ratio < 0.7
+    assert np.sqrt(np.nanmean((d_half.screen_xy - half.capture.truth.screen_xy) ** 2)) < 0.5
+    with pytest.raises(defectkit.InputError, match="fill_factor"):
+        render(small(screen={"fill_factor": 0.5}, material={"type": "paint", "diffuse": 0.2}))

@@ -254,6 +254,97 @@ def bench(quick: bool = typer.Option(False, "--quick", help="small sizes: a few 
         raise typer.Exit(1)
 
 
+calibrate_app = typer.Typer(no_args_is_help=True, help="Calibrate a station (writes station files).")
+station_app = typer.Typer(no_args_is_help=True, help="Apply station files to captures.")
+app.add_typer(calibrate_app, name="calibrate")
+app.add_typer(station_app, name="station")
+
+
+def _write_station(out: Path, **blocks) -> None:
+    import json
+
+    if out.suffix != ".json":
+        _fail(f"{out}: --out: must end in .json")
+    doc = {"format": "defectkit.station/1"}
+    if out.exists():
+        from ._validation import load_document
+        from .calibrate import StationFile
+
+        doc = _guard(load_document, out, StationFile).model_dump(exclude_none=True)
+    doc.update({k: v for k, v in blocks.items() if v is not None})
+    tmp = out.with_name(out.name + ".part")
+    tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+    os.replace(tmp, out)
+
+
+@calibrate_app.command("camera")
+def calibrate_camera_cmd(images: list[Path] = typer.Argument(..., help="images of the calibration board"),
+                         board: Path = typer.Option(..., "--board", help="board spec (JSON)"),
+                         out: Path = typer.Option(Path("station.json"), "--out", help="station file to write or update")):
+    """Camera intrinsics and distortion from board images (OpenCV), into a station file."""
+    from . import calibrate as cal
+
+    spec = _guard(cal.load_board, board)
+    res = _guard(cal.calibrate_camera, images, spec)
+    _write_station(out, camera=res.camera_block())
+    typer.echo(f"camera from {len(res.used)} images (board not found in {len(res.rejected)}): "
+               f"RMS reprojection {res.rms_px:.3f} px, fx {res.K[0, 0]:.2f} ± {res.std['fx']:.2f} px -> {out}")
+
+
+@calibrate_app.command("screen")
+def calibrate_screen_cmd(captures: list[Path] = typer.Argument(..., help="captures of the screen via a flat mirror in 3+ poses"),
+                         out: Path = typer.Option(Path("station.json"), "--out", help="station file to write or update")):
+    """The screen's pose by the flat-mirror method (each capture's screen and prior are the guesses)."""
+    from . import calibrate as cal
+    from . import io
+
+    caps = [_guard(io.read_capture, c) for c in captures]
+    res = _guard(cal.calibrate_screen, caps)
+    _write_station(out, screen=res.screen_block(caps[0].screen))
+    typer.echo(f"screen pose from {len(caps)} mirror poses: residual RMS {res.rms_mm * 1e3:.1f} µm "
+               f"(max {res.max_mm * 1e3:.1f} µm) over {res.n_points} points -> {out}")
+
+
+@calibrate_app.command("prior")
+def calibrate_prior_cmd(capture: Path = typer.Argument(..., help="capture of a flat reference part (calibrated screen)"),
+                        out: Path = typer.Option(Path("station.json"), "--out", help="station file to write or update")):
+    """The plane of a flat reference part, as the station's prior."""
+    from . import calibrate as cal
+    from . import io
+
+    cap = _guard(io.read_capture, capture)
+    prior = _guard(cal.reference_prior, cap)
+    _write_station(out, prior=prior)
+    typer.echo(f"prior plane through {[round(x, 3) for x in prior['point']]} mm -> {out}")
+
+
+@calibrate_app.command("response")
+def calibrate_response_cmd(capture: Path = typer.Argument(..., help="capture with uniform frames at several levels"),
+                           out: Path = typer.Option(Path("station.json"), "--out", help="station file to write or update")):
+    """The screen's response (displayed level -> radiance) from uniform frames."""
+    from . import calibrate as cal
+    from . import io
+
+    cap = _guard(io.read_capture, capture)
+    res = _guard(cal.calibrate_response, cap)
+    screen = cap.meta.screen.model_dump(mode="json", exclude_none=True)
+    screen["response"] = res.table
+    screen["gamma"] = round(res.gamma, 4)
+    _write_station(out, screen=screen)
+    typer.echo(f"response at {len(res.table)} levels (gamma fit {res.gamma:.3f}, RMS {res.gamma_rms:.4f}) -> {out}")
+
+
+@station_app.command("apply")
+def station_apply_cmd(station: Path = typer.Argument(..., help="station file"),
+                      capture: Path = typer.Argument(..., help="capture folder"),
+                      out: Path = typer.Option(..., "--out", help="new capture folder (the input is not changed)")):
+    """Write a copy of a capture whose camera, screen and prior come from a station file."""
+    from . import calibrate as cal
+
+    dest = _guard(cal.apply_station, station, capture, out)
+    typer.echo(f"capture with the station's calibration -> {dest}")
+
+
 def main(argv=None) -> None:
     """Entry point of the ``defectkit`` console script (exit status as documented above)."""
     app(args=argv, prog_name="defectkit")

@@ -69,15 +69,10 @@ def field_path(loc, *, skip=()) -> str:
     return "".join(parts)
 
 
-def load_document(path, model, *, source: str | None = None, text: str | None = None, skip=()):
-    """Read a JSON (or, by suffix, YAML) file and validate it with a pydantic ``model``.
-
-    Every failure becomes one :class:`InputError` naming the file and the field.
-    """
+def read_document(path, *, source: str | None = None, text: str | None = None):
+    """Parse a JSON (or, by suffix, YAML) file into Python objects; errors name the file."""
     import json
     from pathlib import Path
-
-    import pydantic
 
     src = source or str(path)
     if text is None:
@@ -91,13 +86,23 @@ def load_document(path, model, *, source: str | None = None, text: str | None = 
         if src.endswith((".yaml", ".yml")):
             import yaml
 
-            doc = yaml.safe_load(text)
-        else:
-            doc = json.loads(text)
+            return yaml.safe_load(text)
+        return json.loads(text)
     except json.JSONDecodeError as exc:
         raise InputError(src, "", f"invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
     except Exception as exc:
         raise InputError(src, "", f"cannot be parsed ({type(exc).__name__}: {exc})") from None
+
+
+def load_document(path, model, *, source: str | None = None, text: str | None = None, skip=()):
+    """Read a JSON (or, by suffix, YAML) file and validate it with a pydantic ``model``.
+
+    Every failure becomes one :class:`InputError` naming the file and the field.
+    """
+    import pydantic
+
+    src = source or str(path)
+    doc = read_document(path, source=src, text=text)
     try:
         return model.model_validate(doc)
     except pydantic.ValidationError as exc:

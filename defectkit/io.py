@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pydantic
 
-from ._errors import CaptureError
-from .capture import Capture, CaptureMeta, Truth
+from ._errors import CaptureError, InputError
+from .capture import FORMAT, Capture, CaptureMeta, Truth
 
 __all__ = ["read_capture", "write_capture", "read_capture_meta"]
 
@@ -31,46 +31,30 @@ def _capture_paths(path) -> tuple[Path, Path]:
     return p, p / "capture.json"
 
 
-def _field_of(loc) -> str:
-    parts = []
-    for item in loc:
-        if isinstance(item, int):
-            parts.append(f"[{item}]")
-        elif item in ("phase", "gray", "uniform", "plane", "point"):
-            continue  # discriminator tags of a union say nothing a user can act on
-        else:
-            parts.append(("." if parts else "") + str(item))
-    return "".join(parts)
+_UNION_TAGS = ("phase", "gray", "uniform", "plane", "point")   # say nothing a user can act on
 
 
 def read_capture_meta(json_path, *, text: str | None = None) -> CaptureMeta:
     """Parse and validate ``capture.json``, raising :class:`CaptureError` naming the field."""
+    from ._validation import field_path, read_document
+
     src = str(json_path)
-    if text is None:
-        try:
-            text = Path(json_path).read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise CaptureError(src, "", "no such file") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise CaptureError(src, "", f"cannot be read ({exc})") from None
     try:
-        raw = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise CaptureError(src, "", f"invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+        raw = read_document(json_path, source=src, text=text)
+    except InputError as exc:
+        raise CaptureError(exc.source, exc.field, exc.message) from None
     if not isinstance(raw, dict):
         raise CaptureError(src, "", "must hold a JSON object")
     if "format" not in raw:
-        raise CaptureError(src, "format", f"missing; expected {CaptureMeta.model_fields['format'].annotation.__args__[0]!r}")
+        raise CaptureError(src, "format", f"missing; expected {FORMAT!r}")
     try:
         return CaptureMeta.model_validate(raw)
     except pydantic.ValidationError as exc:
         err = exc.errors()[0]
-        field = _field_of(err["loc"])
-        msg = err["msg"]
-        if msg.startswith("Value error, "):
-            msg = msg[len("Value error, "):]
-        if err["type"] == "union_tag_invalid":
-            msg = f"unknown type {err.get('input', {}).get('type')!r}" if isinstance(err.get("input"), dict) else msg
+        field = field_path(err["loc"], skip=_UNION_TAGS)
+        msg = err["msg"].removeprefix("Value error, ")
+        if err["type"] == "union_tag_invalid" and isinstance(err.get("input"), dict):
+            msg = f"unknown type {err['input'].get('type')!r}"
         if ":" in msg.split(" ")[0] and not field:
             field, msg = msg.split(":", 1)
             msg = msg.strip()

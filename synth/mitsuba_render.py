@@ -87,6 +87,8 @@ def _mesh_grid(scene, frame):
             feats.append(d.radius_mm / (3 if d.type == "inclusion" else 1) / 8)
     for t in scene.textures:
         feats.append(t.scale_mm / 8)
+    if scene.part.shape == "heightmap" and scene.part.heightmap_spacing_mm is not None:
+        feats.append(min(scene.part.heightmap_spacing_mm) / 2)      # two vertices per grid cell
     h = max(min(feats), max(sx, sy) / 1024)
     nx = int(np.ceil(sx / h)) + 1
     ny = int(np.ceil(sy / h)) + 1

@@ -52,8 +52,13 @@ class ScreenSpec(_M):
 
 
 class PartSpec(_M):
-    shape: Literal["plane", "sphere", "cylinder"] = "plane"
+    """Nominal shape: plane, sphere, cylinder, or a free-form ``heightmap`` (a ``.npy`` grid
+    of heights in mm, ``heightmap_spacing_mm`` apart, centred on the part frame)."""
+
+    shape: Literal["plane", "sphere", "cylinder", "heightmap"] = "plane"
     radius_mm: Optional[Pos] = None
+    heightmap: Optional[str] = None
+    heightmap_spacing_mm: Optional[tuple[Pos, Pos]] = None
     concave: bool = False
     axis: Literal["x", "y"] = "y"
     size_mm: tuple[Pos, Pos] = (60.0, 45.0)
@@ -61,8 +66,10 @@ class PartSpec(_M):
 
     @model_validator(mode="after")
     def _radius(self):
-        if self.shape != "plane" and self.radius_mm is None:
+        if self.shape in ("sphere", "cylinder") and self.radius_mm is None:
             raise ValueError(f"radius_mm: a {self.shape} needs its radius")
+        if self.shape == "heightmap" and (self.heightmap is None or self.heightmap_spacing_mm is None):
+            raise ValueError("heightmap: a free-form part needs heightmap (a .npy file) and heightmap_spacing_mm")
         return self
 
 
@@ -186,6 +193,18 @@ class Scene(_M):
             return Plane()
         if p.shape == "sphere":
             return Sphere(p.radius_mm, concave=p.concave)
+        if p.shape == "heightmap":
+            from defectkit._errors import InputError
+
+            from .surfaces import HeightMap
+
+            try:
+                grid = np.load(p.heightmap, allow_pickle=False)
+                return HeightMap(grid, p.heightmap_spacing_mm)
+            except FileNotFoundError:
+                raise InputError(p.heightmap, "", "no such file (part.heightmap)") from None
+            except ValueError as exc:
+                raise InputError(p.heightmap, "", str(exc)) from None
         return Cylinder(p.radius_mm, axis=p.axis, concave=p.concave)
 
     def defect_surfaces(self) -> list:

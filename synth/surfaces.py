@@ -11,7 +11,7 @@ import dataclasses
 
 import numpy as np
 
-__all__ = ["Surface", "Plane", "Sphere", "Cylinder", "Paraboloid", "Saddle", "GaussianDent", "Sum"]
+__all__ = ["Surface", "Plane", "Sphere", "Cylinder", "Paraboloid", "Saddle", "GaussianDent", "Sum", "HeightMap"]
 
 
 class Surface:
@@ -150,3 +150,49 @@ class GaussianDent(Surface):
         dx, dy, e = self._e(x, y)
         k = self.depth_um * 1e-3 * e / self.sigma_mm ** 2
         return k * dx, k * dy
+
+
+class HeightMap(Surface):
+    """A free-form part: heights on a regular grid (mm), bicubic-spline interpolated.
+
+    The gradient is the spline's own derivative, so tracing and mesh normals agree with the
+    heights exactly. Outside the grid the surface continues with its edge values.
+
+    Parameters
+    ----------
+    heights : (ny, nx) array
+        Heights, mm, at part-frame points ``x = x0 + j dx``, ``y = y0 + i dy``.
+    spacing_mm : (dx, dy)
+    origin_mm : (x0, y0), optional
+        Default: the grid centred on the part frame's origin.
+    """
+
+    def __init__(self, heights, spacing_mm, origin_mm=None):
+        from scipy.interpolate import RectBivariateSpline
+
+        h = np.asarray(heights, dtype=np.float64)
+        if h.ndim != 2 or min(h.shape) < 4 or not np.isfinite(h).all():
+            raise ValueError("heights must be a finite 2-D grid of at least 4 x 4")
+        ny, nx = h.shape
+        dx, dy = spacing_mm
+        x0, y0 = origin_mm if origin_mm is not None else (-(nx - 1) * dx / 2, -(ny - 1) * dy / 2)
+        self.x = x0 + dx * np.arange(nx)
+        self.y = y0 + dy * np.arange(ny)
+        self._spl = RectBivariateSpline(self.y, self.x, h, kx=3, ky=3)
+
+    def _clip(self, x, y):
+        x = np.clip(np.asarray(x, float), self.x[0], self.x[-1])
+        y = np.clip(np.asarray(y, float), self.y[0], self.y[-1])
+        return x, y
+
+    def height(self, x, y):
+        x, y = self._clip(x, y)
+        return self._spl.ev(y, x)
+
+    def gradient(self, x, y):
+        xc, yc = self._clip(x, y)
+        inside_x = (np.asarray(x, float) >= self.x[0]) & (np.asarray(x, float) <= self.x[-1])
+        inside_y = (np.asarray(y, float) >= self.y[0]) & (np.asarray(y, float) <= self.y[-1])
+        gx = np.where(inside_x, self._spl.ev(yc, xc, dy=1), 0.0)
+        gy = np.where(inside_y, self._spl.ev(yc, xc, dx=1), 0.0)
+        return gx, gy

@@ -281,3 +281,31 @@ def test_screen_fill_factor_darkens_and_still_decodes():
     assert np.sqrt(np.nanmean((d_half.screen_xy - half.capture.truth.screen_xy) ** 2)) < 0.5
     with pytest.raises(defectkit.InputError, match="fill_factor"):
         render(small(screen={"fill_factor": 0.5}, material={"type": "paint", "diffuse": 0.2}))
+
+
+def test_free_form_height_map_part(tmp_path):
+    """A free-form part from a height grid: truth obeys reflection, heights follow the grid."""
+    y, x = np.mgrid[-30:30.1:0.5, -40:40.1:0.5]
+    grid = 0.02 * np.sin(x / 7.0) * np.cos(y / 9.0) - (x ** 2 + y ** 2) / 6000.0
+    f = tmp_path / "h.npy"
+    np.save(f, grid)
+    sc = small(part={"shape": "heightmap", "heightmap": str(f), "heightmap_spacing_mm": [0.5, 0.5],
+                     "size_mm": [70.0, 50.0]})
+    r = render(sc)
+    t = r.capture.truth
+    n = reflection_normals(t.position, screen_to_camera(r.capture.screen, t.screen_xy))
+    assert np.nanmax(np.linalg.norm(n - t.normal, axis=-1)) <= 1e-9
+    frame = part_frame(r.capture.prior, r.capture.camera)
+    p = frame.to_part(t.position)
+    from scipy.interpolate import RegularGridInterpolator
+
+    lin = RegularGridInterpolator((y[:, 0], x[0]), grid)(np.stack([p[..., 1], p[..., 0]], -1).reshape(-1, 2))
+    assert np.nanmax(np.abs(lin.reshape(p.shape[:2]) - p[..., 2])) < 2e-4      # spline vs linear, mm
+    d = defectkit.decode(r.capture)
+    assert d.valid.mean() > 0.95
+    with pytest.raises(defectkit.InputError, match="part: heightmap"):
+        load_scene(text='{"part": {"shape": "heightmap"}}', source="s.json")
+    missing = small(part={"shape": "heightmap", "heightmap": str(tmp_path / "nope.npy"),
+                          "heightmap_spacing_mm": [0.5, 0.5]})
+    with pytest.raises(defectkit.InputError, match="nope.npy"):
+        render(missing)

@@ -228,3 +228,31 @@ def test_reference_prior_recovers_the_plane(tmp_path):
     res = CliRunner().invoke(app, ["calibrate", "prior", str(folder), "--out", str(tmp_path / "st.json")])
     assert res.exit_code == 0, res.output
     assert json.loads((tmp_path / "st.json").read_text())["prior"]["type"] == "plane"
+
+
+def test_charuco_board_path():
+    """ChArUco detection and calibration end to end. The views are OpenCV's board image
+    warped by a homography (resampling costs ~0.3 px RMS), so this checks the path, at
+    0.5 % on the focal length; the exact checkerboard renderer carries the 0.1 % test."""
+    import cv2
+
+    sq, mk, ppm = 10.0, 7.0, 20
+    spec = {"type": "charuco", "squares": [8, 6], "square_mm": sq, "marker_mm": mk, "dictionary": "DICT_5X5_100"}
+    cb = cv2.aruco.CharucoBoard((8, 6), sq, mk, cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_5X5_100))
+    board_img = cb.generateImage((8 * int(sq * ppm), 6 * int(sq * ppm)), marginSize=0)
+    K = np.array([[800, 0, 319.5], [0, 805, 239.5], [0, 0, 1.0]])
+    to_mm = np.array([[1 / ppm, 0, 0.5 / ppm], [0, 1 / ppm, 0.5 / ppm], [0, 0, 1]])
+    rng = np.random.default_rng(3)
+    imgs = []
+    for _ in range(16):
+        R = Rotation.from_euler("xyz", [rng.uniform(-30, 30), rng.uniform(-30, 30), rng.uniform(-20, 20)],
+                                degrees=True).as_matrix()
+        z = rng.uniform(180, 240)
+        c = np.array([rng.uniform(-0.25, 0.25) * z * 0.8, rng.uniform(-0.25, 0.25) * z * 0.6, z])
+        H = K @ np.column_stack([R[:, 0], R[:, 1], c - R @ np.array([40.0, 30.0, 0.0])]) @ to_mm
+        img = cv2.warpPerspective(board_img, H, (640, 480), flags=cv2.INTER_AREA, borderValue=200)
+        imgs.append(np.clip(img + rng.normal(0, 1, img.shape), 0, 255).astype(np.uint8))
+    cal = calibrate_camera(imgs, spec)
+    assert len(cal.used) >= 14
+    assert_allclose(cal.K[[0, 1], [0, 1]], K[[0, 1], [0, 1]], rtol=5e-3, atol=0)
+    assert_allclose(cal.K[[0, 1], [2, 2]], K[[0, 1], [2, 2]], rtol=0, atol=5.0)

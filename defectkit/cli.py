@@ -216,6 +216,8 @@ def demo(out: Path = typer.Option(Path("defectkit-demo"), "--out", help="folder 
     for name, v in results.items():
         typer.echo(f"{name}: {v.verdict}: {v.reason}")
     typer.echo(f"reports -> {out}")
+    if any(v.verdict == "error" for v in results.values()):
+        raise typer.Exit(2)
 
 
 @app.command()

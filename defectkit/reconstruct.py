@@ -231,8 +231,10 @@ def _solve_lsq(gx, gy, mask, spacing, robust=False, robust_iter=6):
     labels, _ = _components(mask)
     lab = labels[mask]
     try:
+        import pyamg  # noqa: F401  (multigrid; without it a direct sparse solve)
+
         system = _EdgeSystem(mask, ex, ey)
-    except ImportError:  # pragma: no cover - pyamg is a declared dependency
+    except ImportError:
         system = None
     wx = wy = None
     z = np.full(mask.shape, np.nan)
@@ -243,7 +245,7 @@ def _solve_lsq(gx, gy, mask, spacing, robust=False, robust_iter=6):
             A = system.matrix(wx, wy)
             # Later IRLS rounds start from the last heights; they need less precision.
             zv = system.solve(A, rhs, x0=zv, tol=1e-10 if (it == 0 or not robust) else 1e-4)
-        else:  # pragma: no cover
+        else:
             from ._fem import solve_pinned
 
             A, _ = _sparse_system(mask, ex, ey, wx, wy)
@@ -383,6 +385,10 @@ def integrate(gx, gy, mask=None, *, method: str = "dct", spacing=(1.0, 1.0), ret
     elif method == "lsq":
         z = _solve_lsq(gx0, gy0, m, sp, robust=robust)
     else:
+        try:
+            import skfem  # noqa: F401
+        except ImportError:
+            raise InputError("method", "", "'fem' needs scikit-fem: pip install 'defectkit[reconstruct]'") from None
         from ._fem import solve_fem
 
         z = solve_fem(gx0, gy0, m, sp, refine=fem_refine)

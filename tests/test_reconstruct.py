@@ -235,3 +235,22 @@ def test_from_capture_heights_and_cli(tmp_path):
         assert set(d.files) >= {"height", "position", "valid"}
     res = CliRunner().invoke(app, ["reconstruct", str(folder), "--out", str(out), "--method", "magic"])
     assert res.exit_code == 2 and "--method" in res.stderr
+
+
+def test_lsq_without_pyamg_falls_back_to_a_direct_solve(monkeypatch):
+    import builtins
+
+    real = builtins.__import__
+
+    def no_pyamg(name, *args, **kwargs):
+        if name == "pyamg" or name.startswith("pyamg."):
+            raise ImportError("pyamg hidden for this test")
+        return real(name, *args, **kwargs)
+
+    z, gx, gy = quadratic()
+    mask = np.ones_like(z, bool)
+    mask[10:20, 10:20] = False
+    with_amg = integrate(gx, gy, mask, method="lsq", spacing=(0.5, 0.5))
+    monkeypatch.setattr(builtins, "__import__", no_pyamg)
+    direct = integrate(gx, gy, mask, method="lsq", spacing=(0.5, 0.5))
+    assert_allclose(direct[mask], with_amg[mask], rtol=0, atol=1e-7)

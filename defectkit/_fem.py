@@ -78,25 +78,35 @@ def solve_pinned(A, b, labels):
     return z
 
 
-def _solve_on(mesh, gxv, gyv):
-    from scipy.sparse.csgraph import connected_components
-    from skfem import Basis, BilinearForm, ElementTriP1, LinearForm
+def poisson_system(basis, field):
+    """Galerkin matrices of ``Laplace f = div q`` with natural boundary, any dimension.
+
+    ``A_ij = ∫ grad phi_i . grad phi_j`` and ``b_i = ∫ q . grad phi_i``, with ``q`` given by
+    its nodal values ``field`` (one array per component).
+    """
+    from skfem import BilinearForm, LinearForm
     from skfem.helpers import dot, grad
 
-    basis = Basis(mesh, ElementTriP1())
-
     @BilinearForm
-    def a(u, v, _):
+    def laplace(u, v, _):
         return dot(grad(u), grad(v))
 
     @LinearForm
-    def rhs(v, w):
-        return w["gx"] * grad(v)[0] + w["gy"] * grad(v)[1]
+    def source(v, w):
+        return sum(w[f"q{i}"] * grad(v)[i] for i in range(len(field)))
 
-    A = a.assemble(basis)
-    b = rhs.assemble(basis, gx=basis.interpolate(gxv), gy=basis.interpolate(gyv))
+    A = laplace.assemble(basis)
+    b = source.assemble(basis, **{f"q{i}": basis.interpolate(c) for i, c in enumerate(field)})
+    return A, b
+
+
+def _solve_on(mesh, gxv, gyv):
+    from scipy.sparse.csgraph import connected_components
+    from skfem import Basis, ElementTriP1
+
+    basis = Basis(mesh, ElementTriP1())
+    A, b = poisson_system(basis, (gxv, gyv))
     return basis, solve_pinned(A, b, connected_components(A, directed=False)[1])
-    return basis, z
 
 
 def solve_fem(gx, gy, mask, spacing, *, refine: int = 0, fraction: float = 0.1):

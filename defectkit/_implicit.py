@@ -68,10 +68,9 @@ def implicit_surface(capture, decoded, *, extent_mm, shape=(33, 25, 9), depth_mm
         Half height of the box along the prior normal, mm.
     """
     from scipy.sparse.csgraph import connected_components
-    from skfem import Basis, BilinearForm, ElementHex1, LinearForm, MeshHex
-    from skfem.helpers import dot, grad
+    from skfem import Basis, ElementHex1, MeshHex
 
-    from ._fem import solve_pinned
+    from ._fem import poisson_system, solve_pinned
     from .geometry import measured_normals, part_frame
 
     frame = frame or part_frame(capture.prior, capture.camera)
@@ -88,18 +87,7 @@ def implicit_surface(capture, decoded, *, extent_mm, shape=(33, 25, 9), depth_mm
         raise InputError(capture.path or "capture", "extent_mm",
                          f"{int(bad.sum())} of {bad.size} grid nodes are not seen by a valid pixel; shrink the box")
     basis = Basis(mesh, ElementHex1())
-
-    @BilinearForm
-    def laplace(u, v, _):
-        return dot(grad(u), grad(v))
-
-    @LinearForm
-    def source(v, w):
-        return w["n0"] * grad(v)[0] + w["n1"] * grad(v)[1] + w["n2"] * grad(v)[2]
-
-    A = laplace.assemble(basis)
-    b = source.assemble(basis, n0=basis.interpolate(nm[:, 0]), n1=basis.interpolate(nm[:, 1]),
-                        n2=basis.interpolate(nm[:, 2]))
+    A, b = poisson_system(basis, (nm[:, 0], nm[:, 1], nm[:, 2]))
     phi_nodes = solve_pinned(A, b, connected_components(A, directed=False)[1])
     # Nodes of init_tensor in grid order.
     ix = np.searchsorted(x, pts_part[:, 0].round(12))

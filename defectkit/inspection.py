@@ -123,10 +123,7 @@ def _motion_px(capture) -> float:
 
 def _health(capture, dec) -> str | None:
     """Why the capture cannot be judged, or None: exposure, focus, motion."""
-    sat = capture.saturation_dn
-    frames = capture.frames
-    valid_any = np.isfinite(dec.reflectance)
-    clipped = np.mean(frames.max(axis=0) >= sat)
+    clipped = np.mean(capture.frames.max(axis=0) >= capture.saturation_dn)
     if clipped > 0.5:
         return f"over-exposed: {100 * clipped:.0f} % of pixels clip"
     if dec.info.get("axes") is None:
@@ -139,7 +136,6 @@ def _health(capture, dec) -> str | None:
         med = np.nanmedian(mod[lit])
         if np.isfinite(med) and med < 0.05:
             return f"out of focus or diffuse: fine fringes lost (B/A {med:.3f})"
-    del valid_any
     if np.mean(dec.reason[lit] == 4) > 0.25:
         return "motion or vibration between frames: fringe orders disagree between periods"
     shift = _motion_px(capture)
@@ -148,13 +144,11 @@ def _health(capture, dec) -> str | None:
     return None
 
 
-def _defect_regions(score_map, thr, tf, fm, nf, model_cls, tile_cls):
+def _defect_regions(thr, tf, fm, nf, tile_cls):
     """Connected regions of tiles above threshold, refined to pixels by the curvature map."""
     from scipy import ndimage
 
-    t = tf.spec.tile_px
     ny, nx = tf.grid
-    s = tf.valid_fraction
     above = (tile_cls["score"] > thr).reshape(ny, nx)
     lab, n = ndimage.label(above, structure=np.ones((3, 3), bool))
     out = []
@@ -323,8 +317,7 @@ def inspect(capture, *, model=None, zones=None, deadline_ms: float | None = None
             return _error(f"not inspectable: only {100 * np.isfinite(smap).mean():.0f} % of the field judged",
                           path, threshold, clock, model_info, prov, smap)
         clock.lap("classify")
-        regions = _defect_regions(smap, threshold, tf, fm, nf, None,
-                                  {"score": np.nan_to_num(score, nan=-np.inf), "cls": cls})
+        regions = _defect_regions(threshold, tf, fm, nf, {"score": np.nan_to_num(score, nan=-np.inf), "cls": cls})
         zlab, zlist = rasterize_zones(zf, capture)
         defects, zone_defects = [], {i: [] for i in range(len(zlist))}
         curv_key = next((k for k in fm.raw if k.startswith("curv_s")), None)

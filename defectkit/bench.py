@@ -28,6 +28,7 @@ BENCHMARKS = {
     "soak.py": ([], ["--n", "50"]),
     "bench_synth.py": ([], ["--sizes", "64", "--errors-only"]),
     "validate_plan.py": ([], []),
+    "bench_needs.py": ([], ["--size", "64"]),
 }
 
 

@@ -19,6 +19,7 @@ import dataclasses
 import numpy as np
 
 from ._errors import InputError
+from ._grid import grid_gradient
 from .capture import Camera, Capture, PlanePrior, PointPrior, Screen
 
 __all__ = [
@@ -296,31 +297,10 @@ def footprint_gradients(slopes, xy_part, mask) -> tuple[np.ndarray, np.ndarray]:
     """
     x = np.where(mask, xy_part[..., 0], np.nan)
     y = np.where(mask, xy_part[..., 1], np.nan)
-    xu, xv = _grid_gradient(x)
-    yu, yv = _grid_gradient(y)
+    xu, xv = grid_gradient(x)
+    yu, yv = grid_gradient(y)
     gu = slopes[..., 0] * xu + slopes[..., 1] * yu
     gv = slopes[..., 0] * xv + slopes[..., 1] * yv
-    return gu, gv
-
-
-def _grid_gradient(f):
-    """Central differences along columns and rows, one-sided at edges and next to NaN."""
-    gu = np.full(f.shape, np.nan)
-    gv = np.full(f.shape, np.nan)
-    if f.shape[1] >= 2:
-        fwd = f[:, 1:] - f[:, :-1]
-        c = 0.5 * (fwd[:, 1:] + fwd[:, :-1])
-        gu[:, 1:-1] = c
-        gu[:, 0] = fwd[:, 0]
-        gu[:, -1] = fwd[:, -1]
-        # Where a central difference hits NaN, fall back to the one-sided one.
-        gu[:, 1:-1] = np.where(np.isnan(c), np.where(np.isnan(fwd[:, 1:]), fwd[:, :-1], fwd[:, 1:]), c)
-    if f.shape[0] >= 2:
-        fwd = f[1:] - f[:-1]
-        c = 0.5 * (fwd[1:] + fwd[:-1])
-        gv[1:-1] = np.where(np.isnan(c), np.where(np.isnan(fwd[1:]), fwd[:-1], fwd[1:]), c)
-        gv[0] = fwd[0]
-        gv[-1] = fwd[-1]
     return gu, gv
 
 

@@ -159,11 +159,7 @@ def _defect_regions(thr, tf, fm, nf, tile_cls):
             break
     if z is None:
         z = next(iter(fm.maps.values()))
-    xy = nf.frame.to_part(nf.position)[..., :2]
-    from .features._utils import grid_jacobian
-
-    inv = grid_jacobian(np.where(nf.valid[..., None], xy, np.nan))
-    px_area_mm2 = 1.0 / np.abs(inv[..., 0, 0] * inv[..., 1, 1] - inv[..., 0, 1] * inv[..., 1, 0])
+    px_area_mm2 = _pixel_area(nf)
     for k in range(1, n + 1):
         tiles = np.flatnonzero(lab.ravel() == k)
         region = np.zeros(nf.valid.shape, bool)
@@ -377,11 +373,11 @@ def inspect(capture, *, model=None, zones=None, deadline_ms: float | None = None
 
 
 def _pixel_area(nf):
-    from .features._utils import grid_jacobian
+    """Each valid pixel's footprint on the part, mm²."""
+    from ._grid import grid_jacobian, pixel_area_mm2
 
     xy = nf.frame.to_part(nf.position)[..., :2]
-    inv = grid_jacobian(np.where(nf.valid[..., None], xy, np.nan))
-    return 1.0 / np.abs(inv[..., 0, 0] * inv[..., 1, 1] - inv[..., 0, 1] * inv[..., 1, 0])
+    return pixel_area_mm2(grid_jacobian(np.where(nf.valid[..., None], xy, np.nan)))
 
 
 def _error(reason, path, threshold, clock, model_info, prov, smap=None) -> Verdict:

@@ -1,12 +1,14 @@
-"""Shared helpers of the feature extractors: masked smoothing, grid derivatives, tiling."""
+"""Shared helpers of the feature extractors: masked smoothing, tiling; grid derivatives
+come from ``defectkit._grid``."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from defectkit._errors import InputError
+from defectkit._grid import grid_gradient, grid_jacobian, px_per_mm
 
-__all__ = ["masked_gaussian", "grid_jacobian", "tile_index", "check_field"]
+__all__ = ["masked_gaussian", "grid_gradient", "grid_jacobian", "px_per_mm", "tile_index", "check_field"]
 
 
 def check_field(image, mask=None, *, name="image"):
@@ -67,38 +69,6 @@ def masked_gaussian(image, mask, sigma_px: float):
     with np.errstate(invalid="ignore", divide="ignore"):
         out = s / ww
     return np.where(mask & (ww > 1e-12), out, np.nan)
-
-
-def _diff(f, axis):
-    """Central differences, one-sided at edges and next to NaN."""
-    f = np.moveaxis(f, axis, -1)
-    out = np.full(f.shape, np.nan)
-    if f.shape[-1] >= 2:
-        fwd = f[..., 1:] - f[..., :-1]
-        c = 0.5 * (fwd[..., 1:] + fwd[..., :-1])
-        out[..., 1:-1] = np.where(np.isnan(c), np.where(np.isnan(fwd[..., 1:]), fwd[..., :-1], fwd[..., 1:]), c)
-        out[..., 0] = fwd[..., 0]
-        out[..., -1] = fwd[..., -1]
-    return np.moveaxis(out, -1, axis)
-
-
-def grid_gradient(f):
-    """``(df/du, df/dv)``: derivatives along columns and rows, per pixel."""
-    return _diff(f, 1), _diff(f, 0)
-
-
-def grid_jacobian(xy):
-    """Inverse Jacobian of the pixel grid -> part-frame map, for the chain rule.
-
-    ``xy`` (H, W, 2) part coordinates of every pixel (mm). Returns ``inv`` (H, W, 2, 2) with
-    ``[f_x, f_y] = [f_u, f_v] @ inv``, so derivatives respect each pixel's true footprint.
-    """
-    xu, xv = grid_gradient(xy[..., 0])
-    yu, yv = grid_gradient(xy[..., 1])
-    det = xu * yv - xv * yu
-    with np.errstate(invalid="ignore", divide="ignore"):
-        inv = np.stack([np.stack([yv / det, -yu / det], -1), np.stack([-xv / det, xu / det], -1)], -2)
-    return inv
 
 
 def tile_index(shape, tile: int):

@@ -16,7 +16,7 @@ import dataclasses
 
 import numpy as np
 
-from ._utils import check_field, grid_gradient, grid_jacobian, masked_gaussian
+from ._utils import check_field, grid_gradient, grid_jacobian, masked_gaussian, px_per_mm
 
 __all__ = ["Curvature", "curvature", "curvature_scales"]
 
@@ -77,9 +77,8 @@ def curvature(slopes, *, xy=None, spacing=None, mask=None, sigma_mm: float = 0.0
     inv = grid_jacobian(np.where(m[..., None], xy, np.nan)) if jacobian is None else jacobian
     sig_px = 0.0
     if sigma_mm > 0:
-        det = np.abs(inv[..., 0, 0] * inv[..., 1, 1] - inv[..., 0, 1] * inv[..., 1, 0])
-        px_per_mm = np.sqrt(np.nanmedian(det)) if np.isfinite(det).any() else np.nan
-        sig_px = float(sigma_mm * px_per_mm) if np.isfinite(px_per_mm) else 0.0
+        density = px_per_mm(inv)
+        sig_px = float(sigma_mm * density) if np.isfinite(density) else 0.0
     p = masked_gaussian(p, m, sig_px)
     q = masked_gaussian(q, m, sig_px)
     pu, pv = grid_gradient(p)

@@ -7,7 +7,7 @@ import dataclasses
 
 import numpy as np
 
-from ._utils import check_field, grid_jacobian, masked_gaussian
+from ._utils import check_field, grid_jacobian, masked_gaussian, px_per_mm
 
 __all__ = ["Inclination", "inclination"]
 
@@ -34,13 +34,6 @@ class Inclination:
     deviation_magnitude: np.ndarray
 
 
-def _px_per_mm(xy, mask, inv=None):
-    inv = grid_jacobian(np.where(mask[..., None], xy, np.nan)) if inv is None else inv
-    det = np.abs(inv[..., 0, 0] * inv[..., 1, 1] - inv[..., 0, 1] * inv[..., 1, 0])
-    v = np.sqrt(np.nanmedian(det)) if np.isfinite(det).any() else np.nan
-    return float(v) if np.isfinite(v) else 1.0
-
-
 def inclination(slopes, *, xy=None, mask=None, highpass_mm: float = 2.0, jacobian=None) -> Inclination:
     """Slopes, inclination and the local deviation (a band separated at ``highpass_mm``).
 
@@ -59,7 +52,13 @@ def inclination(slopes, *, xy=None, mask=None, highpass_mm: float = 2.0, jacobia
     p, m = check_field(s[..., 0], mask, name="slopes")
     q, mq = check_field(s[..., 1], mask, name="slopes")
     m &= mq
-    scale = _px_per_mm(np.asarray(xy, dtype=np.float64), m, jacobian) if xy is not None else 1.0
+    scale = 1.0
+    if xy is not None:
+        inv = jacobian
+        if inv is None:
+            inv = grid_jacobian(np.where(m[..., None], np.asarray(xy, dtype=np.float64), np.nan))
+        density = px_per_mm(inv)
+        scale = density if np.isfinite(density) else 1.0
     sig = highpass_mm * scale
     dp = p - masked_gaussian(p, m, sig)
     dq = q - masked_gaussian(q, m, sig)

@@ -353,7 +353,7 @@ def _fit_nonlinear(X, shifts, response, theta, A, B, clipped, iterations, var_li
             g = response(v)
             dg = response.derivative(v) * (-0.5 * np.sin(phi))
             r = xb - (a + b * g)
-            j0, j1, j2 = np.ones_like(g), g, b * dg
+            j1, j2 = g, b * dg          # d/da is 1: its terms are the plain weight sums
             m00 = np.sum(w, axis=0) * (1 + lam)
             m01 = np.sum(w * j1, axis=0)
             m02 = np.sum(w * j2, axis=0)
@@ -781,13 +781,14 @@ def _judge_block(plans, fits, flat, uniform, sigma, mean, *, out, black, min_snr
         gray_spans = plan.gray is not None and _gray_span(plan.gray) >= S
         phase_spans = bool(phases) and phases[0][0] >= S
         if plan.gray is not None and (gray_spans or not phase_spans):
-            c_ref, s_ref = _gray_reference(plan.gray, flat, uniform, sigma)
+            code = _gray_decode(plan.gray, flat, uniform, sigma)
+            c_ref, s_ref = _gray_reference(code)
             if not gray_spans:
                 flag(np.ones(P, dtype=bool), AMBIGUOUS)
             if phases:
                 p0 = phases[0][0]
                 f0 = fits[(axis, p0)]
-                c0, s0, bad = _gray_to_phase(plan.gray, flat, uniform, c_ref, f0, p0, sigma, z_order)
+                c0, s0, bad = _gray_to_phase(code, f0, p0, sigma, z_order)
                 flag(bad, ORDER)
                 phases = phases[1:]
                 c_ref, s_ref = c0, s0
@@ -878,14 +879,21 @@ def _gray_span(gray) -> float:
     return gray["stripe"] * 2 ** bits[0] * 2 ** len(bits)
 
 
-def _gray_reference(gray, flat, uniform, sigma):
+def _gray_decode(gray, flat, uniform, sigma):
+    """Bits present, their margins, the code index and the effective stripe, once per block."""
     bits, margins = _gray_margins(gray, flat, uniform, sigma)
     k, s_eff = _gray_code_index(bits, margins, gray["stripe"])
+    return bits, margins, k, s_eff
+
+
+def _gray_reference(code):
+    """Stripe centres and their uniform-distribution standard deviation, screen px."""
+    _, _, k, s_eff = code
     c = (k + 0.5) * s_eff
     return c, np.full(c.shape, s_eff / math.sqrt(12.0))
 
 
-def _gray_to_phase(gray, flat, uniform, c_ref, f0, p0, sigma, z_order):
+def _gray_to_phase(code, f0, p0, sigma, z_order):
     """Unwrap the coarsest phase period from the Gray code.
 
     Stripes of at most half the period: rounding from the stripe centre (the error bound
@@ -894,11 +902,11 @@ def _gray_to_phase(gray, flat, uniform, c_ref, f0, p0, sigma, z_order):
     the period; near a wrap the boundary whose flipping bit is weaker is the one the pixel
     is at, and the phase picks the side.
     """
-    bits, margins = _gray_margins(gray, flat, uniform, sigma)
-    k, s_eff = _gray_code_index(bits, margins, gray["stripe"])
+    bits, margins, k, s_eff = code
+    c_ref = (k + 0.5) * s_eff
     s0 = np.sqrt(f0.var_unit) * sigma * p0 / _TWO_PI
     cw = f0.phase * p0 / _TWO_PI
-    bad = np.zeros(flat.shape[1], dtype=bool)
+    bad = np.zeros(k.size, dtype=bool)
     if s_eff <= p0 / 2.0 * (1 + 1e-9):
         m = np.rint((c_ref - cw) / p0)
         c = cw + m * p0
@@ -929,4 +937,4 @@ def _gray_to_phase(gray, flat, uniform, c_ref, f0, p0, sigma, z_order):
         m = np.where(near_right & weakL, k - 1, m)
         return cw + m * p0, s0, bad
     bad[:] = True
-    return np.full(flat.shape[1], np.nan), s0, bad
+    return np.full(k.size, np.nan), s0, bad

@@ -199,8 +199,15 @@ class _EdgeSystem:
         A = sp.csr_matrix((data, self._pattern.indices, self._pattern.indptr), shape=(self.n, self.n))
         return A
 
-    def solve(self, A, b, x0=None, tol=1e-10):
-        import pyamg
+    def solve(self, A, b, labels, x0=None, tol=1e-10):
+        """Solve ``A z = b`` on each connected piece (``labels``), up to its constant."""
+        try:
+            import pyamg
+        except ImportError:
+            # Without multigrid: a direct solve with one node pinned per piece.
+            from ._fem import solve_pinned
+
+            return solve_pinned(A, b, labels)
         import scipy.sparse as sp
 
         # Classical (Ruge-Stuben) AMG: ~15 CG iterations at 1 MP where smoothed
@@ -230,26 +237,14 @@ def _solve_lsq(gx, gy, mask, spacing, robust=False, robust_iter=6):
     ex, ey = _edges(mask)
     labels, _ = _components(mask)
     lab = labels[mask]
-    try:
-        import pyamg  # noqa: F401  (multigrid; without it a direct sparse solve)
-
-        system = _EdgeSystem(mask, ex, ey)
-    except ImportError:
-        system = None
+    system = _EdgeSystem(mask, ex, ey)
     wx = wy = None
     z = np.full(mask.shape, np.nan)
     zv = None
     for it in range(robust_iter if robust else 1):
         rhs = _divergence(bx if wx is None else wx * bx, by if wy is None else wy * by, ex, ey, mask.shape)[mask]
-        if system is not None:
-            A = system.matrix(wx, wy)
-            # Later IRLS rounds start from the last heights; they need less precision.
-            zv = system.solve(A, rhs, x0=zv, tol=1e-10 if (it == 0 or not robust) else 1e-4)
-        else:
-            from ._fem import solve_pinned
-
-            A, _ = _sparse_system(mask, ex, ey, wx, wy)
-            zv = solve_pinned(A, rhs, lab)
+        # Later IRLS rounds start from the last heights; they need less precision.
+        zv = system.solve(system.matrix(wx, wy), rhs, lab, x0=zv, tol=1e-10 if (it == 0 or not robust) else 1e-4)
         zv = _zero_mean_per_component(zv, lab)
         z = np.full(mask.shape, np.nan)
         z[mask] = zv
@@ -274,25 +269,6 @@ def _solve_lsq(gx, gy, mask, spacing, robust=False, robust_iter=6):
             else:
                 wx, wy = nwx, nwy
     return z
-
-
-def _sparse_system(mask, ex, ey, wx=None, wy=None):
-    """Weighted masked Laplacian as a sparse matrix (the fallback without pyamg)."""
-    import scipy.sparse as sp
-
-    H, W = mask.shape
-    idx = -np.ones((H, W), dtype=np.int64)
-    idx[mask] = np.arange(int(mask.sum()))
-    rows, cols, vals = [], [], []
-    for e, w, (a, b) in ((ex, wx, (idx[:, :-1], idx[:, 1:])), (ey, wy, (idx[:-1, :], idx[1:, :]))):
-        i, j = a[e], b[e]
-        ww = np.ones(i.size) if w is None else w[e]
-        rows += [i, j, i, j]
-        cols += [i, j, j, i]
-        vals += [ww, ww, -ww, -ww]
-    n = int(mask.sum())
-    A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
-    return A, idx
 
 
 # ----------------------------------------------------------------------------- public

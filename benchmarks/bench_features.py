@@ -15,7 +15,6 @@ Run: ``python benchmarks/bench_features.py [--size 1024]``.
 from __future__ import annotations
 
 import argparse
-import time
 import warnings
 
 import numpy as np

@@ -65,8 +65,6 @@ def renderers(n):
 
 
 def periods(n):
-    from defectkit.sensor import Sensor  # noqa: F401  (the scene's sensor is the EMVA model)
-
     sc = _scene(n, sensor={"bit_depth": 8, "full_well_dn": 200.0, "read_noise_dn": 1.0},
                 sequence={"periods_px": [2048, 512, 128, 32], "steps": 4})
     cap = render(sc).capture

@@ -15,7 +15,6 @@ Run: ``python benchmarks/bench_reconstruct.py [--size 1024] [--data ../shared/da
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import numpy as np

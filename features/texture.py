@@ -102,7 +102,7 @@ def glcm_properties(P, props=GLCM_PROPERTIES) -> dict:
     Formulas as ``skimage.feature.graycoprops``; a constant tile (zero variance) has
     correlation 1, as there; a tile without pairs has all properties 0 (correlation 1).
     """
-    n, L = P.shape[0], P.shape[1]
+    L = P.shape[1]
     I, J = np.ogrid[0:L, 0:L]
     I = I[None, :, :, None, None].astype(np.float64)
     J = J[None, :, :, None, None].astype(np.float64)

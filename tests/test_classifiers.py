@@ -83,9 +83,6 @@ def test_onnx_agrees_with_scikit_learn(trained):
     # Rebuild the scikit-learn side: the same training run, deterministic.
     m2 = training.train(ds, tmp / "model2", progress=False)
     assert json.loads((m2 / "model.json").read_text())["onnx_sha256"] == model.card.onnx_sha256
-    import onnxruntime  # noqa: F401  (the ONNX path is what stations run)
-    from sklearn.calibration import CalibratedClassifierCV  # noqa: F401
-
     # Parity against scikit-learn on the exported pipeline itself.
     est = _refit_pipeline(ds, model.card)
     s_skl = 1.0 - est.predict_proba(X)[:, 0]

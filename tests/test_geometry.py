@@ -189,12 +189,12 @@ def test_two_view_disparity_finds_the_surface():
                                            "pose": Pose(R=Rc.tolist(), t=tc.tolist()).model_dump()})
         cap = defectkit.Capture(frames=np.zeros((1, 48, 64), np.uint8), meta=meta)
         views.append((cap, exact_decoded(t), t, frame))
-    (c1, d1, t1, f1), v2 = views[0], views[1]
+    (c1, d1, t1, _), v2 = views[0], views[1]
     pix = np.array([[32.0, 24.0], [20.0, 30.0], [44.0, 18.0]])
     true_world = []
     for u, v in pix:
         p = t1.position[int(v), int(u)]
-        true_world.append(c1.meta.pose and (np.array(c1.meta.pose.R) @ p + np.array(c1.meta.pose.t)))
+        true_world.append(np.array(c1.meta.pose.R) @ p + np.array(c1.meta.pose.t))
     depths = np.linspace(480.0, 520.0, 81)
     pts, disp = two_view_surface((c1, d1), (v2[0], v2[1]), pix, depths)
     assert np.all(np.nanmin(disp, axis=1) < 1e-3)

@@ -9,7 +9,7 @@ from scipy.interpolate import griddata
 import defectkit
 from defectkit import reconstruct
 from defectkit.capture import Camera, PlanePrior, Pose
-from defectkit.geometry import PartFrame, normals_from_decoded, part_frame
+from defectkit.geometry import normals_from_decoded, part_frame
 from defectkit.patterns import phase_sequence
 from defectkit.sensor import Sensor
 from defectkit.synth.analytic import render_mirror

@@ -235,8 +235,6 @@ def test_thin_lens_defocus_lowers_fine_fringes_more():
 @pytest.mark.parametrize("material", [{"type": "paint", "diffuse": 0.2},
                                       {"type": "rough_conductor", "alpha": 0.001}])
 def test_mitsuba_materials_decode(material):
-    from defectkit.synth.dataset import sample_scene  # noqa: F401  (same exposure rule as datasets)
-
     gain = 1.0 / (0.04 + 0.16 * 0.2) if material["type"] == "paint" else 1.0
     sc = small(material=material, spp=16, sensor={"bit_depth": 8, "full_well_dn": 200.0 * gain, "read_noise_dn": 0.8})
     r = render(sc)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import defectkit
-from defectkit.features import FeatureSpec, extract, feature_maps
+from defectkit.features import FeatureSpec, extract
 from defectkit.geometry import normals_from_decoded
 from defectkit.patterns import phase_sequence
 from defectkit.reconstruct import integrate

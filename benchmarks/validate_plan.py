@@ -12,7 +12,7 @@ import numpy as np
 
 import defectkit
 from defectkit.decoding import _plan, fit_phase
-from defectkit.geometry import normals_from_decoded
+from defectkit.geometry import normals_from_decoded, slopes_from_normals
 from defectkit.plan import plan
 from defectkit.synth import render
 
@@ -29,7 +29,7 @@ for d, periods, steps, fw, read, r_ap, period in tp.STATIONS:
     dec = defectkit.decode(cap)
     nf = normals_from_decoded(cap, dec)
     nt = nf.frame.vectors_to_part(cap.truth.normal)
-    s_true = np.stack([-nt[..., 0] / nt[..., 2], -nt[..., 1] / nt[..., 2]], -1)
+    s_true = slopes_from_normals(nt)
     meas = np.sqrt(np.mean((nf.slopes - s_true)[nf.valid] ** 2, axis=0)) * 1e6
     p = plan(st)
     sc2, st2 = tp._pair(d, [2048, period], 4, 40000.0, 0.0, aperture_radius=r_ap, w=64, h=48, axes=("x",))

@@ -26,6 +26,8 @@ from sklearn.base import BaseEstimator
 from sklearn.svm import OneClassSVM
 from sklearn.utils.validation import check_is_fitted, validate_data
 
+from defectkit.features.transformers import rbf_distance, squared_distances
+
 __all__ = ["OneClassHomogeneity", "RBFDistance", "TrimmedDistance", "EuclideanDistance"]
 
 
@@ -118,7 +120,7 @@ class _Nearest(_Reference):
 
     def _sq_dist(self, Xs):
         R = self.references_
-        return np.maximum((Xs * Xs).sum(1)[:, None] - 2 * Xs @ R.T + (R * R).sum(1)[None, :], 0.0)
+        return squared_distances(Xs, R)
 
     def _k(self):
         return int(max(1, min(self.n_neighbors, self.references_.shape[0])))
@@ -140,7 +142,7 @@ class RBFDistance(_Nearest):
         d2 = self._sq_dist(Xs)
         k = self._k()
         d2 = np.partition(d2, k - 1, axis=1)[:, :k]
-        return np.sqrt(np.maximum(2.0 - 2.0 * np.exp(-self.gamma_ * d2), 0.0)).mean(axis=1)
+        return rbf_distance(d2, self.gamma_).mean(axis=1)
 
 
 class TrimmedDistance(_Nearest):

@@ -10,7 +10,17 @@ import numpy as np
 from sklearn.base import BaseEstimator, TransformerMixin
 from sklearn.utils.validation import check_is_fitted, validate_data
 
-__all__ = ["RobustZScaler", "FamilySelector", "ReferenceDistance"]
+__all__ = ["RobustZScaler", "FamilySelector", "ReferenceDistance", "squared_distances", "rbf_distance"]
+
+
+def squared_distances(X, R) -> np.ndarray:
+    """Squared Euclidean distances between the rows of ``X`` (n, f) and ``R`` (m, f)."""
+    return np.maximum((X * X).sum(1)[:, None] - 2 * X @ R.T + (R * R).sum(1)[None, :], 0.0)
+
+
+def rbf_distance(d2, gamma) -> np.ndarray:
+    """The distance the RBF kernel induces, ``sqrt(2 - 2 exp(-gamma d^2))``."""
+    return np.sqrt(np.maximum(2.0 - 2.0 * np.exp(-gamma * d2), 0.0))
 
 
 class RobustZScaler(TransformerMixin, BaseEstimator):
@@ -112,8 +122,8 @@ class ReferenceDistance(TransformerMixin, BaseEstimator):
         check_is_fitted(self)
         X = validate_data(self, X, dtype=np.float64, reset=False)
         R = self.references_
-        d2 = np.maximum((X * X).sum(1)[:, None] - 2 * X @ R.T + (R * R).sum(1)[None, :], 0.0)
-        d = np.sqrt(d2) if self.metric == "euclidean" else np.sqrt(np.maximum(2 - 2 * np.exp(-self.gamma_ * d2), 0))
+        d2 = squared_distances(X, R)
+        d = np.sqrt(d2) if self.metric == "euclidean" else rbf_distance(d2, self.gamma_)
         n = d.shape[1]
         k = int(np.floor(self.trim * n))
         if k > 0 and n - 2 * k > 0:

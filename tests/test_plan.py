@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 import defectkit
 from defectkit.cli import app
-from defectkit.geometry import normals_from_decoded
+from defectkit.geometry import normals_from_decoded, slopes_from_normals
 from defectkit.plan import Station, plan, sweep_distance
 from defectkit.synth import Scene, render
 
@@ -50,7 +50,7 @@ def test_predicted_slope_noise_matches_decoded(d, periods, steps, fw, read, _r, 
     dec = defectkit.decode(cap)
     nf = normals_from_decoded(cap, dec)
     n_true = nf.frame.vectors_to_part(cap.truth.normal)
-    s_true = np.stack([-n_true[..., 0] / n_true[..., 2], -n_true[..., 1] / n_true[..., 2]], -1)
+    s_true = slopes_from_normals(n_true)
     measured = np.sqrt(np.mean((nf.slopes - s_true)[nf.valid] ** 2, axis=0)) * 1e6
     p = plan(st)
     assert_allclose(measured, p.sigma_slope_urad, rtol=0.2, atol=0)

@@ -133,7 +133,7 @@ def solve_fem(gx, gy, mask, spacing, *, refine: int = 0, fraction: float = 0.1):
     # Drop vertices no triangle uses (isolated pixels); they get the LSQ value below.
     remap = -np.ones(p.shape[1], dtype=np.int64)
     remap[used] = np.arange(used.size)
-    mesh = MeshTri(p[:, used], remap[t])
+    mesh = MeshTri(np.ascontiguousarray(p[:, used]), np.ascontiguousarray(remap[t]))
     n_orig = used.size
     for _ in range(refine + 1):
         gxv = _bilinear_grid(gx, mesh.p[0], mesh.p[1], spacing)

@@ -320,6 +320,22 @@ def fit_phase(samples, shifts, *, response: ScreenResponse | None = None, clip_l
     return nonlinear
 
 
+def _profile_at(table, phi):
+    """g and dg/dphi at ``phi`` by linear interpolation in ``ScreenResponse.phase_profile``.
+
+    The derivative is the interpolant's own slope, so Gauss-Newton sees a consistent model.
+    The table has a power-of-two number of intervals: the period wraps with a bit mask.
+    """
+    m = len(table) - 1
+    t = phi * (m / _TWO_PI)
+    i = np.floor(t)
+    f = t - i
+    i = i.astype(np.int64) & (m - 1)
+    g0 = table[i]
+    dgi = table[i + 1] - g0
+    return g0 + f * dgi, dgi * (m / _TWO_PI)
+
+
 def _fit_nonlinear(X, shifts, response, theta, A, B, clipped, iterations, var_lin, rss_lin):
     """Gauss-Newton on (a, b, theta) of ``I = a + b g(theta + shift)``, g = r(0.5+0.5cos).
 
@@ -327,6 +343,7 @@ def _fit_nonlinear(X, shifts, response, theta, A, B, clipped, iterations, var_li
     the camera-domain offset and first-harmonic amplitude for B/A, as the linear model does.
     """
     gbar, h1 = response.fringe_profile()
+    table = response.phase_profile()
     P = X.shape[1]
     theta_out = theta.copy()
     var_out = var_lin.copy()
@@ -347,34 +364,41 @@ def _fit_nonlinear(X, shifts, response, theta, A, B, clipped, iterations, var_li
         good = np.isfinite(th) & np.isfinite(a) & np.isfinite(b) & (b > 0)
         th, a, b = np.where(good, th, 0.0), np.where(good, a, 0.0), np.where(good, b, 1.0)
         lam = 1e-9
+        # Iterate only on the pixels still moving: most converge in two or three steps,
+        # so later iterations cost a fraction of the first.
+        act = np.flatnonzero(good)
+        # A step below 1 % of the least noise the phase can have (quantisation alone,
+        # 1/12 DN^2, through the linear fit's variance) changes nothing measurable.
+        tol = np.maximum(0.01 * np.sqrt(np.abs(var_lin[sl]) / 12.0), 1e-9)
+        tol = np.where(np.isfinite(tol), tol, 1e-9)
         for _ in range(iterations):
-            phi = th[None, :] + d
-            v = 0.5 + 0.5 * np.cos(phi)
-            g = response(v)
-            dg = response.derivative(v) * (-0.5 * np.sin(phi))
-            r = xb - (a + b * g)
-            j1, j2 = g, b * dg          # d/da is 1: its terms are the plain weight sums
-            m00 = np.sum(w, axis=0) * (1 + lam)
-            m01 = np.sum(w * j1, axis=0)
-            m02 = np.sum(w * j2, axis=0)
-            m11 = np.sum(w * j1 * j1, axis=0) * (1 + lam)
-            m12 = np.sum(w * j1 * j2, axis=0)
-            m22 = np.sum(w * j2 * j2, axis=0) * (1 + lam)
-            r0 = np.sum(w * r, axis=0)
-            r1 = np.sum(w * j1 * r, axis=0)
-            r2 = np.sum(w * j2 * r, axis=0)
+            if act.size == 0:
+                break
+            xa, wa = xb[:, act], w[:, act]
+            ta, aa, ba = th[act], a[act], b[act]
+            g, dg = _profile_at(table, ta[None, :] + d)
+            r = xa - (aa + ba * g)
+            j1, j2 = g, ba * dg          # d/da is 1: its terms are the plain weight sums
+            wj1, wj2 = wa * j1, wa * j2
+            m00 = np.sum(wa, axis=0) * (1 + lam)
+            m01 = np.sum(wj1, axis=0)
+            m02 = np.sum(wj2, axis=0)
+            m11 = np.sum(wj1 * j1, axis=0) * (1 + lam)
+            m12 = np.sum(wj1 * j2, axis=0)
+            m22 = np.sum(wj2 * j2, axis=0) * (1 + lam)
+            r0 = np.sum(wa * r, axis=0)
+            r1 = np.sum(wj1 * r, axis=0)
+            r2 = np.sum(wj2 * r, axis=0)
             det, (i00, i01, i02, i11, i12, i22) = _inv3_sym(m00, m01, m02, m11, m12, m22)
             da = i00 * r0 + i01 * r1 + i02 * r2
             db = i01 * r0 + i11 * r1 + i12 * r2
             dt = i02 * r0 + i12 * r1 + i22 * r2
             step_ok = np.isfinite(da) & np.isfinite(db) & np.isfinite(dt)
-            a = np.where(step_ok, a + da, a)
-            b = np.where(step_ok, b + db, b)
-            th = np.where(step_ok, th + np.clip(dt, -0.5, 0.5), th)
-        phi = th[None, :] + d
-        v = 0.5 + 0.5 * np.cos(phi)
-        g = response(v)
-        dg = response.derivative(v) * (-0.5 * np.sin(phi))
+            a[act] = np.where(step_ok, aa + da, aa)
+            b[act] = np.where(step_ok, ba + db, ba)
+            th[act] = np.where(step_ok, ta + np.clip(dt, -0.5, 0.5), ta)
+            act = act[step_ok & (np.abs(dt) > tol[act])]
+        g, dg = _profile_at(table, th[None, :] + d)
         r = w * (xb - (a + b * g))
         j1, j2 = g, b * dg
         m00, m01, m02 = np.sum(w, 0), np.sum(w * j1, 0), np.sum(w * j2, 0)

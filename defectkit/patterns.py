@@ -62,6 +62,22 @@ class ScreenResponse:
         idx = np.clip(np.searchsorted(self.table_v, v, side="right") - 1, 0, len(slopes) - 1)
         return slopes[idx]
 
+    def phase_profile(self, n: int = 8192) -> np.ndarray:
+        """``g(phi) = r(0.5 + 0.5 cos phi)`` at ``phi = 2 pi k / n``, k = 0..n (periodic: g[n] = g[0]).
+
+        Linear interpolation in this table replaces evaluating the response per sample in
+        the Gauss-Newton fit; at n = 8192 it departs from a smooth ``g`` by at most
+        ``(2 pi / n)^2 / 8 max|g''|``, about 1e-7 of the fringe amplitude, and near a
+        response table's knot (a kink of ``g``) by ``(2 pi / n) / 4`` times the slope's
+        jump, about 1e-5 for a 17-entry table: far below 8- to 16-bit quantisation.
+        """
+        if n < 2 or n & (n - 1):
+            raise ValueError("phase_profile: n must be a power of two")
+        phi = np.arange(n + 1) * (2 * np.pi / n)
+        g = self(0.5 + 0.5 * np.cos(phi))
+        g[-1] = g[0]
+        return g
+
     def fringe_profile(self, n: int = 512) -> tuple[float, float]:
         """Mean and first-harmonic amplitude of ``r(0.5 + 0.5 cos phi)`` over one period."""
         phi = np.arange(n) * (2 * np.pi / n)

@@ -301,6 +301,34 @@ def test_response_derivative_matches_finite_difference():
     assert_allclose(r.derivative(v), (r(v + 1e-6) - r(v - 1e-6)) / 2e-6, rtol=1e-5, atol=1e-9)
 
 
+@pytest.mark.parametrize("response, atol", [
+    (ScreenResponse(gamma=2.2), 2e-7),
+    # A table's knots are kinks of g: a chord across one errs by (2 pi / 8192) / 4 times
+    # the slope's jump there.
+    (ScreenResponse(gamma=1.0, table_v=np.linspace(0, 1, 17), table_r=0.02 + 0.98 * np.linspace(0, 1, 17) ** 1.8),
+     2e-5)])
+def test_phase_profile_interpolates_the_response(response, atol):
+    """The Gauss-Newton fit's tabulated g(phi) against the response evaluated directly."""
+    from defectkit.decoding import _profile_at
+
+    phi = np.random.default_rng(0).uniform(-20.0, 20.0, size=(4, 5000))
+    g, dg = _profile_at(response.phase_profile(), phi)
+    v = 0.5 + 0.5 * np.cos(phi)
+    assert_allclose(g, response(v), rtol=0, atol=atol)
+    # The interpolant's slope is a chord: off the true slope by O(2 pi / 8192) of |g''|,
+    # except in the chords that span a table knot (compared elsewhere).
+    h = 2 * np.pi / 8192
+    smooth = np.ones(phi.shape, bool)
+    if response.table_v is not None:
+        def seg(x):
+            return np.searchsorted(response.table_v, 0.5 + 0.5 * np.cos(x))
+        smooth = seg(phi - h) == seg(phi + h)
+        assert smooth.mean() > 0.9
+    assert_allclose(dg[smooth], (response.derivative(v) * (-0.5 * np.sin(phi)))[smooth], rtol=0, atol=2e-3)
+    with pytest.raises(ValueError, match="power of two"):
+        response.phase_profile(1000)
+
+
 def test_uniform_only_sequence_is_refused(make_capture):
     seq = [UniformPattern(type="uniform", level=1.0)] * 3
     with pytest.raises(defectkit.CaptureError, match="sequence"):

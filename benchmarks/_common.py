@@ -1,6 +1,8 @@
 """Helpers shared by the benchmark scripts (not part of the package)."""
 
+import argparse
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -13,3 +15,55 @@ def timed(fn, repeat=1):
         out = fn()
         best = min(best, time.perf_counter() - t0)
     return best, out
+
+
+def add_plot_option(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--plots", type=Path, default=None,
+                    help="folder for the PNG figures (printed as Markdown image links relative to the "
+                         "working directory); none by default")
+
+
+def figure(**kw):
+    """A matplotlib figure on the Agg backend (benchmarks never need a display)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt.subplots(**kw)
+
+
+def save(fig, plots, name, caption):
+    """Write ``plots/name`` and print the Markdown link to it; nothing without ``--plots``."""
+    import matplotlib.pyplot as plt
+
+    if plots is None:
+        plt.close(fig)
+        return
+    plots = Path(plots)
+    plots.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(plots / name, dpi=100)
+    plt.close(fig)
+    print(f"\n![{caption}]({(plots / name).as_posix()})\n")
+
+
+def pareto(points):
+    """Indices of the (cost, error) points no other point beats on both, sorted by cost."""
+    pts = sorted(range(len(points)), key=lambda i: (points[i][0], points[i][1]))
+    front, best = [], np.inf
+    for i in pts:
+        if points[i][1] < best:
+            front.append(i)
+            best = points[i][1]
+    return front
+
+
+def loglog(ax):
+    """Log axes without the crowded minor-tick labels matplotlib puts on short decades."""
+    from matplotlib.ticker import NullFormatter
+
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    ax.yaxis.set_minor_formatter(NullFormatter())

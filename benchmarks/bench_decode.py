@@ -7,10 +7,14 @@ periods, both axes) with 8-bit EMVA noise. Reported, all from one run:
 - their ratio (the goal is decode <= 4 x floor);
 - OpenCV's 3-step PSP (``cv2.structured_light``, spatial unwrapping) on the same image
   size, its time and its RMS phase error at the finest period, beside ours;
-- the decoder's RMS error against the truth and against its own predicted sigma.
+- the decoder's RMS error against the truth and against its own predicted sigma;
+- a sweep at half the size over phase steps, sensor noise and the number of periods:
+  time and RMS error against the analytic noise floor sigma_I sqrt(2/N) / B (sigma_I
+  from the EMVA model at each pixel's noise-free signal, B from the noise-free frames,
+  fused over the periods by inverse variance), with two figures (``--plots``).
 
-Run: ``python benchmarks/bench_decode.py [--size 1024] [--repeat 3]``. Prints a Markdown
-table (for ``docs/benchmarks.md``).
+Run: ``python benchmarks/bench_decode.py [--size 1024] [--repeat 3] [--plots DIR]``.
+Prints Markdown (``defectkit bench`` collects it into ``docs/benchmarks.md``).
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ import platform
 import time
 
 import numpy as np
+
+from _common import add_plot_option, figure, loglog, save  # noqa: E402  (benchmarks/ is the script's folder)
 
 import defectkit
 from defectkit.patterns import phase_sequence
@@ -75,15 +81,72 @@ def opencv_psp(xy, period, sensor, rng):
     return t, best * period / (2 * np.pi)
 
 
+def mirror_xy(n):
+    """A curved mirror: screen coordinates vary non-linearly over the field (1920 x 1080 screen)."""
+    v, u = np.mgrid[0:n, 0:n].astype(np.float64) * (1024.0 / n)
+    return np.stack([60 + 1.75 * u + 40 * np.sin(v / 1024 * 2.0), 40 + 0.95 * v + 3e-5 * (u - 512) ** 2], -1)
+
+
+def analytic_floor(xy, periods, steps, sensor, gamma=1.0):
+    """RMS of sigma_I sqrt(2/N) / B in screen px per axis, fused over periods (inverse variance).
+
+    sigma_I^2 = (signal - black) / e_per_dn + read^2 + 1/12 (shot, read and quantisation
+    noise at the pixel's noise-free mean signal); A and B from the noise-free frames.
+    """
+    n = xy.shape[0]
+    seq = phase_sequence(periods, steps=steps, uniform=False)
+    screen = dict(default_screen((1920, 1080)), gamma=gamma)
+    clean = capture_from_screen_xy(xy, seq, camera=default_camera(n, n), screen=screen,
+                                   sensor=sensor, noise=False).frames.astype(np.float64)
+    sh = np.arange(steps) * 2 * np.pi / steps
+    out = []
+    for a in range(2):
+        inv = 0.0
+        for k, p in enumerate(periods):
+            g = clean[(a * len(periods) + k) * steps:(a * len(periods) + k + 1) * steps]
+            A = g.mean(axis=0)
+            B = 2.0 / steps * np.abs(np.tensordot(np.exp(-1j * sh), g, axes=1))
+            var = np.maximum(A - sensor.black_dn, 0) / (sensor.e_per_dn or np.inf) + sensor.read_noise_dn ** 2 + 1 / 12
+            sig_px = np.sqrt(var) * np.sqrt(2.0 / steps) / B * p / (2 * np.pi)
+            inv = inv + 1.0 / sig_px ** 2
+        out.append(float(np.sqrt(np.mean(1.0 / inv))))
+    return out
+
+
+SWEEP_SENSOR = dict(bit_depth=8, full_well_dn=200.0, black_dn=5.0, e_per_dn=20.0)
+
+
+def sweep(n, repeat):
+    """(label, group, time s, RMS x, floor x) for phase steps, noise and periods."""
+    xy = mirror_xy(n)
+    rows = []
+    p3 = (2048.0, 256.0, 32.0)
+    configs = ([("steps", f"N = {s}", s, 0.8, p3, 1.0) for s in (3, 4, 8, 16)]
+               + [("noise", f"read noise {r:g} DN", 8, r, p3, 1.0) for r in (0.4, 1.6, 3.2)]
+               + [("periods", f"{len(ps)} periods {tuple(int(p) for p in ps)}", 8, 0.8, ps, 1.0)
+                  for ps in ((2048.0, 128.0), (2048.0, 512.0, 128.0, 32.0))]
+               + [("response", "uncorrected gamma 2.2 screen (response model)", 8, 0.8, p3, 2.2)])
+    for group, label, steps, read, periods, gamma in configs:
+        sensor = Sensor(read_noise_dn=read, **SWEEP_SENSOR)
+        seq = phase_sequence(periods, steps=steps, uniform=False)
+        screen = dict(default_screen((1920, 1080)), gamma=gamma)
+        cap = capture_from_screen_xy(xy, seq, camera=default_camera(n, n), screen=screen, sensor=sensor, rng=3)
+        t, dec = best_of(lambda: defectkit.decode(cap), repeat)
+        err = dec.screen_xy[..., 0] - xy[..., 0]
+        rms = float(np.sqrt(np.nanmean(err ** 2))) if dec.valid.any() else float("nan")
+        floor = analytic_floor(xy, periods, steps, sensor, gamma)[0]
+        rows.append((label, group, t, rms, floor, float(dec.valid.mean()), len(seq)))
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=1024)
     ap.add_argument("--repeat", type=int, default=3)
+    add_plot_option(ap)
     args = ap.parse_args(argv)
     n = args.size
-    v, u = np.mgrid[0:n, 0:n].astype(np.float64)
-    # A curved mirror: screen coordinates vary non-linearly over the field (1920 x 1080 screen).
-    xy = np.stack([60 + 1.75 * u + 40 * np.sin(v / n * 2.0), 40 + 0.95 * v + 3e-5 * (u - n / 2) ** 2], -1)
+    xy = mirror_xy(n)
     sensor = Sensor(bit_depth=8, full_well_dn=200.0, black_dn=5.0, e_per_dn=20.0, read_noise_dn=0.8)
     periods = (2048.0, 256.0, 32.0)
     seq = phase_sequence(periods, steps=8, uniform=False)
@@ -94,6 +157,7 @@ def main(argv=None):
 
     t_floor, _ = best_of(lambda: np.sum(frames, axis=0, dtype=np.float32), args.repeat)
     t_floor_copy, _ = best_of(lambda: frames.astype(np.float32).sum(axis=0), args.repeat)
+    defectkit.decode(cap)   # warm-up: first-call costs (imports, allocator) are not decoding
     t_dec, dec = best_of(lambda: defectkit.decode(cap), args.repeat)
     err = dec.screen_xy - xy
     rms = np.sqrt(np.nanmean(err ** 2, axis=(0, 1)))
@@ -127,7 +191,65 @@ def main(argv=None):
           f"{rms_cv:.4f} / - (wrapped phase, period {periods[-1]:g} px) |")
     print(f"| defectkit `fit_phase` on the same 3 frames | {t_fit3:.3f} | {t_fit3 / t_floor:.1f} | {rms3:.4f} / - |")
     print()
-    print(f"valid: {100 * dec.valid.mean():.2f} %; noise model: {dec.info['noise']}")
+    floor = analytic_floor(xy, periods, 8, sensor)
+    print(f"valid: {100 * dec.valid.mean():.2f} %; noise model: {dec.info['noise']}; analytic noise floor "
+          f"{floor[0]:.4f} / {floor[1]:.4f} px\n")
+    print("Reading the table:")
+    print(f"- Decoding costs {t_dec / t_floor_copy:.1f}x reading the stack into float32 and summing it "
+          f"({t_dec:.3f} / {t_floor_copy:.3f} s) and {t_dec / t_floor:.0f}x numpy's fused convert-and-sum.")
+    print(f"- Its RMS error ({rms[0]:.4f} px) is {rms[0] / floor[0]:.2f}x the analytic floor sigma_I sqrt(2/N) / B "
+          f"fused over the periods, and {rms[0] / pred[0]:.2f}x its own predicted sigma_xy.")
+    print(f"- On the same three frames OpenCV's PSP has {rms_cv / rms3:.1f}x our phase error "
+          f"({rms_cv:.3f} against {rms3:.3f} px RMS) and takes {t_cv / t_fit3:.0f}x longer than `fit_phase`; "
+          "OpenCV unwraps spatially, so its coordinates are relative, ours absolute.\n")
+
+    m = max(n // 2, 64)
+    rows = sweep(m, args.repeat)
+    print(f"## Phase steps, noise and periods: error against time and against the noise floor ({m} x {m}, x axis)\n")
+    print("| configuration | frames | time (ms) | RMS error (screen px) | analytic floor (px) | error / floor | valid |")
+    print("|---|---|---|---|---|---|---|")
+    for label, _, t, e, f, v, nfr in rows:
+        print(f"| {label} | {nfr} | {t * 1e3:.1f} | {e:.4f} | {f:.4f} | {e / f:.2f} | {v:.3f} |")
+    ok = [r for r in rows if r[5] > 0.99]
+    ratios = [r[3] / r[4] for r in ok]
+    lin = next(r for r in rows if r[0] == "N = 8")
+    gam = next(r for r in rows if r[1] == "response")
+    print(f"\nAn uncorrected gamma-2.2 screen is decoded by Gauss-Newton on the response model at "
+          f"{gam[2] / lin[2]:.0f}x the time of the linear model with the same frames, to {gam[3] / gam[4]:.2f}x the "
+          "floor computed from the frames' first harmonic.")
+    print(f"\nWhere the capture decodes (valid > 99 %), the error is {min(ratios):.2f}-{max(ratios):.2f}x the "
+          "analytic floor: the decoder is noise-limited, not method-limited."
+          + (" Rows with few valid pixels are period ratios too large to unwrap at that noise: flagged, never "
+             "guessed." if len(ok) < len(rows) else ""))
+    plot(rows, (t_cv * (m / n) ** 2, rms_cv), args.plots)
+
+
+def plot(rows, cv, plots):
+    fig, (a1, a2) = figure(ncols=2, figsize=(10, 4))
+    colours = {"steps": "C0", "noise": "C1", "periods": "C2", "response": "C3"}
+    for label, g, t, e, f, v, _ in rows:
+        if not np.isfinite(e) or v < 0.5:
+            continue
+        a1.scatter(t * 1e3, e, color=colours[g])
+        a1.annotate(label, (t * 1e3, e), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        a2.scatter(f, e, color=colours[g])
+    a1.scatter(cv[0] * 1e3, cv[1], marker="x", color="k")
+    a1.annotate("OpenCV PSP 3-step (time scaled by area)", (cv[0] * 1e3, cv[1]), fontsize=7, xytext=(3, -10),
+                textcoords="offset points")
+    loglog(a1)
+    a1.set_xlabel("decode time (ms)")
+    a1.set_ylabel("RMS error x (screen px)")
+    a1.set_title("error against time")
+    lim = [min(r[4] for r in rows) * 0.7, max(r[4] for r in rows) * 1.5]
+    a2.plot(lim, lim, "k--", lw=0.8, label="error = floor")
+    loglog(a2)
+    a2.set_xlabel("analytic floor sigma_I sqrt(2/N) / B (px)")
+    a2.set_ylabel("measured RMS error (px)")
+    a2.set_title("error against the noise floor")
+    for g, c in colours.items():
+        a2.scatter([], [], color=c, label=g)
+    a2.legend(fontsize=7)
+    save(fig, plots, "decode-error.png", "decode: error against time and against the noise floor")
 
 
 if __name__ == "__main__":

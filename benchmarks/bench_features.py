@@ -133,6 +133,13 @@ def main(argv=None):
     print(f"| LBP histograms, radii {spec.lbp_radii} | {t_lbp:.3f} | {t_lbp_naive:.3f} | {t_lbp_naive / t_lbp:.1f}x |")
     print(f"| GLCM + 7 Haralick properties, {len(spec.glcm_distances)} distances x {len(ang)} angles | "
           f"{t_glcm:.3f} | {t_glcm_naive:.3f} | {t_glcm_naive / t_glcm:.1f}x |")
+    fam_t = {fam: t_m + t_t for fam, t_m, t_t in rows}
+    print(f"\nReading the tables: the full default extraction costs {t_all:.2f} s for the maps and {t_tiles:.2f} s "
+          f"for the tile matrix at {n} x {n}; each family alone costs {min(fam_t.values()):.3f}-"
+          f"{max(fam_t.values()):.3f} s (most: {max(fam_t, key=fam_t.get)}), and a model's spec names only the "
+          f"families it needs. Whole-image LBP and GLCM with one `bincount` per tile grid are "
+          f"{t_lbp_naive / t_lbp:.1f}x and {t_glcm_naive / t_glcm:.1f}x scikit-image called per tile, and equal its "
+          "GLCM values to 1e-12 (test); masks, tile borders and constant tiles are handled in one place.")
 
 
 if __name__ == "__main__":

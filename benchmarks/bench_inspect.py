@@ -5,7 +5,7 @@ and a dent) is rendered with the exact mirror tracer in the run; ``defectkit.ins
 runs with the shipped model. The floor is one pass reading the stack into float32 and
 summing it, measured in the same run.
 
-Run: ``python benchmarks/bench_inspect.py [--size 1024] [--repeat 3]``.
+Run: ``python benchmarks/bench_inspect.py [--size 1024] [--repeat 3] [--plots DIR]``.
 """
 
 from __future__ import annotations
@@ -15,6 +15,8 @@ import time
 
 import numpy as np
 
+from _common import add_plot_option, figure, save  # noqa: E402  (benchmarks/ is the script's folder)
+
 import defectkit
 from defectkit.synth import Scene, render
 
@@ -23,7 +25,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=1024)
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--plot", default=None, help="PNG of the time per stage")
+    add_plot_option(ap)
     args = ap.parse_args(argv)
     n = args.size
     sc = Scene.model_validate({
@@ -40,6 +42,7 @@ def main(argv=None):
     assert cap.frames.shape == (48, n, n)
     floor = min(_t(lambda: np.sum(cap.frames, axis=0, dtype=np.float32)) for _ in range(args.repeat))
     floor_copy = min(_t(lambda: cap.frames.astype(np.float32).sum(axis=0)) for _ in range(args.repeat))
+    defectkit.inspect(cap)    # warm-up: model load and first-call costs are not inline latency
     runs = [defectkit.inspect(cap) for _ in range(args.repeat)]
     best = min(runs, key=lambda v: v.timing_ms["total"])
     print(f"# bench_inspect: {n} x {n}, 48 frames, shipped model (capture rendered in {t_render:.1f} s)\n")
@@ -50,20 +53,18 @@ def main(argv=None):
     print(f"| floor with a float32 copy of the stack | {floor_copy * 1e3:.1f} | {floor_copy / floor:.1f} |")
     for k, v in best.timing_ms.items():
         print(f"| {k} | {v:.1f} | {v / 1e3 / floor:.1f} |")
-    if args.plot:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        stages = [k for k in best.timing_ms if k != "total"]
-        fig, ax = plt.subplots(figsize=(5.5, 3.2))
-        ax.barh(stages, [best.timing_ms[k] / (floor * 1e3) for k in stages])
-        ax.set_xlabel("time per stage / decode floor (same run)")
-        ax.set_title(f"inline inspection, {n} x {n}, 48 frames")
-        fig.tight_layout()
-        fig.savefig(args.plot, dpi=110)
-
+    stages = [k for k in best.timing_ms if k != "total"]
+    top = sorted(stages, key=lambda k: -best.timing_ms[k])[:2]
+    print(f"\nAt {n} x {n} the two costliest stages are {top[0]} ({best.timing_ms[top[0]] / 1e3:.2f} s) and "
+          f"{top[1]} ({best.timing_ms[top[1]] / 1e3:.2f} s); the whole inspection is "
+          f"{best.timing_ms['total'] / 1e3 / floor_copy:.0f}x reading the stack into float32 and summing it. The "
+          "shipped model is trained at its distribution's scale (about 0.3 mm per pixel), so this benchmark "
+          "measures cost, not verdict quality, at other scales.")
+    fig, ax = figure(figsize=(5.5, 3.2))
+    ax.barh(stages, [best.timing_ms[k] / (floor_copy * 1e3) for k in stages])
+    ax.set_xlabel("time per stage / float32 convert-and-sum of the stack (same run)")
+    ax.set_title(f"inline inspection, {n} x {n}, 48 frames", fontsize=9)
+    save(fig, args.plots, "inline-stages.png", "inline latency per stage")
 
 def _t(fn):
     t0 = time.perf_counter()

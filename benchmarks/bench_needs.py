@@ -49,6 +49,7 @@ def renderers(n):
     print("## Renderer: the automatic choice against the full Mitsuba model\n")
     print("| scene | auto picks | why | auto (s) | Mitsuba 64 spp (s) | time saved | screen px difference (RMS) |")
     print("|---|---|---|---|---|---|---|")
+    saved, diffs = [], []
     for name, sc in scenes.items():
         pick, why = choose_renderer(sc)
         ra = render(sc)
@@ -61,7 +62,11 @@ def renderers(n):
         diff = float(np.sqrt(np.mean((da.screen_xy[both] - dm.screen_xy[both]) ** 2)))
         print(f"| {name} | {pick} | {why} | {ra.seconds:.2f} | {rm.seconds:.2f} | {rm.seconds / ra.seconds:.0f}x | "
               f"{diff:.4f} |")
-    print()
+        saved.append(rm.seconds / ra.seconds)
+        diffs.append(diff)
+    print(f"\nThe automatic choice sends every perfect mirror through a pinhole to the exact tracer, "
+          f"{min(saved):.0f}-{max(saved):.0f}x cheaper than Mitsuba at 64 spp and within Mitsuba's own Monte Carlo "
+          f"noise ({min(diffs):.3f}-{max(diffs):.3f} px); roughness, paint and defocus go to Mitsuba.\n")
 
 
 def periods(n):
@@ -71,6 +76,7 @@ def periods(n):
     print("## Decoder: fringe periods used against error and time\n")
     print("| periods used | time (ms) | RMS error vs truth (screen px) | valid |")
     print("|---|---|---|---|")
+    res = {}
     for k in (2, 3, 4):
         best = np.inf
         for _ in range(3):
@@ -81,7 +87,13 @@ def periods(n):
             f"{np.sqrt(np.mean((d.screen_xy[d.valid] - cap.truth.screen_xy[d.valid]) ** 2)):.4f}"
         print(f"| {k} ({', '.join(f'{p:g}' for p in d.info['axes']['x']['periods'])}) | {best * 1e3:.1f} | "
               f"{err} | {d.valid.mean():.3f} |")
-    print()
+        res[k] = (best, d.valid.mean())
+    print(f"\nWith two periods {100 * res[2][1]:.0f} % of the pixels decode (a period ratio of 64 is not unwrapped "
+          f"at this noise: flagged, not guessed); three make {100 * res[3][1]:.0f} % valid; a fourth costs "
+          f"{res[4][0] / res[3][0]:.1f}x the time of three.\n")
+
+
+SHIPPED = "shipped model's spec"
 
 
 def features(n):
@@ -96,7 +108,8 @@ def features(n):
     print("## Features: the full default spec against the shipped model's own spec\n")
     print("| spec | families | features | time (ms) |")
     print("|---|---|---|---|")
-    for name, spec in (("full default FeatureSpec()", FeatureSpec()), ("shipped model's spec", model_spec),
+    times = {}
+    for name, spec in (("full default FeatureSpec()", FeatureSpec()), (SHIPPED, model_spec),
                        ("curvature only", model_spec.model_copy(update={"families": ("curvature",)}))):
         best = np.inf
         for _ in range(3):
@@ -104,7 +117,10 @@ def features(n):
             tf = tile_features(feature_maps(dec, nf, spec=spec), spec=spec)
             best = min(best, time.perf_counter() - t0)
         print(f"| {name} | {', '.join(spec.families)} | {tf.X.shape[1]} | {best * 1e3:.1f} |")
-    print()
+        times[name] = best
+    print(f"\nThe inline path computes only the families the model's spec names: the shipped model names "
+          f"{len(model_spec.families)} of 6; a model trained on curvature alone would cost "
+          f"{times[SHIPPED] / times['curvature only']:.1f}x less per field.\n")
 
 
 def main(argv=None):

@@ -9,7 +9,11 @@ Two parts, one run:
    ``integrate_normals`` (perspective, the recommended default), scored with BiNI's
    metric (median scaling, mean absolute depth error, mm), beside BiNI's published errors.
 
-Run: ``python benchmarks/bench_reconstruct.py [--size 1024] [--data ../shared/data]``.
+3. Queau's analytic vase (orthographic, masked) through ``integrate``: RMS height error.
+
+Every method's error against its time goes into one figure (``--plots``).
+
+Run: ``python benchmarks/bench_reconstruct.py [--size 1024] [--data ../shared/data] [--plots DIR]``.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import timed  # noqa: E402  (benchmarks/ is the script's folder)
+from _common import add_plot_option, figure, loglog, save, timed  # noqa: E402  (benchmarks/ is the script's folder)
 
 from defectkit.reconstruct import integrate, integrate_normals
 
@@ -43,7 +47,9 @@ def part_synthetic(n, repeat):
 
     z, gx, gy, h = synthetic(n)
     ref = z - z.mean()
-    t_dct, _ = timed(lambda: dctn(gx, type=2, norm="ortho", workers=-1), repeat)
+    dctn(gx, type=2, norm="ortho", workers=-1)     # warm-up: FFT planning is not the transform
+    integrate(gx, gy, method="dct", spacing=(h, h))
+    t_dct, _ = timed(lambda: dctn(gx, type=2, norm="ortho", workers=-1), max(repeat, 3))
     rows = [("one 2-D DCT-II (baseline)", t_dct, None)]
     for method, kw in (("dct", {}), ("fc", {}), ("lsq", {}), ("fem", {})):
         if method == "fem" and n > 512:
@@ -63,6 +69,7 @@ def part_synthetic(n, repeat):
         e = "" if err is None else f"{err * 1e3:.4f}"
         print(f"| {name} | {t:.3f} | {t / t_dct:.1f} | {e} |")
     print()
+    return rows
 
 
 def part_convergence():
@@ -109,9 +116,10 @@ def part_diligent(data: Path, methods):
     root = data / "normal-integration" / "bini_diligent"
     if not root.is_dir():
         print(f"(DiLiGenT data not found at {root}; part 2 skipped)")
-        return
+        return {}
     print("## DiLiGenT (perspective `integrate_normals`, BiNI's metric: mean |s est - gt|, mm)\n")
-    print("`lsq` is the default (robust, discontinuity-preserving); `dct` the plain Poisson solve.\n")
+    print("`lsq` is the default (robust, discontinuity-preserving); `lsq-plain` the same least squares without "
+          "robust weights; `dct` the plain Poisson solve; `fc` Frankot-Chellappa; `fem` P1 elements.\n")
     head = " | ".join(f"{m} error (mm) | {m} time (s)" for m in methods)
     print(f"| object | BiNI published (mm) | {head} |")
     print("|---|---|" + "---|---|" * len(methods))
@@ -120,8 +128,8 @@ def part_diligent(data: Path, methods):
         n, mask, K, gt = load_diligent(root / obj)
         cells = []
         for m in methods:
-            robust = m == "lsq"
-            t, depth = timed(lambda: integrate_normals(n, mask, K=K, method=m, robust=robust))
+            method, robust = ("lsq", False) if m == "lsq-plain" else (m, m == "lsq")
+            t, depth = timed(lambda: integrate_normals(n, mask, K=K, method=method, robust=robust))
             e = bini_error(depth, gt, mask)
             totals[m][0] += e
             totals[m][1] += t
@@ -131,6 +139,80 @@ def part_diligent(data: Path, methods):
     cells = " | ".join(f"{totals[m][0] / k:.3f} | {totals[m][1]:.2f} (all nine)" for m in methods)
     print(f"| **mean** | {np.mean(list(BINI_PUBLISHED.values())):.3f} | {cells} |")
     print()
+    return {m: (totals[m][1], totals[m][0] / k) for m in methods}
+
+
+def part_vase(data: Path, methods):
+    import scipy.io as sio
+
+    f = data / "normal-integration" / "queau_vase" / "vase.mat"
+    if not f.is_file():
+        print(f"(vase data not found at {f}; part 3 skipped)")
+        return {}
+    d = sio.loadmat(f)
+    mask = d["mask"] > 0
+    truth = np.where(mask, d["u"], np.nan)
+    print("## Queau's analytic vase (320 x 320, masked, orthographic; RMS height error after removing the mean)\n")
+    print("| method | time (s) | RMS error (px units) | error / height range |")
+    print("|---|---|---|---|")
+    out = {}
+    for m in methods:
+        method, robust = ("lsq", False) if m == "lsq-plain" else (m, m == "lsq")
+        # The file's p = du/drow, q = du/dcol.
+        t, z = timed(lambda: integrate(d["q"], d["p"], mask, method=method, robust=robust), 2)
+        e = z[mask] - (truth[mask] - truth[mask].mean())
+        e -= e.mean()
+        rms = float(np.sqrt(np.mean(e ** 2)))
+        out[m] = (t, rms)
+        print(f"| {m} | {t:.3f} | {rms:.4f} | {rms / np.ptp(truth[mask]):.1e} |")
+    print()
+    return out
+
+
+def plot(synth_rows, n, dili, vase, plots):
+    fig, axes = figure(ncols=3, figsize=(12, 3.8))
+    panels = [(f"synthetic {n} x {n} (RMS µm)", {r[0]: (r[1], r[2] * 1e3) for r in synth_rows if r[2] is not None}),
+              ("DiLiGenT, nine objects (mean abs mm)", dili), ("Queau vase (RMS)", vase)]
+    for ax, (title, pts) in zip(axes, panels):
+        for i, (m, (t, e)) in enumerate(pts.items()):
+            ax.scatter(t, max(e, 1e-9), color=f"C{i}")
+            ax.annotate(m, (t, max(e, 1e-9)), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        loglog(ax)
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("error")
+        ax.set_title(title, fontsize=9)
+    if dili:
+        axes[1].axhline(np.mean(list(BINI_PUBLISHED.values())), color="k", ls="--", lw=0.8)
+        axes[1].annotate("BiNI published (not run here)", (axes[1].get_xlim()[0], np.mean(list(BINI_PUBLISHED.values()))),
+                         fontsize=7, xytext=(3, 3), textcoords="offset points")
+    save(fig, plots, "integrators-error.png", "integrators: error against time")
+
+
+def reading(synth_rows, dili, vase):
+    d = dict((r[0], r) for r in synth_rows)
+    print("Reading the tables:")
+    if "dct" in d:
+        print(f"- The DCT Poisson solve costs {d['dct'][1] / synth_rows[0][1]:.1f}x one 2-D DCT of the same size "
+              "(goal <= 5x); with holes it runs preconditioned CG on the masked problem instead.")
+    if "fc" in d:
+        print(f"- Frankot-Chellappa's periodic continuation costs {d['fc'][2] * 1e3:.1f} µm RMS on this non-periodic "
+              "surface; the other methods reach the discretisation error.")
+    if "lsq" in dili:
+        t, e = dili["lsq"]
+        bini = np.mean(list(BINI_PUBLISHED.values()))
+        print(f"- DiLiGenT: the default `integrate_normals` (robust, discontinuity-preserving sparse LSQ) has a mean "
+              f"error of {e:.3f} mm against BiNI's published {bini:.2f} mm, in {t:.1f} s for all nine objects. BiNI's "
+              "own code was not run here (no copy of it may be fetched); the data README records 23-34 s for it "
+              "on a 2-core machine, so the comparison of time is against that record, not a run beside ours.")
+        others = [f"`{m}` {dili[m][1]:.3f} mm in {dili[m][0]:.1f} s" for m in dili if m != "lsq"]
+        if others:
+            print(f"- Without robust weights the errors are larger ({', '.join(others)}): the objects' depth "
+                  "discontinuities are what the robust weights handle.")
+    if vase:
+        cells = ", ".join(f"`{m}` {vase[m][1]:.4f} in {vase[m][0]:.2f} s" for m in sorted(vase, key=lambda m: vase[m][1]))
+        print(f"- The vase (smooth, masked; RMS error, best first): {cells}. Its slopes are steep at the "
+              "silhouette, where the robust weights discount the worst-integrable edges.")
+    print()
 
 
 def main(argv=None):
@@ -138,11 +220,16 @@ def main(argv=None):
     ap.add_argument("--size", type=int, default=1024)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
-    ap.add_argument("--methods", default="lsq,dct")
+    ap.add_argument("--methods", default="lsq,lsq-plain,dct,fc,fem", help="methods for the public data")
+    add_plot_option(ap)
     args = ap.parse_args(argv)
-    part_synthetic(args.size, args.repeat)
+    methods = args.methods.split(",")
+    rows = part_synthetic(args.size, args.repeat)
     part_convergence()
-    part_diligent(args.data, args.methods.split(","))
+    dili = part_diligent(args.data, methods)
+    vase = part_vase(args.data, methods)
+    reading(rows, dili, vase)
+    plot(rows, args.size, dili, vase, args.plots)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Synthesis cost: seconds per frame for each renderer and material, and Mitsuba samples
 per pixel against the resulting phase noise (speed against error).
 
-Run: ``python benchmarks/bench_synth.py [--sizes 256 512] [--variant llvm_ad_rgb]``.
+Run: ``python benchmarks/bench_synth.py [--sizes 256 512] [--variant llvm_ad_rgb] [--plots DIR]``.
 Phase noise is measured on noise-free 16-bit renders against exact truth, so it is the
 renderer's own error.
 """
@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
+
+from _common import add_plot_option, figure, loglog, save  # noqa: E402  (benchmarks/ is the script's folder)
 
 import defectkit
 from defectkit.synth import Scene, render
@@ -41,12 +43,19 @@ def main(argv=None):
     ap.add_argument("--sizes", type=int, nargs="+", default=[256, 512])
     ap.add_argument("--variant", default=None)
     ap.add_argument("--errors-only", action="store_true", help="only the spp-against-error table")
+    ap.add_argument("--spp", type=int, nargs="+", default=[4, 16, 64])
+    add_plot_option(ap)
     args = ap.parse_args(argv)
     var = args.variant or choose_variant()
     frames = 26   # 4-step x 3 periods x 2 axes + black + white
     print(f"# bench_synth (Mitsuba variant {var}; {frames} frames per capture)\n")
-    print("| size | material | renderer | spp | s / capture | s / frame | ratio to analytic | renders |")
-    print("|---|---|---|---|---|---|---|---|")
+    if not args.errors_only:
+        print("| size | material | renderer | spp | s / capture | s / frame | ratio to analytic | renders |")
+        print("|---|---|---|---|---|---|---|---|")
+    # Warm-up: Dr.Jit compiles each material's kernels on first use; that is not rendering.
+    for mat in MATERIALS.values():
+        render(scene(min(args.sizes), mat, 4), "mitsuba", variant=var)
+    speed = []
     for n in ([] if args.errors_only else args.sizes):
         t_an = None
         for name, mat in MATERIALS.items():
@@ -56,19 +65,52 @@ def main(argv=None):
                     t_an = r.seconds
                 print(f"| {n}² | {name} | {renderer} | {16 if renderer == 'mitsuba' else '-'} | {r.seconds:.2f} | "
                       f"{r.seconds / frames:.3f} | {r.seconds / t_an:.1f} | {r.renders} |")
-    print()
+                speed.append((n, name, renderer, r.seconds / t_an))
+    if speed:
+        print()
+        print("\"renders\" counts Mitsuba images: light transport is linear, so each phase period needs "
+              "three renders (constant, cosine, sine) for any number of shifts; paint renders its coat and its "
+              "diffuse base separately. The exact tracer traces 4 rays per pixel footprint.\n")
     n = min(args.sizes)
     print(f"## Samples per pixel against the renderer's screen-coordinate error ({n}², noise-free sensor)\n")
     print("| material | spp | s / capture | RMS error vs exact truth (screen px) | valid |")
     print("|---|---|---|---|---|")
     r = render(scene(n, MATERIALS["mirror"], 1), "analytic")
     e, v = phase_error_px(r)
+    analytic = (r.seconds, e)
     print(f"| mirror, analytic (4 rays per pixel footprint) | - | {r.seconds:.2f} | {e:.4f} | {v:.3f} |")
+    curves = {}
     for name, mat in MATERIALS.items():
-        for spp in (4, 16, 64):
+        for spp in args.spp:
             r = render(scene(n, mat, spp), "mitsuba", variant=var)
             e, v = phase_error_px(r)
+            curves.setdefault(name, []).append((spp, r.seconds, e, v))
             print(f"| {name} | {spp} | {r.seconds:.2f} | {e:.4f} | {v:.3f} |")
+    print()
+    mir = curves["mirror"]
+    print("Reading the tables:")
+    if speed:
+        ratios = [x[3] for x in speed if x[2] == "mitsuba" and x[1] == "mirror"]
+        print(f"- For a mirror the exact tracer is the full model at {min(ratios):.0f}-{max(ratios):.0f}x less "
+              "cost than Mitsuba at 16 spp.")
+    print(f"- Mitsuba's mirror error falls from {mir[0][2]:.3f} px at {mir[0][0]} spp to {mir[-1][2]:.3f} px at "
+          f"{mir[-1][0]} spp ({mir[-1][1] / mir[0][1]:.1f}x the time); the exact tracer's is {analytic[1]:.4f} px "
+          f"in {analytic[0]:.2f} s, which is why mirrors through a pinhole never go to Mitsuba.")
+    rc = curves["rough conductor (alpha 0.001)"]
+    print(f"- A rough conductor decodes on {100 * rc[0][3]:.0f} % of the pixels at {rc[0][0]} spp and "
+          f"{100 * rc[-1][3]:.0f} % at {rc[-1][0]} spp: its Monte Carlo noise, not the sensor, limits it.\n")
+    fig, ax = figure(figsize=(5.5, 4))
+    for i, (name, pts) in enumerate(curves.items()):
+        ax.plot([p[1] for p in pts], [p[2] for p in pts], "o-", color=f"C{i}", label=f"Mitsuba: {name}")
+        for spp, t, e, _ in pts:
+            ax.annotate(f"{spp} spp", (t, e), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.scatter([analytic[0]], [max(analytic[1], 1e-6)], marker="*", s=120, color="k", label="exact tracer: mirror")
+    loglog(ax)
+    ax.set_xlabel("seconds per capture")
+    ax.set_ylabel("RMS screen-coordinate error (px)")
+    ax.set_title(f"synthesis: error against time ({n}², noise-free sensor)", fontsize=9)
+    ax.legend(fontsize=7)
+    save(fig, args.plots, "synthesis-error.png", "synthesis: renderer and samples per pixel, error against time")
 
 
 if __name__ == "__main__":

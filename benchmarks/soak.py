@@ -48,15 +48,19 @@ def main(argv=None):
         v = defectkit.inspect(caps[k % 10], model=model)
         lat.append(time.perf_counter() - t0)
         verdicts[v.verdict] = verdicts.get(v.verdict, 0) + 1
-        if k == 49:
+        if k == min(49, args.n // 2):
             rss0 = rss_mb()
     rss1 = rss_mb()
     lat = np.array(lat) * 1e3
     print(f"# soak: {args.n} inspections of 128 x 96 captures in one process\n")
-    print("| p50 (ms) | p99 (ms) | max (ms) | RSS after 50 (MB) | RSS at end (MB) | growth (MB) | verdicts |")
+    print("| p50 (ms) | p99 (ms) | max (ms) | RSS after warm-up (MB) | RSS at end (MB) | growth (MB) | verdicts |")
     print("|---|---|---|---|---|---|---|")
     print(f"| {np.percentile(lat, 50):.1f} | {np.percentile(lat, 99):.1f} | {lat.max():.1f} | {rss0:.0f} | "
           f"{rss1:.0f} | {rss1 - rss0:+.1f} | {verdicts} |")
+    expected = {"pass": (args.n + 1) // 2, "fail": args.n // 2}
+    print(f"\nMemory grows {rss1 - rss0:+.1f} MB over the last {args.n - min(50, args.n // 2 + 1)} inspections; 5 good and 5 dented "
+          "captures in turn: " + ("every good one passes and every dented one fails." if verdicts == expected
+                                 else f"verdicts {verdicts} against the expected {expected}."))
 
 
 if __name__ == "__main__":

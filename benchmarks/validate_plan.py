@@ -23,6 +23,7 @@ spec.loader.exec_module(tp)
 print("| screen d (mm) | periods (px) | steps | slope noise predicted (µrad) | measured x / y (µrad) | "
       "B/A finest predicted / measured (pinhole) | aperture (mm) | B/A defocused predicted / measured |")
 print("|---|---|---|---|---|---|---|---|")
+dev_slope, dev_mod = [], []
 for d, periods, steps, fw, read, r_ap, period in tp.STATIONS:
     sc, st = tp._pair(d, periods, steps, fw, read)
     cap = render(sc).capture
@@ -42,6 +43,13 @@ for d, periods, steps, fw, read, r_ap, period in tp.STATIONS:
     f = fit_phase(flat[idx], sh)
     m_def = np.nanmedian(f.amplitude / (f.offset - 100.0))
     p_def = [q["modulation"] for q in plan(st2).per_period if q["period_px"] == period][0]
+    dev_slope += [abs(m / p.sigma_slope_urad - 1) for m in meas]
+    dev_mod += [abs(np.nanmedian(dec.modulation) / p.per_period[-1]["modulation"] - 1), abs(m_def / p_def - 1)]
     print(f"| {d:.0f} | {periods} | {steps} | {p.sigma_slope_urad:.2f} | {meas[0]:.2f} / {meas[1]:.2f} | "
           f"{p.per_period[-1]['modulation']:.3f} / {np.nanmedian(dec.modulation):.3f} | {2 * r_ap:.1f} | "
           f"{p_def:.3f} / {m_def:.3f} |")
+print(f"\nPredictions and decoded synthetic captures agree within {100 * max(dev_slope):.1f} % for slope noise "
+      f"and within {100 * max(dev_mod):.1f} % for modulation (the test's limit is 20 %). The model is the seed's §3 "
+      "geometry: slope noise `p sigma_phi / (4 pi d)` fused over periods, a disk blur of diameter `D d / z` on the "
+      "screen for a camera focused on the part, and the pixel footprint's box blur. Stations: 128 x 96 camera at "
+      "500 mm over a 40 mm field, flat mirror, 12-bit EMVA noise; defocus rendered by Mitsuba at 128 spp.")

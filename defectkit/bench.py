@@ -1,8 +1,10 @@
-"""``defectkit bench``: run the benchmark scripts and collect one report.
+"""``defectkit bench``: run the benchmark scripts and write one report with its figures.
 
 The scripts live in the repository's ``benchmarks/`` folder (they are not installed);
-each prints Markdown tables measured in its own run, every speed beside a baseline from
-the same run. ``--quick`` runs them at small sizes, so the whole report fits a CI budget.
+each prints Markdown measured in its own run, every speed beside a baseline from the same
+run, and writes its PNG figures into the report's ``figures/`` folder. ``--quick`` runs
+them at small sizes, so the whole report fits a CI budget. The committed
+``docs/benchmarks.md`` is a full run: ``defectkit bench --out docs/benchmarks.md``.
 """
 
 from __future__ import annotations
@@ -10,25 +12,42 @@ from __future__ import annotations
 import datetime
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["run_benchmarks", "BENCHMARKS"]
+__all__ = ["run_benchmarks", "BENCHMARKS", "Benchmark"]
 
-#: script -> (full arguments, quick arguments)
+
+@dataclass(frozen=True)
+class Benchmark:
+    """One script of the report: its section title, arguments and whether it plots."""
+
+    title: str
+    full: tuple = ()
+    quick: tuple = ()
+    plots: bool = False
+
+
 BENCHMARKS = {
-    "bench_decode.py": ([], ["--size", "256", "--repeat", "1"]),
-    "bench_reconstruct.py": ([], ["--size", "256", "--repeat", "1", "--methods", "lsq"]),
-    "bench_features.py": ([], ["--size", "256"]),
-    "bench_classify.py": ([], ["--captures", "12"]),
-    "bench_inspect.py": (["--plot", "{out}/inline-stages.png"],
-                         ["--size", "256", "--repeat", "1", "--plot", "{out}/inline-stages.png"]),
-    "soak.py": ([], ["--n", "50"]),
-    "bench_synth.py": ([], ["--sizes", "64", "--errors-only"]),
-    "validate_plan.py": ([], []),
-    "bench_needs.py": ([], ["--size", "64"]),
+    "bench_decode.py": Benchmark("Decoding: error against time, against the noise floor and against OpenCV",
+                                 (), ("--size", "256", "--repeat", "1"), True),
+    "bench_real_decode.py": Benchmark("Decoding a real station's capture (OpenCSP SOFAST)", (), ("--repeat", "1")),
+    "bench_reconstruct.py": Benchmark("Integrators: error against time on synthetic and public normal-integration data",
+                                      (), ("--size", "256", "--repeat", "1", "--methods", "lsq,dct"), True),
+    "bench_features.py": Benchmark("Features: time per family, against scikit-image per tile", (), ("--size", "256")),
+    "bench_classify.py": Benchmark("Classifiers: ROC AUC against latency over feature families and model size",
+                                   (), ("--captures", "12", "--field", "256"), True),
+    "bench_model.py": Benchmark("The shipped model on an independent synthetic set", (), ("--n", "10"), True),
+    "bench_inspect.py": Benchmark("Inline inspection: latency per stage", (), ("--size", "256", "--repeat", "1"), True),
+    "soak.py": Benchmark("Inline soak: latency percentiles and memory over many inspections", (), ("--n", "50")),
+    "bench_synth.py": Benchmark("Synthesis: renderer and samples per pixel against error and time",
+                                (), ("--sizes", "64", "--errors-only", "--spp", "4", "16"), True),
+    "validate_plan.py": Benchmark("Sensor planning validated against synthesis"),
+    "bench_needs.py": Benchmark("Model only what a scene needs, measured", (), ("--size", "64")),
 }
 
 
@@ -42,31 +61,72 @@ def find_scripts(folder=None) -> Path:
     raise InputError(str(cands[0]), "", "no benchmark scripts here: run from the repository root or give --scripts")
 
 
-def run_benchmarks(out_md, *, quick: bool = False, scripts=None, only=None, timeout_s: int = 1800) -> Path:
-    """Run the benchmarks; write ``out_md`` (Markdown) and PNGs beside it."""
+def _demote(text: str) -> str:
+    """A script's own headings sit under the report's section heading."""
+    return re.sub(r"^#{1,2} ", "### ", text, flags=re.M)
+
+
+def _versions() -> str:
+    import numpy
+
+    out = [f"numpy {numpy.__version__}"]
+    for mod in ("scipy", "sklearn", "cv2", "onnxruntime", "mitsuba"):
+        try:
+            m = __import__(mod)
+            out.append(f"{mod} {m.__version__}")
+        except Exception:  # noqa: BLE001  (a missing optional package is reported, not fatal)
+            out.append(f"{mod} (not installed)")
+    return ", ".join(out)
+
+
+def run_benchmarks(out_md, *, quick: bool = False, scripts=None, only=None, timeout_s: int = 3600,
+                   progress=None) -> Path:
+    """Run the benchmarks; write ``out_md`` (Markdown) and its figures in ``figures/`` beside it.
+
+    Each script runs in its own process with the report's folder as working directory, so
+    one failing script is reported in its section and the others still run.
+    """
+    from tqdm import tqdm
+
     folder = find_scripts(scripts)
     out = Path(out_md)
     out.parent.mkdir(parents=True, exist_ok=True)
-    parts = [f"# defectkit benchmarks ({'quick' if quick else 'full'} run)\n",
-             f"{datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')}, {platform.machine()}, "
-             f"Python {platform.python_version()}, {os.cpu_count()} CPUs. Every figure below was measured in this "
-             "run, each speed beside its baseline from the same script.\n"]
+    names = [n for n in BENCHMARKS if not only or n in only]
+    kind = "quick" if quick else "full"
+    cmd_line = "defectkit bench" + (" --quick" if quick else "") + f" --out {out.as_posix()}"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    for name, (full, fast) in BENCHMARKS.items():
-        if only and name not in only:
-            continue
-        args = [a.replace("{out}", str(out.parent)) for a in (fast if quick else full)]
+    sections, index = [], []
+    t_all = time.perf_counter()
+    for name in tqdm(names, desc="bench", unit="script", disable=None if progress is None else not progress):
+        b = BENCHMARKS[name]
+        args = list(b.quick if quick else b.full) + (["--plots", "figures"] if b.plots else [])
         cmd = [sys.executable, str(folder / name), *args]
         t0 = time.perf_counter()
-        res = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env, cwd=str(out.parent))
+        try:
+            res = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env, cwd=str(out.parent))
+            rc, stdout, stderr = res.returncode, res.stdout, res.stderr
+        except subprocess.TimeoutExpired as e:
+            rc, stdout, stderr = "timeout", e.stdout or "", f"ran past {timeout_s} s"
+            stdout = stdout.decode() if isinstance(stdout, bytes) else stdout
         took = time.perf_counter() - t0
-        parts.append(f"\n## `{name} {' '.join(args)}` ({took:.0f} s)\n")
-        if res.returncode != 0:
-            tail = "\n".join(res.stderr.strip().splitlines()[-5:])
-            parts.append(f"**failed** (exit {res.returncode}):\n\n```\n{tail}\n```\n")
+        anchor = re.sub(r"[^a-z0-9 -]", "", b.title.lower()).replace(" ", "-")
+        index.append(f"- [{b.title}](#{anchor}) ({took:.0f} s)")
+        body = [f"\n## {b.title}\n", f"Command: `python benchmarks/{name} {' '.join(args)}` ({took:.0f} s)\n"]
+        if rc != 0:
+            tail = "\n".join(str(stderr).strip().splitlines()[-8:])
+            body.append(f"**failed** (exit {rc}):\n\n```\n{tail}\n```\n")
         else:
-            parts.append(res.stdout.strip() + "\n")
-    if (out.parent / "inline-stages.png").exists():
-        parts.append("\n![inline stages](inline-stages.png)\n")
-    out.write_text("\n".join(parts), encoding="utf-8")
+            body.append(_demote(stdout.strip()) + "\n")
+        sections.append("\n".join(body))
+    total = time.perf_counter() - t_all
+    head = [f"# defectkit benchmarks ({kind} run)\n",
+            f"Written by `{cmd_line}` on {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')}: "
+            f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}, {_versions()}; "
+            f"{total / 60:.1f} min in all.\n",
+            "Every figure and plot below was measured in this run; each speed stands beside a baseline "
+            "measured in the same script (a peer such as OpenCV or scikit-image, or the cost of merely reading "
+            "or summing the input), since absolute times on shared machines are noisy. Each section names the "
+            "command that made it; rerun one script to refresh its section alone.\n",
+            "\n".join(index) + "\n"]
+    out.write_text("\n".join(head + sections), encoding="utf-8")
     return out

@@ -243,13 +243,20 @@ def plan(station: Path = typer.Argument(..., help="station plan file (JSON)"),
 @app.command()
 def bench(quick: bool = typer.Option(False, "--quick", help="small sizes: a few minutes on 2 cores"),
           out: Path = typer.Option(Path("benchmarks-report/benchmarks.md"), "--out", help="report (.md)"),
-          scripts: Path = typer.Option(None, "--scripts", help="benchmarks/ folder (default: ./benchmarks)")):
-    """Run the benchmarks and write one report with its plots (every figure from this run)."""
+          scripts: Path = typer.Option(None, "--scripts", help="benchmarks/ folder (default: ./benchmarks)"),
+          only: list[str] = typer.Option(None, "--only", help="run only these scripts (e.g. bench_decode.py)")):
+    """Run the benchmarks and write one report with its figures (every number from this run).
+
+    The committed docs/benchmarks.md is a full run: defectkit bench --out docs/benchmarks.md
+    """
     from . import bench as benching
 
     if out.suffix != ".md":
         _fail(f"{out}: --out: must end in .md")
-    report = _guard(benching.run_benchmarks, out, quick=quick, scripts=scripts)
+    unknown = sorted(set(only or ()) - set(benching.BENCHMARKS))
+    if unknown:
+        _fail(f"--only: unknown benchmark(s) {', '.join(unknown)}; known: {', '.join(benching.BENCHMARKS)}")
+    report = _guard(benching.run_benchmarks, out, quick=quick, scripts=scripts, only=only or None)
     failed = report.read_text(encoding="utf-8").count("**failed**")
     typer.echo(f"report -> {report}" + (f" ({failed} benchmark(s) failed)" if failed else ""))
     if failed:

@@ -1,5 +1,6 @@
 """``defectkit bench --quick`` runs every benchmark in CI's budget and writes its report."""
 
+import re
 from pathlib import Path
 
 import pytest
@@ -15,6 +16,12 @@ def test_every_listed_benchmark_exists():
     assert all((SCRIPTS / name).is_file() for name in BENCHMARKS)
 
 
+def test_every_benchmark_script_is_listed():
+    """A script in benchmarks/ that the report never runs would be a table nobody refreshes."""
+    on_disk = {p.name for p in SCRIPTS.glob("*.py") if not p.name.startswith("_")}
+    assert on_disk == set(BENCHMARKS)
+
+
 @pytest.mark.slow
 def test_bench_quick(tmp_path):
     out = tmp_path / "report" / "benchmarks.md"
@@ -22,12 +29,38 @@ def test_bench_quick(tmp_path):
     assert res.exit_code == 0, res.output
     text = out.read_text()
     assert "**failed**" not in text
-    for name in BENCHMARKS:
-        assert f"`{name}" in text
+    for name, b in BENCHMARKS.items():
+        assert f"## {b.title}" in text and f"benchmarks/{name}" in text
     assert "| `defectkit.decode` (fused) |" in text
-    assert (out.parent / "inline-stages.png").stat().st_size > 1000
+    # Every plotting benchmark linked at least one figure, and every link resolves to a PNG.
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)
+    assert {"figures/decode-error.png", "figures/integrators-error.png", "figures/classifiers-pareto.png",
+            "figures/synthesis-error.png", "figures/inline-stages.png", "figures/model-roc.png"} <= set(links)
+    for link in links:
+        png = out.parent / link
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
 
 
 def test_bench_refuses_wrong_suffix(tmp_path):
     res = CliRunner().invoke(app, ["bench", "--out", str(tmp_path / "r.txt"), "--scripts", str(SCRIPTS)])
     assert res.exit_code == 2 and "--out" in res.stderr
+
+
+def test_bench_refuses_unknown_script(tmp_path):
+    res = CliRunner().invoke(app, ["bench", "--out", str(tmp_path / "r.md"), "--only", "bench_nope.py",
+                                   "--scripts", str(SCRIPTS)])
+    assert res.exit_code == 2 and "bench_nope.py" in res.stderr
+
+
+def test_failing_script_is_reported_not_hidden(tmp_path):
+    """A benchmark that crashes shows up as failed in its section and the command exits 1."""
+    scripts = tmp_path / "benchmarks"
+    scripts.mkdir()
+    for name in BENCHMARKS:
+        (scripts / name).write_text("raise SystemExit('boom')\n" if name == "soak.py" else "print('| ok |')\n")
+    out = tmp_path / "r.md"
+    res = CliRunner().invoke(app, ["bench", "--quick", "--out", str(out), "--scripts", str(scripts)])
+    assert res.exit_code == 1
+    text = out.read_text()
+    assert text.count("**failed**") == 1 and "boom" in text
+    assert text.count("| ok |") == len(BENCHMARKS) - 1

@@ -1,0 +1,75 @@
+"""The shipped model on an independent set synthesised in the run.
+
+``--n`` captures of the default distribution (seed 2; the model was trained on seed 1)
+are rendered (mirrors traced exactly, rough conductors and paints by Mitsuba), then
+``defectkit.classifiers.evaluate`` scores them with ``models/default``: image- and
+pixel-level ROC AUC, false alarms on good parts, recall per defect type, and latency per
+capture beside the cost of reading the capture from disk (same run).
+
+Run: ``python benchmarks/bench_model.py [--n 60] [--plots DIR]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+
+from _common import add_plot_option  # noqa: E402  (benchmarks/ is the script's folder)
+
+import defectkit
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=60)
+    ap.add_argument("--seed", type=int, default=2)
+    add_plot_option(ap)
+    args = ap.parse_args(argv)
+    from defectkit.classifiers import default_model_dir, load
+    from defectkit.classifiers.training import evaluate
+    from defectkit.synth.dataset import generate
+
+    tmp = Path(tempfile.mkdtemp())
+    try:
+        t0 = time.perf_counter()
+        generate(tmp / "eval", args.n, seed=args.seed, progress=False)
+        t_gen = time.perf_counter() - t0
+        res = evaluate(tmp / "eval", default_model_dir(), out=tmp / "out", progress=False)
+        first = sorted((tmp / "eval").glob("*/capture.json"))[0].parent
+        t_read = min(_t(lambda: defectkit.read_capture(first)) for _ in range(5))
+        card = load(default_model_dir()).card
+        print(f"# bench_model: shipped model `{card.name}` on {args.n} new captures (seed {args.seed}, "
+              f"rendered in {t_gen:.0f} s)\n")
+        lat = res["latency_ms_per_capture"]
+        print("| image ROC AUC | pixel ROC AUC | pixel AP | false-alarm rate (good parts) | image recall "
+              "| latency per capture, median / p95 (ms) | latency / read |")
+        print("|---|---|---|---|---|---|---|")
+        f = lambda k: f"{res[k]:.3f}" if res.get(k) is not None else "-"  # noqa: E731
+        print(f"| {f('image_roc_auc')} | {f('pixel_roc_auc')} | {f('pixel_average_precision')} | "
+              f"{f('false_alarm_rate')} | {f('image_recall')} | {lat['median']:.0f} / {lat['p95']:.0f} | "
+              f"{lat['median'] / (t_read * 1e3):.0f} |")
+        print("\nRecall per defect type: " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(res["recall_per_type"].items()))
+              + f" (threshold {res['threshold']:.3f}, set in training for a 2 % part-level false-call rate).\n")
+        print("The model is trained at its distribution's scale (128 x 96 px over 30-45 mm, 0.23-0.35 mm per "
+              "pixel, 16 px tiles): features are measured in pixels, so another camera scale needs its own "
+              "training or a teach-in (`defectkit teach`). Rebuild: see `models/README.md`.\n")
+        if args.plots is not None and (tmp / "out" / "roc_pr.png").exists():
+            args.plots.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(tmp / "out" / "roc_pr.png", args.plots / "model-roc.png")
+            print(f"![shipped model: ROC and precision-recall]({(args.plots / 'model-roc.png').as_posix()})\n")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _t(fn):
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+if __name__ == "__main__":
+    main()

@@ -60,10 +60,13 @@ def pareto(points):
 
 
 def loglog(ax):
-    """Log axes without the crowded minor-tick labels matplotlib puts on short decades."""
+    """Log axes (call after plotting). Minor-tick labels crowd an axis spanning several
+    decades and are dropped there; an axis within about one decade keeps them, since it
+    may have no major tick at all."""
     from matplotlib.ticker import NullFormatter
 
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.xaxis.set_minor_formatter(NullFormatter())
-    ax.yaxis.set_minor_formatter(NullFormatter())
+    for axis, (lo, hi) in ((ax.xaxis, ax.get_xlim()), (ax.yaxis, ax.get_ylim())):
+        if lo > 0 and hi / lo > 20:
+            axis.set_minor_formatter(NullFormatter())

@@ -122,8 +122,15 @@ def main(argv=None):
           f"({', '.join(cheap['fams'])}) reaches {cheap['auc']:.3f} at {(cheap['t_feat'] + cheap['t_onnx']) * 1e3:.0f} ms. "
           "Feature extraction, not the SVM, dominates latency: choosing families moves the cost far more than "
           "model size does.")
+    full_on_front = any(len(rows[i]["fams"]) == len(FAMILY_SETS[-1]) for i in front)
+    if not full_on_front:
+        print("- No model with all six families is on the front for this set (mirrors with dents, bumps and "
+              "scratches): more features cost latency here and, with a fixed kernel width, some accuracy too. "
+              "The shipped model keeps all six because its distribution also has rough and painted parts; "
+              "`bench_needs.py` measures what a reduced spec saves.")
     sp = [s[2] / s[3] for s in speed]
-    print(f"- onnxruntime scores the same models {min(sp):.1f}-{max(sp):.1f}x faster than scikit-learn with the "
+    span = f"{min(sp):.1f}x" if f"{min(sp):.1f}" == f"{max(sp):.1f}" else f"{min(sp):.1f}-{max(sp):.1f}x"
+    print(f"- onnxruntime scores the same models {span} faster than scikit-learn with the "
           f"same scores (max difference {max(s[4] for s in speed):.1e}); its cost grows with the support vectors.\n")
 
     fig, ax = figure(figsize=(6.5, 4.2))

@@ -58,7 +58,7 @@ def main(argv=None):
     print(f"| {np.percentile(lat, 50):.1f} | {np.percentile(lat, 99):.1f} | {lat.max():.1f} | {rss0:.0f} | "
           f"{rss1:.0f} | {rss1 - rss0:+.1f} | {verdicts} |")
     expected = {"pass": (args.n + 1) // 2, "fail": args.n // 2}
-    print(f"\nMemory grows {rss1 - rss0:+.1f} MB over the last {args.n - min(50, args.n // 2 + 1)} inspections; 5 good and 5 dented "
+    print(f"\nResident memory changes by {rss1 - rss0:+.1f} MB over the last {args.n - min(50, args.n // 2 + 1)} inspections; 5 good and 5 dented "
           "captures in turn: " + ("every good one passes and every dented one fails." if verdicts == expected
                                  else f"verdicts {verdicts} against the expected {expected}."))
 

@@ -111,7 +111,7 @@ def run_benchmarks(out_md, *, quick: bool = False, scripts=None, only=None, time
         took = time.perf_counter() - t0
         anchor = re.sub(r"[^a-z0-9 -]", "", b.title.lower()).replace(" ", "-")
         index.append(f"- [{b.title}](#{anchor}) ({took:.0f} s)")
-        body = [f"\n## {b.title}\n", f"Command: `python benchmarks/{name} {' '.join(args)}` ({took:.0f} s)\n"]
+        body = [f"\n## {b.title}\n", f"Command: `{' '.join(['python', f'benchmarks/{name}', *args])}` ({took:.0f} s)\n"]
         if rc != 0:
             tail = "\n".join(str(stderr).strip().splitlines()[-8:])
             body.append(f"**failed** (exit {rc}):\n\n```\n{tail}\n```\n")

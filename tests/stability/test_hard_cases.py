@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from numpy.testing import assert_allclose
 
 import defectkit
 from defectkit.features import FeatureSpec, extract
@@ -144,13 +145,64 @@ def test_all_invalid_field():
 
 @pytest.mark.slow
 def test_4k_image_decodes_within_memory():
-    n = 2048
-    v, u = np.mgrid[0:n, 0:n // 2].astype(np.float32)
-    xy = np.stack([40 + 0.9 * u, 20 + 0.5 * v], -1).astype(np.float64)
+    """A 3840 x 2160 (4k UHD) camera: decoding is blockwise, so its peak memory stays a
+    small multiple of the frame stack, and the result is as exact as at small sizes."""
+    import tracemalloc
+
+    w, h = 3840, 2160
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    xy = np.stack([40 + 0.45 * u, 20 + 0.45 * v], -1).astype(np.float64)
     seq = phase_sequence((2048, 64), steps=4, axes=("x", "y"))
-    cap = capture_from_screen_xy(xy, seq, camera=default_camera(n // 2, n), screen=default_screen((1920, 1080)),
+    cap = capture_from_screen_xy(xy, seq, camera=default_camera(w, h), screen=default_screen((1920, 1080)),
                                  sensor=Sensor(bit_depth=8, full_well_dn=200.0, read_noise_dn=0.8), rng=0)
+    stack_mb = cap.frames.nbytes / 2 ** 20
+    tracemalloc.start()
     dec = defectkit.decode(cap)
+    peak_mb = tracemalloc.get_traced_memory()[1] / 2 ** 20
+    tracemalloc.stop()
     _no_nan_in_valid(dec)
     assert dec.valid.mean() > 0.99
-    assert np.sqrt(np.nanmean((dec.screen_xy - xy) ** 2)) < 0.2
+    # The outputs alone are ~20 float64/float32 values per pixel (~650 MB at 8.3 MP);
+    # the blockwise fit must not add a float copy of the whole stack on top.
+    out_mb = sum(getattr(dec, k).nbytes for k in ("screen_xy", "sigma_xy", "valid", "reason")) / 2 ** 20
+    assert peak_mb < out_mb + 4 * stack_mb + 1500, (peak_mb, out_mb, stack_mb)
+    e = dec.screen_xy - xy
+    assert_allclose(np.sqrt(np.nanmean(e ** 2, axis=(0, 1))), np.sqrt(np.nanmean(dec.sigma_xy ** 2, axis=(0, 1))),
+                    rtol=0.1, atol=1e-3)
+
+
+@pytest.mark.slow
+def test_4k_field_integrates_and_featurises():
+    """The 2-D stages at 3840 x 2160: integration and features stay finite on the mask."""
+    from types import SimpleNamespace
+
+    from defectkit.features import feature_maps, tile_features
+    from defectkit.geometry import NormalField, PartFrame
+
+    h, w, dx = 2160, 3840, 0.04
+    rng = np.random.default_rng(0)
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    x, y = (u - w / 2) * dx, -(v - h / 2) * dx
+    e = 3e-3 * np.exp(-((x - 4) ** 2 + (y - 2) ** 2) / (2 * 0.8 ** 2))      # a 3 µm dent
+    gx = -x / 3000.0 + 3e-5 * rng.standard_normal((h, w)) + (x - 4) / 0.64 * e
+    gy = -y / 3000.0 + 3e-5 * rng.standard_normal((h, w)) + (y - 2) / 0.64 * e
+    valid = np.ones((h, w), bool)
+    valid[300:400, 500:1100] = False                                          # a hole
+    nf = NormalField(normal=np.zeros((h, w, 3)), position=np.stack([x, y, np.zeros_like(x)], -1), valid=valid,
+                     slopes=np.stack([np.where(valid, gx, np.nan), np.where(valid, gy, np.nan)], -1),
+                     height=np.zeros((h, w)), frame=PartFrame(origin=np.zeros(3), R=np.eye(3)), iterations=0,
+                     final_change_mm=0.0)
+    dec = SimpleNamespace(reflectance=np.full((h, w), 0.4), modulation=np.full((h, w, 2), 0.95))
+    # y points up, rows down: the row-wise slope is -dz/dy.
+    z = integrate(nf.slopes[..., 0], -nf.slopes[..., 1], valid, method="dct", spacing=(dx, dx))
+    assert np.isfinite(z[valid]).all() and np.isnan(z[~valid]).all()
+    # The dent's depth survives integration at this size: 3 µm against a ring 3-3.5 mm
+    # around it, the base paraboloid removed analytically.
+    rad = np.hypot(x - 4, y - 2)
+    resid = z + (x ** 2 + y ** 2) / 6000.0
+    depth = np.median(resid[(rad > 3.0) & (rad < 3.5)]) - np.median(resid[rad < 0.05])
+    assert_allclose(depth, 3e-3, rtol=0.05, atol=1e-5)
+    spec = FeatureSpec(tile_px=32, families=("inclination", "curvature"))
+    tf = tile_features(feature_maps(dec, nf, spec=spec), spec=spec)
+    assert tf.X.shape[0] == (h // 32) * (w // 32)
+    assert np.isfinite(tf.X[tf.valid_fraction > 0]).all()

@@ -336,6 +336,29 @@ def _profile_at(table, phi):
     return g0 + f * dgi, dgi * (m / _TWO_PI)
 
 
+def _gn_normal_equations(table, x, w, th, a, b, d, lam=0.0):
+    """Normal equations of ``x ~ a + b g(th + d)`` in (a, b, th) and the weighted RSS.
+
+    ``w`` None means unit weights (no clipped sample), which skips every multiplication
+    by it. Returns ((m00, m01, m02, m11, m12, m22), (r0, r1, r2)), rss.
+    """
+    g, dg = _profile_at(table, th[None, :] + d)
+    r = x - (a + b * g)
+    j2 = b * dg                  # d/da is 1, d/db is g
+    if w is not None:
+        r *= w
+        wg, wj2 = w * g, w * j2
+        m00 = np.sum(w, axis=0)
+    else:
+        wg, wj2 = g, j2
+        m00 = np.full(x.shape[1], float(x.shape[0]))
+    m = (m00 * (1 + lam), np.sum(wg, axis=0), np.sum(wj2, axis=0), np.sum(wg * g, axis=0) * (1 + lam),
+         np.sum(wg * j2, axis=0), np.sum(wj2 * j2, axis=0) * (1 + lam))
+    rhs = (np.sum(r, axis=0), np.sum(g * r, axis=0), np.sum(j2 * r, axis=0))
+    rss = np.einsum("ij,ij->j", r, r)
+    return (m, rhs), rss
+
+
 def _fit_nonlinear(X, shifts, response, theta, A, B, clipped, iterations, var_lin, rss_lin):
     """Gauss-Newton on (a, b, theta) of ``I = a + b g(theta + shift)``, g = r(0.5+0.5cos).
 
@@ -355,15 +378,17 @@ def _fit_nonlinear(X, shifts, response, theta, A, B, clipped, iterations, var_li
     for start in range(0, P, block):
         sl = slice(start, min(P, start + block))
         xb = X[:, sl].astype(np.float64)
-        w = np.ones_like(xb)
+        # Weights only where this block has clipped samples; otherwise every sum is plain.
+        w = None
         if clipped is not None:
             bad, cl = clipped
             inside = (bad >= sl.start) & (bad < sl.stop)
-            w[:, bad[inside] - sl.start] = (~cl[:, inside]).astype(np.float64)
+            if inside.any():
+                w = np.ones_like(xb)
+                w[:, bad[inside] - sl.start] = (~cl[:, inside]).astype(np.float64)
         th, a, b = theta[sl].copy(), a_out[sl].copy(), b_out[sl].copy()
         good = np.isfinite(th) & np.isfinite(a) & np.isfinite(b) & (b > 0)
         th, a, b = np.where(good, th, 0.0), np.where(good, a, 0.0), np.where(good, b, 1.0)
-        lam = 1e-9
         # Iterate only on the pixels still moving: most converge in two or three steps,
         # so later iterations cost a fraction of the first.
         act = np.flatnonzero(good)
@@ -374,22 +399,13 @@ def _fit_nonlinear(X, shifts, response, theta, A, B, clipped, iterations, var_li
         for _ in range(iterations):
             if act.size == 0:
                 break
-            xa, wa = xb[:, act], w[:, act]
+            full = act.size == th.size
+            xa = xb if full else xb[:, act]
+            wa = None if w is None else (w if full else w[:, act])
             ta, aa, ba = th[act], a[act], b[act]
-            g, dg = _profile_at(table, ta[None, :] + d)
-            r = xa - (aa + ba * g)
-            j1, j2 = g, ba * dg          # d/da is 1: its terms are the plain weight sums
-            wj1, wj2 = wa * j1, wa * j2
-            m00 = np.sum(wa, axis=0) * (1 + lam)
-            m01 = np.sum(wj1, axis=0)
-            m02 = np.sum(wj2, axis=0)
-            m11 = np.sum(wj1 * j1, axis=0) * (1 + lam)
-            m12 = np.sum(wj1 * j2, axis=0)
-            m22 = np.sum(wj2 * j2, axis=0) * (1 + lam)
-            r0 = np.sum(wa * r, axis=0)
-            r1 = np.sum(wj1 * r, axis=0)
-            r2 = np.sum(wj2 * r, axis=0)
-            det, (i00, i01, i02, i11, i12, i22) = _inv3_sym(m00, m01, m02, m11, m12, m22)
+            (m, rhs), _ = _gn_normal_equations(table, xa, wa, ta, aa, ba, d, lam=1e-9)
+            det, (i00, i01, i02, i11, i12, i22) = _inv3_sym(*m)
+            r0, r1, r2 = rhs
             da = i00 * r0 + i01 * r1 + i02 * r2
             db = i01 * r0 + i11 * r1 + i12 * r2
             dt = i02 * r0 + i12 * r1 + i22 * r2
@@ -398,19 +414,15 @@ def _fit_nonlinear(X, shifts, response, theta, A, B, clipped, iterations, var_li
             b[act] = np.where(step_ok, ba + db, ba)
             th[act] = np.where(step_ok, ta + np.clip(dt, -0.5, 0.5), ta)
             act = act[step_ok & (np.abs(dt) > tol[act])]
-        g, dg = _profile_at(table, th[None, :] + d)
-        r = w * (xb - (a + b * g))
-        j1, j2 = g, b * dg
-        m00, m01, m02 = np.sum(w, 0), np.sum(w * j1, 0), np.sum(w * j2, 0)
-        m11, m12, m22 = np.sum(w * j1 * j1, 0), np.sum(w * j1 * j2, 0), np.sum(w * j2 * j2, 0)
-        _, inv = _inv3_sym(m00, m01, m02, m11, m12, m22)
+        (m, _), rss = _gn_normal_equations(table, xb, w, th, a, b, d)
+        _, inv = _inv3_sym(*m)
         # b < 0 is theta + pi with a positive amplitude.
         flip = b < 0
         th = np.where(flip, th + np.pi, th)
         b = np.abs(b)
         theta_out[sl] = np.where(good, np.mod(th, _TWO_PI), np.nan)
         var_out[sl] = np.where(good, inv[5], np.nan)
-        rss_out[sl] = np.where(good, np.sum(r * r, axis=0), np.nan)
+        rss_out[sl] = np.where(good, rss, np.nan)
         a_out[sl], b_out[sl] = a, b
     return theta_out, a_out + b_out * gbar, b_out * h1, var_out, rss_out
 

@@ -60,13 +60,16 @@ def pareto(points):
 
 
 def loglog(ax):
-    """Log axes (call after plotting). Minor-tick labels crowd an axis spanning several
-    decades and are dropped there; an axis within about one decade keeps them, since it
-    may have no major tick at all."""
-    from matplotlib.ticker import NullFormatter
+    """Log axes labelled in plain numbers at 1, 2 and 5 of each decade (call after plotting)."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
     ax.set_xscale("log")
     ax.set_yscale("log")
+    plain = FuncFormatter(lambda v, _: f"{v:g}")
     for axis, (lo, hi) in ((ax.xaxis, ax.get_xlim()), (ax.yaxis, ax.get_ylim())):
-        if lo > 0 and hi / lo > 20:
-            axis.set_minor_formatter(NullFormatter())
+        axis.set_major_formatter(plain)
+        if lo > 0 and hi / lo > 300:
+            axis.set_minor_formatter(NullFormatter())     # many decades: the majors suffice
+        else:
+            axis.set_minor_locator(LogLocator(subs=(2.0, 5.0)))
+            axis.set_minor_formatter(plain)

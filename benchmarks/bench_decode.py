@@ -125,7 +125,7 @@ def sweep(n, repeat):
                + [("noise", f"read noise {r:g} DN", 8, r, p3, 1.0) for r in (0.4, 1.6, 3.2)]
                + [("periods", f"{len(ps)} periods {tuple(int(p) for p in ps)}", 8, 0.8, ps, 1.0)
                   for ps in ((2048.0, 128.0), (2048.0, 512.0, 128.0, 32.0))]
-               + [("response", "uncorrected gamma 2.2 screen (response model)", 8, 0.8, p3, 2.2)])
+               + [("response", "uncorrected gamma 2.2 (response model)", 8, 0.8, p3, 2.2)])
     for group, label, steps, read, periods, gamma in configs:
         sensor = Sensor(read_noise_dn=read, **SWEEP_SENSOR)
         seq = phase_sequence(periods, steps=steps, uniform=False)

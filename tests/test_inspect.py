@@ -165,6 +165,32 @@ def test_cli_exit_codes_and_files(good_capture, tmp_path):
     assert res.exit_code == 2 and "nope.json" in res.stderr
 
 
+def test_inline_path_computes_only_the_models_families(tmp_path, good_capture, monkeypatch):
+    """A model whose spec names inclination and curvature: the inline path never runs
+    the AR, LBP or GLCM kernels, and still finds the dent."""
+    import importlib
+
+    from defectkit.classifiers import load
+    from defectkit.classifiers.training import default_spec, teach
+
+    paths = [defectkit.write_capture(tmp_path / f"good{i}", rendered(seed=30 + i)) for i in range(3)]
+    spec = default_spec().model_copy(update={"families": ("inclination", "curvature")})
+    model = load(teach(paths, tmp_path / "model", spec=spec))
+    assert model.spec.families == ("inclination", "curvature")
+
+    def forbidden(*a, **k):
+        raise AssertionError("the inline path computed a family the model does not name")
+
+    fx = importlib.import_module("defectkit.features.extract")    # the module, not the function
+    for name in ("fit_ar", "ar_residual", "local_energy", "lbp_histograms", "glcm_tiles", "glcm_properties"):
+        monkeypatch.setattr(fx, name, forbidden)
+    good = defectkit.inspect(good_capture, model=model)
+    assert good.verdict == "pass", good.reason
+    dented = rendered([{"type": "dent", "center_mm": [3.0, -2.0], "radius_mm": 1.5, "depth_um": 6.0}], seed=5)
+    bad = defectkit.inspect(dented, model=model)
+    assert bad.verdict == "fail", bad.reason
+
+
 def test_deadline_gives_timeout(good_capture):
     v = defectkit.inspect(good_capture, deadline_ms=0.001)
     assert v.verdict == "error" and v.reason.startswith("timeout")

@@ -3,7 +3,9 @@
 Ten different captures (128 x 96, mirror and dented variants) are rendered once, then
 inspected in turn ``--n`` times (default 1000) with the shipped model. Memory is the
 process's resident set size (``/proc/self/statm``) after the first 50 inspections and at
-the end.
+the end. A station that starts one process per part pays the cold start instead: a
+fresh ``python -c "import defectkit; defectkit.inspect(folder)"`` is timed beside a bare
+``python -c "import numpy"`` (same run).
 
 Run: ``python benchmarks/soak.py [--n 1000]``.
 """
@@ -12,6 +14,9 @@ from __future__ import annotations
 
 import argparse
 import os
+import subprocess
+import sys
+import tempfile
 import time
 
 import numpy as np
@@ -23,6 +28,26 @@ from defectkit.synth import Scene, render
 def rss_mb() -> float:
     with open("/proc/self/statm") as fh:
         return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+
+
+def cold(cap, warm_ms):
+    """Seconds for a fresh interpreter to import defectkit and inspect one capture."""
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = defectkit.write_capture(os.path.join(tmp, "c"), cap)
+
+        def best(code):
+            times = []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                subprocess.run([sys.executable, "-c", code, str(folder)], check=True, cwd=tmp, capture_output=True)
+                times.append(time.perf_counter() - t0)
+            return min(times)
+
+        t_np = best("import numpy")
+        t_cold = best("import sys, defectkit; defectkit.inspect(sys.argv[1])")
+    print(f"\nCold start (one process per part): {t_cold:.2f} s, {t_cold / t_np:.1f}x a bare `import numpy` "
+          f"({t_np:.2f} s) and {t_cold * 1e3 / warm_ms:.0f}x a warm inspection; the inline path imports neither "
+          "scikit-learn nor scipy.stats (tested), onnxruntime runs the model.")
 
 
 def main(argv=None):
@@ -57,6 +82,7 @@ def main(argv=None):
     print("|---|---|---|---|---|---|---|")
     print(f"| {np.percentile(lat, 50):.1f} | {np.percentile(lat, 99):.1f} | {lat.max():.1f} | {rss0:.0f} | "
           f"{rss1:.0f} | {rss1 - rss0:+.1f} | {verdicts} |")
+    cold(caps[0], float(np.percentile(lat, 50)))
     expected = {"pass": (args.n + 1) // 2, "fail": args.n // 2}
     print(f"\nResident memory changes by {rss1 - rss0:+.1f} MB over the last {args.n - min(50, args.n // 2 + 1)} inspections; 5 good and 5 dented "
           "captures in turn: " + ("every good one passes and every dented one fails." if verdicts == expected

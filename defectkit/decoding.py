@@ -430,11 +430,15 @@ def _fit_nonlinear(X, shifts, response, theta, A, B, clipped, iterations, var_li
 # ------------------------------------------------------------------------------ noise
 
 def _chi2_median_ratio(dof: np.ndarray) -> np.ndarray:
-    """median(chi2_k) / k, for turning a median of residual variances into sigma**2."""
-    from scipy.stats import chi2
+    """median(chi2_k) / k, for turning a median of residual variances into sigma**2.
+
+    median(chi2_k) = 2 P^-1(k/2, 1/2) (the regularised incomplete gamma's inverse):
+    scipy.special, not scipy.stats, whose import alone costs an inline process ~0.5 s.
+    """
+    from scipy.special import gammaincinv
 
     dof = np.maximum(np.asarray(dof, dtype=np.float64), 1.0)
-    return chi2.median(dof) / dof
+    return 2.0 * gammaincinv(dof / 2.0, 0.5) / dof
 
 
 def _noise_from_residuals(level, rss, dof, usable):

@@ -13,7 +13,19 @@ from .extract import (FAMILIES, FEATURES_VERSION, FeatureMaps, FeatureSpec, Tile
 from .inclination import Inclination, inclination
 from .reference import ReferencePattern, RingDescriptor, ring_descriptor
 from .texture import GLCM_PROPERTIES, glcm_properties, glcm_tiles, lbp_histograms, quantize
-from .transformers import FamilySelector, ReferenceDistance, RobustZScaler
+
+_TRANSFORMERS = ("FamilySelector", "ReferenceDistance", "RobustZScaler")
+
+
+def __getattr__(name):
+    # The scikit-learn transformers are for offline pipelines; importing sklearn.base
+    # costs an inline process ~0.8 s at start, so they load on first use.
+    if name in _TRANSFORMERS:
+        from . import transformers
+
+        return getattr(transformers, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = [
     "ARModel", "Curvature", "FAMILIES", "FEATURES_VERSION", "FamilySelector", "FeatureMaps", "FeatureSpec",

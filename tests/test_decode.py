@@ -329,6 +329,15 @@ def test_phase_profile_interpolates_the_response(response, atol):
         response.phase_profile(1000)
 
 
+def test_chi2_median_ratio_matches_scipy_stats():
+    from scipy.stats import chi2
+
+    from defectkit.decoding import _chi2_median_ratio
+
+    k = np.arange(1, 200)
+    assert_allclose(_chi2_median_ratio(k), chi2.median(k) / k, rtol=1e-12, atol=0)
+
+
 def test_uniform_only_sequence_is_refused(make_capture):
     seq = [UniformPattern(type="uniform", level=1.0)] * 3
     with pytest.raises(defectkit.CaptureError, match="sequence"):

@@ -201,7 +201,8 @@ def test_inline_path_imports_no_heavy_code(tmp_path, good_capture):
     defectkit.write_capture(folder, good_capture)
     code = ("import sys, defectkit; v = defectkit.inspect(sys.argv[1]); "
             "bad = [m for m in ('mitsuba', 'drjit', 'matplotlib', 'skl2onnx', 'onnx.helper', "
-            "'defectkit.classifiers.training', 'defectkit.synth.mitsuba_render', 'sklearn.svm') if m in sys.modules]; "
+            "'defectkit.classifiers.training', 'defectkit.synth.mitsuba_render', 'sklearn', 'scipy.stats') "
+            "if m in sys.modules]; "
             "print(v.verdict, ','.join(bad))")
     out = subprocess.run([sys.executable, "-c", code, str(folder)], capture_output=True, text=True, check=True,
                          cwd=tmp_path)  # not the repo root: its defectkit/ lacks the mapped subpackages

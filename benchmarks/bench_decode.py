@@ -21,26 +21,15 @@ from __future__ import annotations
 
 import argparse
 import platform
-import time
 
 import numpy as np
 
-from _common import add_plot_option, figure, loglog, save  # noqa: E402  (benchmarks/ is the script's folder)
+from _common import add_plot_option, figure, loglog, save, timed  # noqa: E402  (benchmarks/ is the script's folder)
 
 import defectkit
 from defectkit.patterns import phase_sequence
 from defectkit.sensor import Sensor
 from defectkit.synth.analytic import capture_from_screen_xy, default_camera, default_screen
-
-
-def best_of(fn, repeat):
-    times = []
-    out = None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return min(times), out
 
 
 def wrap(a):
@@ -70,7 +59,7 @@ def opencv_psp(xy, period, sensor, rng):
         unwrapped = sp.unwrapPhaseMap(wrapped, (w, h), shadowMask=shadow)
         return wrapped, unwrapped
 
-    t, (wrapped, _) = best_of(run, 2)
+    t, (wrapped, _) = timed(run, 2)
     truth = 2 * np.pi * xy[..., 0] / period
     best = None
     for sign in (1.0, -1.0):
@@ -131,7 +120,7 @@ def sweep(n, repeat):
         seq = phase_sequence(periods, steps=steps, uniform=False)
         screen = dict(default_screen((1920, 1080)), gamma=gamma)
         cap = capture_from_screen_xy(xy, seq, camera=default_camera(n, n), screen=screen, sensor=sensor, rng=3)
-        t, dec = best_of(lambda: defectkit.decode(cap), repeat)
+        t, dec = timed(lambda: defectkit.decode(cap), repeat)
         err = dec.screen_xy[..., 0] - xy[..., 0]
         rms = float(np.sqrt(np.nanmean(err ** 2))) if dec.valid.any() else float("nan")
         floor = analytic_floor(xy, periods, steps, sensor, gamma)[0]
@@ -155,16 +144,21 @@ def main(argv=None):
     frames = cap.frames
     assert frames.shape == (48, n, n)
 
-    t_floor, _ = best_of(lambda: np.sum(frames, axis=0, dtype=np.float32), args.repeat)
-    t_floor_copy, _ = best_of(lambda: frames.astype(np.float32).sum(axis=0), args.repeat)
+    t_floor, _ = timed(lambda: np.sum(frames, axis=0, dtype=np.float32), args.repeat)
+    t_floor_copy, _ = timed(lambda: frames.astype(np.float32).sum(axis=0), args.repeat)
     defectkit.decode(cap)   # warm-up: first-call costs (imports, allocator) are not decoding
-    t_dec, dec = best_of(lambda: defectkit.decode(cap), args.repeat)
+    t_dec, dec = timed(lambda: defectkit.decode(cap), args.repeat)
     err = dec.screen_xy - xy
     rms = np.sqrt(np.nanmean(err ** 2, axis=(0, 1)))
     pred = np.sqrt(np.nanmean(dec.sigma_xy ** 2, axis=(0, 1)))
-    t_fin, dec_fin = best_of(lambda: defectkit.decode(cap, fuse=False), 1)
+    t_fin, dec_fin = timed(lambda: defectkit.decode(cap, fuse=False), 1)
     rms_fin = np.sqrt(np.nanmean((dec_fin.screen_xy - xy) ** 2, axis=(0, 1)))
-    t_cv, rms_cv = opencv_psp(xy, periods[-1], sensor, rng=2)
+    import cv2
+
+    try:
+        t_cv, rms_cv = opencv_psp(xy, periods[-1], sensor, rng=2)
+    except cv2.error:        # OpenCV's PSP refuses small images (its ROI assertion below ~256 px)
+        t_cv, rms_cv = float("nan"), float("nan")
 
     # Our decoder on the same three frames OpenCV gets (3-step, one period).
     shifts3 = np.array([0.0, 2 * np.pi / 3, 4 * np.pi / 3])
@@ -173,7 +167,7 @@ def main(argv=None):
                                   sensor=sensor, rng=2)
     from defectkit.decoding import fit_phase
 
-    t_fit3, fit3 = best_of(lambda: fit_phase(cap3.frames.reshape(3, -1), shifts3), args.repeat)
+    t_fit3, fit3 = timed(lambda: fit_phase(cap3.frames.reshape(3, -1), shifts3), args.repeat)
     d3 = wrap(fit3.phase.reshape(n, n) - 2 * np.pi * xy[..., 0] / periods[-1])
     rms3 = float(np.sqrt(np.mean(d3 ** 2))) * periods[-1] / (2 * np.pi)
 
@@ -199,9 +193,12 @@ def main(argv=None):
           f"({t_dec:.3f} / {t_floor_copy:.3f} s) and {t_dec / t_floor:.0f}x numpy's fused convert-and-sum.")
     print(f"- Its RMS error ({rms[0]:.4f} px) is {rms[0] / floor[0]:.2f}x the analytic floor sigma_I sqrt(2/N) / B "
           f"fused over the periods, and {rms[0] / pred[0]:.2f}x its own predicted sigma_xy.")
-    print(f"- On the same three frames OpenCV's PSP has {rms_cv / rms3:.1f}x our phase error "
-          f"({rms_cv:.3f} against {rms3:.3f} px RMS) and takes {t_cv / t_fit3:.0f}x longer than `fit_phase`; "
-          "OpenCV unwraps spatially, so its coordinates are relative, ours absolute.\n")
+    if np.isfinite(rms_cv):
+        print(f"- On the same three frames OpenCV's PSP has {rms_cv / rms3:.1f}x our phase error "
+              f"({rms_cv:.3f} against {rms3:.3f} px RMS) and takes {t_cv / t_fit3:.0f}x longer than `fit_phase`; "
+              "OpenCV unwraps spatially, so its coordinates are relative, ours absolute.\n")
+    else:
+        print(f"- OpenCV's PSP refused this image size ({n} px); run at 256 px or more for the comparison.\n")
 
     m = max(n // 2, 64)
     rows = sweep(m, args.repeat)
@@ -233,9 +230,10 @@ def plot(rows, cv, plots):
         a1.scatter(t * 1e3, e, color=colours[g])
         a1.annotate(label, (t * 1e3, e), fontsize=7, xytext=(3, 3), textcoords="offset points")
         a2.scatter(f, e, color=colours[g])
-    a1.scatter(cv[0] * 1e3, cv[1], marker="x", color="k")
-    a1.annotate("OpenCV PSP 3-step (time scaled by area)", (cv[0] * 1e3, cv[1]), fontsize=7, xytext=(3, -10),
-                textcoords="offset points")
+    if np.isfinite(cv[1]):
+        a1.scatter(cv[0] * 1e3, cv[1], marker="x", color="k")
+        a1.annotate("OpenCV PSP 3-step (time scaled by area)", (cv[0] * 1e3, cv[1]), fontsize=7,
+                    xytext=(3, -10), textcoords="offset points")
     loglog(a1)
     a1.set_xlabel("decode time (ms)")
     a1.set_ylabel("RMS error x (screen px)")

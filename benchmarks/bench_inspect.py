@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from _common import add_plot_option, figure, save  # noqa: E402  (benchmarks/ is the script's folder)
+from _common import add_plot_option, figure, save, timed  # noqa: E402  (benchmarks/ is the script's folder)
 
 import defectkit
 from defectkit.synth import Scene, render
@@ -40,8 +40,8 @@ def main(argv=None):
     cap = render(sc).capture
     t_render = time.perf_counter() - t0
     assert cap.frames.shape == (48, n, n)
-    floor = min(_t(lambda: np.sum(cap.frames, axis=0, dtype=np.float32)) for _ in range(args.repeat))
-    floor_copy = min(_t(lambda: cap.frames.astype(np.float32).sum(axis=0)) for _ in range(args.repeat))
+    floor, _ = timed(lambda: np.sum(cap.frames, axis=0, dtype=np.float32), args.repeat)
+    floor_copy, _ = timed(lambda: cap.frames.astype(np.float32).sum(axis=0), args.repeat)
     defectkit.inspect(cap)    # warm-up: model load and first-call costs are not inline latency
     runs = [defectkit.inspect(cap) for _ in range(args.repeat)]
     best = min(runs, key=lambda v: v.timing_ms["total"])
@@ -65,11 +65,6 @@ def main(argv=None):
     ax.set_xlabel("time per stage / float32 convert-and-sum of the stack (same run)")
     ax.set_title(f"inline inspection, {n} x {n}, 48 frames", fontsize=9)
     save(fig, args.plots, "inline-stages.png", "inline latency per stage")
-
-def _t(fn):
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 
-from _common import add_plot_option  # noqa: E402  (benchmarks/ is the script's folder)
+from _common import add_plot_option, timed  # noqa: E402  (benchmarks/ is the script's folder)
 
 import defectkit
 
@@ -40,7 +40,7 @@ def main(argv=None):
         t_gen = time.perf_counter() - t0
         res = evaluate(tmp / "eval", default_model_dir(), out=tmp / "out", progress=False)
         first = sorted((tmp / "eval").glob("*/capture.json"))[0].parent
-        t_read = min(_t(lambda: defectkit.read_capture(first)) for _ in range(5))
+        t_read, _ = timed(lambda: defectkit.read_capture(first), 5)
         card = load(default_model_dir()).card
         print(f"# bench_model: shipped model `{card.name}` on {args.n} new captures (seed {args.seed}, "
               f"rendered in {t_gen:.0f} s)\n")
@@ -63,12 +63,6 @@ def main(argv=None):
             print(f"![shipped model: ROC and precision-recall]({(args.plots / 'model-roc.png').as_posix()})\n")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _t(fn):
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
 
 
 if __name__ == "__main__":

@@ -2,8 +2,10 @@
 
 The capture (1024 x 1024, 8-step x 3 periods x 2 axes, 8-bit, a sphere with orange peel
 and a dent) is rendered with the exact mirror tracer in the run; ``defectkit.inspect``
-runs with the shipped model. The floor is one pass reading the stack into float32 and
-summing it, measured in the same run.
+runs with the shipped model where its card accepts the capture's pixel footprint, and
+otherwise with a teach-in model fitted in the run on three good captures of the same
+station (what a station at another scale does). The floor is one pass reading the stack
+into float32 and summing it, measured in the same run.
 
 Run: ``python benchmarks/bench_inspect.py [--size 1024] [--repeat 3] [--plots DIR]``.
 """
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -28,24 +31,25 @@ def main(argv=None):
     add_plot_option(ap)
     args = ap.parse_args(argv)
     n = args.size
-    sc = Scene.model_validate({
+    base = {
         "camera": {"width": n, "height": n, "field_mm": 60.0},
         "part": {"shape": "sphere", "radius_mm": 2500.0, "size_mm": [80.0, 80.0]},
         "screen": {"size_px": [2560, 1440], "pitch_mm": [0.2, 0.2]},
         "textures": [{"type": "orange_peel", "amplitude_um": 0.1, "scale_mm": 1.2, "seed": 1}],
         "defects": [{"type": "dent", "center_mm": [5.0, 4.0], "radius_mm": 1.5, "depth_um": 4.0}],
         "sequence": {"periods_px": [4096, 512, 64], "steps": 8, "uniform": False},
-        "supersample": 1, "seed": 2})
+        "supersample": 1, "seed": 2}
     t0 = time.perf_counter()
-    cap = render(sc).capture
+    cap = render(Scene.model_validate(base)).capture
     t_render = time.perf_counter() - t0
+    model, model_note = _model_for(cap, base)
     assert cap.frames.shape == (48, n, n)
     floor, _ = timed(lambda: np.sum(cap.frames, axis=0, dtype=np.float32), args.repeat)
     floor_copy, _ = timed(lambda: cap.frames.astype(np.float32).sum(axis=0), args.repeat)
-    defectkit.inspect(cap)    # warm-up: model load and first-call costs are not inline latency
-    runs = [defectkit.inspect(cap) for _ in range(args.repeat)]
+    defectkit.inspect(cap, model=model)    # warm-up: first-call costs are not inline latency
+    runs = [defectkit.inspect(cap, model=model) for _ in range(args.repeat)]
     best = min(runs, key=lambda v: v.timing_ms["total"])
-    print(f"# bench_inspect: {n} x {n}, 48 frames, shipped model (capture rendered in {t_render:.1f} s)\n")
+    print(f"# bench_inspect: {n} x {n}, 48 frames, {model_note} (capture rendered in {t_render:.1f} s)\n")
     print(f"verdict: {best.verdict} ({best.reason})\n")
     print("| stage | time (ms) | ratio to the floor |")
     print("|---|---|---|")
@@ -57,14 +61,44 @@ def main(argv=None):
     top = sorted(stages, key=lambda k: -best.timing_ms[k])[:2]
     print(f"\nAt {n} x {n} the two costliest stages are {top[0]} ({best.timing_ms[top[0]] / 1e3:.2f} s) and "
           f"{top[1]} ({best.timing_ms[top[1]] / 1e3:.2f} s); the whole inspection is "
-          f"{best.timing_ms['total'] / 1e3 / floor_copy:.0f}x reading the stack into float32 and summing it. The "
-          "shipped model is trained at its distribution's scale (about 0.3 mm per pixel), so this benchmark "
-          "measures cost, not verdict quality, at other scales.")
+          f"{best.timing_ms['total'] / 1e3 / floor_copy:.0f}x reading the stack into float32 and summing it. "
+          "The capture has a 4 µm dent, so `fail` is the right verdict.")
     fig, ax = figure(figsize=(5.5, 3.2))
     ax.barh(stages, [best.timing_ms[k] / (floor_copy * 1e3) for k in stages])
     ax.set_xlabel("time per stage / float32 convert-and-sum of the stack (same run)")
     ax.set_title(f"inline inspection, {n} x {n}, 48 frames", fontsize=9)
     save(fig, args.plots, "inline-stages.png", "inline latency per stage")
+
+
+def _model_for(cap, base):
+    """The shipped model if its scale fits this capture, else a teach-in at this scale."""
+    import shutil
+    import tempfile
+
+    from defectkit.classifiers import default_model_dir, load
+    from defectkit.classifiers.training import teach
+    from defectkit.geometry import normals_from_decoded, pixel_footprint_mm
+    from defectkit.inspection import SCALE_MARGIN
+
+    shipped = load(default_model_dir())
+    fp = pixel_footprint_mm(normals_from_decoded(cap, defectkit.decode(cap)))
+    lo, hi = shipped.card.pixel_mm or (fp, fp)
+    if lo / SCALE_MARGIN <= fp <= hi * SCALE_MARGIN:
+        return shipped, f"shipped model ({fp:.3f} mm per pixel)"
+    tmp = Path(tempfile.mkdtemp())
+    try:
+        paths = []
+        for i in range(3):
+            good = dict(base, defects=[], seed=10 + i,
+                        textures=[dict(base["textures"][0], seed=10 + i)])
+            paths.append(defectkit.write_capture(tmp / f"good{i}", render(Scene.model_validate(good)).capture))
+        t0 = time.perf_counter()
+        model = load(teach(paths, tmp / "model"))
+        took = time.perf_counter() - t0
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return model, (f"teach-in model from 3 good captures ({fp:.3f} mm per pixel is outside the shipped model's "
+                   f"{lo:.2f}-{hi:.2f}; teach-in took {took:.0f} s)")
 
 
 if __name__ == "__main__":

@@ -48,6 +48,9 @@ class ModelCard(BaseModel):
     threshold: float
     threshold_rule: str
     min_valid_fraction: float = 0.5
+    # Range of the training (or teach-in) captures' pixel footprints on the part, mm:
+    # tiles and filter widths are in pixels, so a model judges only near this scale.
+    pixel_mm: Optional[tuple[float, float]] = None
     training_manifest_sha256: Optional[str] = None
     metrics: dict = {}
     packages: dict = {}
@@ -177,12 +180,15 @@ def _package_versions() -> dict:
 
 
 def export_model(estimator, out_dir, *, kind, spec, feature_names, threshold, threshold_rule, name="model",
-                 classes=(), metrics=None, manifest_sha256=None, command="", overwrite=False) -> Path:
+                 classes=(), metrics=None, manifest_sha256=None, command="", overwrite=False,
+                 pixel_mm=None) -> Path:
     """Convert a fitted scikit-learn pipeline to ONNX and write the model directory.
 
     ``kind='supervised'``: a classifier with ``predict_proba`` whose first class is
     ``good``; the score is ``1 - P(good)``. ``kind='one_class'``: a pipeline whose ONNX
     ``scores`` output is the SVM decision (positive inside); the score is its negation.
+    ``pixel_mm``: (least, largest) pixel footprint on the part among the captures it was
+    fitted on, mm; inspection refuses captures far outside it.
     """
     import datetime
 
@@ -212,6 +218,7 @@ def export_model(estimator, out_dir, *, kind, spec, feature_names, threshold, th
                      classes=tuple(classes), feature_spec=spec.model_dump(mode="json"),
                      feature_spec_sha256=spec.fingerprint(), features_version=spec.version,
                      feature_names=tuple(feature_names), threshold=float(threshold), threshold_rule=threshold_rule,
+                     pixel_mm=None if pixel_mm is None else (float(pixel_mm[0]), float(pixel_mm[1])),
                      training_manifest_sha256=manifest_sha256, metrics=metrics or {}, packages=_package_versions(),
                      created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                      command=command)

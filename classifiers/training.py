@@ -88,16 +88,19 @@ def dataset_tiles(dataset, spec, *, progress=None):
     from tqdm import tqdm
 
     d, rows, sha = _manifest(dataset)
-    Xs, types, cap_ids, vf = [], [], [], []
+    from defectkit.geometry import pixel_footprint_mm
+
+    Xs, types, cap_ids, vf, footprints = [], [], [], [], []
     names = None
     for r in tqdm(rows, desc="features", unit="capture", disable=None if progress is None else not progress):
         cap = defectkit.read_capture(d / r["path"])
         if cap.truth is None:
             raise InputError(str(d / r["path"]), "truth.npz", "missing: training needs labelled captures")
         try:
-            tf, _, _ = capture_tiles(cap, spec)
+            tf, _, nf = capture_tiles(cap, spec)
         except InputError:
             continue          # a capture with no valid pixel teaches nothing
+        footprints.append(pixel_footprint_mm(nf))
         label, ty = tile_labels(cap.truth, tf)
         keep = (label >= 0) & (tf.valid_fraction >= 0.5)
         Xs.append(tf.X[keep])
@@ -108,7 +111,8 @@ def dataset_tiles(dataset, spec, *, progress=None):
     if names is None:
         raise InputError(str(d), "", "no capture gave features")
     return {"X": np.concatenate(Xs), "types": np.concatenate(types), "capture": np.concatenate(cap_ids),
-            "valid": np.concatenate(vf), "names": names, "rows": rows, "sha256": sha}
+            "valid": np.concatenate(vf), "names": names, "rows": rows, "sha256": sha,
+            "pixel_mm": (float(np.nanmin(footprints)), float(np.nanmax(footprints)))}
 
 
 def _split(ids, frac=0.25, seed=0):
@@ -188,7 +192,7 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
                                         f"1 - P(good) of each of {len(held_good)} held-back good captures: a "
                                         f"part-level false-call rate of {false_call_rate}"),
                         name=name, classes=classes, metrics=metrics, manifest_sha256=data["sha256"],
-                        command=command, overwrite=overwrite)
+                        command=command, overwrite=overwrite, pixel_mm=data["pixel_mm"])
 
 
 def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str = "teach-in",
@@ -196,8 +200,12 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
     """Fit a one-class reference model on a station's own good captures.
 
     The threshold is set by cross-fitting: each capture's tiles are scored by a model fitted
-    without that capture, and the threshold is the ``1 - false_call_rate`` quantile of those
-    scores, so the false-call rate holds for new parts, not only for the teach-in set.
+    without that capture, and the threshold is the upper ``1 - false_call_rate`` quantile of
+    each capture's largest such score. A part is called when any tile is, so this is a
+    part-level false-call rate, as in :func:`train`, and it holds for new parts, not only
+    for the teach-in set; with fewer than ``1 / false_call_rate`` captures the quantile is
+    their maximum, and a new good part's worst tile exceeds all N taught parts' with
+    probability about 1 / (N + 1): teach at least ``1 / false_call_rate - 1`` parts.
     """
     import defectkit
     from sklearn.pipeline import Pipeline
@@ -212,17 +220,21 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
     if len(paths) < 2:
         raise InputError("captures", "", "teach-in needs at least two good captures")
     spec = spec or default_spec()
-    Xs, names = [], None
+    from defectkit.geometry import pixel_footprint_mm
+
+    Xs, names, footprints = [], None, []
     for p in paths:
-        tf, _, _ = capture_tiles(defectkit.read_capture(p), spec)
+        tf, _, nf = capture_tiles(defectkit.read_capture(p), spec)
         Xs.append(tf.X[tf.valid_fraction >= 0.5])
         names = tf.names
+        footprints.append(pixel_footprint_mm(nf))
     held_scores = []
     for i in range(len(Xs)):
         rest = np.concatenate([x for j, x in enumerate(Xs) if j != i])
         m = OneClassHomogeneity(false_call_rate=false_call_rate).fit(rest)
         held_scores.append(m.decision_function(Xs[i]))
-    thr = float(np.quantile(np.concatenate(held_scores), 1 - false_call_rate))
+    worst = np.array([float(np.max(h)) for h in held_scores])
+    thr = float(np.quantile(worst, 1 - false_call_rate, method="higher"))
     X = np.concatenate(Xs)
     est = OneClassHomogeneity(false_call_rate=false_call_rate).fit(X)
     scaler = StandardScaler()
@@ -233,11 +245,14 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
     scaler.n_samples_seen_ = X.shape[0]
     pipe = Pipeline([("scale", scaler), ("svm", est.svm_)])
     metrics = {"teach_captures": len(paths), "teach_tiles": int(X.shape[0]),
+               "resolvable_false_call_rate": 1.0 / (len(paths) + 1),
                "cross_fitted_false_call_rate_target": false_call_rate}
     return export_model(pipe, out, kind="one_class", spec=spec, feature_names=names, threshold=thr,
-                        threshold_rule=f"the {1 - false_call_rate:.3f} quantile of leave-one-capture-out scores of "
-                                       "the good captures", name=name, metrics=metrics, command=command,
-                        overwrite=overwrite)
+                        threshold_rule=(f"the {1 - false_call_rate:.3f} quantile (upper) of the largest "
+                                        f"leave-one-capture-out tile score of each of {len(paths)} good captures: "
+                                        f"a part-level false-call rate of {false_call_rate}"),
+                        name=name, metrics=metrics, command=command, overwrite=overwrite,
+                        pixel_mm=(min(footprints), max(footprints)))
 
 
 def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:

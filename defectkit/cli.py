@@ -7,6 +7,7 @@ the field (``shared/interfaces.md``). Set ``DEFECTKIT_DEBUG=1`` for tracebacks.
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -145,12 +146,18 @@ def train(dataset: Path = typer.Argument(..., help="dataset folder written by 'd
 @app.command()
 def teach(captures: list[Path] = typer.Argument(..., help="capture folders of good parts"),
           out: Path = typer.Option(..., "--out", help="model directory to create"),
-          false_call_rate: float = typer.Option(..., "--false-call-rate", help="target false-call rate per tile")):
+          false_call_rate: float = typer.Option(..., "--false-call-rate", help="target false-call rate per part")):
     """Teach in a reference (one-class) model on a station's own good captures."""
     from .classifiers import training
 
     folder = _guard(training.teach, captures, out, false_call_rate=false_call_rate)
     typer.echo(f"teach-in model -> {folder}")
+    resolvable = 1.0 / (len(captures) + 1)
+    if resolvable > false_call_rate:
+        # A new good part's worst tile beats all N taught parts' with probability 1/(N+1).
+        typer.echo(f"note: {len(captures)} captures resolve a part-level false-call rate of {resolvable:.2g} at "
+                   f"best; for {false_call_rate:g} teach at least {math.ceil(1 / false_call_rate) - 1} good "
+                   "parts", err=True)
 
 
 @app.command()

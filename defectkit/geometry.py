@@ -23,6 +23,7 @@ from ._grid import grid_gradient
 from .capture import Camera, Capture, PlanePrior, PointPrior, Screen
 
 __all__ = [
+    "pixel_footprint_mm",
     "PartFrame",
     "NormalField",
     "sight_rays",
@@ -277,6 +278,20 @@ class NormalField:
         """The arrays ``defectkit normals --out`` writes."""
         return {"normal": self.normal, "position": self.position, "valid": self.valid,
                 "slopes": self.slopes, "height": self.height}
+
+
+def pixel_footprint_mm(normals: NormalField) -> float:
+    """Median edge of a camera pixel's footprint on the part, mm (sqrt of its area).
+
+    From the surface points: the area of the parallelogram spanned by the points'
+    derivatives along image columns and rows, ``|P_u x P_v|``. NaN without valid pixels.
+    """
+    P = np.where(normals.valid[..., None], normals.position, np.nan)
+    du = np.stack([grid_gradient(P[..., k])[0] for k in range(3)], -1)
+    dv = np.stack([grid_gradient(P[..., k])[1] for k in range(3)], -1)
+    area = np.linalg.norm(np.cross(du, dv), axis=-1)
+    ok = np.isfinite(area)
+    return float(np.sqrt(np.median(area[ok]))) if ok.any() else float("nan")
 
 
 def slopes_from_normals(normals_part) -> np.ndarray:

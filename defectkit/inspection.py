@@ -236,6 +236,26 @@ def local_depth_um(nf, region, cls: str, *, margin_px: int = 6) -> float | None:
     return -lo * 1e3 if abs(lo) >= abs(hi) else -hi * 1e3
 
 
+#: How far (as a factor) a capture's pixel footprint may lie outside the range a model
+#: was fitted on: tiles and filter widths are counted in pixels, so a model at another
+#: scale sees other features; 1.5 spans the scale spread of one station's parts.
+SCALE_MARGIN = 1.5
+
+
+def _scale_mismatch(card, nf) -> str | None:
+    """Why a model cannot judge this capture's scale, or None (also for cards without one)."""
+    if card.pixel_mm is None:
+        return None
+    from .geometry import pixel_footprint_mm
+
+    fp = pixel_footprint_mm(nf)
+    lo, hi = card.pixel_mm
+    if lo / SCALE_MARGIN <= fp <= hi * SCALE_MARGIN:
+        return None
+    return (f"model '{card.name}' was fitted at {lo:.3g}-{hi:.3g} mm per pixel; this capture's pixel footprint is "
+            f"{fp:.3g} mm (outside x{SCALE_MARGIN:g}): train or teach a model at this scale")
+
+
 def inspect(capture, *, model=None, zones=None, deadline_ms: float | None = None,
             min_inspectable: float = 0.5) -> Verdict:
     """Judge one capture.
@@ -294,6 +314,9 @@ def inspect(capture, *, model=None, zones=None, deadline_ms: float | None = None
 
         nf = normals_from_decoded(capture, dec)
         clock.lap("normals")
+        why = _scale_mismatch(mdl.card, nf)
+        if why:
+            return _error(why, path, threshold, clock, model_info, prov)
         from .features import feature_maps, tile_features
 
         spec = mdl.spec

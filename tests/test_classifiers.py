@@ -125,7 +125,10 @@ def test_teach_in_on_good_parts(tmp_path):
         folders.append(str(f))
     res = CliRunner().invoke(app, ["teach", *folders, "--out", str(tmp_path / "t"), "--false-call-rate", "0.05"])
     assert res.exit_code == 0, res.output
+    # Four parts cannot resolve 5 % per part: the command says how many it would take.
+    assert "resolve a part-level false-call rate of 0.2" in res.stderr and "at least 19 good parts" in res.stderr
     model = load(tmp_path / "t")
+    assert model.card.metrics["resolvable_false_call_rate"] == pytest.approx(0.2, rel=1e-12, abs=0)
     assert model.card.kind == "one_class"
     dent = Scene.model_validate({"camera": {"width": 96, "height": 72}, "seed": 9,
                                  "textures": [{"type": "orange_peel", "amplitude_um": 0.1, "scale_mm": 1.0, "seed": 9}],

@@ -199,3 +199,31 @@ def test_two_view_disparity_finds_the_surface():
     pts, disp = two_view_surface((c1, d1), (v2[0], v2[1]), pix, depths)
     assert np.all(np.nanmin(disp, axis=1) < 1e-3)
     assert_allclose(pts, np.array(true_world), rtol=0, atol=0.1)
+
+
+def test_pixel_footprint_of_an_affine_grid():
+    """Points u a + v b: every pixel's footprint is sqrt(|a x b|), holes or not."""
+    from defectkit.geometry import NormalField, PartFrame, pixel_footprint_mm
+
+    a, b = np.array([0.3, 0.05, 0.02]), np.array([-0.04, 0.25, 0.1])
+    v, u = np.mgrid[0:40, 0:50].astype(float)
+    P = u[..., None] * a + v[..., None] * b + np.array([1.0, 2.0, 500.0])
+    valid = np.ones((40, 50), bool)
+    valid[10:20, 5:30] = False
+    nf = NormalField(normal=np.zeros_like(P), position=P, valid=valid, slopes=np.zeros((40, 50, 2)),
+                     height=np.zeros((40, 50)), frame=PartFrame(origin=np.zeros(3), R=np.eye(3)), iterations=0,
+                     final_change_mm=0.0)
+    assert_allclose(pixel_footprint_mm(nf), np.sqrt(np.linalg.norm(np.cross(a, b))), rtol=1e-12, atol=0)
+    none = NormalField(**{**nf.__dict__, "valid": np.zeros((40, 50), bool)})
+    assert np.isnan(pixel_footprint_mm(none))
+
+
+def test_pixel_footprint_of_a_rendered_capture():
+    """A 128 px camera over a 36 mm field of a flat part: 36 / 128 mm per pixel."""
+    from defectkit.geometry import normals_from_decoded, pixel_footprint_mm
+    from defectkit.synth import Scene, render
+
+    cap = render(Scene.model_validate({"camera": {"width": 128, "height": 96, "field_mm": 36.0},
+                                       "part": {"shape": "plane", "size_mm": [50.0, 40.0]}})).capture
+    nf = normals_from_decoded(cap, defectkit.decode(cap))
+    assert_allclose(pixel_footprint_mm(nf), 36.0 / 128, rtol=0.02, atol=0)

@@ -191,6 +191,23 @@ def test_inline_path_computes_only_the_models_families(tmp_path, good_capture, m
     assert bad.verdict == "fail", bad.reason
 
 
+def test_model_refuses_a_foreign_scale(tmp_path):
+    """A model fitted at ~0.28 mm per pixel cannot judge a capture at 0.07 mm per pixel:
+    the verdict is error, naming both scales, never a pass."""
+    from defectkit.classifiers import load
+    from defectkit.classifiers.training import teach
+
+    paths = [defectkit.write_capture(tmp_path / f"good{i}", rendered(seed=40 + i)) for i in range(2)]
+    model = load(teach(paths, tmp_path / "model"))
+    lo, hi = model.card.pixel_mm
+    np.testing.assert_allclose([lo, hi], 36.0 / 128, rtol=0.03, atol=0)
+    fine = rendered([{"type": "dent", "center_mm": [1.0, 0.5], "radius_mm": 1.0, "depth_um": 6.0}], seed=3,
+                    camera={"width": 128, "height": 96, "field_mm": 9.0})
+    v = defectkit.inspect(fine, model=model)
+    assert v.verdict == "error" and "mm per pixel" in v.reason and "0.07" in v.reason, v.reason
+    assert defectkit.inspect(rendered(seed=50), model=model).verdict == "pass"
+
+
 def test_deadline_gives_timeout(good_capture):
     v = defectkit.inspect(good_capture, deadline_ms=0.001)
     assert v.verdict == "error" and v.reason.startswith("timeout")

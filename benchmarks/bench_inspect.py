@@ -50,7 +50,9 @@ def main(argv=None):
     runs = [defectkit.inspect(cap, model=model) for _ in range(args.repeat)]
     best = min(runs, key=lambda v: v.timing_ms["total"])
     print(f"# bench_inspect: {n} x {n}, 48 frames, {model_note} (capture rendered in {t_render:.1f} s)\n")
-    print(f"verdict: {best.verdict} ({best.reason})\n")
+    hits, n_def = _on_truth(best, cap)
+    print(f"verdict: {best.verdict}; {n_def} defect region(s), {hits} of them on the true dent"
+          + (f" ({best.reason})" if best.verdict == "error" else "") + "\n")
     print("| stage | time (ms) | ratio to the floor |")
     print("|---|---|---|")
     print(f"| floor: `np.sum(stack, axis=0, dtype=float32)` | {floor * 1e3:.1f} | 1.0 |")
@@ -62,12 +64,27 @@ def main(argv=None):
     print(f"\nAt {n} x {n} the two costliest stages are {top[0]} ({best.timing_ms[top[0]] / 1e3:.2f} s) and "
           f"{top[1]} ({best.timing_ms[top[1]] / 1e3:.2f} s); the whole inspection is "
           f"{best.timing_ms['total'] / 1e3 / floor_copy:.0f}x reading the stack into float32 and summing it. "
-          "The capture has a 4 µm dent, so `fail` is the right verdict.")
+          f"The capture has one 4 µm dent; {n_def - hits} region(s) off it are false calls"
+          + (" of a few-part teach-in (see `defectkit teach`'s resolvable false-call rate): this benchmark "
+             "measures the chain's cost, `bench_model.py` the shipped model's quality." if "teach-in" in model_note
+             else "."))
     fig, ax = figure(figsize=(5.5, 3.2))
     ax.barh(stages, [best.timing_ms[k] / (floor_copy * 1e3) for k in stages])
     ax.set_xlabel("time per stage / float32 convert-and-sum of the stack (same run)")
     ax.set_title(f"inline inspection, {n} x {n}, 48 frames", fontsize=9)
     save(fig, args.plots, "inline-stages.png", "inline latency per stage")
+
+
+def _on_truth(verdict, cap):
+    """(regions whose centroid lies on the rendered defect mask, within 3 px; all regions)."""
+    from scipy.ndimage import binary_dilation
+
+    mask = binary_dilation(cap.truth.defect_mask > 0, iterations=3)
+    hits = 0
+    for d in verdict.defects:
+        u, v = (int(round(c)) for c in d["centroid_px"])
+        hits += bool(mask[min(max(v, 0), mask.shape[0] - 1), min(max(u, 0), mask.shape[1] - 1)])
+    return hits, len(verdict.defects)
 
 
 def _model_for(cap, base):

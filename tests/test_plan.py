@@ -43,8 +43,11 @@ def _pair(d, periods, steps, fw, read, aperture_radius=0.0, w=W, h=H, axes=("x",
     return sc, st
 
 
-@pytest.mark.parametrize("d, periods, steps, fw, read, _r, _p", STATIONS)
-def test_predicted_slope_noise_matches_decoded(d, periods, steps, fw, read, _r, _p):
+def measure_pinhole(d, periods, steps, fw, read):
+    """Decoded slope noise (µrad, x and y), median modulation and the plan of one station.
+
+    Shared with ``benchmarks/validate_plan.py``, which tabulates the same comparison.
+    """
     sc, st = _pair(d, periods, steps, fw, read)
     cap = render(sc).capture
     dec = defectkit.decode(cap)
@@ -52,15 +55,12 @@ def test_predicted_slope_noise_matches_decoded(d, periods, steps, fw, read, _r, 
     n_true = nf.frame.vectors_to_part(cap.truth.normal)
     s_true = slopes_from_normals(n_true)
     measured = np.sqrt(np.mean((nf.slopes - s_true)[nf.valid] ** 2, axis=0)) * 1e6
-    p = plan(st)
-    assert_allclose(measured, p.sigma_slope_urad, rtol=0.2, atol=0)
-    fine = p.per_period[-1]["modulation"]
-    assert_allclose(np.nanmedian(dec.modulation), fine, rtol=0.2, atol=0)
+    return measured, float(np.nanmedian(dec.modulation)), plan(st)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("d, periods, steps, fw, read, r_ap, period", STATIONS)
-def test_predicted_defocus_modulation_matches_thin_lens(d, periods, steps, fw, read, r_ap, period):
+def measure_defocus(d, period, r_ap):
+    """{period: (measured, predicted)} fringe modulation B/A through a thin lens focused
+    on the part (Mitsuba, noise-free 16-bit sensor)."""
     from defectkit.decoding import _plan, fit_phase
 
     sc, st = _pair(d, [2048, period], 4, 40000.0, 0.0, aperture_radius=r_ap, w=64, h=48, axes=("x",))
@@ -69,10 +69,26 @@ def test_predicted_defocus_modulation_matches_thin_lens(d, periods, steps, fw, r
     cap = render(sc).capture
     plans, _ = _plan(cap)
     flat = cap.frames.reshape(cap.frames.shape[0], -1)
+    per_period = {q["period_px"]: q["modulation"] for q in plan(st).per_period}
+    out = {}
     for p_px, idx, sh in plans["x"].phases:
         f = fit_phase(flat[idx], sh)
-        measured = np.nanmedian(f.amplitude / (f.offset - 100.0))
-        predicted = [q["modulation"] for q in plan(st).per_period if q["period_px"] == p_px][0]
+        out[p_px] = (float(np.nanmedian(f.amplitude / (f.offset - 100.0))), per_period[p_px])
+    return out
+
+
+@pytest.mark.parametrize("d, periods, steps, fw, read, _r, _p", STATIONS)
+def test_predicted_slope_noise_matches_decoded(d, periods, steps, fw, read, _r, _p):
+    measured, modulation, p = measure_pinhole(d, periods, steps, fw, read)
+    assert_allclose(measured, p.sigma_slope_urad, rtol=0.2, atol=0)
+    fine = p.per_period[-1]["modulation"]
+    assert_allclose(modulation, fine, rtol=0.2, atol=0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("d, periods, steps, fw, read, r_ap, period", STATIONS)
+def test_predicted_defocus_modulation_matches_thin_lens(d, periods, steps, fw, read, r_ap, period):
+    for measured, predicted in measure_defocus(d, period, r_ap).values():
         assert_allclose(measured, predicted, rtol=0.2, atol=0)
 
 

@@ -68,16 +68,9 @@ def _divergence(bx, by, ex, ey, shape):
 
 def _laplacian_apply(z, ex, ey, wx=None, wy=None):
     """``D^T W D z`` for the masked grid graph."""
-    dxz = (z[:, 1:] - z[:, :-1])
-    dyz = (z[1:, :] - z[:-1, :])
-    fx = np.where(ex, dxz if wx is None else wx * dxz, 0.0)
-    fy = np.where(ey, dyz if wy is None else wy * dyz, 0.0)
-    out = np.zeros_like(z)
-    out[:, 1:] += fx
-    out[:, :-1] -= fx
-    out[1:, :] += fy
-    out[:-1, :] -= fy
-    return out
+    dxz = z[:, 1:] - z[:, :-1]
+    dyz = z[1:, :] - z[:-1, :]
+    return _divergence(dxz if wx is None else wx * dxz, dyz if wy is None else wy * dyz, ex, ey, z.shape)
 
 
 @functools.lru_cache(maxsize=8)

@@ -19,8 +19,18 @@ from .surfaces import Surface
 __all__ = ["Dent", "Bump", "Crater", "Scratch", "Pore", "Inclusion", "Sag", "Waviness", "OrangePeel"]
 
 
+class _Defect(Surface):
+    """A defect profile: ``peak_mm`` is its largest |height|; ``mask`` where |h| > 10 % of it."""
+
+    def peak_mm(self) -> float:
+        raise NotImplementedError
+
+    def mask(self, x, y):
+        return np.abs(self.height(x, y)) > 0.1 * self.peak_mm()
+
+
 @dataclasses.dataclass(frozen=True)
-class _Radial(Surface):
+class _Radial(_Defect):
     center: tuple
     radius_mm: float
     depth_um: float
@@ -30,9 +40,6 @@ class _Radial(Surface):
 
     def peak_mm(self) -> float:
         return abs(self.depth_um) * 1e-3
-
-    def mask(self, x, y):
-        return np.abs(self.height(x, y)) > 0.1 * self.peak_mm()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,7 +127,7 @@ class Inclusion(_Radial):
 
 
 @dataclasses.dataclass(frozen=True)
-class Scratch(Surface):
+class Scratch(_Defect):
     """A groove along a segment: ``h = -d exp(-dist^2 / 2 s^2)``, ``s = width / 2.355``.
 
     ``width_mm`` is the full width at half depth; ``dist`` the distance to the segment.
@@ -163,7 +170,7 @@ class Scratch(Surface):
 
 
 @dataclasses.dataclass(frozen=True)
-class Sag(Surface):
+class Sag(_Defect):
     """A run or sag: a drip elongated along ``direction`` (unit, part frame; default part -y,
     downward as seen), with a long tail behind and a steep front.
 
@@ -202,9 +209,6 @@ class Sag(Surface):
 
     def peak_mm(self) -> float:
         return abs(self.height_um) * 1e-3
-
-    def mask(self, x, y):
-        return np.abs(self.height(x, y)) > 0.1 * self.peak_mm()
 
 
 @dataclasses.dataclass(frozen=True)

@@ -85,11 +85,10 @@ def dataset_tiles(dataset, spec, *, progress=None):
     (n,) valid fractions, ``names``, the manifest rows and its sha256.
     """
     import defectkit
+    from defectkit.geometry import pixel_footprint_mm
     from tqdm import tqdm
 
     d, rows, sha = _manifest(dataset)
-    from defectkit.geometry import pixel_footprint_mm
-
     Xs, types, cap_ids, vf, footprints = [], [], [], [], []
     names = None
     for r in tqdm(rows, desc="features", unit="capture", disable=None if progress is None else not progress):
@@ -208,6 +207,7 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
     probability about 1 / (N + 1): teach at least ``1 / false_call_rate - 1`` parts.
     """
     import defectkit
+    from defectkit.geometry import pixel_footprint_mm
     from sklearn.pipeline import Pipeline
     from sklearn.preprocessing import StandardScaler
 
@@ -220,8 +220,6 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
     if len(paths) < 2:
         raise InputError("captures", "", "teach-in needs at least two good captures")
     spec = spec or default_spec()
-    from defectkit.geometry import pixel_footprint_mm
-
     Xs, names, footprints = [], None, []
     for p in paths:
         tf, _, nf = capture_tiles(defectkit.read_capture(p), spec)
@@ -252,7 +250,7 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
                                         f"leave-one-capture-out tile score of each of {len(paths)} good captures: "
                                         f"a part-level false-call rate of {false_call_rate}"),
                         name=name, metrics=metrics, command=command, overwrite=overwrite,
-                        pixel_mm=(min(footprints), max(footprints)))
+                        pixel_mm=(float(np.nanmin(footprints)), float(np.nanmax(footprints))))
 
 
 def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:

@@ -287,8 +287,7 @@ def pixel_footprint_mm(normals: NormalField) -> float:
     derivatives along image columns and rows, ``|P_u x P_v|``. NaN without valid pixels.
     """
     P = np.where(normals.valid[..., None], normals.position, np.nan)
-    du = np.stack([grid_gradient(P[..., k])[0] for k in range(3)], -1)
-    dv = np.stack([grid_gradient(P[..., k])[1] for k in range(3)], -1)
+    du, dv = (np.stack(d, -1) for d in zip(*(grid_gradient(P[..., k]) for k in range(3))))
     area = np.linalg.norm(np.cross(du, dv), axis=-1)
     ok = np.isfinite(area)
     return float(np.sqrt(np.median(area[ok]))) if ok.any() else float("nan")

@@ -19,7 +19,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["run_benchmarks", "BENCHMARKS", "Benchmark"]
+__all__ = ["run_benchmarks", "BENCHMARKS", "Benchmark", "BenchReport"]
 
 
 @dataclass(frozen=True)
@@ -51,6 +51,14 @@ BENCHMARKS = {
 }
 
 
+@dataclass(frozen=True)
+class BenchReport:
+    """Where the report was written and which scripts failed (exit status or timeout)."""
+
+    path: Path
+    failed: tuple = ()
+
+
 def find_scripts(folder=None) -> Path:
     from ._errors import InputError
 
@@ -80,7 +88,7 @@ def _versions() -> str:
 
 
 def run_benchmarks(out_md, *, quick: bool = False, scripts=None, only=None, timeout_s: int = 3600,
-                   progress=None) -> Path:
+                   progress=None) -> BenchReport:
     """Run the benchmarks; write ``out_md`` (Markdown) and its figures in ``figures/`` beside it.
 
     Each script runs in its own process with the report's folder as working directory, so
@@ -95,7 +103,7 @@ def run_benchmarks(out_md, *, quick: bool = False, scripts=None, only=None, time
     kind = "quick" if quick else "full"
     cmd_line = "defectkit bench" + (" --quick" if quick else "") + f" --out {out.as_posix()}"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    sections, index = [], []
+    sections, index, failed = [], [], []
     t_all = time.perf_counter()
     for name in tqdm(names, desc="bench", unit="script", disable=None if progress is None else not progress):
         b = BENCHMARKS[name]
@@ -113,6 +121,7 @@ def run_benchmarks(out_md, *, quick: bool = False, scripts=None, only=None, time
         index.append(f"- [{b.title}](#{anchor}) ({took:.0f} s)")
         body = [f"\n## {b.title}\n", f"Command: `{' '.join(['python', f'benchmarks/{name}', *args])}` ({took:.0f} s)\n"]
         if rc != 0:
+            failed.append(name)
             tail = "\n".join(str(stderr).strip().splitlines()[-8:])
             body.append(f"**failed** (exit {rc}):\n\n```\n{tail}\n```\n")
         else:
@@ -126,7 +135,7 @@ def run_benchmarks(out_md, *, quick: bool = False, scripts=None, only=None, time
             "Every figure and plot below was measured in this run; each speed stands beside a baseline "
             "measured in the same script (a peer such as OpenCV or scikit-image, or the cost of merely reading "
             "or summing the input), since absolute times on shared machines are noisy. Each section names the "
-            "command that made it; rerun one script to refresh its section alone.\n",
+            "command that made it, which prints that section alone.\n",
             "\n".join(index) + "\n"]
     out.write_text("\n".join(head + sections), encoding="utf-8")
-    return out
+    return BenchReport(out, tuple(failed))

@@ -264,8 +264,9 @@ def bench(quick: bool = typer.Option(False, "--quick", help="small sizes: a few 
     if unknown:
         _fail(f"--only: unknown benchmark(s) {', '.join(unknown)}; known: {', '.join(benching.BENCHMARKS)}")
     report = _guard(benching.run_benchmarks, out, quick=quick, scripts=scripts, only=only or None)
-    failed = report.read_text(encoding="utf-8").count("**failed**")
-    typer.echo(f"report -> {report}" + (f" ({failed} benchmark(s) failed)" if failed else ""))
+    failed = len(report.failed)
+    typer.echo(f"report -> {report.path}" + (f" ({failed} benchmark(s) failed: {', '.join(report.failed)})"
+                                            if failed else ""))
     if failed:
         raise typer.Exit(1)
 

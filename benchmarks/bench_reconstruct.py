@@ -91,6 +91,11 @@ def part_convergence():
     print()
 
 
+def _method(name):
+    """(method, robust) of a benchmark label: `lsq` is the robust default, `lsq-plain` without weights."""
+    return ("lsq", False) if name == "lsq-plain" else (name, name == "lsq")
+
+
 def load_diligent(folder: Path):
     import cv2
 
@@ -128,7 +133,7 @@ def part_diligent(data: Path, methods):
         n, mask, K, gt = load_diligent(root / obj)
         cells = []
         for m in methods:
-            method, robust = ("lsq", False) if m == "lsq-plain" else (m, m == "lsq")
+            method, robust = _method(m)
             t, depth = timed(lambda: integrate_normals(n, mask, K=K, method=method, robust=robust))
             e = bini_error(depth, gt, mask)
             totals[m][0] += e
@@ -157,7 +162,7 @@ def part_vase(data: Path, methods):
     print("|---|---|---|---|")
     out = {}
     for m in methods:
-        method, robust = ("lsq", False) if m == "lsq-plain" else (m, m == "lsq")
+        method, robust = _method(m)
         # The file's p = du/drow, q = du/dcol.
         t, z = timed(lambda: integrate(d["q"], d["p"], mask, method=method, robust=robust), 2)
         e = z[mask] - (truth[mask] - truth[mask].mean())

@@ -14,6 +14,10 @@ from defectkit.sensor import Sensor
 from defectkit.synth.analytic import default_screen
 
 
+#: A noise-free 16-bit sensor: decoding errors are the method's own.
+QUIET16 = Sensor(bit_depth=16, full_well_dn=40000.0, black_dn=100.0, e_per_dn=None, read_noise_dn=0.0)
+
+
 def wrap(a):
     """Phase difference modulo 2 pi into (-pi, pi]."""
     return np.angle(np.exp(1j * np.asarray(a)))
@@ -188,7 +192,7 @@ def test_saturation_refits_and_flags(make_capture):
 
 def test_uncorrected_gamma_is_modelled(make_capture):
     """Frames shot through a gamma-2.2 screen: the response model removes the bias."""
-    sensor = Sensor(bit_depth=16, full_well_dn=40000.0, black_dn=100.0, e_per_dn=None, read_noise_dn=0.0)
+    sensor = QUIET16
     cap, xy = make_capture(periods=(1024, 64), steps=4, sensor=sensor, noise=False,
                            screen=default_screen(gamma=2.2))
     dec = defectkit.decode(cap)
@@ -203,7 +207,7 @@ def test_uncorrected_gamma_is_modelled(make_capture):
 def test_response_table_is_modelled(make_capture):
     v = np.linspace(0, 1, 17)
     table = np.stack([v, 0.02 + 0.98 * v ** 1.8], 1)
-    sensor = Sensor(bit_depth=16, full_well_dn=40000.0, black_dn=100.0, e_per_dn=None, read_noise_dn=0.0)
+    sensor = QUIET16
     cap, xy = make_capture(periods=(1024, 64), steps=5, sensor=sensor, noise=False,
                            screen=default_screen(response=table))
     dec = defectkit.decode(cap)
@@ -224,7 +228,7 @@ def test_off_screen_is_flagged(make_capture):
 def test_non_equidistant_shifts(make_capture):
     shifts = [0.0, 1.1, 2.9, 4.0, 5.5]
     seq = phase_sequence((1024, 32), shifts=shifts)
-    sensor = Sensor(bit_depth=16, full_well_dn=40000.0, black_dn=100.0, e_per_dn=None, read_noise_dn=0.0)
+    sensor = QUIET16
     cap, xy = make_capture(sequence=seq, sensor=sensor, noise=False)
     dec = defectkit.decode(cap)
     assert dec.valid.all()
@@ -235,7 +239,7 @@ def test_dropped_sample(make_capture):
     """An 8-step sequence with one frame lost still decodes (7 unequal shifts)."""
     seq = phase_sequence((1024, 32), steps=8)
     keep = [e for i, e in enumerate(seq) if i != 11]
-    sensor = Sensor(bit_depth=16, full_well_dn=40000.0, black_dn=100.0, e_per_dn=None, read_noise_dn=0.0)
+    sensor = QUIET16
     cap, xy = make_capture(sequence=keep, sensor=sensor, noise=False)
     dec = defectkit.decode(cap)
     assert dec.valid.all()

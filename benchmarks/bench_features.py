@@ -22,8 +22,8 @@ import numpy as np
 from _common import timed  # noqa: E402  (benchmarks/ is the script's folder)
 
 from defectkit.features import FeatureSpec, feature_maps, tile_features
-from defectkit.features.extract import FAMILIES
-from defectkit.features.texture import GLCM_PROPERTIES, quantize
+from defectkit.features import FAMILIES
+from defectkit.features import GLCM_PROPERTIES, quantize
 from defectkit.geometry import NormalField, PartFrame
 
 
@@ -110,7 +110,7 @@ def main(argv=None):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         t_lbp_naive, _ = timed(lambda: naive_lbp(z, fm.mask, spec.tile_px, spec.lbp_radii))
-    from defectkit.features.texture import glcm_properties, glcm_tiles, lbp_histograms
+    from defectkit.features import glcm_properties, glcm_tiles, lbp_histograms
 
     t_lbp, _ = timed(lambda: lbp_histograms(z, fm.mask, spec.tile_px, radii=spec.lbp_radii), 3)
     q = quantize(z, fm.mask, spec.glcm_levels, lo=-spec.glcm_range_z, hi=spec.glcm_range_z)

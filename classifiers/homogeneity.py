@@ -26,7 +26,7 @@ from sklearn.base import BaseEstimator
 from sklearn.svm import OneClassSVM
 from sklearn.utils.validation import check_is_fitted, validate_data
 
-from defectkit.features.transformers import rbf_distance, squared_distances
+from defectkit.features._transformers import rbf_distance, squared_distances
 
 __all__ = ["OneClassHomogeneity", "RBFDistance", "TrimmedDistance", "EuclideanDistance"]
 

@@ -117,6 +117,13 @@ class OnnxModel:
                              "differ from the features extracted with its spec (installed features changed)")
 
 
+def default_model_dir() -> Path:
+    """The model shipped with defectkit (``defectkit.models/default``)."""
+    from defectkit.models import MODELS_DIR
+
+    return MODELS_DIR / "default"
+
+
 def load(model_dir) -> OnnxModel:
     """Load and verify a model directory (card, checksum, feature spec), run with onnxruntime."""
     import pydantic

@@ -2,32 +2,16 @@
 
 The chain: :func:`read_capture` -> :func:`decode` (screen coordinates per camera pixel) ->
 ``defectkit.geometry`` (normals) -> ``defectkit.features`` -> ``defectkit.classifiers`` ->
-verdict. ``defectkit.reconstruct`` integrates normals into heights.
+``defectkit.measure`` -> ``defectkit.zones`` -> verdict (:func:`inspect`).
+``defectkit.reconstruct`` integrates normals into heights.
 
-Importing defectkit loads neither Mitsuba nor matplotlib nor training code.
+Subpackages and names load on first use (``__init__.pyi`` declares them, read by
+scikit-image's ``lazy_loader``): importing defectkit loads neither Mitsuba nor matplotlib
+nor training code, and a station pays only for the stages it runs.
 """
 
-from ._errors import CaptureError, DefectkitError, InputError
-from .capture import Capture, CaptureMeta, Truth
-from .decoding import REASONS, Decoded, decode
-from .inspection import Verdict, inspect
-from .io import read_capture, write_capture
+import lazy_loader as _lazy
 
-__version__ = "0.1.0"
+from ._version import __version__
 
-__all__ = [
-    "Capture",
-    "CaptureError",
-    "CaptureMeta",
-    "Decoded",
-    "DefectkitError",
-    "InputError",
-    "REASONS",
-    "Truth",
-    "Verdict",
-    "__version__",
-    "decode",
-    "inspect",
-    "read_capture",
-    "write_capture",
-]
+__getattr__, __dir__, __all__ = _lazy.attach_stub(__name__, __file__)

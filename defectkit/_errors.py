@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-__all__ = ["DefectkitError", "CaptureError", "InputError"]
+__all__ = ["DefectkitError", "CaptureError", "InputError", "CannotJudge", "CATEGORIES"]
+
+#: Why a part could not be judged, as the verdict's ``category`` names it.
+CATEGORIES = ("input", "health", "decode", "geometry", "model", "coverage", "timeout", "memory", "internal")
 
 
 class DefectkitError(Exception):
@@ -38,3 +41,23 @@ class InputError(DefectkitError, ValueError):
 
 class CaptureError(InputError):
     """A capture folder (``capture-format.md``) that cannot be read as given."""
+
+
+class CannotJudge(DefectkitError):
+    """A capture that reached inspection but cannot be judged: the verdict is ``error``.
+
+    Parameters
+    ----------
+    category : str
+        One of :data:`CATEGORIES`: ``health`` (exposure, focus, motion), ``decode``
+        (too little decoded), ``geometry`` (normals inconsistent with the stated setup),
+        ``model`` (outside the model's range), ``coverage`` (too little of a zone judged).
+    message : str
+        The one-line cause, naming the likely field where there is one.
+    """
+
+    def __init__(self, category: str, message: str):
+        if category not in CATEGORIES:
+            raise ValueError(f"unknown category {category!r}")
+        self.category = category
+        super().__init__(" ".join(str(message).split()))

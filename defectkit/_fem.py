@@ -11,6 +11,10 @@ largest, with ``q`` interpolated bilinearly between pixel centres.
 from __future__ import annotations
 
 import numpy as np
+from scipy.sparse.csgraph import connected_components
+from scipy.sparse.linalg import spsolve
+
+# scikit-fem is optional (the "reconstruct" extra): imported where an element is built.
 
 __all__ = ["solve_fem", "mesh_from_mask"]
 
@@ -62,8 +66,6 @@ def _bilinear_grid(field, x, y, spacing):
 def solve_pinned(A, b, labels):
     """Solve a singular Neumann system: one node of each connected piece is pinned, then
     each piece is shifted to zero mean (the constant is the prior's business)."""
-    from scipy.sparse.linalg import spsolve
-
     n = A.shape[0]
     _, first = np.unique(labels, return_index=True)
     keep = np.ones(n, dtype=bool)
@@ -101,7 +103,6 @@ def poisson_system(basis, field):
 
 
 def _solve_on(mesh, gxv, gyv):
-    from scipy.sparse.csgraph import connected_components
     from skfem import Basis, ElementTriP1
 
     basis = Basis(mesh, ElementTriP1())

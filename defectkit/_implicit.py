@@ -13,8 +13,12 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from scipy.interpolate import RegularGridInterpolator
+from scipy.sparse.csgraph import connected_components
 
 from ._errors import InputError
+from ._fem import poisson_system, solve_pinned
+from .geometry import measured_normals, part_frame
 
 __all__ = ["ImplicitSurface", "implicit_surface"]
 
@@ -45,8 +49,6 @@ class ImplicitSurface:
 
     def height_at(self, xq, yq) -> np.ndarray:
         """Bilinear interpolation of the level-set height at part-frame points."""
-        from scipy.interpolate import RegularGridInterpolator
-
         f = RegularGridInterpolator((self.x, self.y), self.height, bounds_error=False, fill_value=np.nan)
         return f(np.stack([np.asarray(xq), np.asarray(yq)], axis=-1))
 
@@ -67,11 +69,7 @@ def implicit_surface(capture, decoded, *, extent_mm, shape=(33, 25, 9), depth_mm
     depth_mm : float
         Half height of the box along the prior normal, mm.
     """
-    from scipy.sparse.csgraph import connected_components
-    from skfem import Basis, ElementHex1, MeshHex
-
-    from ._fem import poisson_system, solve_pinned
-    from .geometry import measured_normals, part_frame
+    from skfem import Basis, ElementHex1, MeshHex     # optional: the "reconstruct" extra
 
     frame = frame or part_frame(capture.prior, capture.camera)
     nx, ny, nz = shape
@@ -95,8 +93,6 @@ def implicit_surface(capture, decoded, *, extent_mm, shape=(33, 25, 9), depth_mm
     iz = np.searchsorted(z, pts_part[:, 2].round(12))
     phi = np.empty((nx, ny, nz))
     phi[np.clip(ix, 0, nx - 1), np.clip(iy, 0, ny - 1), np.clip(iz, 0, nz - 1)] = phi_nodes
-    from scipy.interpolate import RegularGridInterpolator
-
     level = float(RegularGridInterpolator((x, y, z), phi)(np.zeros((1, 3)))[0])
     # phi grows toward the camera (grad phi = n_m ≈ +z_part): the level crossing per column.
     height = np.full((nx, ny), np.nan)

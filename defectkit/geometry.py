@@ -20,6 +20,7 @@ import numpy as np
 
 from ._errors import InputError
 from ._grid import grid_gradient
+from ._integrate import integrate
 from .capture import Camera, Capture, PlanePrior, PointPrior, Screen
 
 __all__ = [
@@ -340,8 +341,6 @@ def normals_from_decoded(capture: Capture, decoded, *, refine: bool = True, tol_
         Integrator for the refinement (``defectkit.reconstruct.integrate``); ``"auto"``
         takes DCT for a full rectangle and sparse least squares for masked fields.
     """
-    from . import reconstruct
-
     cam, scr = capture.camera, capture.screen
     frame = part_frame(capture.prior, cam)
     rays = sight_rays(cam)
@@ -369,7 +368,7 @@ def normals_from_decoded(capture: Capture, decoded, *, refine: bool = True, tol_
             slopes = slopes_from_normals(frame.vectors_to_part(normal))
             ok = valid & np.isfinite(slopes).all(axis=-1)
             gu, gv = footprint_gradients(slopes, xy_part, ok)
-            new_h = reconstruct.integrate(gu, gv, ok, method=method, spacing=(1.0, 1.0))
+            new_h = integrate(gu, gv, ok, method=method, spacing=(1.0, 1.0))
             new_h = new_h - _height_at(new_h, origin_uv, ok)
             change = float(np.nanmax(np.abs(new_h - height)[ok]))
             height = new_h

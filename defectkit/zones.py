@@ -17,9 +17,17 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ._errors import InputError
 
-__all__ = ["Rules", "Zone", "ZonesFile", "load_zones", "default_zones", "rasterize_zones", "judge_defect"]
+__all__ = ["Rules", "Zone", "ZonesFile", "load_zones", "default_zones", "rasterize_zones", "judge_defect",
+           "min_judged_fraction", "MIN_JUDGED_BY_CLASS"]
 
 NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Fraction = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
+
+#: Least share of a zone's part pixels that must be judged before it may pass, by class,
+#: where the zone does not set ``min_judged_fraction``: a visible class-A surface may leave
+#: at most 2 % unjudged, a hidden one more.
+MIN_JUDGED_BY_CLASS = {"A": 0.98, "B": 0.95, "C": 0.90}
+_MIN_JUDGED_OTHER = 0.90
 
 
 class _M(BaseModel):
@@ -50,6 +58,7 @@ class Zone(_M):
     polygon_px: Optional[list[tuple[float, float]]] = None
     mask: Optional[str] = None
     rules: Rules = Rules()
+    min_judged_fraction: Optional[Fraction] = None
 
     model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
@@ -68,6 +77,7 @@ class DefaultZone(_M):
     name: str = "default"
     cls: str = Field("A", alias="class")
     rules: Rules = Rules()
+    min_judged_fraction: Optional[Fraction] = None
 
     model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
@@ -146,16 +156,32 @@ def rasterize_zones(zones: ZonesFile, capture) -> tuple[np.ndarray, list]:
     return label, [zones.default] + list(zones.zones)
 
 
+def min_judged_fraction(zone) -> float:
+    """The least judged share of the zone's part pixels: its own, or its class's default."""
+    if zone.min_judged_fraction is not None:
+        return float(zone.min_judged_fraction)
+    return MIN_JUDGED_BY_CLASS.get(zone.cls, _MIN_JUDGED_OTHER)
+
+
 def judge_defect(defect: dict, rules: Rules) -> tuple[str, str]:
-    """``("reject" | "tolerated", why)`` of one defect under a zone's rules."""
+    """``("reject" | "tolerated", why)`` of one defect under a zone's rules.
+
+    A rule that cannot be evaluated (the area or, where the zone limits it, the depth was
+    not measured) rejects: a defect is tolerated only on evidence.
+    """
     if rules.min_score is not None and defect["score"] < rules.min_score:
         return "tolerated", f"score {defect['score']:.3g} below the zone's minimum {rules.min_score:g}"
     if rules.perceptibility > 0 and defect.get("curvature_contrast") is not None and \
             defect["curvature_contrast"] < rules.perceptibility:
         return "tolerated", (f"imperceptible: curvature contrast {defect['curvature_contrast']:.2f} "
                              f"below {rules.perceptibility:g}")
-    if defect["area_mm2"] is not None and defect["area_mm2"] > rules.max_area_mm2:
+    if defect.get("area_mm2") is None:
+        return "reject", "its area could not be measured"
+    if defect["area_mm2"] > rules.max_area_mm2:
         return "reject", f"area {defect['area_mm2']:.3g} mm² above {rules.max_area_mm2:g} mm²"
-    if defect.get("depth_um") is not None and abs(defect["depth_um"]) > rules.max_depth_um:
+    if defect.get("depth_um") is None:
+        if rules.max_depth_um > 0:
+            return "reject", "its depth could not be measured"
+    elif abs(defect["depth_um"]) > rules.max_depth_um:
         return "reject", f"depth {abs(defect['depth_um']):.3g} µm above {rules.max_depth_um:g} µm"
     return "tolerated", "within the zone's limits"

@@ -72,13 +72,22 @@ def masked_gaussian(image, mask, sigma_px: float):
 
 
 def tile_index(shape, tile: int):
-    """Tile number of every pixel (row-major over whole tiles; -1 in the ragged border),
-    the tile grid shape and each tile's bounding box ``(u0, v0, u1, v1)``."""
+    """Tile number of every pixel, the tile grid shape and each tile's box ``(u0, v0, u1, v1)``.
+
+    Tiles are ``tile`` px squares in row-major order; the ragged remainder at the right
+    and bottom borders (fewer than ``tile`` px) joins the last column and row of tiles, so
+    every pixel lies in exactly one tile and the whole field is judged. Border tiles are
+    then up to ``2 tile - 1`` px wide.
+    """
     H, W = shape
-    ny, nx = H // tile, W // tile
-    v, u = np.mgrid[0:H, 0:W]
-    ti, tj = v // tile, u // tile
-    idx = np.where((ti < ny) & (tj < nx), ti * nx + tj, -1)
+    ny, nx = max(H // tile, 1), max(W // tile, 1)
+    ti = np.minimum(np.arange(H) // tile, ny - 1)
+    tj = np.minimum(np.arange(W) // tile, nx - 1)
+    idx = ti[:, None] * nx + tj[None, :]
+    v0 = np.arange(ny) * tile
+    u0 = np.arange(nx) * tile
+    v1 = np.append(v0[1:], H)
+    u1 = np.append(u0[1:], W)
     jj, ii = np.meshgrid(np.arange(nx), np.arange(ny))
-    boxes = np.stack([jj.ravel() * tile, ii.ravel() * tile, jj.ravel() * tile + tile, ii.ravel() * tile + tile], 1)
+    boxes = np.stack([u0[jj.ravel()], v0[ii.ravel()], u1[jj.ravel()], v1[ii.ravel()]], 1)
     return idx, (ny, nx), boxes

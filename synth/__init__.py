@@ -3,12 +3,10 @@
 Scenes (:class:`Scene`, JSON/YAML) describe station, part, defects, textures, material and
 sensor; :func:`render` picks the cheapest faithful renderer (exact mirror tracing, or
 Mitsuba 3 for roughness, paint and defocus) and returns a capture with ground truth;
-:func:`generate` writes datasets. Mitsuba is imported only by the Mitsuba renderer.
+:func:`generate` writes datasets. Mitsuba is imported only by the Mitsuba renderer; names
+load on first use (``__init__.pyi``).
 """
 
-from .dataset import Distribution, default_distribution, generate, load_distribution, sample_scene
-from .render import RENDERERS, Rendered, choose_renderer, render
-from .scene import Scene, load_scene
+import lazy_loader as _lazy
 
-__all__ = ["Distribution", "RENDERERS", "Rendered", "Scene", "choose_renderer", "default_distribution", "generate",
-           "load_distribution", "load_scene", "render", "sample_scene"]
+__getattr__, __dir__, __all__ = _lazy.attach_stub(__name__, __file__)

@@ -171,7 +171,7 @@ def render_item(out: str, dist_json: str, seed: int, index: int) -> dict:
     """Render and write item ``index``; returns its manifest record (picklable for workers)."""
     from defectkit.io import write_capture
 
-    from .render import render
+    from .rendering import render
 
     dist = Distribution.model_validate_json(dist_json)
     scene = sample_scene(dist, seed, index)

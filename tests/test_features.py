@@ -29,7 +29,7 @@ from defectkit.features import (
     ring_descriptor,
     robust_z,
 )
-from defectkit.features.texture import GLCM_PROPERTIES
+from defectkit.features import GLCM_PROPERTIES
 from defectkit.synth.surfaces import Cylinder, GaussianDent, Plane, Saddle, Sphere
 
 

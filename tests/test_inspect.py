@@ -181,7 +181,7 @@ def test_inline_path_computes_only_the_models_families(tmp_path, good_capture, m
     def forbidden(*a, **k):
         raise AssertionError("the inline path computed a family the model does not name")
 
-    fx = importlib.import_module("defectkit.features.extract")    # the module, not the function
+    fx = importlib.import_module("defectkit.features._extraction")    # the module, not the function
     for name in ("fit_ar", "ar_residual", "local_energy", "lbp_histograms", "glcm_tiles", "glcm_properties"):
         monkeypatch.setattr(fx, name, forbidden)
     good = defectkit.inspect(good_capture, model=model)

@@ -50,3 +50,130 @@ def test_import_is_light(tmp_path):
             " if m in sys.modules]; print(','.join(bad))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=tmp_path)
     assert out.stdout.strip() == ""
+
+
+# ----------------------------------------------------------------------------- import graph
+
+ROOT = Path(__file__).resolve().parents[1]
+_PACKAGE_DIRS = {"defectkit": ROOT / "defectkit", "defectkit.features": ROOT / "features",
+                 "defectkit.classifiers": ROOT / "classifiers", "defectkit.synth": ROOT / "synth",
+                 "defectkit.models": ROOT / "models"}
+
+
+def _modules():
+    """Every module of the package, by dotted name, with its source file."""
+    out = {}
+    for pkg, folder in _PACKAGE_DIRS.items():
+        for f in sorted(folder.glob("*.py")):
+            out[pkg if f.stem == "__init__" else f"{pkg}.{f.stem}"] = f
+    return out
+
+
+def _stub_names(pkg):
+    """``name -> submodule`` that a package's lazy ``__init__.pyi`` declares."""
+    import ast
+
+    stub = _PACKAGE_DIRS[pkg] / "__init__.pyi"
+    names = {}
+    if stub.exists():
+        for node in ast.walk(ast.parse(stub.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                for a in node.names:
+                    names[a.name] = f"{pkg}.{node.module}" if node.module else f"{pkg}.{a.name}"
+    return names
+
+
+def import_graph():
+    """Edges module -> module of the package's own imports, function-level ones included.
+
+    ``from pkg import name`` counts as an import of the submodule that the package's stub
+    says defines ``name`` (the lazy packages resolve it there); a package's own lazy
+    declarations are not imports.
+    """
+    import ast
+
+    mods = _modules()
+    graph = {m: set() for m in mods}
+    for mod, path in mods.items():
+        is_pkg = path.stem == "__init__"
+        base = mod.split(".") if is_pkg else mod.split(".")[:-1]
+        for node in ast.walk(ast.parse(path.read_text())):
+            targets = []
+            if isinstance(node, ast.Import):
+                targets = [(a.name, None) for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    parent = base[: len(base) - node.level + 1]
+                    src = ".".join(parent + ([node.module] if node.module else []))
+                else:
+                    src = node.module
+                targets = [(src, a.name) for a in node.names]
+            for src, name in targets:
+                if not src or not src.startswith("defectkit"):
+                    continue
+                if name is not None and f"{src}.{name}" in mods:
+                    dst = f"{src}.{name}"
+                elif name is not None and src in _PACKAGE_DIRS and name in _stub_names(src):
+                    dst = _stub_names(src)[name]
+                else:
+                    dst = src
+                if dst in mods and dst != mod:
+                    graph[mod].add(dst)
+    return graph
+
+
+def _cycle(graph):
+    state, stack = {}, []
+
+    def visit(n):
+        state[n] = 1
+        stack.append(n)
+        for m in sorted(graph[n]):
+            if state.get(m) == 1:
+                return stack[stack.index(m):] + [m]
+            if m not in state:
+                found = visit(m)
+                if found:
+                    return found
+        stack.pop()
+        state[n] = 2
+        return None
+
+    for n in sorted(graph):
+        if n not in state:
+            found = visit(n)
+            if found:
+                return found
+    return None
+
+
+def test_import_graph_has_no_cycle():
+    graph = import_graph()
+    assert graph["defectkit.geometry"] >= {"defectkit._integrate"}       # the graph sees real edges
+    assert "defectkit.reconstruct" not in graph["defectkit.geometry"]
+    assert _cycle(graph) is None, " -> ".join(_cycle(graph))
+
+
+def test_import_graph_finds_a_cycle():
+    """The checker itself: a two-module cycle is reported."""
+    assert _cycle({"a": {"b"}, "b": {"a"}}) == ["a", "b", "a"]
+    assert _cycle({"a": {"b"}, "b": set()}) is None
+
+
+def test_reconstruct_reachable_after_import_defectkit(tmp_path):
+    import subprocess
+
+    code = "import defectkit; print(defectkit.reconstruct.integrate.__name__, defectkit.synth.render.__name__)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=tmp_path)
+    assert out.stdout.split() == ["integrate", "render"]
+
+
+@pytest.mark.parametrize("pkg", sorted(_PACKAGE_DIRS))
+def test_no_attribute_shadows_a_module(pkg):
+    """``pkg.name`` is the module wherever a module ``pkg.name`` exists."""
+    import types
+
+    package = importlib.import_module(pkg)
+    for name in dir(package):
+        if importlib.util.find_spec(f"{pkg}.{name}") is not None if not name.startswith("__") else False:
+            assert isinstance(getattr(package, name), types.ModuleType), f"{pkg}.{name} shadows a module"

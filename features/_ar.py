@@ -81,7 +81,7 @@ def _solve(X, y, w, ridge):
 
 
 def fit_ar(field, mask=None, *, learn=None, max_order: int = 2, kind: str = "causal", criterion: str = "bic",
-           robust: bool = True, ridge: float = 1e-6, max_samples: int = 200_000, rng=None) -> ARModel:
+           robust: bool = True, ridge: float = 1e-6, max_samples: int = 200_000, rng=0) -> ARModel:
     """Fit an AR model on a learning region.
 
     Parameters

@@ -20,10 +20,10 @@ from pydantic import BaseModel, ConfigDict, Field
 from defectkit._errors import InputError
 
 from ._utils import grid_jacobian, tile_index
-from .ar import ar_residual, fit_ar, local_contrast, local_energy
-from .curvature import curvature
-from .inclination import inclination
-from .texture import GLCM_PROPERTIES, glcm_properties, glcm_tiles, lbp_histograms, quantize
+from ._ar import ar_residual, fit_ar, local_contrast, local_energy
+from ._curvature import curvature
+from ._inclination import inclination
+from ._texture import GLCM_PROPERTIES, glcm_properties, glcm_tiles, lbp_histograms, quantize
 
 __all__ = ["FEATURES_VERSION", "FAMILIES", "FeatureSpec", "FeatureMaps", "TileFeatures", "feature_maps",
            "tile_features", "extract", "robust_z"]
@@ -149,6 +149,9 @@ class TileFeatures:
     grid : (ny, nx)
     valid_fraction : (n_tiles,) array
     spec : FeatureSpec
+    index : (H, W) int array
+        The tile of every pixel (``features._utils.tile_index``: the ragged border joins
+        the last row and column, so every pixel lies in one tile).
     """
 
     X: np.ndarray
@@ -157,33 +160,51 @@ class TileFeatures:
     grid: tuple
     valid_fraction: np.ndarray
     spec: FeatureSpec
+    index: np.ndarray | None = None
 
 
-def _tile_view(a, tile):
-    H, W = a.shape
-    ny, nx = H // tile, W // tile
-    return a[:ny * tile, :nx * tile].reshape(ny, tile, nx, tile).transpose(0, 2, 1, 3).reshape(ny * nx, tile * tile)
+class _Tiles:
+    """Pixels grouped by tile (``tile_index``), for per-tile reductions in one pass each."""
+
+    def __init__(self, shape, tile):
+        self.index, self.grid, self.boxes = tile_index(shape, tile)
+        flat = self.index.ravel()
+        self.n = self.grid[0] * self.grid[1]
+        self.order = np.argsort(flat, kind="stable")
+        self.counts = np.bincount(flat, minlength=self.n)
+        self.starts = np.concatenate([[0], np.cumsum(self.counts)[:-1]])
+
+    def grouped(self, a):
+        return np.asarray(a).ravel()[self.order]
+
+    def sum(self, a):
+        return np.add.reduceat(self.grouped(a), self.starts)
+
+    def max(self, a):
+        return np.maximum.reduceat(self.grouped(a), self.starts)
+
+    def min(self, a):
+        return np.minimum.reduceat(self.grouped(a), self.starts)
 
 
-def _tile_stats(z, tile, stats):
-    v = _tile_view(z, tile)
-    ok = np.isfinite(v)
-    cnt = ok.sum(axis=1)
-    vz = np.where(ok, v, 0.0)
+def _tile_stats(z, tiles, stats):
+    ok = np.isfinite(z)
+    cnt = tiles.sum(ok.astype(np.float64))
+    vz = np.where(ok, z, 0.0)
     out = {}
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean = vz.sum(axis=1) / cnt
+        mean = tiles.sum(vz) / cnt
         for s in stats:
             if s == "mean":
                 out[s] = mean
             elif s == "std":
-                out[s] = np.sqrt(np.maximum((vz * vz).sum(axis=1) / cnt - mean * mean, 0.0))
+                out[s] = np.sqrt(np.maximum(tiles.sum(vz * vz) / cnt - mean * mean, 0.0))
             elif s == "max":
-                out[s] = np.where(ok, v, -np.inf).max(axis=1)
+                out[s] = tiles.max(np.where(ok, z, -np.inf))
             elif s == "min":
-                out[s] = np.where(ok, v, np.inf).min(axis=1)
+                out[s] = tiles.min(np.where(ok, z, np.inf))
             elif s == "absmax":
-                out[s] = np.where(ok, np.abs(v), -np.inf).max(axis=1)
+                out[s] = tiles.max(np.where(ok, np.abs(z), -np.inf))
     for s in out:
         out[s] = np.where(cnt > 0, out[s], 0.0)
     return out
@@ -196,11 +217,12 @@ def tile_features(fmaps: FeatureMaps, *, spec: FeatureSpec | None = None) -> Til
     H, W = fmaps.mask.shape
     if H < t or W < t:
         raise InputError("spec", "tile_px", f"tiles of {t} px do not fit a {W} x {H} field")
-    _, grid, boxes = tile_index((H, W), t)
+    tiles = _Tiles((H, W), t)
+    grid, boxes = tiles.grid, tiles.boxes
     cols, names = [], []
 
     def add(key, stats):
-        st = _tile_stats(fmaps.maps[key], t, stats)
+        st = _tile_stats(fmaps.maps[key], tiles, stats)
         for s in stats:
             cols.append(st[s])
             names.append(f"{key}_{s}")
@@ -235,8 +257,9 @@ def tile_features(fmaps: FeatureMaps, *, spec: FeatureSpec | None = None) -> Til
         add("modulation", ("mean", "min"))
     X = np.stack(cols, axis=1) if cols else np.zeros((grid[0] * grid[1], 0))
     X = np.nan_to_num(X, nan=0.0, posinf=0.0, neginf=0.0)
-    vf = _tile_view(fmaps.mask.astype(np.float64), t).mean(axis=1)
-    return TileFeatures(X=X, names=tuple(names), boxes=boxes, grid=grid, valid_fraction=vf, spec=spec)
+    vf = tiles.sum(fmaps.mask.astype(np.float64)) / tiles.counts
+    return TileFeatures(X=X, names=tuple(names), boxes=boxes, grid=grid, valid_fraction=vf, spec=spec,
+                        index=tiles.index)
 
 
 def extract(decoded, normals, *, spec: FeatureSpec | None = None) -> TileFeatures:

@@ -32,14 +32,17 @@ def grid_gradient(f):
 def grid_jacobian(xy):
     """Inverse Jacobian of the pixel grid -> part-frame map, for the chain rule.
 
-    ``xy`` (H, W, 2) part coordinates of every pixel (mm). Returns ``inv`` (H, W, 2, 2) with
-    ``[f_x, f_y] = [f_u, f_v] @ inv``, so derivatives respect each pixel's true footprint.
+    ``xy`` (H, W, 2) part coordinates of every pixel (mm). With ``J = d(x, y)/d(u, v)``
+    (rows x, y; columns u, v) the chain rule reads ``[f_u, f_v] = [f_x, f_y] @ J``; this
+    returns ``inv = J^-1`` (H, W, 2, 2), so ``[f_x, f_y] = [f_u, f_v] @ inv`` and
+    derivatives respect each pixel's true footprint, sheared and rotated ones included.
     """
     xu, xv = grid_gradient(xy[..., 0])
     yu, yv = grid_gradient(xy[..., 1])
     det = xu * yv - xv * yu
     with np.errstate(invalid="ignore", divide="ignore"):
-        inv = np.stack([np.stack([yv / det, -yu / det], -1), np.stack([-xv / det, xu / det], -1)], -2)
+        # J^-1 = [[yv, -xv], [-yu, xu]] / det (row-major: inv[..., row, col]).
+        inv = np.stack([np.stack([yv / det, -xv / det], -1), np.stack([-yu / det, xu / det], -1)], -2)
     return inv
 
 

@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import dataclasses
 
+import cv2
 import numpy as np
+from scipy import ndimage
 
 from ._errors import InputError
 from ._grid import grid_gradient
@@ -24,6 +26,7 @@ from ._integrate import integrate
 from .capture import Camera, Capture, PlanePrior, PointPrior, Screen
 
 __all__ = [
+    "INLINE_BLOCK_MM",
     "pixel_footprint_mm",
     "PartFrame",
     "NormalField",
@@ -39,6 +42,11 @@ __all__ = [
     "normal_disparity",
     "two_view_surface",
 ]
+
+
+#: The refinement blocks of inline inspection and of training (``coarse_block_mm`` of
+#: :func:`normals_from_decoded`), mm on the part.
+INLINE_BLOCK_MM = 0.5
 
 
 # ----------------------------------------------------------------------------- camera
@@ -67,8 +75,6 @@ def sight_rays(camera: Camera, pixels=None) -> np.ndarray:
     K = camera.K_array
     dist = camera.dist_array
     if np.any(dist != 0):
-        import cv2
-
         # Iterative undistortion converges badly for strong distortion with the default
         # 5 iterations; ask for more and a tight epsilon.
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
@@ -94,8 +100,6 @@ def project_points(camera: Camera, points) -> np.ndarray:
     K = camera.K_array
     with np.errstate(divide="ignore", invalid="ignore"):
         if np.any(dist != 0):
-            import cv2
-
             out, _ = cv2.projectPoints(flat.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, dist)
             out = out.reshape(-1, 2)
             out[flat[:, 2] <= 0] = np.nan
@@ -264,6 +268,8 @@ class NormalField:
         Refinement iterations run (0: normals on the prior surface only).
     final_change_mm : float
         Largest height change of the last iteration, mm.
+    block_px : int
+        Pixels per refinement block (1: refined at full resolution).
     """
 
     normal: np.ndarray
@@ -274,6 +280,7 @@ class NormalField:
     frame: PartFrame
     iterations: int
     final_change_mm: float
+    block_px: int = 1
 
     def arrays(self) -> dict:
         """The arrays ``defectkit normals --out`` writes."""
@@ -320,7 +327,7 @@ def footprint_gradients(slopes, xy_part, mask) -> tuple[np.ndarray, np.ndarray]:
 
 
 def normals_from_decoded(capture: Capture, decoded, *, refine: bool = True, tol_mm: float = 1e-5,
-                         max_iter: int = 30, method: str = "auto") -> NormalField:
+                         max_iter: int = 30, method: str = "auto", coarse_block_mm: float | None = None) -> NormalField:
     """Normals, slopes, heights and surface points of a decoded capture.
 
     Parameters
@@ -340,6 +347,16 @@ def normals_from_decoded(capture: Capture, decoded, *, refine: bool = True, tol_
     method : str
         Integrator for the refinement (``defectkit.reconstruct.integrate``); ``"auto"``
         takes DCT for a full rectangle and sparse least squares for masked fields.
+    coarse_block_mm : float, optional
+        Refine on blocks of pixels about this wide on the part (block means of the height
+        gradients, integrated there and interpolated back bilinearly) instead of at full
+        resolution. The refinement corrects the surface points for the part's smooth
+        departure from the prior; a defect's µm-scale height moves the points, and so the
+        normals, far below their noise. Bilinear interpolation over blocks of ``b`` mm
+        misses a part of radius ``R`` by at most ``b**2 / (8 R)``: 0.1 µm for 0.5 mm blocks
+        on R = 300 mm (``inspect`` uses that; measured in ``tests/test_refinement.py``).
+        ``height`` is then the interpolated block height. Where a pixel is already
+        that wide, the field is refined at full resolution.
     """
     cam, scr = capture.camera, capture.screen
     frame = part_frame(capture.prior, cam)
@@ -357,6 +374,7 @@ def normals_from_decoded(capture: Capture, decoded, *, refine: bool = True, tol_
     # DCT Poisson: exact on a full field, preconditioned CG on masked ones (fast when the
     # mask is most of the field); sparse LSQ is the fallback when CG does not converge.
     method = "dct" if method == "auto" else method
+    factor = 1 if coarse_block_mm is None else _block_factor(pts, valid, coarse_block_mm)
 
     height = np.where(valid, 0.0, np.nan)
     change = np.inf
@@ -368,7 +386,10 @@ def normals_from_decoded(capture: Capture, decoded, *, refine: bool = True, tol_
             slopes = slopes_from_normals(frame.vectors_to_part(normal))
             ok = valid & np.isfinite(slopes).all(axis=-1)
             gu, gv = footprint_gradients(slopes, xy_part, ok)
-            new_h = integrate(gu, gv, ok, method=method, spacing=(1.0, 1.0))
+            if factor > 1:
+                new_h = _integrate_coarse(gu, gv, ok, factor, method)
+            else:
+                new_h = integrate(gu, gv, ok, method=method, spacing=(1.0, 1.0))
             new_h = new_h - _height_at(new_h, origin_uv, ok)
             change = float(np.nanmax(np.abs(new_h - height)[ok]))
             height = new_h
@@ -387,7 +408,62 @@ def normals_from_decoded(capture: Capture, decoded, *, refine: bool = True, tol_
     slopes = np.where(valid[..., None], slopes, np.nan)
     height = np.where(valid, part_pts[..., 2], np.nan)
     return NormalField(normal=normal, position=pts, valid=valid, slopes=slopes, height=height, frame=frame,
-                       iterations=it, final_change_mm=change)
+                       iterations=it, final_change_mm=change, block_px=factor)
+
+
+def _block_factor(pts, valid, block_mm) -> int:
+    """Pixels per refinement block: ``block_mm`` over the median pixel footprint on the
+    prior (sampled every 8th pixel: the footprint varies smoothly)."""
+    P = np.where(valid[..., None], pts, np.nan)[::8, ::8]
+    du, dv = (np.stack(d, -1) for d in zip(*(grid_gradient(P[..., k]) for k in range(3))))
+    area = np.linalg.norm(np.cross(du, dv), axis=-1)
+    ok = np.isfinite(area) & (area > 0)
+    if not ok.any():
+        return 1
+    footprint = np.sqrt(np.median(area[ok])) / 8.0
+    return max(1, int(block_mm // footprint))
+
+
+def _integrate_coarse(gu, gv, mask, factor, method):
+    """Heights from per-pixel gradients on a grid ``factor`` times coarser, back at full size.
+
+    Block means of the gradients (over each block's valid pixels) are integrated with a
+    spacing of ``factor`` px; blocks without a valid pixel continue the plane of their
+    nearest valid block; the block-centre heights are interpolated bilinearly, block centre
+    ``i`` sitting at fine pixel ``factor * i + (factor - 1) / 2``.
+    """
+    H, W = mask.shape
+    f = factor
+    hc, wc = -(-H // f), -(-W // f)
+    pad = ((0, hc * f - H), (0, wc * f - W))
+
+    def blocks(a):
+        return np.pad(a, pad).reshape(hc, f, wc, f).sum(axis=(1, 3))
+
+    w = mask.astype(np.float64)
+    cnt = blocks(w)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cu = blocks(np.where(mask, gu, 0.0)) / cnt * f
+        cv = blocks(np.where(mask, gv, 0.0)) / cnt * f
+    cm = (cnt > 0) & np.isfinite(cu) & np.isfinite(cv)
+    if not cm.any():
+        return integrate(gu, gv, mask, method=method, spacing=(1.0, 1.0))
+    hcoarse = integrate(np.where(cm, cu, np.nan), np.where(cm, cv, np.nan), cm,
+                        method="dct" if method == "fc" else method, spacing=(1.0, 1.0))
+    if not cm.all():
+        # Cells without a valid pixel continue their nearest valid cell's plane (its height
+        # and mean gradient): the fine pixels beside them interpolate toward it.
+        _, (iy, ix) = ndimage.distance_transform_edt(~cm, return_indices=True)
+        jy, jx = np.mgrid[0:hc, 0:wc]
+        hcoarse = hcoarse[iy, ix] + cu[iy, ix] * (jx - ix) + cv[iy, ix] * (jy - iy)
+    # One cell of linear extrapolation on every side: the outer half-blocks lie beyond the
+    # outermost block centres, and a flat continuation there would cost slope x f / 2.
+    hp = np.pad(hcoarse, 1, mode="reflect", reflect_type="odd")
+    xs = ((np.arange(W) - (f - 1) / 2.0) / f + 1).astype(np.float32)
+    ys = ((np.arange(H) - (f - 1) / 2.0) / f + 1).astype(np.float32)
+    mx, my = np.meshgrid(xs, ys)
+    h = cv2.remap(hp, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.where(mask, h.astype(np.float64), np.nan)
 
 
 def _height_at(h, uv, mask) -> float:

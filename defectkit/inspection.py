@@ -29,7 +29,7 @@ from ._version import __version__
 from .classifiers import default_model_dir, load
 from .decoding import decode
 from .features import feature_maps, tile_features
-from .geometry import normals_from_decoded
+from .geometry import INLINE_BLOCK_MM, normals_from_decoded
 from .io import read_capture
 from .zones import default_zones, judge_defect, load_zones, min_judged_fraction, rasterize_zones
 
@@ -202,7 +202,10 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     checks.check_decoded(dec, part)
     clock.lap("decode_checks")
 
-    nf = normals_from_decoded(capture, dec)
+    nf = normals_from_decoded(capture, dec, coarse_block_mm=INLINE_BLOCK_MM)
+    prov["normals"] = {"refinement": f"blocks of {nf.block_px} px ({INLINE_BLOCK_MM:g} mm)" if nf.block_px > 1
+                       else "full resolution", "iterations": nf.iterations,
+                       "final_change_mm": float(nf.final_change_mm)}
     clock.lap("normals")
     checks.check_normals(nf)
     clock.lap("geometry_checks")

@@ -1,0 +1,76 @@
+"""The coarse normal refinement of inline inspection against the full-resolution one.
+
+The refinement corrects the surface points for the part's smooth departure from the prior
+(seed eq. 5 / 9); a defect's µm-scale height moves the points, and so the normals, far
+below their noise. Refining on a coarse grid must therefore give the same normals and
+the same curvature features, on curved parts whose field is cut by the part's edge.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+import defectkit
+from defectkit.features import curvature
+from defectkit.geometry import normals_from_decoded
+from defectkit.synth import Scene, render
+
+
+@pytest.fixture(scope="module", params=[("sphere", 22.0), ("cylinder", 22.0), ("sphere", 80.0)],
+                ids=["sphere-in-field", "cylinder-in-field", "sphere-beyond-field"])
+def curved(request):
+    n = 192       # ~0.14 mm per pixel: 3 px blocks of 0.5 mm, as inline inspection refines
+    scene = {"camera": {"width": n, "height": n, "field_mm": 24.0},
+             "part": {"shape": request.param[0], "radius_mm": 300.0, "size_mm": [request.param[1], 18.0 * request.param[1] / 22.0]},
+             "screen": {"size_px": [2560, 1440], "pitch_mm": [0.2, 0.2]},
+             "textures": [{"type": "orange_peel", "amplitude_um": 0.1, "scale_mm": 1.2, "seed": 1}],
+             "defects": [{"type": "dent", "center_mm": [5.0, 4.0], "radius_mm": 1.5, "depth_um": 4.0}],
+             "sequence": {"periods_px": [4096, 512, 64], "steps": 8, "uniform": False}, "seed": 2}
+    cap = render(Scene.model_validate(scene)).capture
+    dec = defectkit.decode(cap)
+    return cap, dec, normals_from_decoded(cap, dec), normals_from_decoded(cap, dec, coarse_block_mm=0.5)
+
+
+def _angle(a, b):
+    return np.arccos(np.clip(np.sum(a * b, axis=-1), -1.0, 1.0))
+
+
+def test_coarse_refinement_gives_the_full_normals(curved):
+    cap, dec, full, coarse = curved
+    # The part's edge cuts the field, or the part reaches the image border.
+    assert 0.3 < full.valid.mean() < 0.9 or full.valid[[0, -1]].all()
+    assert coarse.block_px >= 3 and coarse.iterations >= 2 and coarse.final_change_mm < 1e-5
+    ok = full.valid & coarse.valid
+    assert ok.sum() >= 0.999 * full.valid.sum()
+    flat = normals_from_decoded(cap, dec, refine=False)
+    # Without refinement the normals are off by ~1e-4 rad; 0.5 mm blocks stay within
+    # 1e-6 rad of the full refinement everywhere, edges included.
+    off = np.max(_angle(coarse.normal[ok], full.normal[ok]))
+    assert off < 1e-6
+    assert off < 0.01 * np.max(_angle(flat.normal[ok], full.normal[ok]))
+    truth = cap.truth.normal
+    tv = ok & np.isfinite(truth).all(axis=-1)
+    assert np.max(_angle(coarse.normal[tv], truth[tv])) < 1.5 * np.max(_angle(full.normal[tv], truth[tv])) + 1e-6
+
+
+def test_coarse_refinement_keeps_the_curvature_features(curved):
+    _, _, full, coarse = curved
+
+    def mean_curvature(nf):
+        return curvature(nf.slopes, xy=nf.frame.to_part(nf.position)[..., :2], mask=nf.valid).mean
+
+    c_full, c_coarse = mean_curvature(full), mean_curvature(coarse)
+    ok = np.isfinite(c_full) & np.isfinite(c_coarse)
+    texture_rms = float(np.std(c_full[ok]))
+    # The features are robust z-scores against the texture: a change of 2 % of its RMS is
+    # far inside any threshold margin.
+    assert_allclose(c_coarse[ok], c_full[ok], rtol=0, atol=0.02 * texture_rms)
+
+
+def test_a_small_field_is_refined_at_full_resolution(curved):
+    cap, dec, full, _ = curved
+    same = normals_from_decoded(cap, dec, coarse_block_mm=0.2)      # under two pixels: no blocks
+    assert same.block_px == 1
+    assert_allclose(same.normal[full.valid], full.normal[full.valid], rtol=0, atol=1e-15)

@@ -92,13 +92,12 @@ def _model_for(cap, base):
     import shutil
     import tempfile
 
+    from defectkit.checks import SCALE_MARGIN, prior_footprint_mm
     from defectkit.classifiers import default_model_dir, load
     from defectkit.classifiers.training import teach
-    from defectkit.geometry import normals_from_decoded, pixel_footprint_mm
-    from defectkit.inspection import SCALE_MARGIN
 
     shipped = load(default_model_dir())
-    fp = pixel_footprint_mm(normals_from_decoded(cap, defectkit.decode(cap)))
+    fp = prior_footprint_mm(cap)
     lo, hi = shipped.card.pixel_mm or (fp, fp)
     if lo / SCALE_MARGIN <= fp <= hi * SCALE_MARGIN:
         return shipped, f"shipped model ({fp:.3f} mm per pixel)"

@@ -19,8 +19,17 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="Deflectometric inspection of specular surfaces.")
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        from ._version import __version__
+
+        typer.echo(f"defectkit {__version__}")
+        raise typer.Exit(0)
+
+
 @app.callback()
-def _root() -> None:
+def _root(version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                       help="print the version and exit")) -> None:
     """Deflectometric inspection of specular and partially specular surfaces."""
 
 
@@ -176,10 +185,10 @@ def evaluate(dataset: Path = typer.Argument(..., help="labelled dataset folder")
     typer.echo(f"evaluation -> {out}")
 
 
-def _run_inspect(capture, model, zones, json_out, score_map, report, deadline_ms):
+def _run_inspect(capture, model, zones, json_out, score_map, report, deadline_ms, part_mask=None):
     from . import inspection
 
-    v = inspection.inspect(capture, model=model, zones=zones, deadline_ms=deadline_ms)
+    v = inspection.inspect(capture, model=model, zones=zones, part_mask=part_mask, deadline_ms=deadline_ms)
     doc = inspection.verdict_json(v)
     if json_out is not None:
         Path(json_out).write_text(doc + "\n", encoding="utf-8")
@@ -199,12 +208,14 @@ def inspect(capture: Path = typer.Argument(..., help="capture folder"),
             json_out: Path = typer.Option(None, "--json", help="write the verdict JSON here"),
             score_map: Path = typer.Option(None, "--score-map", help="write the score map (.npz)"),
             report: Path = typer.Option(None, "--report", help="write an HTML report"),
-            deadline_ms: float = typer.Option(None, "--deadline-ms", help="answer error: timeout after this")):
+            deadline_ms: float = typer.Option(None, "--deadline-ms", help="answer error: timeout after this"),
+            part_mask: Path = typer.Option(None, "--part-mask", exists=True, dir_okay=False,
+                                           help="PNG of the camera's size, nonzero on the part")):
     """Inspect one capture: exit 0 pass, 1 fail, 2 error (the part could not be judged)."""
     for p, suffix in ((score_map, ".npz"), (report, ".html"), (json_out, ".json")):
         if p is not None:
             _check_out(p, suffix=suffix)
-    v, doc = _run_inspect(capture, model, zones, json_out, score_map, report, deadline_ms)
+    v, doc = _run_inspect(capture, model, zones, json_out, score_map, report, deadline_ms, part_mask)
     if json_out is None:
         typer.echo(doc)
     if v.verdict == "error":

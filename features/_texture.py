@@ -101,35 +101,37 @@ def glcm_properties(P, props=GLCM_PROPERTIES) -> dict:
 
     Formulas as ``skimage.feature.graycoprops``; a constant tile (zero variance) has
     correlation 1, as there; a tile without pairs has all properties 0 (correlation 1).
+    The properties that are linear in ``P`` are one matrix product each over the ``L x L``
+    cells (the weights ``(i - j)^2``, ``|i - j|``, ``1 / (1 + (i - j)^2)``), the correlation
+    comes from the two marginals: no ``(n, L, L, nd, na)`` temporary but ``P log P``.
     """
-    L = P.shape[1]
-    I, J = np.ogrid[0:L, 0:L]
-    I = I[None, :, :, None, None].astype(np.float64)
-    J = J[None, :, :, None, None].astype(np.float64)
+    n, L = P.shape[0], P.shape[1]
+    rest = P.shape[3:]
+    flat = np.moveaxis(P, (1, 2), (-2, -1)).reshape(-1, L * L)       # (n nd na, L L)
+    i, j = np.mgrid[0:L, 0:L].astype(np.float64)
+    shape = (n,) + rest
     out = {}
+    linear = {"contrast": (i - j) ** 2, "dissimilarity": np.abs(i - j), "homogeneity": 1.0 / (1.0 + (i - j) ** 2)}
     for prop in props:
-        if prop == "contrast":
-            out[prop] = np.sum(P * (I - J) ** 2, axis=(1, 2))
-        elif prop == "dissimilarity":
-            out[prop] = np.sum(P * np.abs(I - J), axis=(1, 2))
-        elif prop == "homogeneity":
-            out[prop] = np.sum(P / (1.0 + (I - J) ** 2), axis=(1, 2))
+        if prop in linear:
+            out[prop] = (flat @ linear[prop].ravel()).reshape(shape)
         elif prop in ("energy", "ASM"):
-            asm = np.sum(P * P, axis=(1, 2))
+            asm = np.einsum("ij,ij->i", flat, flat).reshape(shape)
             out[prop] = np.sqrt(asm) if prop == "energy" else asm
         elif prop == "correlation":
-            mi = np.sum(I * P, axis=(1, 2), keepdims=True)
-            mj = np.sum(J * P, axis=(1, 2), keepdims=True)
-            si = np.sqrt(np.sum(P * (I - mi) ** 2, axis=(1, 2)))
-            sj = np.sqrt(np.sum(P * (J - mj) ** 2, axis=(1, 2)))
-            cov = np.sum(P * (I - mi) * (J - mj), axis=(1, 2))
+            cells = flat.reshape(-1, L, L)
+            pi, pj = cells.sum(axis=2), cells.sum(axis=1)               # marginals over j and i
+            lv = np.arange(L, dtype=np.float64)
+            mi, mj = pi @ lv, pj @ lv
+            si = np.sqrt(np.maximum(pi @ (lv * lv) - mi * mi, 0.0))
+            sj = np.sqrt(np.maximum(pj @ (lv * lv) - mj * mj, 0.0))
+            cov = flat @ (i * j).ravel() - mi * mj
             with np.errstate(invalid="ignore", divide="ignore"):
                 corr = cov / (si * sj)
-            out[prop] = np.where((si < 1e-15) | (sj < 1e-15), 1.0, corr)
+            out[prop] = np.where((si < 1e-15) | (sj < 1e-15), 1.0, corr).reshape(shape)
         elif prop == "entropy":
             # natural logarithm, as scikit-image
-            lg = np.log(np.where(P > 0, P, 1.0))
-            out[prop] = -np.sum(P * lg, axis=(1, 2))
+            out[prop] = -np.einsum("ij,ij->i", flat, np.log(np.where(flat > 0, flat, 1.0))).reshape(shape)
         else:
             raise ValueError(f"unknown GLCM property {prop!r}")
     return out

@@ -1,7 +1,10 @@
-"""Hard cases across the pipeline: bounded, flagged behaviour, never a silent pass.
+"""Hard cases across the pipeline: right against the known truth, or flagged, never a silent pass.
 
-Each case checks the two invariants every stage promises: no NaN escapes a valid mask,
-and a field that cannot be judged says so (reason codes, ``error``), never ``pass``.
+Each case checks what every stage promises: no NaN escapes a valid mask; what decodes agrees
+with the synthetic truth (screen coordinates, phase modulo 2 pi, normals, heights) within
+tolerances about three times the spread measured over seeds; enough of the field decodes
+(a case that decodes nothing cannot pass a truth check by having nothing to compare); and a
+field that cannot be judged says why, by category, never ``pass``.
 """
 
 from __future__ import annotations
@@ -9,8 +12,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
+from scipy import ndimage
 
 import defectkit
+from defectkit.decoding import _plan, fit_phase
 from defectkit.features import FeatureSpec, extract
 from defectkit.geometry import normals_from_decoded
 from defectkit.patterns import phase_sequence
@@ -32,10 +37,23 @@ def _no_nan_in_valid(dec):
     assert np.isnan(dec.screen_xy[~dec.valid]).all()
 
 
-def _chain(cap):
-    """decode -> normals -> features; returns what each stage gave (or raised)."""
-    dec = defectkit.decode(cap)
+def _decodes_to_truth(dec, cap, *, min_valid, atol_px):
+    """At least ``min_valid`` of the field decodes, every valid pixel within ``atol_px`` of
+    the true screen point; returns the errors normalised by the predicted sigma."""
     _no_nan_in_valid(dec)
+    assert dec.valid.mean() >= min_valid, dec.valid.mean()
+    truth = cap.truth.screen_xy[dec.valid]
+    assert_allclose(dec.screen_xy[dec.valid], truth, rtol=0, atol=atol_px)
+    return (dec.screen_xy[dec.valid] - truth) / dec.sigma_xy[dec.valid]
+
+
+def _wrapped(a):
+    return np.angle(np.exp(1j * a))
+
+
+def _chain(cap):
+    """decode -> normals -> features, each checked against the truth where it is known."""
+    dec = defectkit.decode(cap)
     if dec.valid.sum() < 10:
         return dec, None, None
     nf = normals_from_decoded(cap, dec)
@@ -47,78 +65,146 @@ def _chain(cap):
 
 
 def test_low_modulation():
+    """Albedo 0.01: no pixel has the signal to decode; the verdict says decode, not pass."""
     cap = render(_scene(material={"albedo": 0.01}, sensor={"read_noise_dn": 1.0})).capture
     dec = defectkit.decode(cap)
     _no_nan_in_valid(dec)
-    assert dec.valid.mean() < 0.05 and set(np.unique(dec.reason)) <= {0, 1, 2, 4}
-    assert defectkit.inspect(cap).verdict == "error"
+    # Measured: no valid pixel, every pixel reason 1 (no signal).
+    assert dec.valid.mean() < 0.01 and np.isin(dec.reason, (1, 2)).mean() > 0.99
+    v = defectkit.inspect(cap)
+    assert (v.verdict, v.category) == ("error", "decode"), (v.verdict, v.category, v.reason)
 
 
 def test_saturation():
     cap = render(_scene(sensor={"full_well_dn": 2000.0})).capture
     dec = defectkit.decode(cap)
     _no_nan_in_valid(dec)
-    assert (dec.reason == 3).mean() > 0.5
-    assert defectkit.inspect(cap).verdict == "error"
+    assert (dec.reason == 3).mean() > 0.99           # measured: every pixel clips
+    v = defectkit.inspect(cap)
+    assert (v.verdict, v.category) == ("error", "health") and "over-exposed" in v.reason, v.reason
 
 
 def test_uncorrected_gamma():
-    """The screen's gamma is stated and not pre-compensated: modelled, not a bias."""
+    """The screen's gamma is stated and not pre-compensated: modelled, not a bias.
+
+    Measured over seeds 0-2: 99.97-99.99 % valid, largest error 0.073-0.079 screen px,
+    mean error below 3e-4 px per axis.
+    """
     cap = render(_scene(screen={"gamma": 2.2}, sensor={"bit_depth": 12, "full_well_dn": 3000.0})).capture
     dec = defectkit.decode(cap)
-    _no_nan_in_valid(dec)
-    assert dec.valid.mean() > 0.95
-    assert np.sqrt(np.nanmean((dec.screen_xy - cap.truth.screen_xy) ** 2)) < 0.1
+    _decodes_to_truth(dec, cap, min_valid=0.999, atol_px=0.25)
+    bias = np.mean(dec.screen_xy[dec.valid] - cap.truth.screen_xy[dec.valid], axis=0)
+    assert_allclose(bias, 0.0, rtol=0, atol=1e-3)
+
+
+@pytest.mark.xfail(strict=True, reason="decoder: sigma_xy ignores the screen's gamma; under gamma 2.2 the "
+                                       "decoded error is 2.06-2.10x the predicted sigma (seeds 0-2)")
+def test_uncorrected_gamma_sigma_predicts_the_error():
+    cap = render(_scene(screen={"gamma": 2.2}, sensor={"bit_depth": 12, "full_well_dn": 3000.0})).capture
+    z = _decodes_to_truth(defectkit.decode(cap), cap, min_valid=0.999, atol_px=0.25)
+    assert_allclose(np.sqrt(np.mean(z ** 2, axis=0)), 1.0, rtol=0.1, atol=0)
 
 
 def test_fringes_near_nyquist():
-    """A 2.2 camera-px fringe: either decoded right or flagged, never wrong and valid."""
+    """A 2.2 camera-px fringe: decoded right (or flagged), never wrong and valid; the fine
+    period's phase is right modulo 2 pi.
+
+    Measured over seeds 0-2: all pixels valid, largest error 0.070-0.092 px, error RMS over
+    the predicted sigma 0.995-1.000; period 8 phase error RMS 0.0149-0.0151 rad, largest
+    0.054-0.073 rad.
+    """
     cap = render(_scene(sequence={"periods_px": [2048, 256, 32, 8], "steps": 4})).capture
     dec = defectkit.decode(cap)
-    _no_nan_in_valid(dec)
-    err = np.abs(dec.screen_xy - cap.truth.screen_xy)[dec.valid]
-    assert err.size == 0 or np.max(err) < 2.0
+    z = _decodes_to_truth(dec, cap, min_valid=0.99, atol_px=0.3)
+    assert_allclose(np.sqrt(np.mean(z ** 2)), 1.0, rtol=0.03, atol=0)
+    plans, _ = _plan(cap)
+    flat = cap.frames.reshape(cap.frames.shape[0], -1)
+    for k, axis in enumerate(("x", "y")):
+        fine = min(plans[axis].phases, key=lambda p: p[0])
+        p_px, idx, shifts = fine
+        assert p_px == 8.0
+        theta = np.asarray(fit_phase(flat[idx], shifts).phase).reshape(cap.shape)
+        err = _wrapped(theta - 2 * np.pi * cap.truth.screen_xy[..., k] / p_px)
+        assert_allclose(err, 0.0, rtol=0, atol=0.2)
+        assert_allclose(np.sqrt(np.mean(err ** 2)), 0.015, rtol=0.1, atol=0)
 
 
 def test_non_integrable_and_twenty_degree_noise():
+    """Slopes of z = 0.005 x^2 + 0.01 y^2 with up to 20 deg of noise and a curl patch: the
+    heights are the truth up to the noise, the curl is marked by the residual.
+
+    Measured over seeds 0-7 (dct, lsq, fem): height error RMS 0.31-0.43, largest outside the
+    curl patch 0.84-1.11, residual in the patch 6.2-7.2 x that far from it. ``fc`` is
+    periodic (it pays at the border on this non-periodic paraboloid, 36 off the truth), so
+    it is held to its own noise-free answer: RMS 0.28-0.32, largest outside 0.78-1.01.
+    """
     rng = np.random.default_rng(0)
     h, w = 64, 80
     y, x = np.mgrid[0:h, 0:w].astype(float)
+    truth = 0.005 * x ** 2 + 0.01 * y ** 2
     gx = 0.01 * x + np.tan(np.deg2rad(rng.uniform(-20, 20, (h, w))))
     gy = 0.02 * y + np.tan(np.deg2rad(rng.uniform(-20, 20, (h, w))))
     gx[20:30, 20:30] += 0.5 * (y[20:30, 20:30] - 25)      # curl
+    far = np.ones((h, w), bool)
+    far[15:35, 15:35] = False
     for m in ("dct", "lsq", "fem", "fc"):
         z, res = integrate(gx, gy, method=m, return_residual=True)
-        assert np.isfinite(z).all() and np.isfinite(res).all()
-        assert np.abs(z).max() < 100
+        ref = integrate(0.01 * x, 0.02 * y, method="fc") if m == "fc" else truth
+        d = (z - z.mean()) - (ref - ref.mean())
+        assert np.sqrt(np.mean(d ** 2)) < 0.6, (m, np.sqrt(np.mean(d ** 2)))
+        assert_allclose(z[far] - z.mean(), ref[far] - ref.mean(), rtol=0, atol=1.8, err_msg=m)
+        if m != "fc":
+            assert res[20:30, 20:30].mean() > 4 * res[40:, 50:].mean(), m
 
 
 def test_holes_and_steep_slopes():
+    """z = 8 x + 0.05 y^2 (83 deg along x) on a mask with a slot and 5 % random holes: each
+    connected piece is the truth up to its own constant (measured largest error: dct 5e-9,
+    lsq 1.4e-6, over hole seeds 1, 2, 4)."""
     h, w = 64, 80
     y, x = np.mgrid[0:h, 0:w].astype(float)
+    truth = 8.0 * x + 0.05 * y ** 2
     mask = np.ones((h, w), bool)
     mask[10:50, 30:34] = False                               # a slot
-    mask[rng_holes := np.random.default_rng(1).random((h, w)) < 0.05] = False
-    z, res = integrate(np.full((h, w), 8.0), 0.1 * y, mask, method="dct", return_residual=True)
-    assert np.isfinite(z[mask]).all() and np.isnan(z[~mask]).all()
-    del rng_holes
+    mask[np.random.default_rng(1).random((h, w)) < 0.05] = False
+    lab, n = ndimage.label(mask)
+    assert (lab == 1).sum() > 0.9 * mask.sum()
+    for m, tol in (("dct", 3e-8), ("lsq", 5e-6)):
+        z, res = integrate(np.full((h, w), 8.0), 0.1 * y, mask, method=m, return_residual=True)
+        assert np.isnan(z[~mask]).all()
+        for k in range(1, n + 1):
+            sel = lab == k
+            assert_allclose(z[sel] - z[sel].mean(), truth[sel] - truth[sel].mean(), rtol=0, atol=tol, err_msg=m)
+        assert np.nanmax(res[mask]) < 1e-6
 
 
 def test_constant_and_tiny_tiles():
+    """A 48 x 32 field (a flat mirror): decodes to the truth, normals within 0.01 deg
+    (measured largest 0.0035 deg), positions within 1e-4 mm (measured 3.4e-5), and tiles
+    of 16 px cover it; a 64 px tile does not fit and says so."""
     cap = render(_scene(camera={"width": 48, "height": 32})).capture
     dec, nf, tf = _chain(cap)
+    _decodes_to_truth(dec, cap, min_valid=0.99, atol_px=0.7)   # measured largest 0.23 px
+    assert nf.valid.mean() > 0.99
+    cosang = np.clip(np.sum(nf.normal * cap.truth.normal, -1)[nf.valid], -1, 1)
+    assert_allclose(np.degrees(np.arccos(cosang)), 0.0, rtol=0, atol=0.01)
+    assert_allclose(nf.position[nf.valid], cap.truth.position[nf.valid], rtol=0, atol=1e-4)
     assert tf is not None and tf.X.shape[0] == (32 // 16) * (48 // 16)
     with pytest.raises(defectkit.InputError, match="tile_px"):
         extract(dec, nf, spec=FeatureSpec(tile_px=64))
 
 
 def test_float32_against_float64():
+    """Noise-free 16-bit frames: both precisions decode the truth (measured largest error
+    1.14e-4 px each) and agree to 1e-6 px (measured 9.9e-7)."""
     cap = render(_scene(sensor={"bit_depth": 16, "full_well_dn": 40000.0, "e_per_dn": None, "read_noise_dn": 0.0,
                                 "black_dn": 100.0})).capture
     a = defectkit.decode(cap, precision=np.float32)
     b = defectkit.decode(cap, precision=np.float64)
     assert np.array_equal(a.valid, b.valid)
-    assert np.nanmax(np.abs(a.screen_xy - b.screen_xy)) < 1e-4
+    for d in (a, b):
+        _decodes_to_truth(d, cap, min_valid=0.999, atol_px=3.5e-4)
+    assert_allclose(a.screen_xy[a.valid], b.screen_xy[b.valid], rtol=0, atol=3e-6)
 
 
 def test_one_pixel_image():
@@ -129,8 +215,9 @@ def test_one_pixel_image():
                                  noise=False)
     dec = defectkit.decode(cap)
     assert dec.valid.all()
-    assert abs(dec.screen_xy[0, 0, 0] - 300.25) < 1e-3
-    assert defectkit.inspect(cap).verdict == "error"     # no prior: cannot be judged
+    assert_allclose(dec.screen_xy[0, 0], [300.25, 200.5], rtol=0, atol=3e-4)   # measured 1e-4
+    v = defectkit.inspect(cap)
+    assert (v.verdict, v.category) == ("error", "input") and "prior" in v.reason, v.reason   # no prior
 
 
 def test_all_invalid_field():
@@ -140,7 +227,8 @@ def test_all_invalid_field():
     assert not dec.valid.any() and (dec.reason == 1).all()
     with pytest.raises(defectkit.InputError, match="no valid pixel"):
         normals_from_decoded(dark, dec)
-    assert defectkit.inspect(dark).verdict == "error"
+    v = defectkit.inspect(dark)
+    assert (v.verdict, v.category) == ("error", "decode"), (v.category, v.reason)
 
 
 @pytest.mark.slow

@@ -162,7 +162,7 @@ def inspect(capture, *, model=None, zones=None, part_mask=None, deadline_ms: flo
     except InspectionTimeout as exc:
         return _error(f"timeout: {exc}", "timeout", clock, run)
     except CannotJudge as exc:
-        return _error(str(exc), exc.category, clock, run, run.get("score_map"))
+        return _error(str(exc), exc.category, clock, run, run.get("score_map"), run.get("judged_fraction"))
     except DefectkitError as exc:
         return _error(str(exc), "input", clock, run)
     except MemoryError:
@@ -218,7 +218,7 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     smap = np.where(part, score[tf.index], np.nan)
     run["score_map"] = smap
     judged = np.isfinite(smap)
-    judged_fraction = float(judged.sum() / part.sum())
+    judged_fraction = run["judged_fraction"] = float(judged.sum() / part.sum())
     clock.lap("classify")
 
     area = measure.pixel_area_map(nf)
@@ -283,10 +283,10 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
                    run["path"], smap, extras, None, judged_fraction)
 
 
-def _error(reason, category, clock, run, smap=None) -> Verdict:
+def _error(reason, category, clock, run, smap=None, judged_fraction=None) -> Verdict:
     thr = run["threshold"]
     return Verdict("error", reason, float("nan"), thr if np.isfinite(thr) else float("nan"), [], [],
-                   clock.total(), run["model"], run["prov"], run["path"], smap, {}, category, None)
+                   clock.total(), run["model"], run["prov"], run["path"], smap, {}, category, judged_fraction)
 
 
 def verdict_json(v: Verdict) -> str:

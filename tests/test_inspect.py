@@ -112,20 +112,28 @@ def _meta(cap, **update):
 
 
 def test_corrupted_captures_never_pass(good_capture, tmp_path):
+    """Each corruption gives ``error`` for its own reason, by category: a verdict that is
+    ``error`` for another reason (an internal crash, say) does not count."""
     cap = good_capture
-    bad = {
-        "black": defectkit.Capture(frames=np.zeros_like(cap.frames), meta=cap.meta),
-        "saturated": defectkit.Capture(frames=np.full_like(cap.frames, 255), meta=cap.meta),
-        "shuffled": defectkit.Capture(frames=cap.frames[np.random.default_rng(0).permutation(len(cap.frames))],
-                                      meta=cap.meta),
-        "half dark": defectkit.Capture(frames=np.where(np.arange(128)[None, None] < 80, 0, cap.frames).astype(np.uint8),
-                                       meta=cap.meta),
-        "no prior": defectkit.Capture(frames=cap.frames, meta=_meta(cap, prior=None)),
+    whole = np.ones(cap.shape, bool)
+    # Half dark at the camera's black level (a real sensor's dark is its offset, not 0 DN),
+    # with the whole frame given as the part: 48 of 128 columns can be judged.
+    half_dark = np.where(np.arange(128)[None, None] < 80, 4, cap.frames).astype(np.uint8)
+    bad = {  # name: (capture, part mask, category, words of the reason)
+        "black": (defectkit.Capture(frames=np.zeros_like(cap.frames), meta=cap.meta), None, "decode", "decodes"),
+        "saturated": (defectkit.Capture(frames=np.full_like(cap.frames, 255), meta=cap.meta), None, "health",
+                      "over-exposed"),
+        "shuffled": (defectkit.Capture(frames=cap.frames[np.random.default_rng(0).permutation(len(cap.frames))],
+                                       meta=cap.meta), None, "health", "motion"),
+        "half dark": (defectkit.Capture(frames=half_dark, meta=cap.meta), whole, "coverage", "judged 37.5 %"),
+        "no prior": (defectkit.Capture(frames=cap.frames, meta=_meta(cap, prior=None)), None, "input", "prior"),
     }
-    for name, c in bad.items():
-        v = defectkit.inspect(c)
-        assert v.verdict == "error", (name, v.verdict, v.reason)
-        assert v.reason
+    for name, (c, mask, category, words) in bad.items():
+        v = defectkit.inspect(c, part_mask=mask)
+        assert (v.verdict, v.category) == ("error", category), (name, v.verdict, v.category, v.reason)
+        assert words in v.reason, (name, v.reason)
+    v = defectkit.inspect(bad["half dark"][0], part_mask=whole)
+    assert v.judged_fraction == pytest.approx(48 / 128, abs=0.01)      # the truth: 48 lit columns of 128
     # Motion: the y-axis half of the sequence shifted by 1 and 3 px. Motion shows only where
     # the image has structure, here the part's edges inside the field.
     edged = rendered(seed=5, part={"shape": "sphere", "radius_mm": 2000.0, "size_mm": [30.0, 22.0]})
@@ -134,7 +142,52 @@ def test_corrupted_captures_never_pass(good_capture, tmp_path):
         moved = edged.frames.copy()
         moved[12:] = np.roll(moved[12:], shift, axis=2)
         v = defectkit.inspect(defectkit.Capture(frames=moved, meta=edged.meta))
-        assert v.verdict == "error" and "motion" in v.reason, (shift, v.reason)
+        assert (v.verdict, v.category) == ("error", "health") and "motion" in v.reason, (shift, v.reason)
+
+
+def test_internal_error_surfaces_as_internal(good_capture, tmp_path, monkeypatch):
+    """A feature kernel that crashes gives ``error`` with category ``internal`` (never
+    ``pass``, never dressed as a health or decode problem); the CLI exits 2, one line."""
+    import importlib
+
+    fx = importlib.import_module("defectkit.features._extraction")
+
+    def broken(*a, **k):
+        raise RuntimeError("kernel exploded")
+
+    for name in ("curvature", "inclination"):
+        monkeypatch.setattr(fx, name, broken)
+    v = defectkit.inspect(good_capture)
+    assert (v.verdict, v.category) == ("error", "internal"), (v.verdict, v.category, v.reason)
+    assert "RuntimeError" in v.reason and "kernel exploded" in v.reason
+    assert v.to_json()["category"] == "internal"
+    folder = defectkit.write_capture(tmp_path / "good", good_capture)
+    res = runner.invoke(app, ["inspect", str(folder)])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    assert "internal error" in res.stderr and "kernel exploded" in res.stderr
+
+
+def test_screen_pitch_in_the_wrong_unit_is_a_geometry_error():
+    """25 mm written for a 0.25 mm screen pitch on a dented part: every normal is far off
+    the prior's, so the verdict is error, category geometry, never pass (nor a fail that
+    blames the part for a wrong setup)."""
+    dented = rendered([{"type": "dent", "center_mm": [4.0, 3.0], "radius_mm": 1.2, "depth_um": 4.0}], seed=3)
+    assert defectkit.inspect(dented).verdict == "fail"
+    screen = dented.meta.screen.model_copy(update={"pitch_mm": (25.0, 25.0)})
+    v = defectkit.inspect(defectkit.Capture(frames=dented.frames, meta=_meta(dented, screen=screen)))
+    assert (v.verdict, v.category) == ("error", "geometry"), (v.verdict, v.category, v.reason)
+    assert "pitch" in v.reason
+
+
+def test_principal_point_off_the_sensor_names_camera_K(good_capture):
+    cam = good_capture.meta.camera
+    K = tuple(tuple(r) for r in cam.K)
+    for cx, cy in ((-500.0, K[1][2]), (K[0][2], 96.0 + 300.0)):
+        bad_K = ((K[0][0], 0.0, cx), (0.0, K[1][1], cy), (0.0, 0.0, 1.0))
+        meta = _meta(good_capture, camera=cam.model_copy(update={"K": bad_K}))
+        v = defectkit.inspect(defectkit.Capture(frames=good_capture.frames, meta=meta))
+        assert (v.verdict, v.category) == ("error", "input"), (v.verdict, v.category, v.reason)
+        assert "camera.K" in v.reason and "principal point" in v.reason, v.reason
 
 
 def test_cli_exit_codes_and_files(good_capture, tmp_path):
@@ -204,13 +257,14 @@ def test_model_refuses_a_foreign_scale(tmp_path):
     fine = rendered([{"type": "dent", "center_mm": [1.0, 0.5], "radius_mm": 1.0, "depth_um": 6.0}], seed=3,
                     camera={"width": 128, "height": 96, "field_mm": 9.0})
     v = defectkit.inspect(fine, model=model)
-    assert v.verdict == "error" and "mm per pixel" in v.reason and "0.07" in v.reason, v.reason
+    assert (v.verdict, v.category) == ("error", "model"), (v.verdict, v.category, v.reason)
+    assert "mm per pixel" in v.reason and "0.07" in v.reason, v.reason
     assert defectkit.inspect(rendered(seed=50), model=model).verdict == "pass"
 
 
 def test_deadline_gives_timeout(good_capture):
     v = defectkit.inspect(good_capture, deadline_ms=0.001)
-    assert v.verdict == "error" and v.reason.startswith("timeout")
+    assert (v.verdict, v.category) == ("error", "timeout") and v.reason.startswith("timeout"), v.reason
 
 
 def test_inline_path_imports_no_heavy_code(tmp_path, good_capture):

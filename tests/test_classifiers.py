@@ -28,9 +28,28 @@ def test_scores_rank_outliers_and_honour_false_call_rate(cls):
     good = est.decision_function(rng.normal(size=(2000, 6)))
     bad = est.decision_function(rng.normal(size=(200, 6)) + 4.0)
     assert np.median(bad) > np.percentile(good, 99)
-    # On new good samples the false-call rate is near its target.
-    assert_allclose(np.mean(good > est.threshold_), 0.05, rtol=0, atol=0.04)
+    # On new good samples the false-call rate is near its target. Measured over seeds
+    # 0-19: standard deviation 0.006-0.010 per estimator (binomial on 2000 samples and the
+    # quantile of 800): atol 0.03 is 3x the largest, not 0.04 of a 0.05 target.
+    assert_allclose(np.mean(good > est.threshold_), 0.05, rtol=0, atol=0.03)
     assert set(np.unique(est.predict(np.vstack([ref[:5], ref[:5] + 9])))) <= {0, 1}
+
+
+_BIASED = pytest.mark.xfail(strict=True, reason="held-out K-fold thresholds of nearest-neighbour scores run high: "
+                                                "measured false-call rate 0.040 +- 0.006 (seeds 0-19) for a 0.05 target")
+
+
+@pytest.mark.parametrize("cls", [OneClassHomogeneity, pytest.param(RBFDistance, marks=_BIASED), TrimmedDistance,
+                                 pytest.param(EuclideanDistance, marks=_BIASED)])
+def test_false_call_rate_is_unbiased(cls):
+    """Averaged over 10 seeds (spread of the mean about 0.003) the false-call rate on new
+    good samples is the target within 0.01: a bias a single draw's 0.03 hides."""
+    rates = []
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        est = cls(false_call_rate=0.05).fit(rng.normal(size=(800, 6)))
+        rates.append(np.mean(est.decision_function(rng.normal(size=(2000, 6))) > est.threshold_))
+    assert_allclose(np.mean(rates), 0.05, rtol=0, atol=0.01)
 
 
 def _tiny_dataset(tmp_path, n=24, seed=0, types=("dent",)):

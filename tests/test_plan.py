@@ -77,19 +77,29 @@ def measure_defocus(d, period, r_ap):
     return out
 
 
-@pytest.mark.parametrize("d, periods, steps, fw, read, _r, _p", STATIONS)
+# README: "validated against synthesis within 2 %". Measured (render seeds 1-3), decoded
+# over predicted slope noise: x 1.001-1.024, y 0.982-1.002 (an RMS over 12288 pixels
+# scatters by 0.6 %, so 2 % is about 3x that); fine-fringe modulation 1.002-1.006.
+_OVER_CLAIM = pytest.mark.xfail(strict=True, reason="the 800 mm station's x slope noise is 2.4 % above the plan "
+                                                    "(render seed 1; 1.9-2.4 % over seeds 1-3): the README's 2 % "
+                                                    "is not met there")
+
+
+@pytest.mark.parametrize("d, periods, steps, fw, read, _r, _p",
+                         [*STATIONS[:2], pytest.param(*STATIONS[2], marks=_OVER_CLAIM)])
 def test_predicted_slope_noise_matches_decoded(d, periods, steps, fw, read, _r, _p):
     measured, modulation, p = measure_pinhole(d, periods, steps, fw, read)
-    assert_allclose(measured, p.sigma_slope_urad, rtol=0.2, atol=0)
     fine = p.per_period[-1]["modulation"]
-    assert_allclose(modulation, fine, rtol=0.2, atol=0)
+    assert_allclose(modulation, fine, rtol=0.02, atol=0)
+    assert_allclose(measured, p.sigma_slope_urad, rtol=0.02, atol=0)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("d, periods, steps, fw, read, r_ap, period", STATIONS)
 def test_predicted_defocus_modulation_matches_thin_lens(d, periods, steps, fw, read, r_ap, period):
+    # Measured: within 0.2 % for every station and period (Mitsuba, spp 128).
     for measured, predicted in measure_defocus(d, period, r_ap).values():
-        assert_allclose(measured, predicted, rtol=0.2, atol=0)
+        assert_allclose(measured, predicted, rtol=0.01, atol=0)
 
 
 def test_trade_offs_follow_seed_section_3():

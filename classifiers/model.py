@@ -22,6 +22,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict
 
 from defectkit._errors import InputError
+from defectkit._validation import field_path, load_document
 
 __all__ = ["ModelCard", "OnnxModel", "load", "export_model", "sha256_file", "MODEL_FORMAT"]
 
@@ -136,13 +137,7 @@ def load(model_dir) -> OnnxModel:
         raise InputError(str(d), "", "no such model directory")
     if not card_path.is_file():
         raise InputError(str(card_path), "", "missing: a model needs its card")
-    try:
-        card = ModelCard.model_validate(json.loads(card_path.read_text(encoding="utf-8")))
-    except json.JSONDecodeError as exc:
-        raise InputError(str(card_path), "", f"invalid JSON at line {exc.lineno}: {exc.msg}") from None
-    except pydantic.ValidationError as exc:
-        e = exc.errors()[0]
-        raise InputError(str(card_path), ".".join(map(str, e["loc"])), e["msg"]) from None
+    card = load_document(card_path, ModelCard)
     if card.features_version != FEATURES_VERSION:
         raise InputError(str(card_path), "features_version",
                          f"is {card.features_version}; the installed features are version {FEATURES_VERSION}")
@@ -150,7 +145,7 @@ def load(model_dir) -> OnnxModel:
         spec = FeatureSpec.model_validate(card.feature_spec)
     except pydantic.ValidationError as exc:
         e = exc.errors()[0]
-        raise InputError(str(card_path), "feature_spec." + ".".join(map(str, e["loc"])),
+        raise InputError(str(card_path), "feature_spec." + field_path(e["loc"]),
                          f"not understood by the installed features: {e['msg']}") from None
     if spec.fingerprint() != card.feature_spec_sha256:
         raise InputError(str(card_path), "feature_spec_sha256", "does not match the feature spec it records")

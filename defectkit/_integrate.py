@@ -35,7 +35,7 @@ from scipy.sparse.linalg import LinearOperator, cg
 
 from ._errors import InputError
 from ._fem import solve_fem, solve_pinned
-from ._validation import as_float_image
+from ._validation import as_float_image, check_same_shape, combine_mask
 
 try:  # optional: classical AMG for the sparse least-squares solve; a direct solve otherwise
     import pyamg
@@ -316,20 +316,12 @@ def integrate(gx, gy, mask=None, *, method: str = "dct", spacing=(1.0, 1.0), ret
     """
     gx = as_float_image(gx, name="gx")
     gy = as_float_image(gy, name="gy")
-    if gx.shape != gy.shape:
-        raise InputError("gy", "shape", f"shape {gy.shape} differs from gx's {gx.shape}")
+    check_same_shape((gx, "gx"), (gy, "gy"))
     if method not in METHODS:
         raise InputError("method", "", f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     if robust and method != "lsq":
         raise InputError("robust", "", "robust weighting is implemented for method='lsq'")
-    finite = np.isfinite(gx) & np.isfinite(gy)
-    if mask is None:
-        m = finite
-    else:
-        mm = np.asarray(mask)
-        if mm.shape != gx.shape:
-            raise InputError("mask", "shape", f"shape {mm.shape} differs from the slopes' {gx.shape}")
-        m = mm.astype(bool) & finite
+    m = combine_mask(gx, mask, data_name="gx") & np.isfinite(gy)
     if not m.any():
         raise InputError("mask", "", "empty: no pixel with finite slopes to integrate")
     dx, dy = (float(spacing[0]), float(spacing[1]))
@@ -408,12 +400,11 @@ def integrate_normals(normals, mask=None, *, K=None, method: str = "lsq", robust
         Depth; perspective: ``exp(log z)`` with zero-mean log-depth per connected region,
         to be scaled (the prior or a known point fixes it); NaN outside the mask.
     """
-    n = np.asarray(normals, dtype=np.float64)
-    if n.ndim != 3 or n.shape[-1] != 3:
+    n = as_float_image(normals, name="normals", ndim=3)
+    if n.shape[-1] != 3:
         raise InputError("normals", "shape", f"expected (H, W, 3), got {n.shape}")
     H, W = n.shape[:2]
-    ok = np.isfinite(n).all(axis=-1) & (n[..., 2] < 0)
-    m = ok if mask is None else (np.asarray(mask, dtype=bool) & ok)
+    m = combine_mask(n, mask, data_name="normals") & (n[..., 2] < 0)
     if K is None:
         with np.errstate(divide="ignore", invalid="ignore"):
             gu = -n[..., 0] / n[..., 2]

@@ -6,7 +6,8 @@ import numpy as np
 
 from ._errors import InputError
 
-__all__ = ["as_float_image", "combine_mask", "check_same_shape", "default_rng"]
+__all__ = ["as_float_image", "combine_mask", "field_and_mask", "check_same_shape", "default_rng",
+           "field_path", "read_document", "load_document"]
 
 
 def as_float_image(image, *, name: str = "image", ndim: int = 2, dtype=np.float64) -> np.ndarray:
@@ -25,11 +26,11 @@ def as_float_image(image, *, name: str = "image", ndim: int = 2, dtype=np.float6
     return np.ascontiguousarray(arr, dtype=dtype)
 
 
-def combine_mask(data: np.ndarray, mask=None, *, name: str = "mask") -> np.ndarray:
+def combine_mask(data: np.ndarray, mask=None, *, name: str = "mask", data_name: str = "image") -> np.ndarray:
     """Combine a user mask (True = use) with the finite values of ``data``.
 
     ``data`` may carry trailing component axes (``(H, W, C)``); a pixel is usable only when
-    every component is finite.
+    every component is finite. A new array: the user's mask is never modified.
     """
     finite = np.isfinite(data)
     while finite.ndim > 2:
@@ -38,8 +39,14 @@ def combine_mask(data: np.ndarray, mask=None, *, name: str = "mask") -> np.ndarr
         return finite
     m = np.asarray(mask)
     if m.shape != finite.shape:
-        raise InputError(name, "shape", f"mask shape {m.shape} differs from data shape {finite.shape}")
+        raise InputError(name, "shape", f"shape {m.shape} differs from {data_name}'s {finite.shape}")
     return finite & m.astype(bool)
+
+
+def field_and_mask(image, mask=None, *, name: str = "image"):
+    """A 2-D float64 field (``as_float_image``) and its usable mask (``combine_mask``)."""
+    arr = as_float_image(image, name=name)
+    return arr, combine_mask(arr, mask, data_name=name)
 
 
 def check_same_shape(*arrays_and_names) -> None:

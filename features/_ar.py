@@ -15,7 +15,9 @@ import dataclasses
 
 import numpy as np
 
-from ._utils import check_field, masked_gaussian
+from defectkit._validation import field_and_mask
+
+from ._utils import masked_gaussian
 
 __all__ = ["ARModel", "neighbourhood", "fit_ar", "ar_residual", "local_energy", "local_contrast"]
 
@@ -96,7 +98,7 @@ def fit_ar(field, mask=None, *, learn=None, max_order: int = 2, kind: str = "cau
     max_order : int
         Orders 1..max_order are compared by ``criterion`` ('bic' or 'aic').
     """
-    f, m = check_field(field, mask, name="field")
+    f, m = field_and_mask(field, mask, name="field")
     lr = m if learn is None else (m & np.asarray(learn, dtype=bool))
     mu = float(np.mean(f[lr])) if lr.any() else 0.0
     g = np.where(m, f - mu, 0.0)
@@ -139,7 +141,7 @@ def fit_ar(field, mask=None, *, learn=None, max_order: int = 2, kind: str = "cau
 
 def ar_residual(field, model: ARModel, mask=None) -> np.ndarray:
     """Prediction-error map ``e = f - sum a_k f(x + o_k)`` (NaN where not predictable)."""
-    f, m = check_field(field, mask, name="field")
+    f, m = field_and_mask(field, mask, name="field")
     g = np.where(m, f - model.mean, 0.0)
     H, W = g.shape
     pred = np.zeros((H, W))
@@ -165,7 +167,7 @@ def local_energy(residual, sigma_px: float = 2.0) -> np.ndarray:
 
 def local_contrast(field, mask=None, sigma_px: float = 2.0) -> np.ndarray:
     """Local standard deviation (Gaussian window): the contrast an AR model can miss."""
-    f, m = check_field(field, mask, name="field")
+    f, m = field_and_mask(field, mask, name="field")
     mean = masked_gaussian(f, m, sigma_px)
     sq = masked_gaussian(np.where(m, f * f, 0.0), m, sigma_px)
     return np.sqrt(np.maximum(sq - mean * mean, 0.0))

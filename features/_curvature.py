@@ -16,7 +16,9 @@ import dataclasses
 
 import numpy as np
 
-from ._utils import check_field, grid_gradient, grid_jacobian, masked_gaussian, px_per_mm
+from defectkit._validation import as_float_image, combine_mask
+
+from ._utils import grid_gradient, grid_jacobian, masked_gaussian, px_per_mm
 
 __all__ = ["Curvature", "curvature", "curvature_scales"]
 
@@ -60,10 +62,9 @@ def curvature(slopes, *, xy=None, spacing=None, mask=None, sigma_mm: float = 0.0
     jacobian : (H, W, 2, 2) array, optional
         ``grid_jacobian(xy)`` computed once for several calls on one field.
     """
-    s = np.asarray(slopes, dtype=np.float64)
-    p, m = check_field(s[..., 0], mask, name="slopes")
-    q, mq = check_field(s[..., 1], mask, name="slopes")
-    m &= mq
+    s = as_float_image(slopes, name="slopes", ndim=3)
+    m = combine_mask(s, mask, data_name="slopes")
+    p, q = s[..., 0], s[..., 1]
     if xy is None:
         if spacing is None:
             raise ValueError("give xy (the true footprint) or a uniform spacing")

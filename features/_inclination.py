@@ -7,7 +7,9 @@ import dataclasses
 
 import numpy as np
 
-from ._utils import check_field, grid_jacobian, masked_gaussian, px_per_mm
+from defectkit._validation import as_float_image, combine_mask
+
+from ._utils import grid_jacobian, masked_gaussian, px_per_mm
 
 __all__ = ["Inclination", "inclination"]
 
@@ -48,10 +50,9 @@ def inclination(slopes, *, xy=None, mask=None, highpass_mm: float = 2.0, jacobia
     jacobian : (H, W, 2, 2) array, optional
         ``grid_jacobian(xy)``, when already computed for the field.
     """
-    s = np.asarray(slopes, dtype=np.float64)
-    p, m = check_field(s[..., 0], mask, name="slopes")
-    q, mq = check_field(s[..., 1], mask, name="slopes")
-    m &= mq
+    s = as_float_image(slopes, name="slopes", ndim=3)
+    m = combine_mask(s, mask, data_name="slopes")
+    p, q = s[..., 0], s[..., 1]
     scale = 1.0
     if xy is not None:
         inv = jacobian

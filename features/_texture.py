@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from defectkit._validation import field_and_mask
+
 from ._utils import tile_index
 
 __all__ = ["lbp_histograms", "quantize", "glcm_tiles", "glcm_properties", "GLCM_PROPERTIES"]
@@ -27,8 +29,7 @@ def lbp_histograms(image, mask, tile: int, *, radii=(1, 2, 3), resolution: float
     """
     from skimage.feature import local_binary_pattern
 
-    img = np.asarray(image, dtype=np.float64)
-    m = np.asarray(mask, dtype=bool) & np.isfinite(img)
+    img, m = field_and_mask(image, mask)
     fill = np.where(m, img, np.nanmedian(img[m]) if m.any() else 0.0)
     # Integer levels of ``resolution``: differences below it count as equal, so the
     # codes do not flicker on the last digits of a float field.

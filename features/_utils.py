@@ -1,28 +1,13 @@
 """Shared helpers of the feature extractors: masked smoothing, tiling; grid derivatives
-come from ``defectkit._grid``."""
+come from ``defectkit._grid``, input validation from ``defectkit._validation``."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from defectkit._errors import InputError
 from defectkit._grid import grid_gradient, grid_jacobian, px_per_mm
 
-__all__ = ["masked_gaussian", "grid_gradient", "grid_jacobian", "px_per_mm", "tile_index", "check_field"]
-
-
-def check_field(image, mask=None, *, name="image"):
-    """Float64 copy-free view of a 2-D field and its usable mask (finite and ``mask``)."""
-    arr = np.asarray(image, dtype=np.float64)
-    if arr.ndim != 2:
-        raise InputError(name, "shape", f"expected a 2-D field, got shape {arr.shape}")
-    m = np.isfinite(arr)
-    if mask is not None:
-        mm = np.asarray(mask, dtype=bool)
-        if mm.shape != arr.shape:
-            raise InputError("mask", "shape", f"shape {mm.shape} differs from {name}'s {arr.shape}")
-        m &= mm
-    return arr, m
+__all__ = ["masked_gaussian", "grid_gradient", "grid_jacobian", "px_per_mm", "tile_index"]
 
 
 def _gaussian(a, sigma):

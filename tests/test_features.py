@@ -120,6 +120,23 @@ def test_constant_nan_and_masked_inputs():
     assert np.isnan(robust_z(np.full((3, 3), np.nan))).all()
 
 
+@pytest.mark.parametrize("call, field", [
+    (lambda sl, m: curvature(sl, mask=m, spacing=(1.0, 1.0)), "mask"),
+    (lambda sl, m: inclination(sl, mask=m), "mask"),
+    (lambda sl, m: fit_ar(sl[..., 0], m), "mask"),
+    (lambda sl, m: local_contrast(sl[..., 0], m), "mask"),
+    (lambda sl, m: curvature(sl[..., 0], spacing=(1.0, 1.0)), "slopes"),
+    (lambda sl, m: fit_ar(sl, None), "field"),
+])
+def test_inputs_are_checked_in_one_place(call, field):
+    """Every family validates through ``defectkit._validation``: one line naming the argument."""
+    sl = np.zeros((12, 10, 2))
+    with pytest.raises(defectkit.InputError) as err:
+        call(sl, np.ones((12, 9), bool))
+    assert err.value.source == field and err.value.field == "shape"
+    assert "\n" not in str(err.value)
+
+
 def test_inclination_highpass_separates_waviness():
     xy = part_grid(120, 160, 0.1)
     wavy = Plane(0.01, 0.0) + GaussianDent((0.0, 0.0), 0.3, 2.0)

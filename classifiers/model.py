@@ -19,20 +19,17 @@ from pathlib import Path
 from typing import Literal, Optional
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict
 
 from defectkit._errors import InputError
-from defectkit._validation import field_path, load_document
+from defectkit._validation import StrictModel, field_path, load_document
 
 __all__ = ["ModelCard", "OnnxModel", "load", "export_model", "sha256_file", "MODEL_FORMAT"]
 
 MODEL_FORMAT = "defectkit.model/1"
 
 
-class ModelCard(BaseModel):
+class ModelCard(StrictModel):
     """The content of ``model.json``."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     format: Literal["defectkit.model/1"] = MODEL_FORMAT
     name: str

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
+import pydantic
+from pydantic import BaseModel, ConfigDict
 
 from ._errors import InputError
 
 __all__ = ["as_float_image", "combine_mask", "field_and_mask", "check_same_shape", "default_rng",
-           "field_path", "read_document", "load_document"]
+           "StrictModel", "field_path", "read_document", "load_document"]
 
 
 def as_float_image(image, *, name: str = "image", ndim: int = 2, dtype=np.float64) -> np.ndarray:
@@ -63,6 +68,14 @@ def default_rng(rng=None) -> np.random.Generator:
     return np.random.default_rng(rng)
 
 
+class StrictModel(BaseModel):
+    """The base of every file, spec and card model: an unknown field is an error, and an
+    instance is frozen (hashable, never edited after validation). Subclasses that add
+    options (``populate_by_name`` for aliases) set only those; pydantic merges configs."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
 def field_path(loc, *, skip=()) -> str:
     """A pydantic error location as the dotted field a user reads: ``zones[0].polygon_mm``."""
     parts = []
@@ -78,9 +91,6 @@ def field_path(loc, *, skip=()) -> str:
 
 def read_document(path, *, source: str | None = None, text: str | None = None):
     """Parse a JSON (or, by suffix, YAML) file into Python objects; errors name the file."""
-    import json
-    from pathlib import Path
-
     src = source or str(path)
     if text is None:
         try:
@@ -91,7 +101,8 @@ def read_document(path, *, source: str | None = None, text: str | None = None):
             raise InputError(src, "", f"cannot be read ({exc})") from None
     try:
         if src.endswith((".yaml", ".yml")):
-            import yaml
+            import yaml     # optional: YAML documents only
+
 
             return yaml.safe_load(text)
         return json.loads(text)
@@ -106,8 +117,6 @@ def load_document(path, model, *, source: str | None = None, text: str | None = 
 
     Every failure becomes one :class:`InputError` naming the file and the field.
     """
-    import pydantic
-
     src = source or str(path)
     doc = read_document(path, source=src, text=text)
     try:

@@ -21,26 +21,23 @@ from pathlib import Path
 from typing import Annotated, Literal, Optional, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
 
 from ._errors import InputError
+from ._validation import StrictModel
 
 __all__ = ["BoardSpec", "CameraCalibration", "calibrate_camera", "ResponseCalibration", "calibrate_response",
            "ScreenCalibration", "calibrate_screen", "reference_prior",
            "StationFile", "apply_station"]
 
 
-class _M(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class CheckerboardSpec(_M):
+class CheckerboardSpec(StrictModel):
     type: Literal["checkerboard"] = "checkerboard"
     inner_corners: tuple[Annotated[int, Field(ge=2)], Annotated[int, Field(ge=2)]]   # (columns, rows)
     square_mm: Annotated[float, Field(gt=0)]
 
 
-class CharucoSpec(_M):
+class CharucoSpec(StrictModel):
     type: Literal["charuco"]
     squares: tuple[Annotated[int, Field(ge=3)], Annotated[int, Field(ge=3)]]         # (x, y)
     square_mm: Annotated[float, Field(gt=0)]
@@ -218,7 +215,7 @@ def calibrate_response(capture, *, min_levels: int = 4) -> ResponseCalibration:
     return ResponseCalibration(table=table, gamma=g, gamma_rms=rms)
 
 
-class StationFile(_M):
+class StationFile(StrictModel):
     """A station's calibration: the ``camera``, ``screen`` and ``prior`` blocks of captures."""
 
     format: Literal["defectkit.station/1"] = "defectkit.station/1"

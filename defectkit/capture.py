@@ -12,7 +12,9 @@ import dataclasses
 from typing import Annotated, Literal, Optional, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
+
+from ._validation import StrictModel
 
 __all__ = [
     "FORMAT",
@@ -38,11 +40,7 @@ Vec3 = tuple[Finite, Finite, Finite]
 Mat3 = tuple[Vec3, Vec3, Vec3]
 
 
-class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class Radiometry(_Model):
+class Radiometry(StrictModel):
     """EMVA 1288 terms of the camera, in DN (digital numbers) and electrons."""
 
     black_dn: Finite = 0.0
@@ -51,7 +49,7 @@ class Radiometry(_Model):
     saturation_dn: Optional[Annotated[float, Field(gt=0, allow_inf_nan=False)]] = None
 
 
-class Camera(_Model):
+class Camera(StrictModel):
     """OpenCV pinhole camera: ``size`` is ``[W, H]`` px, ``K`` the intrinsic matrix."""
 
     size: tuple[Annotated[int, Field(gt=0)], Annotated[int, Field(gt=0)]]
@@ -92,7 +90,7 @@ class Camera(_Model):
         return np.zeros(5) if self.dist is None else np.array(self.dist, dtype=np.float64)
 
 
-class Screen(_Model):
+class Screen(StrictModel):
     """Planar screen: pixel ``(x, y)`` lies at ``R @ [x*px, y*py, 0] + t`` mm (camera frame)."""
 
     size_px: tuple[Annotated[int, Field(gt=0)], Annotated[int, Field(gt=0)]]
@@ -138,7 +136,7 @@ class Screen(_Model):
         return np.array(self.t, dtype=np.float64)
 
 
-class PlanePrior(_Model):
+class PlanePrior(StrictModel):
     """``point`` lies on the surface; the plane through it normal to ``normal`` is nominal."""
 
     type: Literal["plane"]
@@ -158,7 +156,7 @@ class PlanePrior(_Model):
         return self
 
 
-class PointPrior(_Model):
+class PointPrior(StrictModel):
     """One known surface point on the sight ray of ``pixel`` at camera depth ``z_mm``."""
 
     type: Literal["point"]
@@ -177,14 +175,14 @@ class PointPrior(_Model):
         return n
 
 
-class Pose(_Model):
+class Pose(StrictModel):
     """The camera frame's pose in a common part frame: ``x_world = R @ x_cam + t`` (mm)."""
 
     R: Mat3
     t: Vec3
 
 
-class PhasePattern(_Model):
+class PhasePattern(StrictModel):
     """``v = 0.5 + 0.5 cos(2 pi c / period_px + shift_rad)``, ``c`` the screen column or row."""
 
     type: Literal["phase"]
@@ -193,7 +191,7 @@ class PhasePattern(_Model):
     shift_rad: Finite
 
 
-class GrayPattern(_Model):
+class GrayPattern(StrictModel):
     """Bit ``bit`` of the Gray code of ``floor(c / stripe_px)``; ``inverted`` shows ``1 - v``."""
 
     type: Literal["gray"]
@@ -203,7 +201,7 @@ class GrayPattern(_Model):
     inverted: bool = False
 
 
-class UniformPattern(_Model):
+class UniformPattern(StrictModel):
     """``v = level`` everywhere (white and black reference frames)."""
 
     type: Literal["uniform"]
@@ -213,7 +211,7 @@ class UniformPattern(_Model):
 Pattern = Annotated[Union[PhasePattern, GrayPattern, UniformPattern], Field(discriminator="type")]
 
 
-class CaptureMeta(_Model):
+class CaptureMeta(StrictModel):
     """The content of ``capture.json``."""
 
     format: Literal["defectkit.capture/1"]

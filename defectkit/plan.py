@@ -22,18 +22,16 @@ from pathlib import Path
 from typing import Annotated, Literal, Optional
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
+
+from ._validation import StrictModel
 
 __all__ = ["Station", "Plan", "plan", "load_station", "sweep_distance"]
 
 Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 
 
-class _M(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class PlanCamera(_M):
+class PlanCamera(StrictModel):
     width_px: Annotated[int, Field(ge=1)] = 1024
     height_px: Annotated[int, Field(ge=1)] = 1024
     pixel_um: Pos = 5.0
@@ -42,13 +40,13 @@ class PlanCamera(_M):
     focus: Literal["part", "screen"] = "part"
 
 
-class PlanScreen(_M):
+class PlanScreen(StrictModel):
     size_px: tuple[Annotated[int, Field(ge=2)], Annotated[int, Field(ge=2)]] = (1920, 1080)
     pitch_mm: Pos = 0.25
     distance_mm: Pos = 500.0                                    # part to screen, along the reflected ray
 
 
-class PlanSensor(_M):
+class PlanSensor(StrictModel):
     """EMVA 1288 terms, as ``defectkit.synth`` and capture radiometry state them."""
 
     full_well_dn: Pos = 200.0                                   # DN that full screen brightness gives
@@ -57,23 +55,23 @@ class PlanSensor(_M):
     albedo: Annotated[float, Field(gt=0, le=1)] = 1.0
 
 
-class PlanPattern(_M):
+class PlanPattern(StrictModel):
     periods_px: tuple[Pos, ...] = (2048.0, 256.0, 32.0)
     steps: Annotated[int, Field(ge=3)] = 4
 
 
-class PlanTexture(_M):
+class PlanTexture(StrictModel):
     """The good surface's own slope texture in the band of the defects (orange peel)."""
 
     slope_rms_urad: Annotated[float, Field(ge=0)] = 0.0
 
 
-class PlanDefect(_M):
+class PlanDefect(StrictModel):
     sigma_mm: Pos = 1.0                                         # Gaussian sigma of the dent
     false_alarm_rate: Annotated[float, Field(gt=0, lt=1)] = 0.01  # per measuring field
 
 
-class Station(_M):
+class Station(StrictModel):
     format: Literal["defectkit.station-plan/1"] = "defectkit.station-plan/1"
     camera: PlanCamera = PlanCamera()
     screen: PlanScreen = PlanScreen()

@@ -13,9 +13,10 @@ from pathlib import Path
 from typing import Annotated, Literal, Optional
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import ConfigDict, Field, model_validator
 
 from ._errors import InputError
+from ._validation import StrictModel
 
 __all__ = ["Rules", "Zone", "ZonesFile", "load_zones", "default_zones", "rasterize_zones", "judge_defect",
            "min_judged_fraction", "MIN_JUDGED_BY_CLASS"]
@@ -30,11 +31,7 @@ MIN_JUDGED_BY_CLASS = {"A": 0.98, "B": 0.95, "C": 0.90}
 _MIN_JUDGED_OTHER = 0.90
 
 
-class _M(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class Rules(_M):
+class Rules(StrictModel):
     """Acceptance rules of a zone; a defect violating any of them is rejected.
 
     ``max_area_mm2``, ``max_depth_um``: the largest tolerated defect. ``min_score``: a
@@ -51,7 +48,7 @@ class Rules(_M):
     perceptibility: NonNeg = 0.0
 
 
-class Zone(_M):
+class Zone(StrictModel):
     name: str
     cls: str = Field("A", alias="class")
     polygon_mm: Optional[list[tuple[float, float]]] = None
@@ -60,7 +57,7 @@ class Zone(_M):
     rules: Rules = Rules()
     min_judged_fraction: Optional[Fraction] = None
 
-    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+    model_config = ConfigDict(populate_by_name=True)
 
     @model_validator(mode="after")
     def _one_shape(self):
@@ -73,16 +70,16 @@ class Zone(_M):
         return self
 
 
-class DefaultZone(_M):
+class DefaultZone(StrictModel):
     name: str = "default"
     cls: str = Field("A", alias="class")
     rules: Rules = Rules()
     min_judged_fraction: Optional[Fraction] = None
 
-    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+    model_config = ConfigDict(populate_by_name=True)
 
 
-class ZonesFile(_M):
+class ZonesFile(StrictModel):
     """The zones file. Later zones win where zones overlap."""
 
     format: Literal["defectkit.zones/1"] = "defectkit.zones/1"

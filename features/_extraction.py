@@ -15,9 +15,10 @@ import json
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from defectkit._errors import InputError
+from defectkit._validation import StrictModel
 
 from ._utils import grid_jacobian, tile_index
 from ._ar import ar_residual, fit_ar, local_contrast, local_energy
@@ -33,13 +34,11 @@ FEATURES_VERSION = 1
 FAMILIES = ("inclination", "curvature", "ar", "lbp", "glcm", "reflectance")
 
 
-class FeatureSpec(BaseModel):
+class FeatureSpec(StrictModel):
     """Which features, with which parameters (recorded in every model card).
 
     Scales are part-frame mm; ``tile_px`` is the tile edge in camera pixels.
     """
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     version: Literal[1] = FEATURES_VERSION
     tile_px: int = Field(32, ge=4, le=1024)

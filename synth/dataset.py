@@ -16,9 +16,10 @@ from pathlib import Path
 from typing import Annotated, Literal, Optional
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from defectkit._errors import InputError
+from defectkit._validation import StrictModel
 
 from .scene import Scene
 
@@ -27,18 +28,14 @@ __all__ = ["Distribution", "default_distribution", "sample_scene", "generate", "
 Range = tuple[float, float]
 
 
-class _M(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class MaterialChoice(_M):
+class MaterialChoice(StrictModel):
     type: Literal["mirror", "rough_conductor", "paint"]
     weight: Annotated[float, Field(ge=0)] = 1.0
     alpha: Range = (0.0, 0.0)
     diffuse: Range = (0.1, 0.3)
 
 
-class DefectChoice(_M):
+class DefectChoice(StrictModel):
     type: Literal["dent", "bump", "crater", "pore", "inclusion", "scratch", "sag"]
     weight: Annotated[float, Field(ge=0)] = 1.0
     radius_mm: Range = (0.6, 2.0)         # sigma / rim radius; scratches: length / 4
@@ -46,7 +43,7 @@ class DefectChoice(_M):
     width_mm: Range = (0.15, 0.4)         # scratches and sags
 
 
-class Distribution(_M):
+class Distribution(StrictModel):
     """What a dataset draws from; every range is ``[low, high]`` uniform."""
 
     format: Literal["defectkit.distribution/1"] = "defectkit.distribution/1"

@@ -11,7 +11,9 @@ from __future__ import annotations
 from typing import Annotated, Literal, Optional, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
+
+from defectkit._validation import StrictModel
 
 __all__ = ["Scene", "load_scene", "CameraSpec", "ScreenSpec", "PartSpec", "MaterialSpec", "SensorSpec",
            "SequenceSpec", "DEFECT_TYPES"]
@@ -20,11 +22,7 @@ Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 Fin = Annotated[float, Field(allow_inf_nan=False)]
 
 
-class _M(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class CameraSpec(_M):
+class CameraSpec(StrictModel):
     """Pinhole or thin-lens camera looking at the part centre."""
 
     width: Annotated[int, Field(ge=1, le=8192)] = 128
@@ -42,7 +40,7 @@ class CameraSpec(_M):
         return self
 
 
-class ScreenSpec(_M):
+class ScreenSpec(StrictModel):
     size_px: tuple[Annotated[int, Field(ge=2)], Annotated[int, Field(ge=2)]] = (1920, 1080)
     pitch_mm: tuple[Pos, Pos] = (0.25, 0.25)
     distance_mm: Pos = 500.0
@@ -51,7 +49,7 @@ class ScreenSpec(_M):
     fill_factor: Optional[Annotated[float, Field(gt=0, le=1)]] = None
 
 
-class PartSpec(_M):
+class PartSpec(StrictModel):
     """Nominal shape: plane, sphere, cylinder, or a free-form ``heightmap`` (a ``.npy`` grid
     of heights in mm, ``heightmap_spacing_mm`` apart, centred on the part frame)."""
 
@@ -73,7 +71,7 @@ class PartSpec(_M):
         return self
 
 
-class _DefectBase(_M):
+class _DefectBase(StrictModel):
     center_mm: tuple[Fin, Fin] = (0.0, 0.0)
 
 
@@ -83,7 +81,7 @@ class DentSpec(_DefectBase):
     depth_um: Pos
 
 
-class ScratchSpec(_M):
+class ScratchSpec(StrictModel):
     type: Literal["scratch"]
     start_mm: tuple[Fin, Fin]
     end_mm: tuple[Fin, Fin]
@@ -103,14 +101,14 @@ Defect = Annotated[Union[DentSpec, ScratchSpec, SagSpec], Field(discriminator="t
 DEFECT_TYPES = ("dent", "bump", "crater", "pore", "inclusion", "scratch", "sag")
 
 
-class TextureSpec(_M):
+class TextureSpec(StrictModel):
     type: Literal["waviness", "orange_peel"]
     amplitude_um: Pos                      # waviness amplitude, or orange-peel RMS
     scale_mm: Pos                          # waviness wavelength, or orange-peel correlation length
     seed: int = 0
 
 
-class Region(_M):
+class Region(StrictModel):
     """A disc of different specular albedo (a matte or glossy spot)."""
 
     center_mm: tuple[Fin, Fin]
@@ -118,7 +116,7 @@ class Region(_M):
     albedo: Annotated[float, Field(ge=0, le=1)]
 
 
-class MaterialSpec(_M):
+class MaterialSpec(StrictModel):
     """``mirror``: perfect specular; ``rough_conductor``: GGX microfacets of roughness
     ``alpha``; ``paint``: a dielectric coat (ior 1.5) over a diffuse base of albedo
     ``diffuse``, smooth or with coat roughness ``alpha`` (the seed's specular + diffuse mix)."""
@@ -136,7 +134,7 @@ class MaterialSpec(_M):
         return self
 
 
-class SensorSpec(_M):
+class SensorSpec(StrictModel):
     bit_depth: Literal[8, 10, 12, 14, 16] = 8
     full_well_dn: Pos = 200.0
     black_dn: Annotated[float, Field(ge=0)] = 4.0
@@ -145,7 +143,7 @@ class SensorSpec(_M):
     saturation_dn: Optional[Pos] = None
 
 
-class SequenceSpec(_M):
+class SequenceSpec(StrictModel):
     periods_px: tuple[Pos, ...] = (2048.0, 256.0, 32.0)
     steps: Annotated[int, Field(ge=3, le=64)] = 4
     axes: tuple[Literal["x", "y"], ...] = ("x", "y")
@@ -154,7 +152,7 @@ class SequenceSpec(_M):
     uniform: bool = True
 
 
-class Scene(_M):
+class Scene(StrictModel):
     """Everything a synthetic capture needs."""
 
     format: Literal["defectkit.scene/1"] = "defectkit.scene/1"

@@ -177,3 +177,21 @@ def test_no_attribute_shadows_a_module(pkg):
     for name in dir(package):
         if importlib.util.find_spec(f"{pkg}.{name}") is not None if not name.startswith("__") else False:
             assert isinstance(getattr(package, name), types.ModuleType), f"{pkg}.{name} shadows a module"
+
+
+def test_one_strict_pydantic_base():
+    """Every strict model derives from ``_validation.StrictModel``; nobody restates its config."""
+    from defectkit._validation import StrictModel
+    from defectkit.capture import CaptureMeta
+    from defectkit.classifiers.model import ModelCard
+    from defectkit.features import FeatureSpec
+    from defectkit.zones import DefaultZone, ZonesFile
+
+    restated = [str(p.relative_to(ROOT)) for p in _modules().values()
+                if 'extra="forbid"' in p.read_text() and p.name != "_validation.py"
+                and "ConfigDict(extra" in p.read_text()]
+    assert restated == []
+    for model in (CaptureMeta, ModelCard, FeatureSpec, ZonesFile, DefaultZone):
+        assert issubclass(model, StrictModel)
+        assert model.model_config["extra"] == "forbid" and model.model_config["frozen"] is True
+    assert DefaultZone.model_validate({"class": "B"}).cls == "B" == DefaultZone(cls="B").cls

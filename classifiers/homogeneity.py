@@ -15,8 +15,8 @@ a fraction ``false_call_rate`` of new good tiles is called.
   closest and the farthest references are dropped;
 - :class:`EuclideanDistance`: the baseline, mean distance to the nearest references.
 
-Features are standardised on the references first (robust median/MAD), so every
-feature family counts.
+Features are standardised on the references first (``RobustZScaler``: median and MAD),
+so every feature family counts.
 """
 
 from __future__ import annotations
@@ -26,21 +26,13 @@ from sklearn.base import BaseEstimator
 from sklearn.svm import OneClassSVM
 from sklearn.utils.validation import check_is_fitted, validate_data
 
-from defectkit.features._transformers import rbf_distance, squared_distances
+from defectkit.features._transformers import RobustZScaler, rbf_distance, squared_distances
 
 __all__ = ["OneClassHomogeneity", "RBFDistance", "TrimmedDistance", "EuclideanDistance"]
 
 
 class _Reference(BaseEstimator):
-    def _scale_fit(self, X):
-        self.center_ = np.median(X, axis=0)
-        mad = 1.4826 * np.median(np.abs(X - self.center_), axis=0)
-        sd = X.std(axis=0)
-        self.scale_ = np.where(mad > 0, mad, np.where(sd > 0, sd, 1.0))
-        return (X - self.center_) / self.scale_
-
-    def _scaled(self, X):
-        return (X - self.center_) / self.scale_
+    """Fitted on references standardised by ``scaler_``, a :class:`RobustZScaler`."""
 
     def _held_out_scores(self, Xs, folds=5):
         """Scores of every reference sample by a model fitted without it (K-fold): a
@@ -62,7 +54,8 @@ class _Reference(BaseEstimator):
         X = validate_data(self, X, dtype=np.float64)
         if not 0.0 < float(self.false_call_rate) < 1.0:
             raise ValueError("false_call_rate must be in (0, 1)")
-        Xs = self._scale_fit(X)
+        self.scaler_ = RobustZScaler().fit(X)
+        Xs = self.scaler_.transform(X)
         self._fit_scaled(Xs)
         held = self._held_out_scores(Xs)
         self.threshold_ = float(np.quantile(held, 1.0 - float(self.false_call_rate)))
@@ -72,7 +65,7 @@ class _Reference(BaseEstimator):
         """Inhomogeneity score per sample (higher = farther from the good surface)."""
         check_is_fitted(self)
         X = validate_data(self, X, dtype=np.float64, reset=False)
-        return self._score(self._scaled(X))
+        return self._score(self.scaler_.transform(X))
 
     def predict(self, X):
         """1 where the tile is inhomogeneous (score above ``threshold_``), else 0."""

@@ -178,6 +178,27 @@ def _package_versions() -> dict:
     return out
 
 
+def _convert_robust_z_scaler(scope, operator, container):
+    """``RobustZScaler`` as ONNX: one ``ai.onnx.ml`` Scaler node, ``(x - center_) * (1 / scale_)``,
+    the node skl2onnx writes for a StandardScaler."""
+    op = operator.raw_operator
+    container.add_node("Scaler", operator.inputs[0].full_name, operator.outputs[0].full_name,
+                       op_domain="ai.onnx.ml", name=scope.get_unique_operator_name("Scaler"),
+                       offset=op.center_.astype(np.float32), scale=(1.0 / op.scale_).astype(np.float32))
+
+
+def _register_converters() -> None:
+    """Teach skl2onnx defectkit's own pipeline steps (idempotent)."""
+    # skl2onnx and scikit-learn: export is offline, the inline path only loads models.
+    from skl2onnx import update_registered_converter
+    from skl2onnx.shape_calculators.scaler import calculate_sklearn_scaler_output_shapes
+
+    from defectkit.features import RobustZScaler
+
+    update_registered_converter(RobustZScaler, "DefectkitRobustZScaler", calculate_sklearn_scaler_output_shapes,
+                                _convert_robust_z_scaler)
+
+
 def export_model(estimator, out_dir, *, kind, spec, feature_names, threshold, threshold_rule, name="model",
                  classes=(), metrics=None, manifest_sha256=None, command="", overwrite=False,
                  pixel_mm=None) -> Path:
@@ -200,6 +221,7 @@ def export_model(estimator, out_dir, *, kind, spec, feature_names, threshold, th
     import warnings
 
     sample = np.zeros((1, len(feature_names)), dtype=np.float32)
+    _register_converters()
     with warnings.catch_warnings():
         # skl2onnx 1.20 reads SVC.probA_, which scikit-learn 1.9 deprecates; the converter
         # does not use it for our calibrated (probability=False) SVC.

@@ -208,8 +208,11 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
     """
     import defectkit
     from defectkit.geometry import pixel_footprint_mm
-    from sklearn.pipeline import Pipeline
-    from sklearn.preprocessing import StandardScaler
+    from sklearn.base import clone
+    from sklearn.pipeline import make_pipeline
+    from sklearn.svm import OneClassSVM
+
+    from defectkit.features import RobustZScaler
 
     from .homogeneity import OneClassHomogeneity
     from .model import export_model
@@ -226,22 +229,17 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
         Xs.append(tf.X[tf.valid_fraction >= 0.5])
         names = tf.names
         footprints.append(pixel_footprint_mm(nf))
+    ref = OneClassHomogeneity(false_call_rate=false_call_rate)
     held_scores = []
     for i in range(len(Xs)):
         rest = np.concatenate([x for j, x in enumerate(Xs) if j != i])
-        m = OneClassHomogeneity(false_call_rate=false_call_rate).fit(rest)
-        held_scores.append(m.decision_function(Xs[i]))
+        held_scores.append(clone(ref).fit(rest).decision_function(Xs[i]))
     worst = np.array([float(np.max(h)) for h in held_scores])
     thr = float(np.quantile(worst, 1 - false_call_rate, method="higher"))
     X = np.concatenate(Xs)
-    est = OneClassHomogeneity(false_call_rate=false_call_rate).fit(X)
-    scaler = StandardScaler()
-    scaler.mean_ = est.center_
-    scaler.scale_ = est.scale_
-    scaler.var_ = est.scale_ ** 2
-    scaler.n_features_in_ = X.shape[1]
-    scaler.n_samples_seen_ = X.shape[0]
-    pipe = Pipeline([("scale", scaler), ("svm", est.svm_)])
+    # The exported model is what each cross-fitted OneClassHomogeneity computes, as a
+    # pipeline: its scaler, then its SVM (decision positive inside), on all the tiles.
+    pipe = make_pipeline(RobustZScaler(), OneClassSVM(kernel="rbf", nu=ref.nu, gamma=ref.gamma)).fit(X)
     metrics = {"teach_captures": len(paths), "teach_tiles": int(X.shape[0]),
                "resolvable_false_call_rate": 1.0 / (len(paths) + 1),
                "cross_fitted_false_call_rate_target": false_call_rate}

@@ -20,7 +20,7 @@ from pydantic import Field
 from defectkit._errors import InputError
 from defectkit._validation import StrictModel
 
-from ._utils import grid_jacobian, tile_index
+from ._utils import grid_jacobian, median_mad, tile_index
 from ._ar import ar_residual, fit_ar, local_contrast, local_energy
 from ._curvature import curvature
 from ._inclination import inclination
@@ -73,8 +73,8 @@ def robust_z(field, mask=None, *, floor: float = 0.0) -> np.ndarray:
     m = np.isfinite(f) if mask is None else (np.asarray(mask, bool) & np.isfinite(f))
     if not m.any():
         return np.full(f.shape, np.nan)
-    med = np.median(f[m])
-    scale = max(1.4826 * float(np.median(np.abs(f[m] - med))), floor)
+    med, mad = median_mad(f[m])
+    scale = max(float(mad), floor)
     if not scale > 0:
         return np.where(m, 0.0, np.nan)
     return np.where(m, (f - med) / scale, np.nan)

@@ -10,6 +10,8 @@ import numpy as np
 from sklearn.base import BaseEstimator, TransformerMixin
 from sklearn.utils.validation import check_is_fitted, validate_data
 
+from ._utils import median_mad
+
 __all__ = ["RobustZScaler", "FamilySelector", "ReferenceDistance", "squared_distances", "rbf_distance"]
 
 
@@ -26,16 +28,17 @@ def rbf_distance(d2, gamma) -> np.ndarray:
 class RobustZScaler(TransformerMixin, BaseEstimator):
     """Centre on the median and scale by 1.4826 MAD of the fitted (reference) tiles.
 
-    Features constant on the reference keep scale 1, so they stay finite.
+    The one robust scaler of tile features: compose it, ``make_pipeline(RobustZScaler(),
+    estimator)``. A feature whose MAD is zero on the reference is scaled by its standard
+    deviation, and a constant one keeps scale 1, so every output stays finite.
+    ``classifiers.model.export_model`` converts it to ONNX (one ``Scaler`` node).
     """
 
     def fit(self, X, y=None):
         X = validate_data(self, X, dtype=np.float64)
-        self.center_ = np.median(X, axis=0)
-        mad = 1.4826 * np.median(np.abs(X - self.center_), axis=0)
+        self.center_, mad = median_mad(X, axis=0)
         sd = X.std(axis=0)
-        scale = np.where(mad > 0, mad, np.where(sd > 0, sd, 1.0))
-        self.scale_ = scale
+        self.scale_ = np.where(mad > 0, mad, np.where(sd > 0, sd, 1.0))
         return self
 
     def transform(self, X):

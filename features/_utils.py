@@ -7,7 +7,21 @@ import numpy as np
 
 from defectkit._grid import grid_gradient, grid_jacobian, px_per_mm
 
-__all__ = ["masked_gaussian", "grid_gradient", "grid_jacobian", "px_per_mm", "tile_index"]
+__all__ = ["masked_gaussian", "grid_gradient", "grid_jacobian", "px_per_mm", "tile_index", "median_mad"]
+
+#: 1.4826 MAD estimates the standard deviation of normal data.
+MAD_TO_SIGMA = 1.4826
+
+
+def median_mad(a, axis=None):
+    """Median and ``1.4826 MAD`` (the normal-consistent robust scale) of ``a`` along ``axis``.
+
+    The one robust-scale kernel: ``robust_z`` (dense maps) and ``RobustZScaler`` (tile
+    features, a pipeline step) both call it and differ only in what a zero scale becomes.
+    """
+    med = np.median(a, axis=axis)
+    dev = np.abs(a - (med if axis is None else np.expand_dims(med, axis)))
+    return med, MAD_TO_SIGMA * np.median(dev, axis=axis)
 
 
 def _gaussian(a, sigma):

@@ -144,17 +144,16 @@ def test_teach_in_on_good_parts(tmp_path):
 # ---------------------------------------------------------------- bad models
 
 def _write_fake_model(tmp_path):
-    """A real, small one-class model exported through the same code path."""
-    from sklearn.pipeline import Pipeline
-    from sklearn.preprocessing import StandardScaler
+    """A real, small one-class model exported through teach's code path (robust scaler, SVM)."""
+    from sklearn.pipeline import make_pipeline
     from sklearn.svm import OneClassSVM
 
     from defectkit.classifiers.model import export_model
-    from defectkit.features import FeatureSpec
+    from defectkit.features import FeatureSpec, RobustZScaler
 
     rng = np.random.default_rng(0)
     X = rng.normal(size=(100, 4)).astype(np.float32)
-    pipe = Pipeline([("s", StandardScaler()), ("svm", OneClassSVM(gamma="scale"))]).fit(X)
+    pipe = make_pipeline(RobustZScaler(), OneClassSVM(gamma="scale")).fit(X)
     spec = FeatureSpec()
     d = export_model(pipe, tmp_path / "m", kind="one_class", spec=spec, feature_names=["a", "b", "c", "d"],
                      threshold=0.0, threshold_rule="test")
@@ -165,6 +164,22 @@ def test_one_class_onnx_parity(tmp_path):
     d, pipe, X = _write_fake_model(tmp_path)
     m = load(d)
     assert_allclose(m.score(X), -pipe.decision_function(X), rtol=0, atol=1e-4)
+
+
+def test_one_class_pipeline_is_the_homogeneity_estimator():
+    """teach exports ``make_pipeline(RobustZScaler(), OneClassSVM)``: the same scores as the
+    OneClassHomogeneity it cross-fits with, which scales through the same RobustZScaler."""
+    from sklearn.pipeline import make_pipeline
+    from sklearn.svm import OneClassSVM
+
+    from defectkit.features import RobustZScaler
+
+    X = np.random.default_rng(1).normal(size=(120, 5)) * [1.0, 3.0, 0.1, 10.0, 1.0]
+    X[:, 4] = 2.0                                   # constant on the references: scale 1
+    est = OneClassHomogeneity(false_call_rate=0.05).fit(X)
+    pipe = make_pipeline(RobustZScaler(), OneClassSVM(kernel="rbf", nu=est.nu, gamma=est.gamma)).fit(X)
+    assert_allclose(est.decision_function(X), -pipe.decision_function(X), rtol=0, atol=1e-12)
+    assert_allclose(pipe[0].scale_[4], 1.0, rtol=0, atol=0)
 
 
 def test_model_without_card_is_refused(tmp_path):

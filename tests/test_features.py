@@ -137,6 +137,17 @@ def test_inputs_are_checked_in_one_place(call, field):
     assert "\n" not in str(err.value)
 
 
+def test_robust_z_is_the_robust_scaler_of_one_column():
+    """The dense maps and the tile pipeline share one robust-scale kernel."""
+    f = np.random.default_rng(5).standard_t(3, size=(20, 30))
+    mask = np.ones(f.shape, bool)
+    mask[:, :4] = False
+    col = f[mask].reshape(-1, 1)
+    z = RobustZScaler().fit(col).transform(f.reshape(-1, 1)).reshape(f.shape)
+    assert_allclose(robust_z(f, mask)[mask], z[mask], rtol=1e-12, atol=1e-12)
+    assert np.isnan(robust_z(f, mask)[~mask]).all()
+
+
 def test_inclination_highpass_separates_waviness():
     xy = part_grid(120, 160, 0.1)
     wavy = Plane(0.01, 0.0) + GaussianDent((0.0, 0.0), 0.3, 2.0)

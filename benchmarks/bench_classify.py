@@ -53,8 +53,8 @@ def main(argv=None):
     import bench_features
     from defectkit.classifiers import load
     from defectkit.classifiers.model import export_model
-    from defectkit.classifiers.training import _split, dataset_tiles, default_spec
-    from defectkit.features import feature_maps, tile_features
+    from defectkit.classifiers.training import _split, dataset_tiles
+    from defectkit.features import FeatureSpec, feature_maps, tile_features
     from defectkit.synth.dataset import DefectChoice, Distribution, generate
 
     tmp = Path(tempfile.mkdtemp())
@@ -70,7 +70,7 @@ def main(argv=None):
     rows, speed = [], []
     rng = np.random.default_rng(1)
     for fams in FAMILY_SETS:
-        spec = default_spec().model_copy(update={"families": fams})
+        spec = FeatureSpec().model_copy(update={"families": fams})
         data = dataset_tiles(tmp / "ds", spec, progress=False)
         X, types, caps = data["X"], data["types"], data["capture"]
         # Good against defective: the homogeneity question the inline verdict asks.

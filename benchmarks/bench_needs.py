@@ -3,8 +3,8 @@
 1. Renderers: for a set of scenes, the renderer ``synth.render(renderer="auto")`` picks, its
    screen-coordinate difference from the full Mitsuba model (64 spp), and the time saved.
 2. Decoder: how many fringe periods are used (``max_periods``) against error and time.
-3. Features: the time of the full default ``FeatureSpec`` against the spec the shipped
-   model records (the inline path computes only the families its model names).
+3. Features: the time of the default ``FeatureSpec()`` (the one the shipped model records)
+   against one family alone (the inline path computes only the families its model names).
 
 Run: ``python benchmarks/bench_needs.py [--size 128]``.
 """
@@ -93,7 +93,7 @@ def periods(n):
           f"{res[4][0] / res[3][0]:.1f}x the time of three.\n")
 
 
-SHIPPED = "shipped model's spec"
+SHIPPED = "FeatureSpec() (the shipped model's)"
 
 
 def features(n):
@@ -105,11 +105,12 @@ def features(n):
     dec = defectkit.decode(cap)
     nf = normals_from_decoded(cap, dec)
     model_spec = load(default_model_dir()).spec
-    print("## Features: the full default spec against the shipped model's own spec\n")
+    print("## Features: the default spec (the shipped model's) against one family\n")
     print("| spec | families | features | time (ms) |")
     print("|---|---|---|---|")
     times = {}
-    for name, spec in (("full default FeatureSpec()", FeatureSpec()), (SHIPPED, model_spec),
+    assert model_spec == FeatureSpec(), "the shipped model records the default spec"
+    for name, spec in ((SHIPPED, model_spec),
                        ("curvature only", model_spec.model_copy(update={"families": ("curvature",)}))):
         best = np.inf
         for _ in range(3):

@@ -17,16 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from defectkit._errors import InputError
+from defectkit.features import FeatureSpec
 
-__all__ = ["capture_tiles", "dataset_tiles", "train", "teach", "evaluate", "tile_labels", "default_spec"]
-
-
-def default_spec():
-    """The feature spec training uses unless told otherwise (16 px tiles, three scales)."""
-    from defectkit.features import FeatureSpec
-
-    return FeatureSpec(tile_px=16, scales_mm=(0.0, 0.5, 1.2), highpass_mm=1.5)
-
+__all__ = ["capture_tiles", "dataset_tiles", "train", "teach", "evaluate", "tile_labels"]
 
 
 
@@ -149,7 +142,7 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
 
     from .model import export_model
 
-    spec = spec or default_spec()
+    spec = spec or FeatureSpec()
     t0 = time.perf_counter()
     data = dataset_tiles(dataset, spec, progress=progress)
     X, types, caps = data["X"], data["types"], data["capture"]
@@ -222,7 +215,7 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
     paths = [Path(c) for c in captures]
     if len(paths) < 2:
         raise InputError("captures", "", "teach-in needs at least two good captures")
-    spec = spec or default_spec()
+    spec = spec or FeatureSpec()
     Xs, names, footprints = [], None, []
     for p in paths:
         tf, _, nf = capture_tiles(defectkit.read_capture(p), spec)

@@ -37,14 +37,16 @@ FAMILIES = ("inclination", "curvature", "ar", "lbp", "glcm", "reflectance")
 class FeatureSpec(StrictModel):
     """Which features, with which parameters (recorded in every model card).
 
-    Scales are part-frame mm; ``tile_px`` is the tile edge in camera pixels.
+    Scales are part-frame mm; ``tile_px`` is the tile edge in camera pixels. The defaults
+    are the one default spec: training and teach-in use it unless told otherwise, and the
+    shipped model (``models/default``) records exactly these values.
     """
 
     version: Literal[1] = FEATURES_VERSION
-    tile_px: int = Field(32, ge=4, le=1024)
+    tile_px: int = Field(16, ge=4, le=1024)
     families: tuple[Literal["inclination", "curvature", "ar", "lbp", "glcm", "reflectance"], ...] = FAMILIES
-    scales_mm: tuple[float, ...] = (0.0, 0.6, 1.5)
-    highpass_mm: float = Field(2.0, gt=0)
+    scales_mm: tuple[float, ...] = (0.0, 0.5, 1.2)
+    highpass_mm: float = Field(1.5, gt=0)
     ar_order: int = Field(1, ge=1, le=3)
     ar_kind: Literal["causal", "noncausal"] = "noncausal"
     energy_sigma_px: float = Field(2.0, gt=0)

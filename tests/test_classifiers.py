@@ -182,6 +182,17 @@ def test_one_class_pipeline_is_the_homogeneity_estimator():
     assert_allclose(pipe[0].scale_[4], 1.0, rtol=0, atol=0)
 
 
+def test_shipped_model_records_the_one_default_spec():
+    """``FeatureSpec()`` is the default of training, teach-in and the shipped model alike."""
+    from defectkit.classifiers import default_model_dir
+    from defectkit.features import FeatureSpec
+
+    m = load(default_model_dir())
+    assert m.spec == FeatureSpec()
+    assert m.card.feature_spec_sha256 == FeatureSpec().fingerprint()
+    assert (FeatureSpec().tile_px, FeatureSpec().scales_mm, FeatureSpec().highpass_mm) == (16, (0.0, 0.5, 1.2), 1.5)
+
+
 def test_model_without_card_is_refused(tmp_path):
     d, _, _ = _write_fake_model(tmp_path)
     (d / "model.json").unlink()

@@ -317,12 +317,12 @@ def test_extract_finds_the_dent_tile(dented_capture):
     from defectkit.geometry import project_points
 
     cap, dec, nf = dented_capture
-    spec = FeatureSpec(tile_px=32)
+    spec = FeatureSpec()                      # the default: 16 px tiles, the shipped model's spec
     tf = extract(dec, nf, spec=spec)
     assert tf.X.shape == (len(tf.boxes), len(tf.names)) and np.isfinite(tf.X).all()
     assert len(set(tf.names)) == len(tf.names)
     u, v = project_points(cap.camera, nf.frame.to_camera(np.array([5.0, 3.0, 0.0])))
-    col = tf.names.index("curv_s0.6_min")
+    col = tf.names.index("curv_s0.5_min")
     k = int(np.argmin(tf.X[:, col]))
     u0, v0, u1, v1 = tf.boxes[k]
     assert u0 - 8 <= u <= u1 + 8 and v0 - 8 <= v <= v1 + 8

@@ -171,10 +171,11 @@ def test_inline_path_computes_only_the_models_families(tmp_path, good_capture, m
     import importlib
 
     from defectkit.classifiers import load
-    from defectkit.classifiers.training import default_spec, teach
+    from defectkit.classifiers.training import teach
+    from defectkit.features import FeatureSpec
 
     paths = [defectkit.write_capture(tmp_path / f"good{i}", rendered(seed=30 + i)) for i in range(3)]
-    spec = default_spec().model_copy(update={"families": ("inclination", "curvature")})
+    spec = FeatureSpec().model_copy(update={"families": ("inclination", "curvature")})
     model = load(teach(paths, tmp_path / "model", spec=spec))
     assert model.spec.families == ("inclination", "curvature")
 

@@ -14,6 +14,8 @@ import numpy as np
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import spsolve
 
+from ._grid import bilinear
+
 # scikit-fem is optional (the "reconstruct" extra): imported where an element is built.
 
 __all__ = ["solve_fem", "mesh_from_mask"]
@@ -46,21 +48,6 @@ def mesh_from_mask(mask, spacing):
     t = np.concatenate(tris, axis=1)
     p = np.stack([jj * dx, ii * dy]).astype(np.float64)
     return p, t, np.stack([ii, jj], axis=1)
-
-
-def _bilinear_grid(field, x, y, spacing):
-    """Bilinear interpolation of a pixel-centre field at coordinates (spacing units)."""
-    H, W = field.shape
-    u = x / spacing[0]
-    v = y / spacing[1]
-    u0 = np.clip(np.floor(u).astype(int), 0, W - 2 if W > 1 else 0)
-    v0 = np.clip(np.floor(v).astype(int), 0, H - 2 if H > 1 else 0)
-    u1 = np.minimum(u0 + 1, W - 1)
-    v1 = np.minimum(v0 + 1, H - 1)
-    fu = np.clip(u - u0, 0, 1)
-    fv = np.clip(v - v0, 0, 1)
-    return (field[v0, u0] * (1 - fu) * (1 - fv) + field[v0, u1] * fu * (1 - fv)
-            + field[v1, u0] * (1 - fu) * fv + field[v1, u1] * fu * fv)
 
 
 def solve_pinned(A, b, labels):
@@ -137,8 +124,9 @@ def solve_fem(gx, gy, mask, spacing, *, refine: int = 0, fraction: float = 0.1):
     mesh = MeshTri(np.ascontiguousarray(p[:, used]), np.ascontiguousarray(remap[t]))
     n_orig = used.size
     for _ in range(refine + 1):
-        gxv = _bilinear_grid(gx, mesh.p[0], mesh.p[1], spacing)
-        gyv = _bilinear_grid(gy, mesh.p[0], mesh.p[1], spacing)
+        u, v = mesh.p[0] / spacing[0], mesh.p[1] / spacing[1]
+        gxv = bilinear(gx, u, v, outside="clamp")
+        gyv = bilinear(gy, u, v, outside="clamp")
         basis, z = _solve_on(mesh, gxv, gyv)
         if _ == refine:
             break

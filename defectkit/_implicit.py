@@ -18,6 +18,7 @@ from scipy.sparse.csgraph import connected_components
 
 from ._errors import InputError
 from ._fem import poisson_system, solve_pinned
+from ._grid import bilinear
 from .geometry import measured_normals, part_frame
 
 __all__ = ["ImplicitSurface", "implicit_surface"]
@@ -48,9 +49,11 @@ class ImplicitSurface:
     height: np.ndarray
 
     def height_at(self, xq, yq) -> np.ndarray:
-        """Bilinear interpolation of the level-set height at part-frame points."""
-        f = RegularGridInterpolator((self.x, self.y), self.height, bounds_error=False, fill_value=np.nan)
-        return f(np.stack([np.asarray(xq), np.asarray(yq)], axis=-1))
+        """Bilinear interpolation of the level-set height at part-frame points (NaN off the grid)."""
+        # height[i, j] lies at (x[i], y[j]): rows run along x, columns along y (uniform grid lines).
+        v = (np.asarray(xq, dtype=np.float64) - self.x[0]) / (self.x[-1] - self.x[0]) * (self.x.size - 1)
+        u = (np.asarray(yq, dtype=np.float64) - self.y[0]) / (self.y[-1] - self.y[0]) * (self.y.size - 1)
+        return bilinear(self.height, u, v)
 
 
 def implicit_surface(capture, decoded, *, extent_mm, shape=(33, 25, 9), depth_mm=1.0, frame=None) -> ImplicitSurface:

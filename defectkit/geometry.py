@@ -19,7 +19,7 @@ import dataclasses
 import numpy as np
 
 from ._errors import InputError
-from ._grid import grid_gradient
+from ._grid import bilinear, grid_gradient
 from ._integrate import integrate
 from .capture import Camera, Capture, PlanePrior, PointPrior, Screen
 
@@ -160,26 +160,8 @@ def measured_normals(points, decoded_screen_xy, camera: Camera, screen: Screen) 
     """
     pts = np.asarray(points, dtype=np.float64)
     uv = project_points(camera, pts)
-    xy = _bilinear(decoded_screen_xy, uv)
+    xy = bilinear(decoded_screen_xy, uv[..., 0], uv[..., 1])
     return reflection_normals(pts, screen_to_camera(screen, xy))
-
-
-def _bilinear(field, uv):
-    """Sample an (H, W, C) field at float pixel positions (..., 2); NaN outside or invalid."""
-    f = np.asarray(field, dtype=np.float64)
-    H, W = f.shape[:2]
-    u, v = uv[..., 0], uv[..., 1]
-    inside = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (v >= 0) & (u <= W - 1) & (v <= H - 1)
-    u0 = np.clip(np.floor(np.where(inside, u, 0)), 0, max(W - 2, 0)).astype(int)
-    v0 = np.clip(np.floor(np.where(inside, v, 0)), 0, max(H - 2, 0)).astype(int)
-    du = (np.where(inside, u, 0) - u0)[..., None]
-    dv = (np.where(inside, v, 0) - v0)[..., None]
-    u1 = np.minimum(u0 + 1, W - 1)
-    v1 = np.minimum(v0 + 1, H - 1)
-    out = (f[v0, u0] * (1 - du) * (1 - dv) + f[v0, u1] * du * (1 - dv)
-           + f[v1, u0] * (1 - du) * dv + f[v1, u1] * du * dv)
-    out[~inside] = np.nan
-    return out
 
 
 # ----------------------------------------------------------------------------- prior
@@ -393,7 +375,7 @@ def normals_from_decoded(capture: Capture, decoded, *, refine: bool = True, tol_
 def _height_at(h, uv, mask) -> float:
     """Height at the prior's pixel (bilinear); the mean where that pixel is not measured."""
     if np.all(np.isfinite(uv)):
-        val = _bilinear(np.where(mask, h, np.nan)[..., None], np.asarray(uv)[None])[0, 0]
+        val = bilinear(np.where(mask, h, np.nan), uv[0], uv[1])
         if np.isfinite(val):
             return float(val)
     return float(np.nanmean(np.where(mask, h, np.nan)))

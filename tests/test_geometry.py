@@ -227,3 +227,46 @@ def test_pixel_footprint_of_a_rendered_capture():
                                        "part": {"shape": "plane", "size_mm": [50.0, 40.0]}})).capture
     nf = normals_from_decoded(cap, defectkit.decode(cap))
     assert_allclose(pixel_footprint_mm(nf), 36.0 / 128, rtol=0.02, atol=0)
+
+
+# ----------------------------------------------------------------------------- bilinear sampling
+
+def test_bilinear_matches_map_coordinates():
+    """``_grid.bilinear`` (geometry, the FEM solvers, the implicit surface) is SciPy's order-1
+    spline: inside the grid exactly, clamped like mode='nearest', NaN off it by default."""
+    from scipy.ndimage import map_coordinates
+
+    from defectkit._grid import bilinear
+
+    rng = np.random.default_rng(0)
+    f = rng.normal(size=(7, 9, 2))
+    u = rng.uniform(0, 8, 500)
+    v = rng.uniform(0, 6, 500)
+    u[:4], v[:4] = [0, 8, 8, 0], [0, 0, 6, 6]                 # the corners themselves
+    for c in range(2):
+        ref = map_coordinates(f[..., c], [v, u], order=1)
+        assert_allclose(bilinear(f, u, v)[:, c], ref, rtol=1e-12, atol=1e-12)
+        assert_allclose(bilinear(f[..., c], u, v), ref, rtol=1e-12, atol=1e-12)
+    uo = rng.uniform(-3, 11, 500)
+    vo = rng.uniform(-3, 9, 500)
+    ref = map_coordinates(f[..., 0], [vo, uo], order=1, mode="nearest")
+    assert_allclose(bilinear(f[..., 0], uo, vo, outside="clamp"), ref, rtol=1e-12, atol=1e-12)
+    off = (uo < 0) | (uo > 8) | (vo < 0) | (vo > 6)
+    got = bilinear(f[..., 0], uo, vo)
+    assert off.any() and np.isnan(got[off]).all() and np.isfinite(got[~off]).all()
+    assert np.isnan(bilinear(f[..., 0], np.array([np.nan, 1.0]), np.array([1.0, np.inf]))).all()
+
+
+def test_implicit_height_at_is_the_regular_grid_interpolant():
+    from scipy.interpolate import RegularGridInterpolator
+
+    from defectkit._implicit import ImplicitSurface
+
+    x, y = np.linspace(-4, 4, 9), np.linspace(-3, 3, 7)
+    h = np.random.default_rng(1).normal(size=(9, 7))
+    s = ImplicitSurface(x=x, y=y, z=np.linspace(-1, 1, 3), phi=np.zeros((9, 7, 3)), level=0.0, height=h)
+    xq = np.r_[np.random.default_rng(2).uniform(-4, 4, 200), -4.0, 4.0, 4.5]
+    yq = np.r_[np.random.default_rng(3).uniform(-3, 3, 200), 3.0, -3.0, 0.0]
+    ref = RegularGridInterpolator((x, y), h, bounds_error=False, fill_value=np.nan)(np.stack([xq, yq], -1))
+    assert_allclose(s.height_at(xq, yq), ref, rtol=1e-12, atol=1e-12, equal_nan=True)
+    assert np.isnan(s.height_at(4.5, 0.0))

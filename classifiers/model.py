@@ -13,15 +13,22 @@ Loading needs only onnxruntime; exporting (``export_model``) needs skl2onnx.
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import hashlib
+import importlib.metadata as md
 import json
+import warnings
 from pathlib import Path
 from typing import Literal, Optional
 
 import numpy as np
+import onnxruntime as ort
+import pydantic
 
 from defectkit._errors import InputError
 from defectkit._validation import StrictModel, field_path, load_document
+from defectkit.features import FEATURES_VERSION, FeatureSpec
+from defectkit.models import MODELS_DIR
 
 __all__ = ["ModelCard", "OnnxModel", "load", "export_model", "sha256_file", "MODEL_FORMAT"]
 
@@ -74,8 +81,6 @@ class OnnxModel:
 
     @property
     def spec(self):
-        from defectkit.features import FeatureSpec
-
         return FeatureSpec.model_validate(self.card.feature_spec)
 
     @property
@@ -117,17 +122,11 @@ class OnnxModel:
 
 def default_model_dir() -> Path:
     """The model shipped with defectkit (``defectkit.models/default``)."""
-    from defectkit.models import MODELS_DIR
-
     return MODELS_DIR / "default"
 
 
 def load(model_dir) -> OnnxModel:
     """Load and verify a model directory (card, checksum, feature spec), run with onnxruntime."""
-    import pydantic
-
-    from defectkit.features import FEATURES_VERSION, FeatureSpec
-
     d = Path(model_dir)
     card_path = d / "model.json"
     if not d.is_dir():
@@ -151,8 +150,6 @@ def load(model_dir) -> OnnxModel:
         raise InputError(str(onnx_path), "", "missing (named by model.json onnx_file)")
     if sha256_file(onnx_path) != card.onnx_sha256:
         raise InputError(str(onnx_path), "", "sha256 differs from model.json: the file was edited or truncated")
-    import onnxruntime as ort
-
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
@@ -167,8 +164,6 @@ def load(model_dir) -> OnnxModel:
 
 
 def _package_versions() -> dict:
-    import importlib.metadata as md
-
     out = {}
     for p in ("defectkit", "numpy", "scikit-learn", "scikit-image", "onnxruntime", "skl2onnx", "onnx", "mitsuba"):
         try:
@@ -210,16 +205,12 @@ def export_model(estimator, out_dir, *, kind, spec, feature_names, threshold, th
     ``pixel_mm``: (least, largest) pixel footprint on the part among the captures it was
     fitted on, mm; inspection refuses captures far outside it.
     """
-    import datetime
-
-    from skl2onnx import to_onnx
+    from skl2onnx import to_onnx     # optional: exporting is offline (the 'train' extra)
 
     out = Path(out_dir)
     if (out / "model.json").exists() and not overwrite:
         raise InputError(str(out / "model.json"), "", "exists already; refusing to overwrite it")
     out.mkdir(parents=True, exist_ok=True)
-    import warnings
-
     sample = np.zeros((1, len(feature_names)), dtype=np.float32)
     _register_converters()
     with warnings.catch_warnings():

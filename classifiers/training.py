@@ -15,9 +15,24 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.ndimage import binary_dilation
+from sklearn.base import clone
+from sklearn.calibration import CalibratedClassifierCV
+from sklearn.metrics import average_precision_score, precision_recall_curve, roc_auc_score, roc_curve
+from sklearn.model_selection import GridSearchCV, GroupKFold
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
+from sklearn.svm import SVC, OneClassSVM
+from tqdm import tqdm
 
 from defectkit._errors import InputError
-from defectkit.features import FeatureSpec
+from defectkit.decoding import decode
+from defectkit.features import FeatureSpec, RobustZScaler, extract
+from defectkit.geometry import normals_from_decoded, pixel_footprint_mm
+from defectkit.io import read_capture
+
+from .homogeneity import OneClassHomogeneity
+from .model import export_model, load
 
 __all__ = ["capture_tiles", "dataset_tiles", "train", "teach", "evaluate", "tile_labels"]
 
@@ -33,8 +48,6 @@ def tile_labels(truth, tf, *, min_pixels: int = 3, min_fraction: float = 0.02):
     counts = np.stack([(blocks == k).sum(axis=1) for k in range(1, n_def + 1)], axis=1) if n_def else \
         np.zeros((ny * nx, 0), int)
     any_def = (blocks > 0).any(axis=1).reshape(ny, nx)
-    from scipy.ndimage import binary_dilation
-
     near = binary_dilation(any_def, structure=np.ones((3, 3), bool)).ravel()
     label = np.where(near, -1, 0)
     types = np.array(["good"] * (ny * nx), dtype=object)
@@ -51,11 +64,7 @@ def tile_labels(truth, tf, *, min_pixels: int = 3, min_fraction: float = 0.02):
 
 def capture_tiles(capture, spec):
     """Decode, normals and tile features of one capture: ``(TileFeatures, decoded, normals)``."""
-    import defectkit
-    from defectkit.features import extract
-    from defectkit.geometry import normals_from_decoded
-
-    dec = defectkit.decode(capture)
+    dec = decode(capture)
     nf = normals_from_decoded(capture, dec)
     return extract(dec, nf, spec=spec), dec, nf
 
@@ -77,15 +86,11 @@ def dataset_tiles(dataset, spec, *, progress=None):
     Returns a dict with ``X`` (n, f), ``types`` (n,) object, ``capture`` (n,) ids, ``valid``
     (n,) valid fractions, ``names``, the manifest rows and its sha256.
     """
-    import defectkit
-    from defectkit.geometry import pixel_footprint_mm
-    from tqdm import tqdm
-
     d, rows, sha = _manifest(dataset)
     Xs, types, cap_ids, vf, footprints = [], [], [], [], []
     names = None
     for r in tqdm(rows, desc="features", unit="capture", disable=None if progress is None else not progress):
-        cap = defectkit.read_capture(d / r["path"])
+        cap = read_capture(d / r["path"])
         if cap.truth is None:
             raise InputError(str(d / r["path"]), "truth.npz", "missing: training needs labelled captures")
         try:
@@ -133,15 +138,6 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
     ``1 - P(good)`` gives a part-level false-call rate ``false_call_rate`` on held-back good
     captures (each part judged by its worst tile).
     """
-    from sklearn.calibration import CalibratedClassifierCV
-    from sklearn.metrics import roc_auc_score
-    from sklearn.model_selection import GridSearchCV, GroupKFold
-    from sklearn.pipeline import make_pipeline
-    from sklearn.preprocessing import StandardScaler
-    from sklearn.svm import SVC
-
-    from .model import export_model
-
     spec = spec or FeatureSpec()
     t0 = time.perf_counter()
     data = dataset_tiles(dataset, spec, progress=progress)
@@ -199,17 +195,6 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
     their maximum, and a new good part's worst tile exceeds all N taught parts' with
     probability about 1 / (N + 1): teach at least ``1 / false_call_rate - 1`` parts.
     """
-    import defectkit
-    from defectkit.geometry import pixel_footprint_mm
-    from sklearn.base import clone
-    from sklearn.pipeline import make_pipeline
-    from sklearn.svm import OneClassSVM
-
-    from defectkit.features import RobustZScaler
-
-    from .homogeneity import OneClassHomogeneity
-    from .model import export_model
-
     if not 0 < false_call_rate < 1:
         raise InputError("--false-call-rate", "", "must be between 0 and 1")
     paths = [Path(c) for c in captures]
@@ -218,7 +203,7 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
     spec = spec or FeatureSpec()
     Xs, names, footprints = [], None, []
     for p in paths:
-        tf, _, nf = capture_tiles(defectkit.read_capture(p), spec)
+        tf, _, nf = capture_tiles(read_capture(p), spec)
         Xs.append(tf.X[tf.valid_fraction >= 0.5])
         names = tf.names
         footprints.append(pixel_footprint_mm(nf))
@@ -246,19 +231,13 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
 
 def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:
     """Image- and pixel-level metrics of a model on a labelled dataset; JSON and PNG plots."""
-    import defectkit
-    from sklearn.metrics import average_precision_score, precision_recall_curve, roc_auc_score, roc_curve
-    from tqdm import tqdm
-
-    from .model import load
-
     model = load(model_dir)
     spec = model.spec
     d, rows, sha = _manifest(dataset)
     img_scores, img_truth, pix_s, pix_t, lat = [], [], [], [], []
     per_type = {}
     for r in tqdm(rows, desc="evaluate", unit="capture", disable=None if progress is None else not progress):
-        cap = defectkit.read_capture(d / r["path"])
+        cap = read_capture(d / r["path"])
         t0 = time.perf_counter()
         tf, _, _ = capture_tiles(cap, spec)
         model.check_names(tf.names)

@@ -342,7 +342,7 @@ def integrate(gx, gy, mask=None, *, method: str = "dct", spacing=(1.0, 1.0), ret
         z = _solve_lsq(gx0, gy0, m, sp, robust=robust)
     else:
         try:
-            import skfem  # noqa: F401
+            import skfem  # noqa: F401  (optional: the "reconstruct" extra)
         except ImportError:
             raise InputError("method", "", "'fem' needs scikit-fem: pip install 'defectkit[reconstruct]'") from None
         z = solve_fem(gx0, gy0, m, sp, refine=fem_refine)

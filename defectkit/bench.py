@@ -19,6 +19,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy
+from tqdm import tqdm
+
+from ._errors import InputError
+
 __all__ = ["run_benchmarks", "BENCHMARKS", "Benchmark", "BenchReport"]
 
 
@@ -60,8 +65,6 @@ class BenchReport:
 
 
 def find_scripts(folder=None) -> Path:
-    from ._errors import InputError
-
     cands = [Path(folder)] if folder else [Path.cwd() / "benchmarks", Path(__file__).resolve().parents[1] / "benchmarks"]
     for c in cands:
         if (c / "bench_decode.py").is_file():
@@ -75,8 +78,6 @@ def _demote(text: str) -> str:
 
 
 def _versions() -> str:
-    import numpy
-
     out = [f"numpy {numpy.__version__}"]
     for mod in ("scipy", "sklearn", "cv2", "onnxruntime", "mitsuba"):
         try:
@@ -94,8 +95,6 @@ def run_benchmarks(out_md, *, quick: bool = False, scripts=None, only=None, time
     Each script runs in its own process with the report's folder as working directory, so
     one failing script is reported in its section and the others still run.
     """
-    from tqdm import tqdm
-
     folder = find_scripts(scripts)
     out = Path(out_md)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -17,14 +17,21 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 from typing import Annotated, Literal, Optional, Union
 
+import cv2
 import numpy as np
 from pydantic import BaseModel, Field
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
 
 from ._errors import InputError
-from ._validation import StrictModel
+from ._validation import StrictModel, load_document
+from .decoding import decode
+from .geometry import screen_to_camera, sight_rays
+from .io import _capture_paths, read_capture, read_capture_meta
 
 __all__ = ["BoardSpec", "CameraCalibration", "calibrate_camera", "ResponseCalibration", "calibrate_response",
            "ScreenCalibration", "calibrate_screen", "reference_prior",
@@ -54,8 +61,6 @@ class _Board(BaseModel):
 
 def load_board(path) -> Union[CheckerboardSpec, CharucoSpec]:
     """Read a board spec file (JSON); errors name the file and the field."""
-    from ._validation import load_document
-
     return load_document(path, _Board, text=_wrap(path), skip=("board", "checkerboard", "charuco")).board
 
 
@@ -90,8 +95,6 @@ class CameraCalibration:
 
 
 def _read_grey(path):
-    import cv2
-
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(str(path), "", "cannot be read as an image")
@@ -104,8 +107,6 @@ def _read_grey(path):
 
 def _detect(img, board):
     """Object points (N, 3) mm and image points (N, 2) px of the corners found, or None."""
-    import cv2
-
     if board.type == "checkerboard":
         ok, corners = cv2.findChessboardCornersSB(img, tuple(board.inner_corners), flags=cv2.CALIB_CB_ACCURACY)
         if not ok:
@@ -137,8 +138,6 @@ def calibrate_camera(images, board, *, fix_k3: bool = True) -> CameraCalibration
     fix_k3 : bool
         Hold k3 at zero (OpenCV's advice unless the lens is strongly distorted).
     """
-    import cv2
-
     board = board_from(board)
     objs, imgs, used, rejected, size = [], [], [], [], None
     for k, im in enumerate(images):
@@ -231,11 +230,6 @@ def apply_station(station_path, capture_path, out) -> Path:
     Blocks the station file does not give are kept from the capture; the result is
     validated as a capture before anything is written.
     """
-    import shutil
-
-    from ._validation import load_document
-    from .io import _capture_paths, read_capture_meta
-
     st = load_document(station_path, StationFile)
     folder, json_path = _capture_paths(capture_path)
     doc = json.loads(Path(json_path).read_text(encoding="utf-8")) if Path(json_path).is_file() else None
@@ -256,8 +250,6 @@ def apply_station(station_path, capture_path, out) -> Path:
         raise InputError(str(dest), "", "exists already; refusing to overwrite it")
     shutil.copytree(folder, dest)
     (dest / "capture.json").write_text(text + "\n", encoding="utf-8")
-    from .io import read_capture
-
     read_capture(dest)          # the frames still match the (new) camera block
     return dest
 
@@ -282,8 +274,6 @@ class ScreenCalibration:
 
 
 def _rot(v):
-    from scipy.spatial.transform import Rotation
-
     return Rotation.from_rotvec(v).as_matrix()
 
 
@@ -303,12 +293,6 @@ def calibrate_screen(captures, *, decoded=None, per_view: int = 10000, min_views
         Fewer than ``min_views`` captures, a capture without a plane prior, or mirror poses
         that are all (nearly) parallel: then the pose is not determined.
     """
-    from scipy.optimize import least_squares
-    from scipy.spatial.transform import Rotation
-
-    from .decoding import decode
-    from .geometry import sight_rays
-
     caps = list(captures)
     names = [c.path or f"capture[{i}]" for i, c in enumerate(caps)]
     if len(caps) < min_views:
@@ -390,11 +374,6 @@ def reference_prior(capture, decoded=None, *, per_view: int = 20000) -> dict:
     problem of :func:`calibrate_screen` with the screen held fixed). The capture's own
     ``prior`` (a rough plane) is the starting guess.
     """
-    from scipy.optimize import least_squares
-
-    from .decoding import decode
-    from .geometry import sight_rays
-
     src = capture.path or "capture"
     if capture.prior is None or capture.prior.type != "plane":
         raise InputError(src, "prior", "needs a rough plane prior as the starting guess")
@@ -406,8 +385,6 @@ def reference_prior(capture, decoded=None, *, per_view: int = 20000) -> dict:
     r = sight_rays(capture.camera).reshape(-1, 3)[sel]
     r /= np.linalg.norm(r, axis=1, keepdims=True)
     scr = capture.screen
-    from .geometry import screen_to_camera
-
     L = screen_to_camera(scr, d.screen_xy.reshape(-1, 2)[sel])
     n0 = np.array(capture.prior.normal, float)
     n0 /= np.linalg.norm(n0)

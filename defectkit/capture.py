@@ -14,6 +14,7 @@ from typing import Annotated, Literal, Optional, Union
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
+from ._errors import CaptureError
 from ._validation import StrictModel
 
 __all__ = [
@@ -293,8 +294,6 @@ class Capture:
     path: Optional[str] = None
 
     def __post_init__(self):
-        from ._errors import CaptureError
-
         src = self.path or "capture"
         f = self.frames
         if not isinstance(f, np.ndarray) or f.ndim != 3:

@@ -15,6 +15,9 @@ import typer
 
 from ._errors import DefectkitError
 
+# Each command imports what it runs inside its own function, on purpose: a station running
+# `defectkit inspect` loads no training, synthesis, calibration or plotting code.
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Deflectometric inspection of specular surfaces.")
 

@@ -11,6 +11,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ._errors import InputError
+from .inspection import inspect, verdict_json
+from .io import write_capture
+from .report import write_report
+from .synth import Scene, render
+from .zones import ZonesFile
+
 __all__ = ["run_demo", "DEMO_ZONES"]
 
 DEMO_ZONES = {
@@ -25,8 +32,6 @@ DEMO_ZONES = {
 
 
 def _scene(defects, seed):
-    from .synth import Scene
-
     return Scene.model_validate({
         "camera": {"width": 128, "height": 96, "field_mm": 36.0},
         "part": {"shape": "sphere", "radius_mm": 2000.0, "size_mm": [50.0, 38.0]},
@@ -36,16 +41,8 @@ def _scene(defects, seed):
 
 
 def run_demo(out) -> dict:
-    from .inspection import inspect, verdict_json
-    from .io import write_capture
-    from .report import write_report
-    from .synth import render
-    from .zones import ZonesFile
-
     out = Path(out)
     if (out / "good" / "capture.json").exists() or (out / "dented" / "capture.json").exists():
-        from ._errors import InputError
-
         raise InputError(str(out), "", "holds an earlier demo; choose another --out folder or remove it")
     out.mkdir(parents=True, exist_ok=True)
     zones_path = out / "zones.json"

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import cv2
 import numpy as np
 
 from ._errors import InputError
@@ -67,8 +68,6 @@ def sight_rays(camera: Camera, pixels=None) -> np.ndarray:
     K = camera.K_array
     dist = camera.dist_array
     if np.any(dist != 0):
-        import cv2
-
         # Iterative undistortion converges badly for strong distortion with the default
         # 5 iterations; ask for more and a tight epsilon.
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
@@ -94,8 +93,6 @@ def project_points(camera: Camera, points) -> np.ndarray:
     K = camera.K_array
     with np.errstate(divide="ignore", invalid="ignore"):
         if np.any(dist != 0):
-            import cv2
-
             out, _ = cv2.projectPoints(flat.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, dist)
             out = out.reshape(-1, 2)
             out[flat[:, 2] <= 0] = np.nan

@@ -11,10 +11,13 @@ import json
 import os
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pydantic
+import tifffile
 
 from ._errors import CaptureError, InputError
+from ._validation import field_path, read_document
 from .capture import FORMAT, Capture, CaptureMeta, Truth
 
 __all__ = ["read_capture", "write_capture", "read_capture_meta"]
@@ -36,8 +39,6 @@ _UNION_TAGS = ("phase", "gray", "uniform", "plane", "point")   # say nothing a u
 
 def read_capture_meta(json_path, *, text: str | None = None) -> CaptureMeta:
     """Parse and validate ``capture.json``, raising :class:`CaptureError` naming the field."""
-    from ._validation import field_path, read_document
-
     src = str(json_path)
     try:
         raw = read_document(json_path, source=src, text=text)
@@ -65,8 +66,6 @@ def read_capture_meta(json_path, *, text: str | None = None) -> CaptureMeta:
 
 
 def _read_image_file(path: Path, field: str) -> np.ndarray:
-    import tifffile
-
     if not path.is_file():
         raise CaptureError(str(path), "", f"missing (named by capture.json {field})")
     suffix = path.suffix.lower()
@@ -74,8 +73,6 @@ def _read_image_file(path: Path, field: str) -> np.ndarray:
         if suffix in (".tif", ".tiff"):
             arr = tifffile.imread(path)
         elif suffix == ".png":
-            import cv2
-
             arr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
             if arr is None:
                 raise ValueError("not a readable PNG")
@@ -198,8 +195,6 @@ def write_capture(path, capture: Capture, *, overwrite: bool = False) -> Path:
     Path
         The folder written.
     """
-    import tifffile
-
     folder = Path(path)
     if (folder / "capture.json").exists() and not overwrite:
         raise CaptureError(str(folder / "capture.json"), "", "exists already; refusing to overwrite it")

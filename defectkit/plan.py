@@ -23,8 +23,10 @@ from typing import Annotated, Literal, Optional
 
 import numpy as np
 from pydantic import Field
+from scipy.special import j1
+from scipy.stats import norm
 
-from ._validation import StrictModel
+from ._validation import StrictModel, load_document
 
 __all__ = ["Station", "Plan", "plan", "load_station", "sweep_distance"]
 
@@ -116,8 +118,6 @@ class Plan:
 
 def _disk_mtf(x):
     """MTF of a uniform disk blur at normalised frequency ``x = pi b / p``: 2 J1(x) / x."""
-    from scipy.special import j1
-
     x = np.asarray(x, dtype=float)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(np.abs(x) < 1e-9, 1.0, 2.0 * j1(x) / x)
@@ -125,8 +125,6 @@ def _disk_mtf(x):
 
 def plan(station: Station) -> Plan:
     """Predict slope noise, range, field, modulation and detectability of ``station``."""
-    from scipy.stats import norm
-
     c, s, z = station.camera, station.screen, station.part_distance_mm
     d = s.distance_mm
     fp = c.pixel_um * 1e-3 * z / c.focal_mm                       # mm per pixel on the part
@@ -192,8 +190,6 @@ def sweep_distance(station: Station, factors=None) -> list[dict]:
 
 def load_station(path) -> Station:
     """Read a station plan file; errors name the file and the field."""
-    from ._validation import load_document
-
     return load_document(path, Station)
 
 

@@ -12,11 +12,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
+import cv2
 import numpy as np
 from pydantic import ConfigDict, Field, model_validator
 
 from ._errors import InputError
-from ._validation import StrictModel
+from ._validation import StrictModel, load_document
+from .geometry import part_frame, project_points
 
 __all__ = ["Rules", "Zone", "ZonesFile", "load_zones", "default_zones", "rasterize_zones", "judge_defect",
            "min_judged_fraction", "MIN_JUDGED_BY_CLASS"]
@@ -94,8 +96,6 @@ def default_zones() -> ZonesFile:
 
 def load_zones(path) -> ZonesFile:
     """Read a zones file; mask paths are resolved beside it. Errors name file and field."""
-    from ._validation import load_document
-
     src = str(path)
     z = load_document(path, ZonesFile)
     base = Path(path).parent
@@ -117,8 +117,6 @@ def polygon_mm_to_px(capture, polygon_mm) -> np.ndarray:
     Edges are subdivided before projection so lens distortion bends them as it bends the
     part's own edges.
     """
-    from .geometry import part_frame, project_points
-
     frame = part_frame(capture.prior, capture.camera)
     poly = np.asarray(polygon_mm, dtype=np.float64)
     dense = []
@@ -131,8 +129,6 @@ def polygon_mm_to_px(capture, polygon_mm) -> np.ndarray:
 
 def rasterize_zones(zones: ZonesFile, capture) -> tuple[np.ndarray, list]:
     """Zone index per pixel (0 = default, k = zones[k-1]) and the zone list in that order."""
-    import cv2
-
     H, W = capture.shape
     label = np.zeros((H, W), np.int32)
     for k, z in enumerate(zones.zones, start=1):

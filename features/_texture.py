@@ -8,6 +8,8 @@ differences; co-occurrence matrices give second-order statistics).
 from __future__ import annotations
 
 import numpy as np
+from scipy.ndimage import binary_erosion
+from skimage.feature import local_binary_pattern
 
 from defectkit._validation import field_and_mask
 
@@ -27,8 +29,6 @@ def lbp_histograms(image, mask, tile: int, *, radii=(1, 2, 3), resolution: float
 
     Returns ``(n_tiles, sum(P + 2))`` and the feature names.
     """
-    from skimage.feature import local_binary_pattern
-
     img, m = field_and_mask(image, mask)
     fill = np.where(m, img, np.nanmedian(img[m]) if m.any() else 0.0)
     # Integer levels of ``resolution``: differences below it count as equal, so the
@@ -41,8 +41,6 @@ def lbp_histograms(image, mask, tile: int, *, radii=(1, 2, 3), resolution: float
         P = 8 * R
         codes = local_binary_pattern(fill, P, R, method="uniform").astype(np.int64)
         # A code whose circle reaches an invalid pixel is not a texture sample.
-        from scipy.ndimage import binary_erosion
-
         ok = binary_erosion(m, iterations=R, border_value=0) & (idx >= 0)
         key = idx[ok] * (P + 2) + codes[ok]
         h = np.bincount(key, minlength=nt * (P + 2)).reshape(nt, P + 2).astype(np.float64)

@@ -3,6 +3,7 @@ come from ``defectkit._grid``, input validation from ``defectkit._validation``."
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from defectkit._grid import grid_gradient, grid_jacobian, px_per_mm
@@ -25,8 +26,6 @@ def median_mad(a, axis=None):
 
 
 def _gaussian(a, sigma):
-    import cv2
-
     k = 2 * int(4.0 * sigma + 0.5) + 1
     return cv2.GaussianBlur(a, (k, k), sigma, borderType=cv2.BORDER_CONSTANT)
 
@@ -40,8 +39,6 @@ def masked_gaussian(image, mask, sigma_px: float):
     result is smooth at that scale, so this costs nothing visible and saves most of the
     time of a 1 MP field.
     """
-    import cv2
-
     img = np.where(mask, image, 0.0)
     if sigma_px <= 0:
         return np.where(mask, img, np.nan)

@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..capture import FORMAT, Capture, CaptureMeta, Truth
+from ..capture import FORMAT, Camera, Capture, CaptureMeta, PlanePrior, PointPrior, Screen, Truth
+from ..geometry import part_frame
 from ..patterns import ScreenResponse, screen_radiance
 from ..sensor import Sensor
+from .mirror import footprint_offsets, trace_mirror
 
 __all__ = ["capture_from_screen_xy", "default_camera", "default_screen"]
 
@@ -93,10 +95,6 @@ def render_mirror(station: dict, surface, sequence, *, sensor: Sensor, supersamp
         ``n x n`` rays per pixel footprint; the frames average them, the truth is traced at
         the pixel centre (capture-format.md).
     """
-    from ..capture import Camera, PlanePrior, PointPrior, Screen
-    from ..geometry import part_frame
-    from .mirror import footprint_offsets, trace_mirror
-
     cam = Camera(**station["camera"])
     scr = Screen(**station["screen"])
     pr = station["prior"]

@@ -11,16 +11,21 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing as mp
 import os
+from concurrent import futures
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
 import numpy as np
 from pydantic import Field
+from tqdm import tqdm
 
 from defectkit._errors import InputError
-from defectkit._validation import StrictModel
+from defectkit._validation import StrictModel, load_document
+from defectkit.io import write_capture
 
+from .rendering import render
 from .scene import Scene
 
 __all__ = ["Distribution", "default_distribution", "sample_scene", "generate", "render_item", "load_distribution"]
@@ -87,8 +92,6 @@ def default_distribution() -> Distribution:
 
 def load_distribution(path) -> Distribution:
     """Read a distribution file (JSON or YAML); errors name the file and the field."""
-    from defectkit._validation import load_document
-
     return load_document(path, Distribution)
 
 
@@ -166,10 +169,6 @@ def _content_hash(folder: Path) -> str:
 
 def render_item(out: str, dist_json: str, seed: int, index: int) -> dict:
     """Render and write item ``index``; returns its manifest record (picklable for workers)."""
-    from defectkit.io import write_capture
-
-    from .rendering import render
-
     dist = Distribution.model_validate_json(dist_json)
     scene = sample_scene(dist, seed, index)
     folder = Path(out) / f"{index:06d}"
@@ -196,8 +195,6 @@ def generate(out, n: int, *, seed: int = 0, dist: Optional[Distribution] = None,
     progress : bool, optional
         Progress bar; None shows it only on a terminal.
     """
-    from tqdm import tqdm
-
     out = Path(out)
     if (out / "manifest.jsonl").exists():
         raise InputError(str(out / "manifest.jsonl"), "", "exists already; choose another --out folder")
@@ -213,7 +210,7 @@ def generate(out, n: int, *, seed: int = 0, dist: Optional[Distribution] = None,
         if not scheduler.startswith("dask://"):
             raise InputError("--scheduler", "", "must look like dask://HOST:PORT")
         try:
-            from dask.distributed import Client, as_completed
+            from dask.distributed import Client, as_completed     # optional: the 'dask' extra
         except ImportError:
             raise InputError("--scheduler", "", "needs dask[distributed] installed (pip install 'defectkit[dask]')") from None
         addr = "tcp://" + scheduler[len("dask://"):]
@@ -229,13 +226,10 @@ def generate(out, n: int, *, seed: int = 0, dist: Optional[Distribution] = None,
                 records.append(render_item(str(out), dj, seed, i))
                 bar.update()
         else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor, as_completed
-
             # spawn: Mitsuba / Dr.Jit state must not be forked into workers.
-            with ProcessPoolExecutor(max_workers=w, mp_context=mp.get_context("spawn")) as pool:
+            with futures.ProcessPoolExecutor(max_workers=w, mp_context=mp.get_context("spawn")) as pool:
                 futs = [pool.submit(render_item, str(out), dj, seed, i) for i in range(n)]
-                for f in as_completed(futs):
+                for f in futures.as_completed(futs):
                     records.append(f.result())
                     bar.update()
     bar.close()

@@ -21,7 +21,11 @@ import os
 import subprocess
 import sys
 
+import cv2
 import numpy as np
+
+from defectkit.capture import Screen
+from defectkit.patterns import ScreenResponse, displayed_value
 
 __all__ = ["choose_variant", "render_irradiance"]
 
@@ -188,9 +192,6 @@ def _build(mi, scene, station, surface, frame, spp, bsdf, divisor=1):
 def _textures(scene, station):
     """(F,) list of (kind, payload): which screen radiance each frame needs, and a set of
     distinct base textures to render (linear screens: constant + quadratures per period)."""
-    from defectkit.capture import Screen
-    from defectkit.patterns import ScreenResponse, displayed_value
-
     scr = Screen(**station["screen"])
     resp = ScreenResponse.from_screen(scr)
     Ws, Hs = scr.size_px
@@ -222,8 +223,7 @@ def render_irradiance(scene, station, surface, frame, *, spp=None, seed=0, varia
 
     Returns the frames, the variant and the number of images rendered.
     """
-    import cv2
-    import mitsuba as mi
+    import mitsuba as mi     # optional: the 'synth' extra; choose_variant probes it in a subprocess
 
     var = variant or choose_variant()
     mi.set_variant(var)

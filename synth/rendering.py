@@ -17,8 +17,11 @@ import time
 import numpy as np
 
 from defectkit._errors import InputError
-from defectkit.capture import Camera, Capture, PlanePrior, Screen, Truth
+from defectkit.capture import FORMAT, Camera, Capture, CaptureMeta, PlanePrior, Screen, Truth
+from defectkit.geometry import camera_to_screen, part_frame
 
+from .analytic import capture_from_screen_xy
+from .mirror import footprint_offsets, trace_mirror
 from .scene import Scene
 
 __all__ = ["Rendered", "choose_renderer", "render", "RENDERERS"]
@@ -67,8 +70,6 @@ def choose_renderer(scene: Scene) -> tuple[str, str]:
 
 
 def _truth(scene, cam, scr, frame, surface):
-    from .mirror import trace_mirror
-
     ext = (scene.part.size_mm[0] / 2, scene.part.size_mm[1] / 2)
     tr = trace_mirror(cam, scr, frame, surface, extent_mm=ext)
     hit = np.isfinite(tr.screen_xy).all(axis=-1)
@@ -81,8 +82,6 @@ def _truth(scene, cam, scr, frame, surface):
 
 def _screen_blocks_view(cam, scr, positions) -> float:
     """Fraction of sight rays that cross the screen rectangle before reaching the part."""
-    from defectkit.geometry import camera_to_screen
-
     p = positions.reshape(-1, 3)
     p = p[np.isfinite(p).all(axis=1)]
     if p.size == 0:
@@ -136,8 +135,6 @@ def render(scene: Scene, renderer: str = "auto", *, rng=None, variant: str | Non
     t0 = time.perf_counter()
     station = scene.station()
     cam, scr = Camera(**station["camera"]), Screen(**station["screen"])
-    from defectkit.geometry import part_frame
-
     frame = part_frame(PlanePrior(**station["prior"]), cam)
     surface = scene.surface()
     tr, hit, xy, mask = _truth(scene, cam, scr, frame, surface)
@@ -155,11 +152,7 @@ def render(scene: Scene, renderer: str = "auto", *, rng=None, variant: str | Non
     albedo = np.where(hit, scene.albedo_map(xy), 0.0)
     truth = Truth(screen_xy=tr.screen_xy, normal=tr.normal, position=tr.position,
                   defect_mask=np.where(hit, mask, 0).astype(np.uint8), defects=tuple(_defect_list(scene)))
-    from .analytic import capture_from_screen_xy
-
     if renderer == "analytic":
-        from .mirror import footprint_offsets, trace_mirror
-
         v, u = np.mgrid[0:cam.height, 0:cam.width].astype(np.float64)
         centre = np.stack([u, v], -1)
         ext = (scene.part.size_mm[0] / 2, scene.part.size_mm[1] / 2)
@@ -171,18 +164,16 @@ def render(scene: Scene, renderer: str = "auto", *, rng=None, variant: str | Non
                                      station="defectkit.synth analytic")
         return Rendered(cap, "analytic", why, None, time.perf_counter() - t0, len(subs))
     try:
-        import mitsuba  # noqa: F401
+        import mitsuba  # noqa: F401  (optional: the 'synth' extra, only for scenes that need it)
     except ImportError:
         raise InputError("scene", "material", f"this scene needs Mitsuba 3 ({why}): pip install 'defectkit[synth]'") \
             from None
-    from .mitsuba_render import render_irradiance
+    from .mitsuba_render import render_irradiance     # imports Mitsuba: optional, as above
 
     irr, var, n = render_irradiance(scene, station, surface, frame, spp=spp, seed=scene.seed, variant=variant)
     # Regions of other albedo act at the surface point each pixel sees.
     rel = np.where(hit, albedo / max(scene.material.albedo, 1e-12), 1.0)
     frames = sensor.expose(irr * rel, rng=rng)
-    from defectkit.capture import FORMAT, CaptureMeta
-
     camd = dict(station["camera"])
     camd["radiometry"] = sensor.radiometry()
     meta = CaptureMeta.model_validate({"format": FORMAT, "bit_depth": sensor.bit_depth, "camera": camd,

@@ -13,7 +13,14 @@ from typing import Annotated, Literal, Optional, Union
 import numpy as np
 from pydantic import Field, model_validator
 
-from defectkit._validation import StrictModel
+from defectkit._errors import InputError
+from defectkit._validation import StrictModel, load_document
+from defectkit.patterns import phase_sequence
+from defectkit.sensor import Sensor
+
+from . import defects as D
+from .station import mirror_station
+from .surfaces import Cylinder, HeightMap, Plane, Sphere
 
 __all__ = ["Scene", "load_scene", "CameraSpec", "ScreenSpec", "PartSpec", "MaterialSpec", "SensorSpec",
            "SequenceSpec", "DEFECT_TYPES"]
@@ -171,8 +178,6 @@ class Scene(StrictModel):
     # ------------------------------------------------------------------ builders
     def station(self) -> dict:
         """``camera``, ``screen`` and ``prior`` blocks of ``capture.json``."""
-        from .station import mirror_station
-
         c, s, p = self.camera, self.screen, self.part
         st = mirror_station(c.width, c.height, field_mm=c.field_mm, distance_mm=c.distance_mm, tilt_deg=p.tilt_deg,
                             screen_distance_mm=s.distance_mm, screen_px=s.size_px, pitch_mm=s.pitch_mm,
@@ -184,18 +189,12 @@ class Scene(StrictModel):
         return st
 
     def nominal(self):
-        from .surfaces import Cylinder, Plane, Sphere
-
         p = self.part
         if p.shape == "plane":
             return Plane()
         if p.shape == "sphere":
             return Sphere(p.radius_mm, concave=p.concave)
         if p.shape == "heightmap":
-            from defectkit._errors import InputError
-
-            from .surfaces import HeightMap
-
             try:
                 grid = np.load(p.heightmap, allow_pickle=False)
                 return HeightMap(grid, p.heightmap_spacing_mm)
@@ -206,8 +205,6 @@ class Scene(StrictModel):
         return Cylinder(p.radius_mm, axis=p.axis, concave=p.concave)
 
     def defect_surfaces(self) -> list:
-        from . import defects as D
-
         out = []
         for d in self.defects:
             if d.type == "scratch":
@@ -221,8 +218,6 @@ class Scene(StrictModel):
         return out
 
     def texture_surfaces(self) -> list:
-        from . import defects as D
-
         out = []
         for t in self.textures:
             if t.type == "waviness":
@@ -238,15 +233,11 @@ class Scene(StrictModel):
         return s
 
     def pattern_sequence(self) -> list:
-        from defectkit.patterns import phase_sequence
-
         q = self.sequence
         return phase_sequence(q.periods_px, steps=q.steps, axes=q.axes, gray_stripe=q.gray_stripe_px,
                               gray_bits=q.gray_bits, uniform=q.uniform)
 
     def sensor_model(self):
-        from defectkit.sensor import Sensor
-
         s = self.sensor
         return Sensor(bit_depth=s.bit_depth, full_well_dn=s.full_well_dn, black_dn=s.black_dn, e_per_dn=s.e_per_dn,
                       read_noise_dn=s.read_noise_dn, saturation_dn=s.saturation_dn)
@@ -262,7 +253,5 @@ class Scene(StrictModel):
 
 def load_scene(path=None, *, text: str | None = None, source: str = "scene") -> Scene:
     """Read a scene from a JSON or YAML file (or text); errors name the file and the field."""
-    from defectkit._validation import load_document
-
     return load_document(path, Scene, source=str(path) if path is not None else source, text=text,
                          skip=DEFECT_TYPES)

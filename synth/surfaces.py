@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from scipy.interpolate import RectBivariateSpline
 
 __all__ = ["Surface", "Plane", "Sphere", "Cylinder", "Paraboloid", "Saddle", "GaussianDent", "Sum", "HeightMap"]
 
@@ -168,8 +169,6 @@ class HeightMap(Surface):
     """
 
     def __init__(self, heights, spacing_mm, origin_mm=None):
-        from scipy.interpolate import RectBivariateSpline
-
         h = np.asarray(heights, dtype=np.float64)
         if h.ndim != 2 or min(h.shape) < 4 or not np.isfinite(h).all():
             raise ValueError("heights must be a finite 2-D grid of at least 4 x 4")

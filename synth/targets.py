@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from defectkit._errors import InputError
+from defectkit.calibrate import board_from
+from defectkit.geometry import sight_rays
 
 __all__ = ["render_board_image"]
 
@@ -24,10 +26,6 @@ def render_board_image(camera, pose_R, pose_t, board, *, supersample: int = 4, r
     ``x_cam = pose_R @ [X, Y, 0] + pose_t`` (mm, board frame origin at the first inner
     corner). Each pixel averages ``supersample^2`` rays through OpenCV's full distortion.
     """
-    from defectkit.geometry import sight_rays
-
-    from defectkit.calibrate import board_from
-
     board = board_from(board)
     if board.type != "checkerboard":
         raise InputError("board", "type", "synthetic images are made for checkerboards")

@@ -195,3 +195,23 @@ def test_one_strict_pydantic_base():
         assert issubclass(model, StrictModel)
         assert model.model_config["extra"] == "forbid" and model.model_config["frozen"] is True
     assert DefaultZone.model_validate({"class": "B"}).cls == "B" == DefaultZone(cls="B").cls
+
+
+def test_inline_path_is_light(tmp_path):
+    """``defectkit inspect`` (cli -> inspection -> io, decoding, geometry, features,
+    classifiers.model, zones, checks, measure) loads no training, plotting, rendering or
+    export code, through a whole inspection with the shipped model."""
+    import subprocess
+
+    import defectkit
+    from defectkit.synth import Scene, render
+
+    cap = render(Scene.model_validate({"camera": {"width": 96, "height": 72}, "seed": 1})).capture
+    defectkit.write_capture(tmp_path / "cap", cap)
+    code = ("import sys; from typer.testing import CliRunner; from defectkit.cli import app; "
+            "r = CliRunner().invoke(app, ['inspect', 'cap']); assert r.exit_code in (0, 1), r.output; "
+            "bad=[m for m in ('sklearn','matplotlib','mitsuba','drjit','skl2onnx','tqdm','dask')"
+            " if m in sys.modules]; print(','.join(bad))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == ""

@@ -13,25 +13,30 @@ Loading needs only onnxruntime; exporting (``export_model``) needs skl2onnx.
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import hashlib
+import importlib.metadata as md
 import json
+import warnings
 from pathlib import Path
 from typing import Literal, Optional
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict
+import onnxruntime as ort
+import pydantic
 
 from defectkit._errors import InputError
+from defectkit._validation import StrictModel, field_path, load_document
+from defectkit.features import FEATURES_VERSION, FeatureSpec
+from defectkit.models import MODELS_DIR
 
 __all__ = ["ModelCard", "OnnxModel", "load", "export_model", "sha256_file", "MODEL_FORMAT"]
 
 MODEL_FORMAT = "defectkit.model/1"
 
 
-class ModelCard(BaseModel):
+class ModelCard(StrictModel):
     """The content of ``model.json``."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     format: Literal["defectkit.model/1"] = MODEL_FORMAT
     name: str
@@ -76,8 +81,6 @@ class OnnxModel:
 
     @property
     def spec(self):
-        from defectkit.features import FeatureSpec
-
         return FeatureSpec.model_validate(self.card.feature_spec)
 
     @property
@@ -119,30 +122,18 @@ class OnnxModel:
 
 def default_model_dir() -> Path:
     """The model shipped with defectkit (``defectkit.models/default``)."""
-    from defectkit.models import MODELS_DIR
-
     return MODELS_DIR / "default"
 
 
 def load(model_dir) -> OnnxModel:
     """Load and verify a model directory (card, checksum, feature spec), run with onnxruntime."""
-    import pydantic
-
-    from defectkit.features import FEATURES_VERSION, FeatureSpec
-
     d = Path(model_dir)
     card_path = d / "model.json"
     if not d.is_dir():
         raise InputError(str(d), "", "no such model directory")
     if not card_path.is_file():
         raise InputError(str(card_path), "", "missing: a model needs its card")
-    try:
-        card = ModelCard.model_validate(json.loads(card_path.read_text(encoding="utf-8")))
-    except json.JSONDecodeError as exc:
-        raise InputError(str(card_path), "", f"invalid JSON at line {exc.lineno}: {exc.msg}") from None
-    except pydantic.ValidationError as exc:
-        e = exc.errors()[0]
-        raise InputError(str(card_path), ".".join(map(str, e["loc"])), e["msg"]) from None
+    card = load_document(card_path, ModelCard)
     if card.features_version != FEATURES_VERSION:
         raise InputError(str(card_path), "features_version",
                          f"is {card.features_version}; the installed features are version {FEATURES_VERSION}")
@@ -150,7 +141,7 @@ def load(model_dir) -> OnnxModel:
         spec = FeatureSpec.model_validate(card.feature_spec)
     except pydantic.ValidationError as exc:
         e = exc.errors()[0]
-        raise InputError(str(card_path), "feature_spec." + ".".join(map(str, e["loc"])),
+        raise InputError(str(card_path), "feature_spec." + field_path(e["loc"]),
                          f"not understood by the installed features: {e['msg']}") from None
     if spec.fingerprint() != card.feature_spec_sha256:
         raise InputError(str(card_path), "feature_spec_sha256", "does not match the feature spec it records")
@@ -159,8 +150,6 @@ def load(model_dir) -> OnnxModel:
         raise InputError(str(onnx_path), "", "missing (named by model.json onnx_file)")
     if sha256_file(onnx_path) != card.onnx_sha256:
         raise InputError(str(onnx_path), "", "sha256 differs from model.json: the file was edited or truncated")
-    import onnxruntime as ort
-
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
@@ -175,8 +164,6 @@ def load(model_dir) -> OnnxModel:
 
 
 def _package_versions() -> dict:
-    import importlib.metadata as md
-
     out = {}
     for p in ("defectkit", "numpy", "scikit-learn", "scikit-image", "onnxruntime", "skl2onnx", "onnx", "mitsuba"):
         try:
@@ -184,6 +171,27 @@ def _package_versions() -> dict:
         except md.PackageNotFoundError:
             pass
     return out
+
+
+def _convert_robust_z_scaler(scope, operator, container):
+    """``RobustZScaler`` as ONNX: one ``ai.onnx.ml`` Scaler node, ``(x - center_) * (1 / scale_)``,
+    the node skl2onnx writes for a StandardScaler."""
+    op = operator.raw_operator
+    container.add_node("Scaler", operator.inputs[0].full_name, operator.outputs[0].full_name,
+                       op_domain="ai.onnx.ml", name=scope.get_unique_operator_name("Scaler"),
+                       offset=op.center_.astype(np.float32), scale=(1.0 / op.scale_).astype(np.float32))
+
+
+def _register_converters() -> None:
+    """Teach skl2onnx defectkit's own pipeline steps (idempotent)."""
+    # skl2onnx and scikit-learn: export is offline, the inline path only loads models.
+    from skl2onnx import update_registered_converter
+    from skl2onnx.shape_calculators.scaler import calculate_sklearn_scaler_output_shapes
+
+    from defectkit.features import RobustZScaler
+
+    update_registered_converter(RobustZScaler, "DefectkitRobustZScaler", calculate_sklearn_scaler_output_shapes,
+                                _convert_robust_z_scaler)
 
 
 def export_model(estimator, out_dir, *, kind, spec, feature_names, threshold, threshold_rule, name="model",
@@ -197,17 +205,14 @@ def export_model(estimator, out_dir, *, kind, spec, feature_names, threshold, th
     ``pixel_mm``: (least, largest) pixel footprint on the part among the captures it was
     fitted on, mm; inspection refuses captures far outside it.
     """
-    import datetime
-
-    from skl2onnx import to_onnx
+    from skl2onnx import to_onnx     # optional: exporting is offline (the 'train' extra)
 
     out = Path(out_dir)
     if (out / "model.json").exists() and not overwrite:
         raise InputError(str(out / "model.json"), "", "exists already; refusing to overwrite it")
     out.mkdir(parents=True, exist_ok=True)
-    import warnings
-
     sample = np.zeros((1, len(feature_names)), dtype=np.float32)
+    _register_converters()
     with warnings.catch_warnings():
         # skl2onnx 1.20 reads SVC.probA_, which scikit-learn 1.9 deprecates; the converter
         # does not use it for our calibrated (probability=False) SVC.

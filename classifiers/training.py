@@ -15,18 +15,26 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.ndimage import binary_dilation
+from sklearn.base import clone
+from sklearn.calibration import CalibratedClassifierCV
+from sklearn.metrics import average_precision_score, precision_recall_curve, roc_auc_score, roc_curve
+from sklearn.model_selection import GridSearchCV, GroupKFold
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
+from sklearn.svm import SVC, OneClassSVM
+from tqdm import tqdm
 
 from defectkit._errors import InputError
+from defectkit.decoding import decode
+from defectkit.features import FeatureSpec, RobustZScaler, extract
+from defectkit.geometry import normals_from_decoded, pixel_footprint_mm
+from defectkit.io import read_capture
 
-__all__ = ["capture_tiles", "dataset_tiles", "train", "teach", "evaluate", "tile_labels", "default_spec"]
+from .homogeneity import OneClassHomogeneity
+from .model import export_model, load
 
-
-def default_spec():
-    """The feature spec training uses unless told otherwise (16 px tiles, three scales)."""
-    from defectkit.features import FeatureSpec
-
-    return FeatureSpec(tile_px=16, scales_mm=(0.0, 0.5, 1.2), highpass_mm=1.5)
-
+__all__ = ["capture_tiles", "dataset_tiles", "train", "teach", "evaluate", "tile_labels"]
 
 
 
@@ -40,8 +48,6 @@ def tile_labels(truth, tf, *, min_pixels: int = 3, min_fraction: float = 0.02):
     counts = np.stack([(blocks == k).sum(axis=1) for k in range(1, n_def + 1)], axis=1) if n_def else \
         np.zeros((ny * nx, 0), int)
     any_def = (blocks > 0).any(axis=1).reshape(ny, nx)
-    from scipy.ndimage import binary_dilation
-
     near = binary_dilation(any_def, structure=np.ones((3, 3), bool)).ravel()
     label = np.where(near, -1, 0)
     types = np.array(["good"] * (ny * nx), dtype=object)
@@ -58,11 +64,7 @@ def tile_labels(truth, tf, *, min_pixels: int = 3, min_fraction: float = 0.02):
 
 def capture_tiles(capture, spec):
     """Decode, normals and tile features of one capture: ``(TileFeatures, decoded, normals)``."""
-    import defectkit
-    from defectkit.features import extract
-    from defectkit.geometry import normals_from_decoded
-
-    dec = defectkit.decode(capture)
+    dec = decode(capture)
     nf = normals_from_decoded(capture, dec)
     return extract(dec, nf, spec=spec), dec, nf
 
@@ -84,15 +86,11 @@ def dataset_tiles(dataset, spec, *, progress=None):
     Returns a dict with ``X`` (n, f), ``types`` (n,) object, ``capture`` (n,) ids, ``valid``
     (n,) valid fractions, ``names``, the manifest rows and its sha256.
     """
-    import defectkit
-    from defectkit.geometry import pixel_footprint_mm
-    from tqdm import tqdm
-
     d, rows, sha = _manifest(dataset)
     Xs, types, cap_ids, vf, footprints = [], [], [], [], []
     names = None
     for r in tqdm(rows, desc="features", unit="capture", disable=None if progress is None else not progress):
-        cap = defectkit.read_capture(d / r["path"])
+        cap = read_capture(d / r["path"])
         if cap.truth is None:
             raise InputError(str(d / r["path"]), "truth.npz", "missing: training needs labelled captures")
         try:
@@ -140,16 +138,7 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
     ``1 - P(good)`` gives a part-level false-call rate ``false_call_rate`` on held-back good
     captures (each part judged by its worst tile).
     """
-    from sklearn.calibration import CalibratedClassifierCV
-    from sklearn.metrics import roc_auc_score
-    from sklearn.model_selection import GridSearchCV, GroupKFold
-    from sklearn.pipeline import make_pipeline
-    from sklearn.preprocessing import StandardScaler
-    from sklearn.svm import SVC
-
-    from .model import export_model
-
-    spec = spec or default_spec()
+    spec = spec or FeatureSpec()
     t0 = time.perf_counter()
     data = dataset_tiles(dataset, spec, progress=progress)
     X, types, caps = data["X"], data["types"], data["capture"]
@@ -206,42 +195,29 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
     their maximum, and a new good part's worst tile exceeds all N taught parts' with
     probability about 1 / (N + 1): teach at least ``1 / false_call_rate - 1`` parts.
     """
-    import defectkit
-    from defectkit.geometry import pixel_footprint_mm
-    from sklearn.pipeline import Pipeline
-    from sklearn.preprocessing import StandardScaler
-
-    from .homogeneity import OneClassHomogeneity
-    from .model import export_model
-
     if not 0 < false_call_rate < 1:
         raise InputError("--false-call-rate", "", "must be between 0 and 1")
     paths = [Path(c) for c in captures]
     if len(paths) < 2:
         raise InputError("captures", "", "teach-in needs at least two good captures")
-    spec = spec or default_spec()
+    spec = spec or FeatureSpec()
     Xs, names, footprints = [], None, []
     for p in paths:
-        tf, _, nf = capture_tiles(defectkit.read_capture(p), spec)
+        tf, _, nf = capture_tiles(read_capture(p), spec)
         Xs.append(tf.X[tf.valid_fraction >= 0.5])
         names = tf.names
         footprints.append(pixel_footprint_mm(nf))
+    ref = OneClassHomogeneity(false_call_rate=false_call_rate)
     held_scores = []
     for i in range(len(Xs)):
         rest = np.concatenate([x for j, x in enumerate(Xs) if j != i])
-        m = OneClassHomogeneity(false_call_rate=false_call_rate).fit(rest)
-        held_scores.append(m.decision_function(Xs[i]))
+        held_scores.append(clone(ref).fit(rest).decision_function(Xs[i]))
     worst = np.array([float(np.max(h)) for h in held_scores])
     thr = float(np.quantile(worst, 1 - false_call_rate, method="higher"))
     X = np.concatenate(Xs)
-    est = OneClassHomogeneity(false_call_rate=false_call_rate).fit(X)
-    scaler = StandardScaler()
-    scaler.mean_ = est.center_
-    scaler.scale_ = est.scale_
-    scaler.var_ = est.scale_ ** 2
-    scaler.n_features_in_ = X.shape[1]
-    scaler.n_samples_seen_ = X.shape[0]
-    pipe = Pipeline([("scale", scaler), ("svm", est.svm_)])
+    # The exported model is what each cross-fitted OneClassHomogeneity computes, as a
+    # pipeline: its scaler, then its SVM (decision positive inside), on all the tiles.
+    pipe = make_pipeline(RobustZScaler(), OneClassSVM(kernel="rbf", nu=ref.nu, gamma=ref.gamma)).fit(X)
     metrics = {"teach_captures": len(paths), "teach_tiles": int(X.shape[0]),
                "resolvable_false_call_rate": 1.0 / (len(paths) + 1),
                "cross_fitted_false_call_rate_target": false_call_rate}
@@ -255,19 +231,13 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
 
 def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:
     """Image- and pixel-level metrics of a model on a labelled dataset; JSON and PNG plots."""
-    import defectkit
-    from sklearn.metrics import average_precision_score, precision_recall_curve, roc_auc_score, roc_curve
-    from tqdm import tqdm
-
-    from .model import load
-
     model = load(model_dir)
     spec = model.spec
     d, rows, sha = _manifest(dataset)
     img_scores, img_truth, pix_s, pix_t, lat = [], [], [], [], []
     per_type = {}
     for r in tqdm(rows, desc="evaluate", unit="capture", disable=None if progress is None else not progress):
-        cap = defectkit.read_capture(d / r["path"])
+        cap = read_capture(d / r["path"])
         t0 = time.perf_counter()
         tf, _, _ = capture_tiles(cap, spec)
         model.check_names(tf.names)

@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
+import pydantic
+from pydantic import BaseModel, ConfigDict
 
 from ._errors import InputError
 
-__all__ = ["as_float_image", "combine_mask", "check_same_shape", "default_rng"]
+__all__ = ["as_float_image", "combine_mask", "field_and_mask", "check_same_shape", "default_rng",
+           "StrictModel", "field_path", "read_document", "load_document"]
 
 
 def as_float_image(image, *, name: str = "image", ndim: int = 2, dtype=np.float64) -> np.ndarray:
@@ -25,11 +31,11 @@ def as_float_image(image, *, name: str = "image", ndim: int = 2, dtype=np.float6
     return np.ascontiguousarray(arr, dtype=dtype)
 
 
-def combine_mask(data: np.ndarray, mask=None, *, name: str = "mask") -> np.ndarray:
+def combine_mask(data: np.ndarray, mask=None, *, name: str = "mask", data_name: str = "image") -> np.ndarray:
     """Combine a user mask (True = use) with the finite values of ``data``.
 
     ``data`` may carry trailing component axes (``(H, W, C)``); a pixel is usable only when
-    every component is finite.
+    every component is finite. A new array: the user's mask is never modified.
     """
     finite = np.isfinite(data)
     while finite.ndim > 2:
@@ -38,8 +44,14 @@ def combine_mask(data: np.ndarray, mask=None, *, name: str = "mask") -> np.ndarr
         return finite
     m = np.asarray(mask)
     if m.shape != finite.shape:
-        raise InputError(name, "shape", f"mask shape {m.shape} differs from data shape {finite.shape}")
+        raise InputError(name, "shape", f"shape {m.shape} differs from {data_name}'s {finite.shape}")
     return finite & m.astype(bool)
+
+
+def field_and_mask(image, mask=None, *, name: str = "image"):
+    """A 2-D float64 field (``as_float_image``) and its usable mask (``combine_mask``)."""
+    arr = as_float_image(image, name=name)
+    return arr, combine_mask(arr, mask, data_name=name)
 
 
 def check_same_shape(*arrays_and_names) -> None:
@@ -54,6 +66,14 @@ def check_same_shape(*arrays_and_names) -> None:
 def default_rng(rng=None) -> np.random.Generator:
     """``None | int | Generator`` to a Generator, as scikit-image does."""
     return np.random.default_rng(rng)
+
+
+class StrictModel(BaseModel):
+    """The base of every file, spec and card model: an unknown field is an error, and an
+    instance is frozen (hashable, never edited after validation). Subclasses that add
+    options (``populate_by_name`` for aliases) set only those; pydantic merges configs."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
 
 def field_path(loc, *, skip=()) -> str:
@@ -71,9 +91,6 @@ def field_path(loc, *, skip=()) -> str:
 
 def read_document(path, *, source: str | None = None, text: str | None = None):
     """Parse a JSON (or, by suffix, YAML) file into Python objects; errors name the file."""
-    import json
-    from pathlib import Path
-
     src = source or str(path)
     if text is None:
         try:
@@ -84,7 +101,8 @@ def read_document(path, *, source: str | None = None, text: str | None = None):
             raise InputError(src, "", f"cannot be read ({exc})") from None
     try:
         if src.endswith((".yaml", ".yml")):
-            import yaml
+            import yaml     # optional: YAML documents only
+
 
             return yaml.safe_load(text)
         return json.loads(text)
@@ -99,8 +117,6 @@ def load_document(path, model, *, source: str | None = None, text: str | None = 
 
     Every failure becomes one :class:`InputError` naming the file and the field.
     """
-    import pydantic
-
     src = source or str(path)
     doc = read_document(path, source=src, text=text)
     try:

@@ -15,11 +15,12 @@ import json
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from defectkit._errors import InputError
+from defectkit._validation import StrictModel
 
-from ._utils import grid_jacobian, tile_index
+from ._utils import grid_jacobian, median_mad, tile_index
 from ._ar import ar_residual, fit_ar, local_contrast, local_energy
 from ._curvature import curvature
 from ._inclination import inclination
@@ -33,19 +34,19 @@ FEATURES_VERSION = 1
 FAMILIES = ("inclination", "curvature", "ar", "lbp", "glcm", "reflectance")
 
 
-class FeatureSpec(BaseModel):
+class FeatureSpec(StrictModel):
     """Which features, with which parameters (recorded in every model card).
 
-    Scales are part-frame mm; ``tile_px`` is the tile edge in camera pixels.
+    Scales are part-frame mm; ``tile_px`` is the tile edge in camera pixels. The defaults
+    are the one default spec: training and teach-in use it unless told otherwise, and the
+    shipped model (``models/default``) records exactly these values.
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
     version: Literal[1] = FEATURES_VERSION
-    tile_px: int = Field(32, ge=4, le=1024)
+    tile_px: int = Field(16, ge=4, le=1024)
     families: tuple[Literal["inclination", "curvature", "ar", "lbp", "glcm", "reflectance"], ...] = FAMILIES
-    scales_mm: tuple[float, ...] = (0.0, 0.6, 1.5)
-    highpass_mm: float = Field(2.0, gt=0)
+    scales_mm: tuple[float, ...] = (0.0, 0.5, 1.2)
+    highpass_mm: float = Field(1.5, gt=0)
     ar_order: int = Field(1, ge=1, le=3)
     ar_kind: Literal["causal", "noncausal"] = "noncausal"
     energy_sigma_px: float = Field(2.0, gt=0)
@@ -74,8 +75,8 @@ def robust_z(field, mask=None, *, floor: float = 0.0) -> np.ndarray:
     m = np.isfinite(f) if mask is None else (np.asarray(mask, bool) & np.isfinite(f))
     if not m.any():
         return np.full(f.shape, np.nan)
-    med = np.median(f[m])
-    scale = max(1.4826 * float(np.median(np.abs(f[m] - med))), floor)
+    med, mad = median_mad(f[m])
+    scale = max(float(mad), floor)
     if not scale > 0:
         return np.where(m, 0.0, np.nan)
     return np.where(m, (f - med) / scale, np.nan)

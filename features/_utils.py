@@ -1,33 +1,31 @@
 """Shared helpers of the feature extractors: masked smoothing, tiling; grid derivatives
-come from ``defectkit._grid``."""
+come from ``defectkit._grid``, input validation from ``defectkit._validation``."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
-from defectkit._errors import InputError
 from defectkit._grid import grid_gradient, grid_jacobian, px_per_mm
 
-__all__ = ["masked_gaussian", "grid_gradient", "grid_jacobian", "px_per_mm", "tile_index", "check_field"]
+__all__ = ["masked_gaussian", "grid_gradient", "grid_jacobian", "px_per_mm", "tile_index", "median_mad"]
+
+#: 1.4826 MAD estimates the standard deviation of normal data.
+MAD_TO_SIGMA = 1.4826
 
 
-def check_field(image, mask=None, *, name="image"):
-    """Float64 copy-free view of a 2-D field and its usable mask (finite and ``mask``)."""
-    arr = np.asarray(image, dtype=np.float64)
-    if arr.ndim != 2:
-        raise InputError(name, "shape", f"expected a 2-D field, got shape {arr.shape}")
-    m = np.isfinite(arr)
-    if mask is not None:
-        mm = np.asarray(mask, dtype=bool)
-        if mm.shape != arr.shape:
-            raise InputError("mask", "shape", f"shape {mm.shape} differs from {name}'s {arr.shape}")
-        m &= mm
-    return arr, m
+def median_mad(a, axis=None):
+    """Median and ``1.4826 MAD`` (the normal-consistent robust scale) of ``a`` along ``axis``.
+
+    The one robust-scale kernel: ``robust_z`` (dense maps) and ``RobustZScaler`` (tile
+    features, a pipeline step) both call it and differ only in what a zero scale becomes.
+    """
+    med = np.median(a, axis=axis)
+    dev = np.abs(a - (med if axis is None else np.expand_dims(med, axis)))
+    return med, MAD_TO_SIGMA * np.median(dev, axis=axis)
 
 
 def _gaussian(a, sigma):
-    import cv2
-
     k = 2 * int(4.0 * sigma + 0.5) + 1
     return cv2.GaussianBlur(a, (k, k), sigma, borderType=cv2.BORDER_CONSTANT)
 
@@ -41,8 +39,6 @@ def masked_gaussian(image, mask, sigma_px: float):
     result is smooth at that scale, so this costs nothing visible and saves most of the
     time of a 1 MP field.
     """
-    import cv2
-
     img = np.where(mask, image, 0.0)
     if sigma_px <= 0:
         return np.where(mask, img, np.nan)

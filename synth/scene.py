@@ -11,7 +11,16 @@ from __future__ import annotations
 from typing import Annotated, Literal, Optional, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
+
+from defectkit._errors import InputError
+from defectkit._validation import StrictModel, load_document
+from defectkit.patterns import phase_sequence
+from defectkit.sensor import Sensor
+
+from . import defects as D
+from .station import mirror_station
+from .surfaces import Cylinder, HeightMap, Plane, Sphere
 
 __all__ = ["Scene", "load_scene", "CameraSpec", "ScreenSpec", "PartSpec", "MaterialSpec", "SensorSpec",
            "SequenceSpec", "DEFECT_TYPES"]
@@ -20,11 +29,7 @@ Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 Fin = Annotated[float, Field(allow_inf_nan=False)]
 
 
-class _M(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class CameraSpec(_M):
+class CameraSpec(StrictModel):
     """Pinhole or thin-lens camera looking at the part centre."""
 
     width: Annotated[int, Field(ge=1, le=8192)] = 128
@@ -42,7 +47,7 @@ class CameraSpec(_M):
         return self
 
 
-class ScreenSpec(_M):
+class ScreenSpec(StrictModel):
     size_px: tuple[Annotated[int, Field(ge=2)], Annotated[int, Field(ge=2)]] = (1920, 1080)
     pitch_mm: tuple[Pos, Pos] = (0.25, 0.25)
     distance_mm: Pos = 500.0
@@ -51,7 +56,7 @@ class ScreenSpec(_M):
     fill_factor: Optional[Annotated[float, Field(gt=0, le=1)]] = None
 
 
-class PartSpec(_M):
+class PartSpec(StrictModel):
     """Nominal shape: plane, sphere, cylinder, or a free-form ``heightmap`` (a ``.npy`` grid
     of heights in mm, ``heightmap_spacing_mm`` apart, centred on the part frame)."""
 
@@ -73,7 +78,7 @@ class PartSpec(_M):
         return self
 
 
-class _DefectBase(_M):
+class _DefectBase(StrictModel):
     center_mm: tuple[Fin, Fin] = (0.0, 0.0)
 
 
@@ -83,7 +88,7 @@ class DentSpec(_DefectBase):
     depth_um: Pos
 
 
-class ScratchSpec(_M):
+class ScratchSpec(StrictModel):
     type: Literal["scratch"]
     start_mm: tuple[Fin, Fin]
     end_mm: tuple[Fin, Fin]
@@ -103,14 +108,14 @@ Defect = Annotated[Union[DentSpec, ScratchSpec, SagSpec], Field(discriminator="t
 DEFECT_TYPES = ("dent", "bump", "crater", "pore", "inclusion", "scratch", "sag")
 
 
-class TextureSpec(_M):
+class TextureSpec(StrictModel):
     type: Literal["waviness", "orange_peel"]
     amplitude_um: Pos                      # waviness amplitude, or orange-peel RMS
     scale_mm: Pos                          # waviness wavelength, or orange-peel correlation length
     seed: int = 0
 
 
-class Region(_M):
+class Region(StrictModel):
     """A disc of different specular albedo (a matte or glossy spot)."""
 
     center_mm: tuple[Fin, Fin]
@@ -118,7 +123,7 @@ class Region(_M):
     albedo: Annotated[float, Field(ge=0, le=1)]
 
 
-class MaterialSpec(_M):
+class MaterialSpec(StrictModel):
     """``mirror``: perfect specular; ``rough_conductor``: GGX microfacets of roughness
     ``alpha``; ``paint``: a dielectric coat (ior 1.5) over a diffuse base of albedo
     ``diffuse``, smooth or with coat roughness ``alpha`` (the seed's specular + diffuse mix)."""
@@ -136,7 +141,7 @@ class MaterialSpec(_M):
         return self
 
 
-class SensorSpec(_M):
+class SensorSpec(StrictModel):
     bit_depth: Literal[8, 10, 12, 14, 16] = 8
     full_well_dn: Pos = 200.0
     black_dn: Annotated[float, Field(ge=0)] = 4.0
@@ -145,7 +150,7 @@ class SensorSpec(_M):
     saturation_dn: Optional[Pos] = None
 
 
-class SequenceSpec(_M):
+class SequenceSpec(StrictModel):
     periods_px: tuple[Pos, ...] = (2048.0, 256.0, 32.0)
     steps: Annotated[int, Field(ge=3, le=64)] = 4
     axes: tuple[Literal["x", "y"], ...] = ("x", "y")
@@ -154,7 +159,7 @@ class SequenceSpec(_M):
     uniform: bool = True
 
 
-class Scene(_M):
+class Scene(StrictModel):
     """Everything a synthetic capture needs."""
 
     format: Literal["defectkit.scene/1"] = "defectkit.scene/1"
@@ -173,8 +178,6 @@ class Scene(_M):
     # ------------------------------------------------------------------ builders
     def station(self) -> dict:
         """``camera``, ``screen`` and ``prior`` blocks of ``capture.json``."""
-        from .station import mirror_station
-
         c, s, p = self.camera, self.screen, self.part
         st = mirror_station(c.width, c.height, field_mm=c.field_mm, distance_mm=c.distance_mm, tilt_deg=p.tilt_deg,
                             screen_distance_mm=s.distance_mm, screen_px=s.size_px, pitch_mm=s.pitch_mm,
@@ -186,18 +189,12 @@ class Scene(_M):
         return st
 
     def nominal(self):
-        from .surfaces import Cylinder, Plane, Sphere
-
         p = self.part
         if p.shape == "plane":
             return Plane()
         if p.shape == "sphere":
             return Sphere(p.radius_mm, concave=p.concave)
         if p.shape == "heightmap":
-            from defectkit._errors import InputError
-
-            from .surfaces import HeightMap
-
             try:
                 grid = np.load(p.heightmap, allow_pickle=False)
                 return HeightMap(grid, p.heightmap_spacing_mm)
@@ -208,8 +205,6 @@ class Scene(_M):
         return Cylinder(p.radius_mm, axis=p.axis, concave=p.concave)
 
     def defect_surfaces(self) -> list:
-        from . import defects as D
-
         out = []
         for d in self.defects:
             if d.type == "scratch":
@@ -223,8 +218,6 @@ class Scene(_M):
         return out
 
     def texture_surfaces(self) -> list:
-        from . import defects as D
-
         out = []
         for t in self.textures:
             if t.type == "waviness":
@@ -240,15 +233,11 @@ class Scene(_M):
         return s
 
     def pattern_sequence(self) -> list:
-        from defectkit.patterns import phase_sequence
-
         q = self.sequence
         return phase_sequence(q.periods_px, steps=q.steps, axes=q.axes, gray_stripe=q.gray_stripe_px,
                               gray_bits=q.gray_bits, uniform=q.uniform)
 
     def sensor_model(self):
-        from defectkit.sensor import Sensor
-
         s = self.sensor
         return Sensor(bit_depth=s.bit_depth, full_well_dn=s.full_well_dn, black_dn=s.black_dn, e_per_dn=s.e_per_dn,
                       read_noise_dn=s.read_noise_dn, saturation_dn=s.saturation_dn)
@@ -264,7 +253,5 @@ class Scene(_M):
 
 def load_scene(path=None, *, text: str | None = None, source: str = "scene") -> Scene:
     """Read a scene from a JSON or YAML file (or text); errors name the file and the field."""
-    from defectkit._validation import load_document
-
     return load_document(path, Scene, source=str(path) if path is not None else source, text=text,
                          skip=DEFECT_TYPES)

@@ -120,6 +120,34 @@ def test_constant_nan_and_masked_inputs():
     assert np.isnan(robust_z(np.full((3, 3), np.nan))).all()
 
 
+@pytest.mark.parametrize("call, field", [
+    (lambda sl, m: curvature(sl, mask=m, spacing=(1.0, 1.0)), "mask"),
+    (lambda sl, m: inclination(sl, mask=m), "mask"),
+    (lambda sl, m: fit_ar(sl[..., 0], m), "mask"),
+    (lambda sl, m: local_contrast(sl[..., 0], m), "mask"),
+    (lambda sl, m: curvature(sl[..., 0], spacing=(1.0, 1.0)), "slopes"),
+    (lambda sl, m: fit_ar(sl, None), "field"),
+])
+def test_inputs_are_checked_in_one_place(call, field):
+    """Every family validates through ``defectkit._validation``: one line naming the argument."""
+    sl = np.zeros((12, 10, 2))
+    with pytest.raises(defectkit.InputError) as err:
+        call(sl, np.ones((12, 9), bool))
+    assert err.value.source == field and err.value.field == "shape"
+    assert "\n" not in str(err.value)
+
+
+def test_robust_z_is_the_robust_scaler_of_one_column():
+    """The dense maps and the tile pipeline share one robust-scale kernel."""
+    f = np.random.default_rng(5).standard_t(3, size=(20, 30))
+    mask = np.ones(f.shape, bool)
+    mask[:, :4] = False
+    col = f[mask].reshape(-1, 1)
+    z = RobustZScaler().fit(col).transform(f.reshape(-1, 1)).reshape(f.shape)
+    assert_allclose(robust_z(f, mask)[mask], z[mask], rtol=1e-12, atol=1e-12)
+    assert np.isnan(robust_z(f, mask)[~mask]).all()
+
+
 def test_inclination_highpass_separates_waviness():
     xy = part_grid(120, 160, 0.1)
     wavy = Plane(0.01, 0.0) + GaussianDent((0.0, 0.0), 0.3, 2.0)
@@ -289,12 +317,12 @@ def test_extract_finds_the_dent_tile(dented_capture):
     from defectkit.geometry import project_points
 
     cap, dec, nf = dented_capture
-    spec = FeatureSpec(tile_px=32)
+    spec = FeatureSpec()                      # the default: 16 px tiles, the shipped model's spec
     tf = extract(dec, nf, spec=spec)
     assert tf.X.shape == (len(tf.boxes), len(tf.names)) and np.isfinite(tf.X).all()
     assert len(set(tf.names)) == len(tf.names)
     u, v = project_points(cap.camera, nf.frame.to_camera(np.array([5.0, 3.0, 0.0])))
-    col = tf.names.index("curv_s0.6_min")
+    col = tf.names.index("curv_s0.5_min")
     k = int(np.argmin(tf.X[:, col]))
     u0, v0, u1, v1 = tf.boxes[k]
     assert u0 - 8 <= u <= u1 + 8 and v0 - 8 <= v <= v1 + 8

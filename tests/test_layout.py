@@ -177,3 +177,41 @@ def test_no_attribute_shadows_a_module(pkg):
     for name in dir(package):
         if importlib.util.find_spec(f"{pkg}.{name}") is not None if not name.startswith("__") else False:
             assert isinstance(getattr(package, name), types.ModuleType), f"{pkg}.{name} shadows a module"
+
+
+def test_one_strict_pydantic_base():
+    """Every strict model derives from ``_validation.StrictModel``; nobody restates its config."""
+    from defectkit._validation import StrictModel
+    from defectkit.capture import CaptureMeta
+    from defectkit.classifiers.model import ModelCard
+    from defectkit.features import FeatureSpec
+    from defectkit.zones import DefaultZone, ZonesFile
+
+    restated = [str(p.relative_to(ROOT)) for p in _modules().values()
+                if 'extra="forbid"' in p.read_text() and p.name != "_validation.py"
+                and "ConfigDict(extra" in p.read_text()]
+    assert restated == []
+    for model in (CaptureMeta, ModelCard, FeatureSpec, ZonesFile, DefaultZone):
+        assert issubclass(model, StrictModel)
+        assert model.model_config["extra"] == "forbid" and model.model_config["frozen"] is True
+    assert DefaultZone.model_validate({"class": "B"}).cls == "B" == DefaultZone(cls="B").cls
+
+
+def test_inline_path_is_light(tmp_path):
+    """``defectkit inspect`` (cli -> inspection -> io, decoding, geometry, features,
+    classifiers.model, zones, checks, measure) loads no training, plotting, rendering or
+    export code, through a whole inspection with the shipped model."""
+    import subprocess
+
+    import defectkit
+    from defectkit.synth import Scene, render
+
+    cap = render(Scene.model_validate({"camera": {"width": 96, "height": 72}, "seed": 1})).capture
+    defectkit.write_capture(tmp_path / "cap", cap)
+    code = ("import sys; from typer.testing import CliRunner; from defectkit.cli import app; "
+            "r = CliRunner().invoke(app, ['inspect', 'cap']); assert r.exit_code in (0, 1), r.output; "
+            "bad=[m for m in ('sklearn','matplotlib','mitsuba','drjit','skl2onnx','tqdm','dask')"
+            " if m in sys.modules]; print(','.join(bad))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == ""

@@ -28,7 +28,8 @@ from tqdm import tqdm
 from defectkit._errors import InputError
 from defectkit.decoding import decode
 from defectkit.features import FeatureSpec, RobustZScaler, extract
-from defectkit.geometry import normals_from_decoded, pixel_footprint_mm
+from defectkit.checks import prior_footprint_mm
+from defectkit.geometry import INLINE_BLOCK_MM, normals_from_decoded
 from defectkit.io import read_capture
 
 from .homogeneity import OneClassHomogeneity
@@ -63,9 +64,13 @@ def tile_labels(truth, tf, *, min_pixels: int = 3, min_fraction: float = 0.02):
 
 
 def capture_tiles(capture, spec):
-    """Decode, normals and tile features of one capture: ``(TileFeatures, decoded, normals)``."""
+    """Decode, normals and tile features of one capture: ``(TileFeatures, decoded, normals)``.
+
+    Normals are refined as inline inspection refines them (``INLINE_BLOCK_MM``), so a
+    model sees at training time the features it will score.
+    """
     dec = decode(capture)
-    nf = normals_from_decoded(capture, dec)
+    nf = normals_from_decoded(capture, dec, coarse_block_mm=INLINE_BLOCK_MM)
     return extract(dec, nf, spec=spec), dec, nf
 
 
@@ -97,7 +102,7 @@ def dataset_tiles(dataset, spec, *, progress=None):
             tf, _, nf = capture_tiles(cap, spec)
         except InputError:
             continue          # a capture with no valid pixel teaches nothing
-        footprints.append(pixel_footprint_mm(nf))
+        footprints.append(prior_footprint_mm(cap))
         label, ty = tile_labels(cap.truth, tf)
         keep = (label >= 0) & (tf.valid_fraction >= 0.5)
         Xs.append(tf.X[keep])
@@ -203,10 +208,11 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
     spec = spec or FeatureSpec()
     Xs, names, footprints = [], None, []
     for p in paths:
-        tf, _, nf = capture_tiles(read_capture(p), spec)
+        cap = read_capture(p)
+        tf, _, nf = capture_tiles(cap, spec)
         Xs.append(tf.X[tf.valid_fraction >= 0.5])
         names = tf.names
-        footprints.append(pixel_footprint_mm(nf))
+        footprints.append(prior_footprint_mm(cap))
     ref = OneClassHomogeneity(false_call_rate=false_call_rate)
     held_scores = []
     for i in range(len(Xs)):

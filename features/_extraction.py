@@ -126,8 +126,9 @@ def feature_maps(decoded, normals, *, spec: FeatureSpec | None = None) -> Featur
         raw["contrast"] = local_contrast(base, mask, spec.energy_sigma_px)
     if "reflectance" in fam:
         raw["reflectance"] = np.where(mask, decoded.reflectance, np.nan)
-        mod = np.nanmin(decoded.modulation, axis=-1) if np.isfinite(decoded.modulation).any() else \
-            np.full(mask.shape, np.nan)
+        # fmin: the weaker axis where both decoded, the one that did otherwise, NaN (without
+        # an all-NaN warning) where neither did.
+        mod = np.fmin.reduce(np.asarray(decoded.modulation, dtype=np.float64), axis=-1)
         raw["modulation"] = np.where(mask, mod, np.nan)
     fc, fi, fr = spec.floor_curvature_per_mm, spec.floor_inclination_rad, spec.floor_reflectance
     floors = {"incl_dev": fi, "ar_energy": fc * fc, "contrast": fc, "reflectance": fr, "modulation": fr}

@@ -322,12 +322,14 @@ def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:
         o = Path(out)
         o.mkdir(parents=True, exist_ok=True)
         (o / "evaluation.json").write_text(json.dumps(res, indent=1) + "\n", encoding="utf-8")
-        import matplotlib
+        # Optional: only the plots need matplotlib. Its own Figure and Agg canvas, not
+        # pyplot, so the caller's backend stays as it was.
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(1, 2, figsize=(9, 4))
+        fig = Figure(figsize=(9, 4))
+        FigureCanvasAgg(fig)
+        ax = fig.subplots(1, 2)
         if "image_roc_auc" in res:
             fpr, tpr, _ = roc_curve(img_truth[finite], img_scores[finite])
             ax[0].plot(fpr, tpr, label=f"image AUC {res['image_roc_auc']:.3f}")
@@ -343,5 +345,4 @@ def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:
         ax[1].set(xlabel="recall", ylabel="precision", title="pixel precision-recall")
         fig.tight_layout()
         fig.savefig(o / "roc_pr.png", dpi=110)
-        plt.close(fig)
     return res

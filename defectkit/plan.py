@@ -200,13 +200,15 @@ def load_station(path) -> Station:
 
 
 def plot_sweep(rows, path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # Optional here: planning numbers need no matplotlib (the slim inline install has none).
+    # Its own Figure and Agg canvas, not pyplot: the caller's backend stays as it was.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     d = [r["distance_mm"] for r in rows]
-    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    fig = Figure(figsize=(5.5, 3.8))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
     ax.loglog(d, [r["sigma_slope_urad"] for r in rows], "o-", label="slope noise (µrad)")
     ax.loglog(d, [r["range_mrad"] for r in rows], "s-", label="inclination range (± mrad)")
     ax.loglog(d, [r["field_mm"] for r in rows], "^-", label="measuring field width (mm)")
@@ -216,5 +218,4 @@ def plot_sweep(rows, path) -> Path:
     ax.grid(True, which="both", lw=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return Path(path)

@@ -1,7 +1,10 @@
 """A self-contained HTML report of one inspection: images and the verdict table.
 
 Figures are drawn with matplotlib and embedded as base64 PNG, so the file travels alone.
-Offline code: the inline path never imports it.
+Offline code: the inline path never imports it, and the slim inline install has no
+matplotlib (``defectkit inspect --report`` says which pip command adds it). Figures are
+drawn on their own ``Figure`` and Agg canvas, never through pyplot, so writing a report
+leaves the caller's matplotlib backend and pyplot state as they were.
 """
 
 from __future__ import annotations
@@ -12,6 +15,9 @@ import io
 from pathlib import Path
 
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
 
 __all__ = ["write_report"]
 
@@ -23,12 +29,9 @@ def _png(fig) -> str:
 
 
 def _panel(title, img, cmap="viridis", overlay=None, zones=None, defects=(), symmetric=False):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(4.2, 3.4))
+    fig = Figure(figsize=(4.2, 3.4))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
     kw = {}
     if symmetric and np.isfinite(img).any():
         v = np.nanpercentile(np.abs(img), 99)
@@ -40,13 +43,11 @@ def _panel(title, img, cmap="viridis", overlay=None, zones=None, defects=(), sym
     for d in defects:
         u0, v0, u1, v1 = d["bbox_px"]
         col = "red" if d.get("severity") == "reject" else "orange"
-        ax.add_patch(plt.Rectangle((u0 - 0.5, v0 - 0.5), u1 - u0, v1 - v0, fill=False, ec=col, lw=1.5))
+        ax.add_patch(Rectangle((u0 - 0.5, v0 - 0.5), u1 - u0, v1 - v0, fill=False, ec=col, lw=1.5))
         ax.text(u0, v0 - 1, f"{d['id']} {d['class']}", color=col, fontsize=7)
     ax.set_title(title, fontsize=9)
     ax.set_axis_off()
-    out = _png(fig)
-    plt.close(fig)
-    return out
+    return _png(fig)
 
 
 def write_report(verdict, path, *, title: str = "defectkit inspection") -> Path:

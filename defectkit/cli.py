@@ -43,6 +43,39 @@ def _guard(func, *args, **kwargs):
         _fail(f"internal error: {type(exc).__name__}: {' '.join(str(exc).split())}")
 
 
+# The slim inline install (requirements/inline.txt, README) leaves out what only offline
+# commands use. A command that needs a missing one says so in one line, with the pip
+# command that adds it, and exits 2 before doing any work.
+_DIST = {"matplotlib": "matplotlib", "sklearn": "scikit-learn", "skl2onnx": "skl2onnx", "onnx": "onnx",
+         "tqdm": "tqdm"}
+
+
+def _pip_command(dists) -> str:
+    """``pip install "name>=floor" ...`` with the floors this install's metadata declares."""
+    from importlib import metadata
+
+    try:
+        declared = [r.split(";")[0].strip() for r in metadata.requires("defectkit") or ()]
+    except metadata.PackageNotFoundError:  # pragma: no cover - running from a bare source tree
+        declared = []
+    reqs = []
+    for d in dists:
+        hit = next((r for r in declared if r.lower().startswith(d) and r[len(d):len(d) + 1] in "<>=!~ [("), d)
+        reqs.append(f'"{hit}"' if any(c in hit for c in "<>=!~[") else hit)
+    return "pip install " + " ".join(reqs)
+
+
+def _need(what: str, *modules: str) -> None:
+    """Exit 2 with one line if any of ``modules`` is not installed (the slim inline install)."""
+    from importlib.util import find_spec
+
+    missing = [m for m in modules if find_spec(m) is None]
+    if missing:
+        dists = [_DIST.get(m, m) for m in missing]
+        _fail(f"{what} needs {', '.join(dists)}, which this install lacks (the slim inline install "
+              f"leaves it out): {_pip_command(dists)}")
+
+
 def _check_out(out: Path, *, suffix: str) -> None:
     if out.suffix != suffix:
         _fail(f"{out}: --out: must end in {suffix}")
@@ -136,6 +169,7 @@ def train(dataset: Path = typer.Argument(..., help="dataset folder written by 'd
     """Train the RBF-SVM classifier on a synthesised dataset; write model.onnx + model.json."""
     import sys
 
+    _need("train", "sklearn", "skl2onnx", "onnx", "tqdm")
     from .classifiers import training
 
     folder = _guard(training.train, dataset, out, false_call_rate=false_call_rate, name=name,
@@ -148,6 +182,7 @@ def teach(captures: list[Path] = typer.Argument(..., help="capture folders of go
           out: Path = typer.Option(..., "--out", help="model directory to create"),
           false_call_rate: float = typer.Option(..., "--false-call-rate", help="target false-call rate per part")):
     """Teach in a reference (one-class) model on a station's own good captures."""
+    _need("teach", "sklearn", "skl2onnx", "onnx")
     from .classifiers import training
 
     folder = _guard(training.teach, captures, out, false_call_rate=false_call_rate)
@@ -167,6 +202,7 @@ def evaluate(dataset: Path = typer.Argument(..., help="labelled dataset folder")
     """Image- and pixel-level metrics of a model on a labelled dataset (JSON + PNG)."""
     import json
 
+    _need("evaluate", "sklearn", "tqdm", "matplotlib")
     from .classifiers import training
 
     out = out or (Path(dataset) / "evaluation")
@@ -204,6 +240,8 @@ def inspect(capture: Path = typer.Argument(..., help="capture folder"),
     for p, suffix in ((score_map, ".npz"), (report, ".html"), (json_out, ".json")):
         if p is not None:
             _check_out(p, suffix=suffix)
+    if report is not None:
+        _need("--report", "matplotlib")
     v, doc = _run_inspect(capture, model, zones, json_out, score_map, report, deadline_ms)
     if json_out is None:
         typer.echo(doc)
@@ -217,6 +255,7 @@ def inspect(capture: Path = typer.Argument(..., help="capture folder"),
 @app.command()
 def demo(out: Path = typer.Option(Path("defectkit-demo"), "--out", help="folder for captures, verdicts, reports")):
     """Synthesise a good and a dented part, inspect both with the shipped model, report."""
+    _need("demo", "matplotlib")
     from .demo import run_demo
 
     results = _guard(run_demo, out)
@@ -233,6 +272,8 @@ def plan(station: Path = typer.Argument(..., help="station plan file (JSON)"),
     """Predict slope noise, inclination range, field, modulation and the smallest dent."""
     from . import plan as planning
 
+    if plot is not None:
+        _need("--plot", "matplotlib")
     st = _guard(planning.load_station, station)
     result = _guard(planning.plan, st)
     typer.echo(result.table())

@@ -48,6 +48,8 @@ BENCHMARKS = {
                                    (), ("--captures", "12", "--field", "256"), True),
     "bench_model.py": Benchmark("The shipped model on an independent synthetic set", (), ("--n", "10"), True),
     "bench_inspect.py": Benchmark("Inline inspection: latency per stage", (), ("--size", "256", "--repeat", "1"), True),
+    "bench_throughput.py": Benchmark("Throughput over many captures: processes and a Dask cluster", (),
+                                     ("--n", "12")),
     "soak.py": Benchmark("Inline soak: latency percentiles and memory over many inspections", (), ("--n", "50")),
     "bench_synth.py": Benchmark("Synthesis: renderer and samples per pixel against error and time",
                                 (), ("--sizes", "64", "--errors-only", "--spp", "4", "16"), True),

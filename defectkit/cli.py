@@ -241,16 +241,29 @@ def _run_inspect(capture, model, zones, json_out, score_map, report, deadline_ms
 
 
 @app.command()
-def inspect(capture: Path = typer.Argument(..., help="capture folder"),
+def inspect(capture: Path = typer.Argument(..., help="capture folder, or a folder of capture folders"),
             model: Path = typer.Option(None, "--model", help="model directory (default: the shipped one)"),
             zones: Path = typer.Option(None, "--zones", help="zones file (JSON)"),
-            json_out: Path = typer.Option(None, "--json", help="write the verdict JSON here"),
+            json_out: Path = typer.Option(None, "--json", help="verdict JSON file (a folder for a folder of "
+                                                             "captures: one <capture>.verdict.json each)"),
             score_map: Path = typer.Option(None, "--score-map", help="write the score map (.npz)"),
             report: Path = typer.Option(None, "--report", help="write an HTML report"),
             deadline_ms: float = typer.Option(None, "--deadline-ms", help="answer error: timeout after this"),
             part_mask: Path = typer.Option(None, "--part-mask", exists=True, dir_okay=False,
-                                           help="PNG of the camera's size, nonzero on the part")):
-    """Inspect one capture: exit 0 pass, 1 fail, 2 error (the part could not be judged)."""
+                                           help="PNG of the camera's size, nonzero on the part"),
+            workers: int = typer.Option(None, "--workers", min=1,
+                                        help="processes for a folder of captures (default: the CPU count)"),
+            scheduler: str = typer.Option(None, "--scheduler", help="dask://HOST:PORT: judge a folder of "
+                                                                     "captures on that Dask cluster")):
+    """Inspect one capture: exit 0 pass, 1 fail, 2 error (the part could not be judged).
+
+    Given a folder of capture folders, inspects each with one model load per worker and
+    exits with the worst status.
+    """
+    if capture.is_dir() and not (capture / "capture.json").exists():
+        _inspect_folder(capture, model, zones, json_out, workers, scheduler,
+                        given={"--score-map": score_map, "--report": report, "--part-mask": part_mask,
+                               "--deadline-ms": deadline_ms})
     for p, suffix in ((score_map, ".npz"), (report, ".html"), (json_out, ".json")):
         if p is not None:
             _check_out(p, suffix=suffix)
@@ -264,6 +277,30 @@ def inspect(capture: Path = typer.Argument(..., help="capture folder"),
         raise typer.Exit(2)
     typer.echo(f"{capture}: {v.verdict}: {v.reason}", err=json_out is None)
     raise typer.Exit(0 if v.verdict == "pass" else 1)
+
+
+def _inspect_folder(folder, model, zones, json_out, workers, scheduler, given):
+    from . import batch
+
+    for opt, val in given.items():
+        if val is not None:
+            _fail(f"{folder}: {opt}: applies to one capture, not to a folder of captures")
+    if json_out is not None and json_out.suffix == ".json":
+        _fail(f"{json_out}: --json: for a folder of captures, give a folder for the verdicts")
+    paths = _guard(batch.capture_folders, folder)
+
+    def progress(done, total):
+        typer.echo(f"inspected {done}/{total}", err=True)
+
+    results = []
+    for path, v in _guard(lambda: list(batch.inspect_many(paths, model=model, zones=zones, workers=workers,
+                                                           scheduler=scheduler, progress=progress))):
+        results.append((path, v))
+        typer.echo(f"{path}: {v.verdict}: {v.reason}")
+    if json_out is not None:
+        written = batch.write_verdicts(results, json_out)
+        typer.echo(f"{len(written)} verdicts -> {json_out}", err=True)
+    raise typer.Exit(batch.worst_exit_status(v for _, v in results))
 
 
 @app.command()

@@ -9,7 +9,9 @@ for synthetic captures, the ground truth. The JSON side is validated by pydantic
 from __future__ import annotations
 
 import dataclasses
-from typing import Annotated, Literal, Optional, Union
+import datetime
+from pathlib import PurePosixPath, PureWindowsPath
+from typing import Annotated, Any, Literal, Optional, Union
 
 import numpy as np
 from pydantic import Field, field_validator, model_validator
@@ -29,6 +31,8 @@ __all__ = [
     "GrayPattern",
     "UniformPattern",
     "Pattern",
+    "Part",
+    "Reference",
     "CaptureMeta",
     "Truth",
     "Capture",
@@ -212,8 +216,48 @@ class UniformPattern(StrictModel):
 Pattern = Annotated[Union[PhasePattern, GrayPattern, UniformPattern], Field(discriminator="type")]
 
 
+class Part(StrictModel):
+    """The part seen: its ``id`` (a serial) and ``mask``, an 8-bit grey PNG of the camera's
+    size in the capture folder, nonzero where the part is (capture-format.md)."""
+
+    id: Optional[str] = None
+    mask: Optional[str] = None
+
+    @field_validator("mask")
+    @classmethod
+    def _mask_in_folder(cls, name):
+        if name is None:
+            return None
+        posix, win = PurePosixPath(name), PureWindowsPath(name)
+        if not name or posix.is_absolute() or win.is_absolute() or ".." in posix.parts or ".." in win.parts:
+            raise ValueError(f"{name!r}: must name a file in the capture folder (a relative path, no '..')")
+        if posix.suffix.lower() != ".png":
+            raise ValueError(f"{name!r}: must be a PNG file (8-bit grey)")
+        return name
+
+
+class Reference(StrictModel):
+    """A camera ``pixel`` [u, v] known to see the screen point ``screen_xy`` [x, y] (screen px)."""
+
+    pixel: tuple[Finite, Finite]
+    screen_xy: tuple[Finite, Finite]
+
+
+def _iso8601(text: str) -> str:
+    try:
+        datetime.datetime.fromisoformat(text)
+    except ValueError:
+        raise ValueError(f"{text!r} is not an ISO 8601 date and time (e.g. 2026-12-15T10:00:00+01:00)") from None
+    return text
+
+
 class CaptureMeta(StrictModel):
-    """The content of ``capture.json``."""
+    """The content of ``capture.json``.
+
+    ``part``, ``captured_at`` (ISO 8601, kept as written), ``station``, ``user`` (any JSON
+    object) and ``description`` are traceability: carried unchanged into every verdict's
+    provenance. ``reference`` makes a relative decode absolute.
+    """
 
     format: Literal["defectkit.capture/1"]
     frames: Union[str, list[str]] = "frames.tif"
@@ -223,8 +267,17 @@ class CaptureMeta(StrictModel):
     prior: Optional[Annotated[Union[PlanePrior, PointPrior], Field(discriminator="type")]] = None
     sequence: list[Pattern]
     pose: Optional[Pose] = None
+    part: Optional[Part] = None
+    captured_at: Optional[str] = None
     station: Optional[str] = None
+    user: Optional[dict[str, Any]] = None
+    reference: Optional[Reference] = None
     description: Optional[str] = None
+
+    @field_validator("captured_at")
+    @classmethod
+    def _captured_at_iso(cls, text):
+        return None if text is None else _iso8601(text)
 
     @field_validator("sequence")
     @classmethod
@@ -241,6 +294,15 @@ class CaptureMeta(StrictModel):
         if self.camera.radiometry and self.camera.radiometry.saturation_dn:
             if self.camera.radiometry.saturation_dn > 2 ** self.bit_depth - 1:
                 raise ValueError("camera.radiometry.saturation_dn: above the bit depth's full scale")
+        if self.reference is not None:
+            (u, v), (x, y) = self.reference.pixel, self.reference.screen_xy
+            W, H = self.camera.size
+            if not (-0.5 <= u <= W - 0.5 and -0.5 <= v <= H - 0.5):
+                raise ValueError(f"reference.pixel: ({u:g}, {v:g}) lies outside the {W} x {H} image (camera.size)")
+            SW, SH = self.screen.size_px
+            if not (-0.5 <= x <= SW - 0.5 and -0.5 <= y <= SH - 0.5):
+                raise ValueError(f"reference.screen_xy: ({x:g}, {y:g}) lies outside the {SW} x {SH} px screen "
+                                 "(screen.size_px)")
         return self
 
 
@@ -286,12 +348,16 @@ class Capture:
         Ground truth, for synthetic captures.
     path : str or None
         The folder it was read from, for messages and provenance.
+    part_mask : (H, W) bool array or None
+        The part's pixels (``part.mask`` of capture.json, read by
+        :func:`defectkit.read_capture`); ``write_capture`` writes it back as a PNG.
     """
 
     frames: np.ndarray
     meta: CaptureMeta
     truth: Optional[Truth] = None
     path: Optional[str] = None
+    part_mask: Optional[np.ndarray] = None
 
     def __post_init__(self):
         src = self.path or "capture"
@@ -318,6 +384,16 @@ class Capture:
             if int(f.max(initial=0)) > top:
                 raise CaptureError(src, "bit_depth",
                                    f"is {self.meta.bit_depth} but frames hold values above {top}")
+        if self.part_mask is not None:
+            m = np.asarray(self.part_mask)
+            if m.shape != (h, w):
+                size = f"{m.shape[1]} x {m.shape[0]}" if m.ndim == 2 else f"shape {m.shape}"
+                raise CaptureError(src, "part.mask", f"a {size} mask for a {w} x {h} camera (camera.size)")
+            m = np.ascontiguousarray(m != 0)
+            if not m.any():
+                raise CaptureError(src, "part.mask", "marks no pixel (all zero)")
+            m.flags.writeable = False
+            object.__setattr__(self, "part_mask", m)
 
     # Convenience views; the JSON blocks stay the single source of truth.
     @property

@@ -7,6 +7,7 @@ same layout and refuses to overwrite an existing capture unless told to.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -18,7 +19,7 @@ import tifffile
 
 from ._errors import CaptureError, InputError
 from ._validation import field_path, read_document
-from .capture import FORMAT, Capture, CaptureMeta, Truth
+from .capture import FORMAT, Capture, CaptureMeta, Part, Truth
 
 __all__ = ["read_capture", "write_capture", "read_capture_meta"]
 
@@ -145,6 +146,30 @@ def _read_truth(folder: Path, shape: tuple[int, int]) -> Truth | None:
     )
 
 
+def _read_part_mask(folder: Path, json_path: Path, meta: CaptureMeta) -> np.ndarray | None:
+    """``part.mask`` of capture.json: an 8-bit grey PNG of the camera's size, nonzero on the part."""
+    if meta.part is None or meta.part.mask is None:
+        return None
+    src, name = str(json_path), meta.part.mask
+    path = folder / name
+    if not path.is_file():
+        raise CaptureError(src, "part.mask", f"{name}: no such file in the capture folder")
+    arr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if arr is None:
+        raise CaptureError(src, "part.mask", f"{name}: cannot be read as a PNG")
+    if arr.ndim != 2:
+        raise CaptureError(src, "part.mask", f"{name}: must be an 8-bit grey PNG, got {arr.shape[2]} channels")
+    if arr.dtype != np.uint8:
+        raise CaptureError(src, "part.mask", f"{name}: must be an 8-bit grey PNG, got {arr.dtype.itemsize * 8}-bit")
+    W, H = meta.camera.size
+    if arr.shape != (H, W):
+        raise CaptureError(src, "part.mask", f"{name}: is {arr.shape[1]} x {arr.shape[0]} px but the camera is "
+                                             f"{W} x {H} (camera.size)")
+    if not arr.any():
+        raise CaptureError(src, "part.mask", f"{name}: marks no pixel (all zero)")
+    return arr != 0
+
+
 def read_capture(path) -> Capture:
     """Read a capture folder.
 
@@ -157,36 +182,42 @@ def read_capture(path) -> Capture:
     -------
     Capture
         Frames ``(F, H, W)`` as stored (uint8 or uint16), the validated metadata, and the
-        ground truth when ``truth.npz`` is present.
+        ground truth when ``truth.npz`` is present, and the part mask ``(H, W)`` bool
+        when capture.json names one (``part.mask``).
 
     Raises
     ------
     CaptureError
         With the file and field: a missing or truncated file, invalid JSON, a frame count
-        that differs from the sequence, a frame size that differs from ``camera.size``.
+        that differs from the sequence, a frame size that differs from ``camera.size``, a
+        part mask that is missing, of another size or not 8-bit grey.
     """
     folder, json_path = _capture_paths(path)
     if not folder.exists():
         raise CaptureError(str(folder), "", "no such capture folder")
     meta = read_capture_meta(json_path)
     frames = _read_frames(folder, meta)
+    mask = _read_part_mask(folder, json_path, meta)
     # Capture.__post_init__ checks count, size and bit depth; name capture.json there.
-    capture = Capture(frames=frames, meta=meta, truth=None, path=str(json_path))
+    capture = Capture(frames=frames, meta=meta, truth=None, path=str(json_path), part_mask=mask)
     truth = _read_truth(folder, capture.shape)
     if truth is not None:
-        capture = Capture(frames=frames, meta=meta, truth=truth, path=str(json_path))
+        capture = dataclasses.replace(capture, truth=truth)
     return capture
 
 
 def write_capture(path, capture: Capture, *, overwrite: bool = False) -> Path:
-    """Write ``capture`` as a capture folder (``capture.json``, ``frames.tif``, truth files).
+    """Write ``capture`` as a capture folder (``capture.json``, ``frames.tif``, the part
+    mask PNG, truth files).
 
     Parameters
     ----------
     path : str or path-like
         The folder to create.
     capture : Capture
-        What to write; ``capture.meta.frames`` is written as one multi-page ``frames.tif``.
+        What to write; ``capture.meta.frames`` is written as one multi-page ``frames.tif``;
+        ``capture.part_mask``, when set, as the 8-bit PNG ``part.mask`` names (by default
+        ``part_mask.png``: 255 on the part, 0 elsewhere).
     overwrite : bool
         Without it an existing ``capture.json`` in ``path`` is never replaced.
 
@@ -198,8 +229,22 @@ def write_capture(path, capture: Capture, *, overwrite: bool = False) -> Path:
     folder = Path(path)
     if (folder / "capture.json").exists() and not overwrite:
         raise CaptureError(str(folder / "capture.json"), "", "exists already; refusing to overwrite it")
-    folder.mkdir(parents=True, exist_ok=True)
     meta = capture.meta.model_copy(update={"frames": "frames.tif"})
+    part = meta.part
+    if capture.part_mask is not None:
+        name = part.mask if part is not None and part.mask is not None else "part_mask.png"
+        part = Part(id=None if part is None else part.id, mask=name)
+        meta = meta.model_copy(update={"part": part})
+    elif part is not None and part.mask is not None:
+        # Never write a capture.json naming a mask the folder does not hold.
+        raise CaptureError(capture.path or "capture", "part.mask",
+                           f"names {part.mask} but the capture holds no part mask array (Capture(part_mask=...))")
+    folder.mkdir(parents=True, exist_ok=True)
+    if capture.part_mask is not None:
+        png = folder / part.mask
+        png.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(png), np.where(capture.part_mask, 255, 0).astype(np.uint8)):
+            raise CaptureError(str(png), "", "cannot be written")
     tmp = folder / ".frames.tif.part"
     tifffile.imwrite(tmp, np.ascontiguousarray(capture.frames), photometric="minisblack")
     os.replace(tmp, folder / "frames.tif")

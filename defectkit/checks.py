@@ -14,10 +14,12 @@ import numpy as np
 from scipy import ndimage
 
 from ._errors import CannotJudge, InputError
-from .geometry import intersect_plane, part_frame, project_points, sight_rays
+from .geometry import camera_to_screen, intersect_plane, part_frame, project_points, sight_rays
 
-__all__ = ["SCALE_MARGIN", "MAX_PRIOR_DEVIATION_DEG", "check_camera", "prior_footprint_mm", "check_scale",
-           "check_frames", "part_mask", "check_decoded", "check_normals", "motion_px"]
+__all__ = ["SCALE_MARGIN", "MAX_PRIOR_DEVIATION_DEG", "MAX_FIELD_OF_VIEW_DEG", "MAX_SPREAD_FACTOR",
+           "check_camera", "prior_footprint_mm", "check_scale", "check_frames", "part_mask", "check_decoded",
+           "check_normals", "motion_px", "frame_health", "decoded_health", "predicted_screen_xy",
+           "check_screen_region"]
 
 #: How far (as a factor) a capture's pixel footprint may lie outside the range a model
 #: was fitted on: tiles and filter widths are counted in pixels, so a model at another
@@ -28,6 +30,20 @@ SCALE_MARGIN = 1.5
 #: consistent setup gives: parts are near their prior (capture-format.md), so a larger
 #: one means the stated screen pose, pitch or prior is wrong.
 MAX_PRIOR_DEVIATION_DEG = 20.0
+
+#: Widest field of view (degrees, across the sensor's larger side) a pinhole ``K`` may
+#: give: beyond it the focal length is almost surely in mm, not pixels.
+MAX_FIELD_OF_VIEW_DEG = 150.0
+
+#: Largest factor between the spread of the decoded screen points over the part and the
+#: spread the stated screen pose and pitch predict for a part on its prior plane. A curved
+#: part changes the spread (a convex R = 300 mm part 250 mm from the screen: x2.7; the
+#: concave SOFAST facet: x0.64); a pitch in the wrong unit changes it by 10 to 1000.
+MAX_SPREAD_FACTOR = 8.0
+
+#: Share of the part's lit pixels that may decode beyond the stated screen (noise at its
+#: edges); a screen shows nothing beyond its size, so more means ``screen.size_px`` is wrong.
+MAX_OFF_SCREEN_SHARE = 0.01
 
 
 def check_camera(capture) -> None:
@@ -47,6 +63,11 @@ def check_camera(capture) -> None:
     if not 0.5 <= aspect <= 2.0:
         raise InputError(src, "camera.K", f"focal lengths fx {K[0, 0]:g} and fy {K[1, 1]:g} px differ by more "
                                           "than a factor of 2")
+    fov = float(np.degrees(2 * np.arctan(0.5 * max(W / K[0, 0], H / K[1, 1]))))
+    if fov > MAX_FIELD_OF_VIEW_DEG:
+        raise InputError(src, "camera.K", f"focal lengths fx {K[0, 0]:g}, fy {K[1, 1]:g} px give a {fov:.0f}° field "
+                                          f"of view on the {W} x {H} sensor: K holds focal lengths in pixels "
+                                          "(focal length in mm / pixel pitch in mm)")
     if capture.prior is None:
         raise InputError(src, "prior", "missing: normals need a prior (plane or point)")
 
@@ -124,28 +145,35 @@ def motion_px(capture) -> float:
     return worst
 
 
-def check_frames(capture) -> None:
-    """Exposure and motion, from the frames alone (before decoding)."""
-    clipped = np.mean(capture.frames.max(axis=0) >= capture.saturation_dn)
+def check_frames(capture, part=None) -> None:
+    """Exposure and motion, from the frames alone (before decoding).
+
+    The over-exposed share counts the part's pixels when ``part`` (an (H, W) bool mask) is
+    known, else the field's; motion is one global shift, measured over the field.
+    """
+    peak = capture.frames.max(axis=0) >= capture.saturation_dn
+    clipped = np.mean(peak if part is None else peak[part])
     if clipped > 0.5:
-        raise CannotJudge("health", f"over-exposed: {100 * clipped:.0f} % of pixels clip")
+        where = "pixels" if part is None else "the part's pixels"
+        raise CannotJudge("health", f"over-exposed: {100 * clipped:.0f} % of {where} clip")
     shift = motion_px(capture)
     if shift > 0.5:
         raise CannotJudge("health", f"motion between frames: the periods' mean images are {shift:.1f} px apart")
 
 
-def part_mask(decoded, given=None, *, source: str = "part_mask") -> tuple[np.ndarray, str]:
+def part_mask(decoded, given=None, *, source: str = "part_mask", kind: str = "option") -> tuple[np.ndarray, str]:
     """The pixels that belong to the part, and where that came from.
 
-    ``given`` (an (H, W) array, nonzero on the part) wins; otherwise the part is what
-    decodes, with its interior holes filled: a scratch or pore that scatters the light
-    inside the part is part of it, judged as evidence (interfaces.md).
+    ``given`` (an (H, W) array, nonzero on the part; ``kind`` says whence: ``option`` or
+    ``capture``) wins; otherwise the part is what decodes, with its interior holes filled:
+    a scratch or pore that scatters the light inside the part is part of it, judged as
+    evidence (interfaces.md).
     """
     if given is not None:
         m = np.asarray(given)
         if m.shape != decoded.valid.shape:
             raise InputError(source, "", f"a {m.shape[::-1]} mask for a {decoded.valid.shape[::-1]} camera")
-        return m.astype(bool), "option"
+        return m.astype(bool), kind
     return ndimage.binary_fill_holes(np.asarray(decoded.valid, bool)), "automatic"
 
 
@@ -187,3 +215,135 @@ def check_normals(normals, *, max_deviation_deg: float = MAX_PRIOR_DEVIATION_DEG
     if not np.isfinite(normals.final_change_mm) or normals.final_change_mm > 1e-2:
         raise CannotJudge("geometry", f"the normal refinement did not converge (last height change "
                                       f"{normals.final_change_mm:.3g} mm): check the screen pose, pitch and prior")
+
+
+def _finest_groups(capture):
+    """Per axis, the frame indices and shifts of the finest phase period (or None)."""
+    groups = {}
+    for i, e in enumerate(capture.sequence):
+        if e.type == "phase":
+            groups.setdefault((e.axis, e.period_px), []).append((i, e.shift_rad))
+    out = {}
+    for axis in ("x", "y"):
+        periods = [p for (a, p) in groups if a == axis]
+        out[axis] = groups[(axis, min(periods))] if periods else None
+    return out
+
+
+def _median(a) -> float | None:
+    a = np.asarray(a, np.float64)
+    a = a[np.isfinite(a)]
+    return round(float(np.median(a)), 4) if a.size else None
+
+
+def frame_health(capture, part) -> dict:
+    """Health figures over the part's pixels from the frames alone, before decoding.
+
+    ``modulation_median``: per axis (x, y), the median over the part of the finest phase
+    period's fringe amplitude over its black-corrected offset (B/A), fitted per pixel as
+    the decoder does (linear response), so a check that refuses before decoding (the
+    model's scale) still reports the part's health. ``over_exposed``: the part's share of
+    pixels that clip in some frame. ``part_px``: the pixels counted.
+    """
+    from .decoding import fit_phase
+
+    rad = capture.meta.camera.radiometry
+    black = float(rad.black_dn) if rad is not None else 0.0
+    part = np.asarray(part, bool)
+    samples = capture.frames[:, part]
+    mod = []
+    for axis, group in _finest_groups(capture).items():
+        if group is None or len(group) < 3:
+            mod.append(None)
+            continue
+        idx, shifts = zip(*group)
+        try:
+            fit = fit_phase(samples[list(idx)], np.array(shifts), clip_hi=capture.saturation_dn, need_rss=False)
+        except ValueError:      # shifts the decoder refuses too: it says why
+            mod.append(None)
+            continue
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ba = fit.amplitude / (fit.offset - black)
+        mod.append(_median(np.where(fit.offset - black > 0, ba, np.nan)))
+    clipped = float(np.mean(samples.max(axis=0) >= capture.saturation_dn)) if samples.size else 0.0
+    return {"source": "frames", "part_px": int(part.sum()), "modulation_median": mod,
+            "over_exposed": round(clipped, 5)}
+
+
+def decoded_health(decoded, part) -> dict:
+    """Health figures over the part's pixels from the decode: B/A per axis (median of the
+    decode's ``modulation`` over the part's lit pixels), the decoded share, and the share
+    of each reason code (interfaces.md) among the part's pixels."""
+    part = np.asarray(part, bool)
+    reason = decoded.reason[part]
+    lit = reason != 1
+    mod = decoded.modulation[part][lit]
+    counts = np.bincount(reason, minlength=8)
+    return {"source": "decode", "part_px": int(part.sum()),
+            "modulation_median": [_median(mod[:, 0]), _median(mod[:, 1])],
+            "decoded": round(float(np.mean(decoded.valid[part])), 5) if part.any() else None,
+            "reasons": {int(k): round(float(c / max(part.sum(), 1)), 5) for k, c in enumerate(counts) if c and k}}
+
+
+def predicted_screen_xy(capture, pixels) -> np.ndarray:
+    """Screen px (N, 2) each camera pixel (N, 2) would see by reflection off the prior
+    plane, through the stated screen pose and pitch (NaN where the ray misses)."""
+    frame = part_frame(capture.prior, capture.camera)
+    d = sight_rays(capture.camera, np.asarray(pixels, np.float64))
+    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    X = intersect_plane(d, frame.origin, frame.normal)
+    n = frame.normal
+    r = d - 2 * (d @ n)[:, None] * n
+    scr = capture.screen
+    sn = scr.R_array[:, 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = ((scr.t_array - X) @ sn) / (r @ sn)
+    s = np.where(s > 0, s, np.nan)
+    return camera_to_screen(scr, X + s[:, None] * r)
+
+
+def check_screen_region(capture, decoded, part=None) -> None:
+    """The decoded screen region must fit the stated screen's size and pose.
+
+    Two setup mistakes no other check names:
+
+    - **the screen's size** (``screen.size_px``): a screen shows nothing beyond its size,
+      so more than :data:`MAX_OFF_SCREEN_SHARE` of the lit pixels (of the part, when
+      given) decoding beyond it (reason 5) means the stated size is wrong; such pixels do
+      not decode, so without this check they would quietly leave the part unjudged;
+    - **the screen's pitch and pose** (``screen.pitch_mm``, ``screen.R``, ``screen.t``):
+      the spread (10th to 90th percentile) of the decoded screen points over the part must
+      lie within :data:`MAX_SPREAD_FACTOR` of the spread predicted by reflecting each
+      pixel's sight ray off the prior plane onto the stated screen.
+    """
+    reason = decoded.reason if part is None else np.where(part, decoded.reason, 1)
+    lit = (reason != 1) & (reason != 2)
+    n_lit = int(lit.sum())
+    off = int((lit & (reason == 5)).sum())
+    if n_lit and off > max(10, MAX_OFF_SCREEN_SHARE * n_lit):
+        SW, SH = capture.screen.size_px
+        raise CannotJudge("geometry", f"{100 * off / n_lit:.0f} % of the {'part' if part is not None else 'field'}'s "
+                                      f"lit pixels decode to screen points beyond the stated {SW} x {SH} px screen: "
+                                      "check screen.size_px")
+    use = decoded.valid if part is None else decoded.valid & part
+    if use.sum() < 50 or capture.prior is None:
+        return
+    v, u = np.nonzero(use)
+    pred = predicted_screen_xy(capture, np.stack([u, v], axis=-1))
+    got = decoded.screen_xy[use]
+    ok = np.isfinite(pred).all(axis=1)
+    if ok.mean() < 0.5:
+        raise CannotJudge("geometry", "sight rays reflected off the prior plane miss the stated screen plane: check "
+                                      "screen.R and screen.t (and the prior)")
+    pred, got = pred[ok], got[ok]
+    spread = lambda a: np.percentile(a, 90, axis=0) - np.percentile(a, 10, axis=0)  # noqa: E731
+    sp_got, sp_pred = spread(got), spread(pred)
+    for j, axis in enumerate("xy"):
+        if sp_got[j] < 1.0 and sp_pred[j] < 1.0:
+            continue      # both under a screen pixel: nothing to compare
+        f = (sp_got[j] + 1e-9) / (sp_pred[j] + 1e-9)
+        if not (1 / MAX_SPREAD_FACTOR <= f <= MAX_SPREAD_FACTOR):
+            raise CannotJudge("geometry", f"the decoded screen points spread {f:.3g} times as far along {axis} as the "
+                                          f"stated screen pose and pitch predict ({sp_got[j]:.3g} vs {sp_pred[j]:.3g} "
+                                          "screen px): check screen.pitch_mm (mm per screen pixel), screen.R and "
+                                          "screen.t")

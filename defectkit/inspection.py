@@ -24,14 +24,14 @@ import cv2
 import numpy as np
 
 from . import checks, measure
-from ._errors import CannotJudge, DefectkitError
+from ._errors import CannotJudge, DefectkitError, InputError
 from ._version import __version__
 from .classifiers import default_model_dir, load
 from .decoding import decode
 from .features import feature_maps, tile_features
 from .geometry import INLINE_BLOCK_MM, normals_from_decoded
 from .io import read_capture
-from .zones import default_zones, judge_defect, load_zones, min_judged_fraction, rasterize_zones
+from .zones import default_zones, judge_defect, load_zones, min_judged_fraction, rasterize_zones, zones_sha256
 
 __all__ = ["Verdict", "inspect", "InspectionTimeout", "verdict_json", "capture_sha256"]
 
@@ -99,7 +99,16 @@ class _Clock:
 def capture_sha256(capture) -> str:
     h = hashlib.sha256(capture.meta.model_dump_json().encode())
     h.update(np.ascontiguousarray(capture.frames).tobytes())
+    if capture.part_mask is not None:
+        h.update(np.packbits(capture.part_mask).tobytes())
     return h.hexdigest()
+
+
+def _traceability(meta) -> dict:
+    """capture.json's part id, time, station, user and description, unchanged (only those given)."""
+    out = {"station": meta.station, "part_id": None if meta.part is None else meta.part.id,
+           "captured_at": meta.captured_at, "user": meta.user, "description": meta.description}
+    return {k: v for k, v in out.items() if v is not None}
 
 
 def _read_part_mask(part_mask):
@@ -180,25 +189,46 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     else:
         run["path"] = capture.path or ""
     prov["capture_sha256"] = capture_sha256(capture)
-    if capture.meta.station:
-        prov["station"] = capture.meta.station
+    prov.update(_traceability(capture.meta))
     mdl = model if hasattr(model, "score") else load(model if model is not None else default_model_dir())
     run["model"] = {"name": mdl.card.name, "sha256": mdl.sha256}
     run["threshold"] = threshold = float(mdl.card.threshold)
-    zf = default_zones() if zones is None else (zones if hasattr(zones, "zones") else load_zones(zones))
+    # zones_sha256: of the file's bytes, of an in-memory document's canonical JSON, None
+    # for the default zone (provenance "zones" says which).
+    if zones is None:
+        zf, prov["zones"], prov["zones_sha256"], zsrc = default_zones(), "default", None, "zones"
+    elif hasattr(zones, "zones"):
+        zf, prov["zones"], prov["zones_sha256"], zsrc = zones, "in memory", zones_sha256(zones), "zones"
+    else:
+        zf, prov["zones"], zsrc = load_zones(zones), str(zones), str(zones)
+        prov["zones_sha256"] = zones_sha256(zf, zones)
     given_mask, mask_source = _read_part_mask(part_mask)
+    mask_kind = "option"
+    if capture.part_mask is None and capture.meta.part is not None and capture.meta.part.mask is not None:
+        raise InputError(run["path"] or "capture", "part.mask",
+                         f"names {capture.meta.part.mask} but the capture holds no part mask (Capture(part_mask=...))")
+    if given_mask is None and capture.part_mask is not None:
+        given_mask, mask_source, mask_kind = capture.part_mask, "part.mask", "capture"
+    prov["part_mask"] = "automatic" if given_mask is None else mask_kind
     clock.lap("read")
 
     checks.check_camera(capture)
+    zlab, zlist = rasterize_zones(zf, capture, source=zsrc)
     footprint = checks.prior_footprint_mm(capture)
     prov["pixel_footprint_mm"] = round(footprint, 6)
+    if given_mask is not None and np.shape(given_mask) == capture.shape:
+        # The part is known before decoding: its health is reported even when a check
+        # below refuses (the model's scale) before the decode would measure it.
+        prov["health"] = checks.frame_health(capture, np.asarray(given_mask, bool))
     checks.check_scale(mdl.card, footprint)
-    checks.check_frames(capture)
+    checks.check_frames(capture, None if "health" not in prov else np.asarray(given_mask, bool))
     clock.lap("checks")
 
     dec = decode(capture)
     clock.lap("decode")
-    part, prov["part_mask"] = checks.part_mask(dec, given_mask, source=mask_source)
+    part, prov["part_mask"] = checks.part_mask(dec, given_mask, source=mask_source, kind=mask_kind)
+    prov["health"] = checks.decoded_health(dec, part)
+    checks.check_screen_region(capture, dec, part if given_mask is not None else None)
     checks.check_decoded(dec, part)
     clock.lap("decode_checks")
 
@@ -228,7 +258,6 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     tile_score = np.nan_to_num(score, nan=-np.inf)
     regions = measure.defect_regions(threshold, tf, tile_score, cls, fm, nf, area)
     regions += measure.scatter_regions(part & judged, nf, area)
-    zlab, zlist = rasterize_zones(zf, capture)
     curv_key = next((k for k in fm.raw if k.startswith("curv_s")), None)
     curv = fm.raw.get(curv_key)
     defects = []

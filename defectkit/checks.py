@@ -1,8 +1,9 @@
 """Checks that a capture can be judged, each before the stage it protects.
 
 Inspection runs them in the order of the chain, cheapest first: the capture (camera
-intrinsics, the model's scale range, exposure, motion) before anything is decoded; the
-decode (signal, focus, coverage over the part) before normals; the normals (consistent
+intrinsics, the model's scale range, exposure over the part, motion) before anything is
+decoded; the decode (the screen region against the stated screen's size, pitch and pose;
+signal, focus, coverage over the part) before normals; the normals (consistent
 with the stated screen pose, pitch and prior) before features. Each failure raises
 :class:`~defectkit._errors.CannotJudge` with a one-line cause and its category, so a part
 that cannot be judged answers ``error`` — never ``pass``.

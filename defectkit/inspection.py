@@ -3,7 +3,8 @@
 This module orchestrates and nothing more; one inspection passes each stage once, in the
 order of the chain:
 
-read -> capture checks (K, scale, exposure, motion) -> decode -> decode checks (over the
+read -> capture checks (K, zones inside the image, scale, exposure over the part, motion)
+-> decode -> decode checks (the screen region's size and spread, signal and focus over the
 part) -> normals -> geometry checks -> features (only the families the model's spec names)
 -> classify (ONNX tile scores) -> measure (defect regions, depths) -> zones -> verdict,
 
@@ -150,8 +151,13 @@ def inspect(capture, *, model=None, zones=None, part_mask=None, deadline_ms: flo
     zones : ZonesFile, path or None
         Aesthetic zones; without them the field is one class-A zone tolerating no defect.
     part_mask : (H, W) bool array or path to a PNG, optional
-        The part's pixels (nonzero on the part). Without it the part is what decodes, with
-        its interior holes filled.
+        The part's pixels (nonzero on the part); it wins over the capture's own
+        ``part.mask`` (``Capture.part_mask``). Without either the part is what decodes,
+        with its interior holes filled. ``provenance.part_mask`` says which: ``option``,
+        ``capture`` or ``automatic``. Health (``provenance.health``), coverage and
+        ``judged_fraction`` count the part's pixels only; where the part is known before
+        decoding, its health is measured from the frames first, so a refusal before the
+        decode (the model's scale) still reports it, and the decode's figures replace it.
     deadline_ms : float, optional
         Give ``error: timeout`` rather than a late answer.
 

@@ -30,7 +30,9 @@ __all__ = ["FEATURES_VERSION", "FAMILIES", "FeatureSpec", "FeatureMaps", "TileFe
            "tile_features", "extract", "robust_z"]
 
 #: Bumped whenever a feature's definition changes; models record it and refuse others.
-FEATURES_VERSION = 1
+#: 2: curvature through the true inverse footprint Jacobian (1 used its transpose), the
+#: AR fit's subsample seeded, normals refined on 0.5 mm blocks, ragged border tiles.
+FEATURES_VERSION = 2
 FAMILIES = ("inclination", "curvature", "ar", "lbp", "glcm", "reflectance")
 
 
@@ -42,7 +44,7 @@ class FeatureSpec(StrictModel):
     shipped model (``models/default``) records exactly these values.
     """
 
-    version: Literal[1] = FEATURES_VERSION
+    version: Literal[2] = FEATURES_VERSION
     tile_px: int = Field(16, ge=4, le=1024)
     families: tuple[Literal["inclination", "curvature", "ar", "lbp", "glcm", "reflectance"], ...] = FAMILIES
     scales_mm: tuple[float, ...] = (0.0, 0.5, 1.2)

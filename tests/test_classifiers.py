@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 import defectkit
 from defectkit.classifiers import EuclideanDistance, OneClassHomogeneity, RBFDistance, TrimmedDistance, load
 from defectkit.cli import app
+from defectkit.features import FEATURES_VERSION
 
 
 @parametrize_with_checks([OneClassHomogeneity(), RBFDistance(), TrimmedDistance(), EuclideanDistance()])
@@ -226,7 +227,7 @@ def test_card_with_foreign_feature_spec_is_refused(tmp_path):
     (d / "model.json").write_text(json.dumps(card))
     with pytest.raises(defectkit.InputError, match="features_version"):
         load(d)
-    card["features_version"] = 1
+    card["features_version"] = FEATURES_VERSION
     card["feature_spec"]["wavelet_levels"] = 3
     (d / "model.json").write_text(json.dumps(card))
     with pytest.raises(defectkit.InputError, match="feature_spec"):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import time
 from pathlib import Path
 
@@ -23,9 +24,8 @@ from sklearn.model_selection import GridSearchCV, GroupKFold
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 from sklearn.svm import SVC, OneClassSVM
-from tqdm import tqdm
-
 from defectkit._errors import InputError
+from defectkit._progress import progress as _progress
 from defectkit.decoding import decode
 from defectkit.features import FeatureSpec, RobustZScaler, extract
 from defectkit.checks import prior_footprint_mm
@@ -94,7 +94,7 @@ def dataset_tiles(dataset, spec, *, progress=None):
     d, rows, sha = _manifest(dataset)
     Xs, types, cap_ids, vf, footprints = [], [], [], [], []
     names = None
-    for r in tqdm(rows, desc="features", unit="capture", disable=None if progress is None else not progress):
+    for r in _progress(rows, desc="features", unit="capture", enable=progress):
         cap = read_capture(d / r["path"])
         if cap.truth is None:
             raise InputError(str(d / r["path"]), "truth.npz", "missing: training needs labelled captures")
@@ -134,6 +134,62 @@ def _threshold_for(scores, is_good, caps, good_caps, false_call_rate):
     return float(np.quantile(np.array(per_part), 1 - false_call_rate, method="higher"))
 
 
+#: Least number of tiles of each class (good, and each defect type present) in the training
+#: share of the captures: the probability calibration cross-validates in three folds.
+MIN_TILES_PER_CLASS = 3
+
+
+def _check_classes(dataset, types, caps, *, held=None) -> None:
+    """One line saying which classes have too few captures, and how many more each needs
+    (scikit-learn's own complaints name folds and estimators, not what to synthesise)."""
+    src = str(Path(dataset) / "manifest.jsonl")
+    tiles, captures = {}, {}
+    for t, c in zip(types, caps):
+        tiles[str(t)] = tiles.get(str(t), 0) + 1
+        captures.setdefault(str(t), set()).add(int(c))
+    defects = sorted(k for k in tiles if k != "good")
+    if held is None:
+        if not defects:
+            raise InputError(src, "", f"no capture shows a defect ({len(captures.get('good', ()))} good only): "
+                                      f"training needs captures of each defect class it is to learn, for example "
+                                      f"{', '.join(_expected_types(dataset))}: at least 4 of each (a quarter is "
+                                      "held back); synthesise a dataset with defects (good_fraction below 1)")
+        if "good" not in tiles:
+            raise InputError(src, "", f"no good capture ({len(set(caps))} captures, all with defects): training "
+                                      "needs at least 4 good captures (a quarter is held back); synthesise with "
+                                      "good_fraction above 0")
+        return
+    train = ~held
+    t_tiles, t_caps = {}, {}
+    for t, c in zip(types[train], caps[train]):
+        t_tiles[str(t)] = t_tiles.get(str(t), 0) + 1
+        t_caps.setdefault(str(t), set()).add(int(c))
+    short = []
+    for k in ["good"] + defects:
+        n_t, n_c = t_tiles.get(k, 0), len(t_caps.get(k, ()))
+        if n_t < MIN_TILES_PER_CLASS or n_c < 2:
+            per_cap = tiles[k] / max(1, len(captures.get(k, ())))
+            more = max(1, math.ceil((MIN_TILES_PER_CLASS - n_t) / per_cap / 0.75), math.ceil((2 - n_c) / 0.75))
+            short.append(f"{k}: {len(captures.get(k, ()))} capture(s) in the dataset, {n_c} in the training "
+                         f"share with {n_t} tile(s), needs 2 captures and {MIN_TILES_PER_CLASS} tiles: add about "
+                         f"{more} capture(s) with {'no defect' if k == 'good' else 'a ' + k}")
+    if len(set(caps[train].tolist())) < 2:
+        short.append(f"the training share holds {len(set(caps[train].tolist()))} capture(s), cross-validation "
+                     "needs 2 or more: add captures")
+    if short:
+        raise InputError(src, "", "too few captures of some classes (a quarter of the captures is held back): "
+                                  + "; ".join(short))
+
+
+def _expected_types(dataset) -> list:
+    """The defect types the dataset's distribution draws from (all types if unknown)."""
+    try:
+        doc = json.loads((Path(dataset) / "distribution.json").read_text(encoding="utf-8"))
+        return [d["type"] for d in doc["defects"] if d.get("weight", 1) > 0] or ["dent"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return ["dent", "bump", "crater", "pore", "inclusion", "scratch", "sag"]
+
+
 def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int = 0, name: str = "model",
           progress=None, overwrite: bool = False, command: str = "") -> Path:
     """Train the supervised RBF-SVM (good vs each defect type) and export it as ONNX.
@@ -147,11 +203,11 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
     t0 = time.perf_counter()
     data = dataset_tiles(dataset, spec, progress=progress)
     X, types, caps = data["X"], data["types"], data["capture"]
+    _check_classes(dataset, types, caps)
     classes = ["good"] + sorted(set(types) - {"good"})
-    if len(classes) < 2:
-        raise InputError(str(dataset), "manifest.jsonl", "has no defective tiles to learn from")
     y = np.array([classes.index(t) for t in types])
     held = _split(caps, seed=seed)
+    _check_classes(dataset, types, caps, held=held)
     Xtr, ytr, gtr = X[~held], y[~held], caps[~held]
     n_groups = len(np.unique(gtr))
     grid = GridSearchCV(make_pipeline(StandardScaler(), SVC(kernel="rbf", class_weight="balanced")),
@@ -189,7 +245,7 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
 
 
 def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str = "teach-in",
-          overwrite: bool = False, command: str = "") -> Path:
+          overwrite: bool = False, command: str = "", progress=None) -> Path:
     """Fit a one-class reference model on a station's own good captures.
 
     The threshold is set by cross-fitting: each capture's tiles are scored by a model fitted
@@ -204,13 +260,20 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
         raise InputError("--false-call-rate", "", "must be between 0 and 1")
     paths = [Path(c) for c in captures]
     if len(paths) < 2:
-        raise InputError("captures", "", "teach-in needs at least two good captures")
+        raise InputError(", ".join(map(str, paths)) or "captures", "",
+                         f"teach-in needs at least 2 good captures, got {len(paths)}: add {2 - len(paths)} more "
+                         f"(and for a part-level false-call rate of {false_call_rate:g}, "
+                         f"{max(2, math.ceil(1 / false_call_rate) - 1)} in all)")
     spec = spec or FeatureSpec()
     Xs, names, footprints = [], None, []
-    for p in paths:
+    for p in _progress(paths, desc="teach", unit="capture", enable=progress):
         cap = read_capture(p)
         tf, _, nf = capture_tiles(cap, spec)
-        Xs.append(tf.X[tf.valid_fraction >= 0.5])
+        keep = tf.valid_fraction >= 0.5
+        if not keep.any():
+            raise InputError(str(p), "", "no tile of this capture is at least half valid: it cannot teach what a "
+                                         "good part looks like (check the capture with 'defectkit decode')")
+        Xs.append(tf.X[keep])
         names = tf.names
         footprints.append(prior_footprint_mm(cap))
     ref = OneClassHomogeneity(false_call_rate=false_call_rate)
@@ -242,7 +305,7 @@ def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:
     d, rows, sha = _manifest(dataset)
     img_scores, img_truth, pix_s, pix_t, lat = [], [], [], [], []
     per_type = {}
-    for r in tqdm(rows, desc="evaluate", unit="capture", disable=None if progress is None else not progress):
+    for r in _progress(rows, desc="evaluate", unit="capture", enable=progress):
         cap = read_capture(d / r["path"])
         t0 = time.perf_counter()
         tf, _, _ = capture_tiles(cap, spec)

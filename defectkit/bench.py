@@ -20,9 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy
-from tqdm import tqdm
-
 from ._errors import InputError
+from ._progress import progress as _progress
 
 __all__ = ["run_benchmarks", "BENCHMARKS", "Benchmark", "BenchReport"]
 
@@ -104,7 +103,7 @@ def run_benchmarks(out_md, *, quick: bool = False, scripts=None, only=None, time
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     sections, index, failed = [], [], []
     t_all = time.perf_counter()
-    for name in tqdm(names, desc="bench", unit="script", disable=None if progress is None else not progress):
+    for name in _progress(names, desc="bench", unit="script", enable=progress):
         b = BENCHMARKS[name]
         args = list(b.quick if quick else b.full) + (["--plots", "figures"] if b.plots else [])
         cmd = [sys.executable, str(folder / name), *args]

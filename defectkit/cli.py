@@ -58,8 +58,7 @@ def _guard(func, *args, **kwargs):
 # The slim inline install (requirements/inline.txt, README) leaves out what only offline
 # commands use. A command that needs a missing one says so in one line, with the pip
 # command that adds it, and exits 2 before doing any work.
-_DIST = {"matplotlib": "matplotlib", "sklearn": "scikit-learn", "skl2onnx": "skl2onnx", "onnx": "onnx",
-         "tqdm": "tqdm"}
+_DIST = {"matplotlib": "matplotlib", "sklearn": "scikit-learn", "skl2onnx": "skl2onnx", "onnx": "onnx"}
 
 
 def _pip_command(dists) -> str:
@@ -88,13 +87,24 @@ def _need(what: str, *modules: str) -> None:
               f"leaves it out): {_pip_command(dists)}")
 
 
+# `--out` means one kind of thing per command, and its help says which: a FILE with its
+# suffix checked before any work (decode, normals, reconstruct: .npz; calibrate: .json;
+# bench: .md), or a FOLDER where a command writes several files (synth, train, teach,
+# evaluate, demo, station apply).
 def _check_out(out: Path, *, suffix: str) -> None:
+    """``--out`` names a file: it ends in ``suffix``, is not a folder, and its folder exists."""
     if out.suffix != suffix:
         _fail(f"{out}: --out: must end in {suffix}")
     if out.exists() and out.is_dir():
         _fail(f"{out}: --out: is a folder")
     if not out.parent.exists():
         _fail(f"{out.parent}: --out: folder does not exist")
+
+
+def _check_out_dir(out: Path) -> None:
+    """``--out`` names a folder: it must not be an existing file."""
+    if out.exists() and not out.is_dir():
+        _fail(f"{out}: --out: is a file; this command writes a folder")
 
 
 def _save_npz(out: Path, arrays: dict) -> None:
@@ -107,7 +117,7 @@ def _save_npz(out: Path, arrays: dict) -> None:
 
 @app.command()
 def decode(capture: Path = typer.Argument(..., help="capture folder (capture-format.md)"),
-           out: Path = typer.Option(..., "--out", help="output .npz"),
+           out: Path = typer.Option(..., "--out", help="FILE.npz to write"),
            fuse: bool = typer.Option(True, help="inverse-variance fusion of all periods")):
     """Decode screen coordinates per camera pixel and write them as .npz."""
     from . import decoding, io
@@ -122,7 +132,7 @@ def decode(capture: Path = typer.Argument(..., help="capture folder (capture-for
 
 @app.command()
 def normals(capture: Path = typer.Argument(..., help="capture folder (capture-format.md)"),
-            out: Path = typer.Option(..., "--out", help="output .npz"),
+            out: Path = typer.Option(..., "--out", help="FILE.npz to write"),
             refine: bool = typer.Option(True, help="re-intersect sight rays with the integrated surface")):
     """Surface normals (camera frame, toward the camera) and surface points, as .npz."""
     from . import decoding, geometry, io
@@ -138,7 +148,7 @@ def normals(capture: Path = typer.Argument(..., help="capture folder (capture-fo
 
 @app.command()
 def reconstruct(capture: Path = typer.Argument(..., help="capture folder (capture-format.md)"),
-                out: Path = typer.Option(..., "--out", help="output .npz"),
+                out: Path = typer.Option(..., "--out", help="FILE.npz to write"),
                 method: str = typer.Option("dct", help="integrator: dct, fc, lsq or fem")):
     """Part-frame heights (mm) and surface points from a capture, as .npz."""
     from . import io
@@ -155,33 +165,56 @@ def reconstruct(capture: Path = typer.Argument(..., help="capture folder (captur
 
 
 @app.command()
-def synth(out: Path = typer.Option(..., "--out", help="dataset folder to create"),
-          n: int = typer.Option(..., "--n", help="number of captures"),
+def synth(out: Path = typer.Option(..., "--out", help="FOLDER to create: a dataset, or with --scene one capture"),
+          n: int = typer.Option(None, "--n", help="number of captures (a dataset; not with --scene)"),
           seed: int = typer.Option(0, "--seed", help="master seed: same seed, same bytes"),
-          config: Path = typer.Option(None, "--config", help="distribution file (JSON/YAML)"),
+          config: Path = typer.Option(None, "--config", help="distribution file (JSON/YAML, docs/distribution.md)"),
+          scene: Path = typer.Option(None, "--scene", help="render this one scene file (JSON/YAML, docs/scene.md) "
+                                                           "as one capture folder"),
           scheduler: str = typer.Option(None, "--scheduler", help="dask://HOST:PORT"),
           workers: int = typer.Option(None, "--workers", help="local processes (default: CPU count)"),
           print_config: bool = typer.Option(False, "--print-config", help="print the distribution and exit")):
-    """Synthesise a labelled dataset of captures (Mitsuba where the scene needs it)."""
+    """Synthesise a labelled dataset of captures, or (--scene) one capture of one scene."""
+    _check_out_dir(out)
+    if scene is not None:
+        given = [f for f, v in (("--n", n), ("--config", config), ("--scheduler", scheduler), ("--workers", workers))
+                 if v is not None] + (["--seed (the scene file has its own seed)"] if seed != 0 else [])
+        if given or print_config:
+            _fail(f"--scene: renders one scene; it takes no {', '.join(given) or '--print-config'}")
+        from .io import write_capture
+        from .synth import load_scene, render
+
+        if (out / "capture.json").exists():
+            _fail(f"{out / 'capture.json'}: exists already; choose another --out folder")
+        sc = _guard(load_scene, scene)
+        r = _guard(render, sc)
+        _guard(write_capture, out, r.capture)
+        (out / "scene.json").write_text(sc.model_dump_json(indent=1) + "\n", encoding="utf-8")
+        typer.echo(f"capture of {scene} ({r.renderer} renderer, {len(sc.defects)} defect(s), "
+                   f"{r.seconds:.1f} s) -> {out}")
+        return
     from .synth import dataset
 
     dist = _guard(dataset.load_distribution, config) if config is not None else dataset.default_distribution()
     if print_config:
         typer.echo(dist.model_dump_json(indent=2))
         return
+    if n is None:
+        _fail("--n: how many captures to synthesise (or --scene FILE for one scene)")
     folder = _guard(dataset.generate, out, n, seed=seed, dist=dist, workers=workers, scheduler=scheduler)
     typer.echo(f"{n} captures and manifest.jsonl -> {folder}")
 
 
 @app.command()
 def train(dataset: Path = typer.Argument(..., help="dataset folder written by 'defectkit synth'"),
-          out: Path = typer.Option(..., "--out", help="model directory to create"),
+          out: Path = typer.Option(..., "--out", help="model FOLDER to create (model.onnx, model.json)"),
           false_call_rate: float = typer.Option(0.02, "--false-call-rate", help="part-level false-call rate of the threshold"),
           name: str = typer.Option("model", "--name", help="model name in its card")):
     """Train the RBF-SVM classifier on a synthesised dataset; write model.onnx + model.json."""
     import sys
 
-    _need("train", "sklearn", "skl2onnx", "onnx", "tqdm")
+    _need("train", "sklearn", "skl2onnx", "onnx")
+    _check_out_dir(out)
     from .classifiers import training
 
     folder = _guard(training.train, dataset, out, false_call_rate=false_call_rate, name=name,
@@ -191,13 +224,17 @@ def train(dataset: Path = typer.Argument(..., help="dataset folder written by 'd
 
 @app.command()
 def teach(captures: list[Path] = typer.Argument(..., help="capture folders of good parts"),
-          out: Path = typer.Option(..., "--out", help="model directory to create"),
+          out: Path = typer.Option(..., "--out", help="model FOLDER to create (model.onnx, model.json)"),
           false_call_rate: float = typer.Option(..., "--false-call-rate", help="target false-call rate per part")):
     """Teach in a reference (one-class) model on a station's own good captures."""
+    import sys
+
     _need("teach", "sklearn", "skl2onnx", "onnx")
+    _check_out_dir(out)
     from .classifiers import training
 
-    folder = _guard(training.teach, captures, out, false_call_rate=false_call_rate)
+    folder = _guard(training.teach, captures, out, false_call_rate=false_call_rate,
+                    command=" ".join(["defectkit"] + sys.argv[1:]))
     typer.echo(f"teach-in model -> {folder}")
     resolvable = 1.0 / (len(captures) + 1)
     if resolvable > false_call_rate:
@@ -210,14 +247,16 @@ def teach(captures: list[Path] = typer.Argument(..., help="capture folders of go
 @app.command()
 def evaluate(dataset: Path = typer.Argument(..., help="labelled dataset folder"),
              model: Path = typer.Option(..., "--model", help="model directory"),
-             out: Path = typer.Option(None, "--out", help="folder for evaluation.json and plots")):
+             out: Path = typer.Option(None, "--out", help="FOLDER for evaluation.json and roc_pr.png "
+                                                          "(default: DATASET/evaluation)")):
     """Image- and pixel-level metrics of a model on a labelled dataset (JSON + PNG)."""
     import json
 
-    _need("evaluate", "sklearn", "tqdm", "matplotlib")
+    _need("evaluate", "sklearn", "matplotlib")
     from .classifiers import training
 
     out = out or (Path(dataset) / "evaluation")
+    _check_out_dir(out)
     res = _guard(training.evaluate, dataset, model, out)
     typer.echo(json.dumps({k: res[k] for k in ("image_roc_auc", "pixel_roc_auc", "false_alarm_rate",
                                                "image_recall") if k in res}))
@@ -267,9 +306,10 @@ def inspect(capture: Path = typer.Argument(..., help="capture folder"),
 
 
 @app.command()
-def demo(out: Path = typer.Option(Path("defectkit-demo"), "--out", help="folder for captures, verdicts, reports")):
+def demo(out: Path = typer.Option(Path("defectkit-demo"), "--out", help="FOLDER for captures, verdicts, reports")):
     """Synthesise a good and a dented part, inspect both with the shipped model, report."""
     _need("demo", "matplotlib")
+    _check_out_dir(out)
     from .demo import run_demo
 
     results = _guard(run_demo, out)
@@ -282,12 +322,13 @@ def demo(out: Path = typer.Option(Path("defectkit-demo"), "--out", help="folder 
 
 @app.command()
 def plan(station: Path = typer.Argument(..., help="station plan file (JSON)"),
-         plot: Path = typer.Option(None, "--plot", help="PNG of resolution against range over d")):
+         plot: Path = typer.Option(None, "--plot", help="FILE.png: resolution against range over d")):
     """Predict slope noise, inclination range, field, modulation and the smallest dent."""
     from . import plan as planning
 
     if plot is not None:
         _need("--plot", "matplotlib")
+        _check_out(plot, suffix=".png")
     st = _guard(planning.load_station, station)
     result = _guard(planning.plan, st)
     typer.echo(result.table())
@@ -297,14 +338,14 @@ def plan(station: Path = typer.Argument(..., help="station plan file (JSON)"),
         typer.echo(f"{r['distance_mm']:>22.0f} | {r['sigma_slope_urad']:>18.2f} | {r['range_mrad']:>26.1f} | "
                    f"{r['field_mm']:.1f}")
     if plot is not None:
-        _check_out(plot, suffix=".png")
         planning.plot_sweep(rows, plot)
         typer.echo(f"plot -> {plot}")
 
 
 @app.command()
 def bench(quick: bool = typer.Option(False, "--quick", help="small sizes: a few minutes on 2 cores"),
-          out: Path = typer.Option(Path("benchmarks-report/benchmarks.md"), "--out", help="report (.md)"),
+          out: Path = typer.Option(Path("benchmarks-report/benchmarks.md"), "--out",
+                                   help="report FILE.md; its figures go to figures/ beside it"),
           scripts: Path = typer.Option(None, "--scripts", help="benchmarks/ folder (default: ./benchmarks)"),
           only: list[str] = typer.Option(None, "--only", help="run only these scripts (e.g. bench_decode.py)")):
     """Run the benchmarks and write one report with its figures (every number from this run).
@@ -313,8 +354,8 @@ def bench(quick: bool = typer.Option(False, "--quick", help="small sizes: a few 
     """
     from . import bench as benching
 
-    if out.suffix != ".md":
-        _fail(f"{out}: --out: must end in .md")
+    if out.suffix != ".md" or out.is_dir():
+        _fail(f"{out}: --out: must be a file ending in .md")      # its folder is created
     unknown = sorted(set(only or ()) - set(benching.BENCHMARKS))
     if unknown:
         _fail(f"--only: unknown benchmark(s) {', '.join(unknown)}; known: {', '.join(benching.BENCHMARKS)}")
@@ -352,10 +393,11 @@ def _write_station(out: Path, **blocks) -> None:
 @calibrate_app.command("camera")
 def calibrate_camera_cmd(images: list[Path] = typer.Argument(..., help="images of the calibration board"),
                          board: Path = typer.Option(..., "--board", help="board spec (JSON)"),
-                         out: Path = typer.Option(Path("station.json"), "--out", help="station file to write or update")):
+                         out: Path = typer.Option(Path("station.json"), "--out", help="station FILE.json to write or update")):
     """Camera intrinsics and distortion from board images (OpenCV), into a station file."""
     from . import calibrate as cal
 
+    _check_out(out, suffix=".json")
     spec = _guard(cal.load_board, board)
     res = _guard(cal.calibrate_camera, images, spec)
     _write_station(out, camera=res.camera_block())
@@ -365,11 +407,12 @@ def calibrate_camera_cmd(images: list[Path] = typer.Argument(..., help="images o
 
 @calibrate_app.command("screen")
 def calibrate_screen_cmd(captures: list[Path] = typer.Argument(..., help="captures of the screen via a flat mirror in 3+ poses"),
-                         out: Path = typer.Option(Path("station.json"), "--out", help="station file to write or update")):
+                         out: Path = typer.Option(Path("station.json"), "--out", help="station FILE.json to write or update")):
     """The screen's pose by the flat-mirror method (each capture's screen and prior are the guesses)."""
     from . import calibrate as cal
     from . import io
 
+    _check_out(out, suffix=".json")
     caps = [_guard(io.read_capture, c) for c in captures]
     res = _guard(cal.calibrate_screen, caps)
     _write_station(out, screen=res.screen_block(caps[0].screen))
@@ -379,11 +422,12 @@ def calibrate_screen_cmd(captures: list[Path] = typer.Argument(..., help="captur
 
 @calibrate_app.command("prior")
 def calibrate_prior_cmd(capture: Path = typer.Argument(..., help="capture of a flat reference part (calibrated screen)"),
-                        out: Path = typer.Option(Path("station.json"), "--out", help="station file to write or update")):
+                        out: Path = typer.Option(Path("station.json"), "--out", help="station FILE.json to write or update")):
     """The plane of a flat reference part, as the station's prior."""
     from . import calibrate as cal
     from . import io
 
+    _check_out(out, suffix=".json")
     cap = _guard(io.read_capture, capture)
     prior = _guard(cal.reference_prior, cap)
     _write_station(out, prior=prior)
@@ -392,11 +436,12 @@ def calibrate_prior_cmd(capture: Path = typer.Argument(..., help="capture of a f
 
 @calibrate_app.command("response")
 def calibrate_response_cmd(capture: Path = typer.Argument(..., help="capture with uniform frames at several levels"),
-                           out: Path = typer.Option(Path("station.json"), "--out", help="station file to write or update")):
+                           out: Path = typer.Option(Path("station.json"), "--out", help="station FILE.json to write or update")):
     """The screen's response (displayed level -> radiance) from uniform frames."""
     from . import calibrate as cal
     from . import io
 
+    _check_out(out, suffix=".json")
     cap = _guard(io.read_capture, capture)
     res = _guard(cal.calibrate_response, cap)
     screen = cap.meta.screen.model_dump(mode="json", exclude_none=True)
@@ -409,7 +454,7 @@ def calibrate_response_cmd(capture: Path = typer.Argument(..., help="capture wit
 @station_app.command("apply")
 def station_apply_cmd(station: Path = typer.Argument(..., help="station file"),
                       capture: Path = typer.Argument(..., help="capture folder"),
-                      out: Path = typer.Option(..., "--out", help="new capture folder (the input is not changed)")):
+                      out: Path = typer.Option(..., "--out", help="new capture FOLDER (the input is not changed)")):
     """Write a copy of a capture whose camera, screen and prior come from a station file."""
     from . import calibrate as cal
 

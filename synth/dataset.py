@@ -19,9 +19,8 @@ from typing import Annotated, Literal, Optional
 
 import numpy as np
 from pydantic import Field
-from tqdm import tqdm
-
 from defectkit._errors import InputError
+from defectkit._progress import progress as _progress
 from defectkit._validation import StrictModel, load_document
 from defectkit.io import write_capture
 
@@ -193,7 +192,8 @@ def generate(out, n: int, *, seed: int = 0, dist: Optional[Distribution] = None,
     scheduler : str, optional
         ``dask://HOST:PORT`` runs the items on that Dask distributed scheduler instead.
     progress : bool, optional
-        Progress bar; None shows it only on a terminal.
+        Progress: None or True shows a bar on a terminal and plain ``synth 12/240`` lines
+        in a log (standard error not a terminal); False shows nothing.
     """
     out = Path(out)
     if (out / "manifest.jsonl").exists():
@@ -205,7 +205,7 @@ def generate(out, n: int, *, seed: int = 0, dist: Optional[Distribution] = None,
     dj = dist.model_dump_json()
     (out / "distribution.json").write_text(dist.model_dump_json(indent=1) + "\n", encoding="utf-8")
     records = []
-    bar = tqdm(total=n, desc="synth", unit="capture", disable=None if progress is None else not progress)
+    bar = _progress(total=n, desc="synth", unit="capture", enable=progress)
     if scheduler:
         if not scheduler.startswith("dask://"):
             raise InputError("--scheduler", "", "must look like dask://HOST:PORT")

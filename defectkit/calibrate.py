@@ -49,7 +49,7 @@ class CharucoSpec(StrictModel):
     squares: tuple[Annotated[int, Field(ge=3)], Annotated[int, Field(ge=3)]]         # (x, y)
     square_mm: Annotated[float, Field(gt=0)]
     marker_mm: Annotated[float, Field(gt=0)]
-    dictionary: str = "DICT_5X5_100"
+    dictionary: Literal[tuple(sorted(k for k in dir(cv2.aruco) if k.startswith("DICT_")))] = "DICT_5X5_100"  # cv2.aruco
 
 
 BoardSpec = Annotated[Union[CheckerboardSpec, CharucoSpec], Field(discriminator="type")]

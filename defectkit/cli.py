@@ -373,7 +373,10 @@ app.add_typer(calibrate_app, name="calibrate")
 app.add_typer(station_app, name="station")
 
 
-def _write_station(out: Path, **blocks) -> None:
+def _write_station(out: Path, *, keep_screen: tuple = (), **blocks) -> None:
+    """Write or update a station file. ``keep_screen``: keys of an existing ``screen`` block
+    that this calibration does not measure and keeps (the pose and the response are measured
+    by separate commands, in either order)."""
     import json
 
     if out.suffix != ".json":
@@ -384,7 +387,10 @@ def _write_station(out: Path, **blocks) -> None:
         from .calibrate import StationFile
 
         doc = _guard(load_document, out, StationFile).model_dump(exclude_none=True)
+    old_screen = doc.get("screen") or {}
     doc.update({k: v for k, v in blocks.items() if v is not None})
+    if blocks.get("screen") is not None:
+        doc["screen"] = {**blocks["screen"], **{k: old_screen[k] for k in keep_screen if k in old_screen}}
     tmp = out.with_name(out.name + ".part")
     tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
     os.replace(tmp, out)
@@ -415,7 +421,7 @@ def calibrate_screen_cmd(captures: list[Path] = typer.Argument(..., help="captur
     _check_out(out, suffix=".json")
     caps = [_guard(io.read_capture, c) for c in captures]
     res = _guard(cal.calibrate_screen, caps)
-    _write_station(out, screen=res.screen_block(caps[0].screen))
+    _write_station(out, screen=res.screen_block(caps[0].screen), keep_screen=("gamma", "response"))
     typer.echo(f"screen pose from {len(caps)} mirror poses: residual RMS {res.rms_mm * 1e3:.1f} µm "
                f"(max {res.max_mm * 1e3:.1f} µm) over {res.n_points} points -> {out}")
 
@@ -447,7 +453,7 @@ def calibrate_response_cmd(capture: Path = typer.Argument(..., help="capture wit
     screen = cap.meta.screen.model_dump(mode="json", exclude_none=True)
     screen["response"] = res.table
     screen["gamma"] = round(res.gamma, 4)
-    _write_station(out, screen=screen)
+    _write_station(out, screen=screen, keep_screen=("R", "t"))
     typer.echo(f"response at {len(res.table)} levels (gamma fit {res.gamma:.3f}, RMS {res.gamma_rms:.4f}) -> {out}")
 
 

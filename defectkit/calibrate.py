@@ -23,7 +23,7 @@ from typing import Annotated, Literal, Optional, Union
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, field_validator, model_validator
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
@@ -34,6 +34,8 @@ from .geometry import screen_to_camera, sight_rays
 from .io import _capture_paths, read_capture, read_capture_meta
 
 __all__ = ["BoardSpec", "CameraCalibration", "calibrate_camera", "ResponseCalibration", "calibrate_response",
+           "ScreenTarget", "load_screen_target", "screen_target_image", "detect_screen_target",
+           "MarkerScreenCalibration", "screen_pose_from_corners", "calibrate_screen_markers",
            "ScreenCalibration", "calibrate_screen", "reference_prior",
            "StationFile", "apply_station"]
 
@@ -44,12 +46,35 @@ class CheckerboardSpec(StrictModel):
     square_mm: Annotated[float, Field(gt=0)]
 
 
+def _aruco_dictionary(name: str) -> str:
+    """Validate an OpenCV ArUco dictionary name (``DICT_5X5_100``, ``DICT_APRILTAG_36h11``...)."""
+    if not (isinstance(name, str) and name.startswith("DICT_") and isinstance(getattr(cv2.aruco, name, None), int)):
+        known = sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_") and n.upper() == n)
+        raise ValueError(f"unknown ArUco dictionary {name!r}; OpenCV knows {', '.join(known)}")
+    return name
+
+
+def _dictionary_size(name: str) -> int:
+    return int(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name)).bytesList.shape[0])
+
+
 class CharucoSpec(StrictModel):
     type: Literal["charuco"]
     squares: tuple[Annotated[int, Field(ge=3)], Annotated[int, Field(ge=3)]]         # (x, y)
     square_mm: Annotated[float, Field(gt=0)]
     marker_mm: Annotated[float, Field(gt=0)]
     dictionary: str = "DICT_5X5_100"
+
+    @field_validator("dictionary")
+    @classmethod
+    def _dict(cls, v):
+        return _aruco_dictionary(v)
+
+    @model_validator(mode="after")
+    def _fits(self):
+        if self.marker_mm >= self.square_mm:
+            raise ValueError("marker_mm: must be smaller than square_mm")
+        return self
 
 
 BoardSpec = Annotated[Union[CheckerboardSpec, CharucoSpec], Field(discriminator="type")]
@@ -406,3 +431,490 @@ def reference_prior(capture, decoded=None, *, per_view: int = 20000) -> dict:
     axis = sight_rays(capture.camera, np.array([(capture.camera.width - 1) / 2, (capture.camera.height - 1) / 2]))
     point = axis * (dk / float(axis @ n))
     return {"type": "plane", "point": point.tolist(), "normal": n.tolist()}
+
+
+# ----------------------------------------------------------------- screen pose from markers
+
+class _ScreenBlock(StrictModel):
+    size_px: tuple[Annotated[int, Field(gt=0)], Annotated[int, Field(gt=0)]]
+    pitch_mm: tuple[Annotated[float, Field(gt=0, allow_inf_nan=False)],
+                    Annotated[float, Field(gt=0, allow_inf_nan=False)]]
+
+
+class ScreenCharuco(StrictModel):
+    """A ChArUco board shown on the screen, in screen pixels."""
+
+    type: Literal["charuco"]
+    squares: tuple[Annotated[int, Field(ge=3)], Annotated[int, Field(ge=3)]]         # (x, y)
+    square_px: Annotated[int, Field(ge=8)]
+    marker_px: Annotated[int, Field(ge=6)]
+    dictionary: str = "DICT_5X5_250"
+    origin_px: tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=0)]] = (0, 0)
+
+    @field_validator("dictionary")
+    @classmethod
+    def _dict(cls, v):
+        return _aruco_dictionary(v)
+
+    @model_validator(mode="after")
+    def _fits(self):
+        if self.marker_px >= self.square_px:
+            raise ValueError("marker_px: must be smaller than square_px")
+        need = (self.squares[0] * self.squares[1]) // 2
+        if need > _dictionary_size(self.dictionary):
+            raise ValueError(f"dictionary: {self.dictionary} has {_dictionary_size(self.dictionary)} markers; "
+                             f"a {self.squares[0]} x {self.squares[1]} board needs {need}")
+        return self
+
+    @property
+    def extent_px(self):
+        return self.squares[0] * self.square_px, self.squares[1] * self.square_px
+
+
+class ScreenArucoGrid(StrictModel):
+    """A grid of ArUco markers shown on the screen, in screen pixels."""
+
+    type: Literal["aruco_grid"]
+    markers: tuple[Annotated[int, Field(ge=2)], Annotated[int, Field(ge=2)]]         # (x, y)
+    marker_px: Annotated[int, Field(ge=6)]
+    separation_px: Annotated[int, Field(ge=1)]
+    dictionary: str = "DICT_5X5_250"
+    origin_px: tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=0)]] = (0, 0)
+
+    @field_validator("dictionary")
+    @classmethod
+    def _dict(cls, v):
+        return _aruco_dictionary(v)
+
+    @model_validator(mode="after")
+    def _fits(self):
+        need = self.markers[0] * self.markers[1]
+        if need > _dictionary_size(self.dictionary):
+            raise ValueError(f"dictionary: {self.dictionary} has {_dictionary_size(self.dictionary)} markers; "
+                             f"a {self.markers[0]} x {self.markers[1]} grid needs {need}")
+        return self
+
+    @property
+    def extent_px(self):
+        m, s = self.marker_px, self.separation_px
+        return self.markers[0] * (m + s) - s, self.markers[1] * (m + s) - s
+
+
+class ScreenTarget(StrictModel):
+    """A marker target shown on the screen (``defectkit.screen-target/1``).
+
+    ``screen`` gives the screen's ``size_px`` and ``pitch_mm``; ``board`` the target in
+    screen pixels: its image is shown with its top-left pixel at screen pixel
+    ``origin_px``, so board point (X, Y) px lies at screen coordinate
+    ``origin_px - 0.5 + (X, Y)`` (pixel centres at integers, capture-format.md).
+    """
+
+    format: Literal["defectkit.screen-target/1"] = "defectkit.screen-target/1"
+    screen: _ScreenBlock
+    board: Annotated[Union[ScreenCharuco, ScreenArucoGrid], Field(discriminator="type")]
+
+    @model_validator(mode="after")
+    def _on_screen(self):
+        w, h = self.board.extent_px
+        x0, y0 = self.board.origin_px
+        if x0 + w > self.screen.size_px[0] or y0 + h > self.screen.size_px[1]:
+            raise ValueError(f"board: a {w} x {h} px board at origin_px {[x0, y0]} does not fit the "
+                             f"{self.screen.size_px[0]} x {self.screen.size_px[1]} px screen")
+        return self
+
+
+def load_screen_target(path) -> ScreenTarget:
+    """Read a screen-target file (JSON); errors name the file and the field."""
+    return load_document(path, ScreenTarget, skip=("charuco", "aruco_grid"))
+
+
+def screen_target_from(spec) -> ScreenTarget:
+    if isinstance(spec, ScreenTarget):
+        return spec
+    try:
+        return ScreenTarget.model_validate(spec)
+    except Exception as exc:
+        import pydantic
+
+        if isinstance(exc, pydantic.ValidationError):
+            from ._validation import field_path
+
+            e = exc.errors()[0]
+            raise InputError("target", field_path(e["loc"], skip=("charuco", "aruco_grid")),
+                             e["msg"].removeprefix("Value error, ")) from None
+        raise
+
+
+def _cv_board(board):
+    dic = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, board.dictionary))
+    if board.type == "charuco":
+        return cv2.aruco.CharucoBoard(tuple(board.squares), float(board.square_px), float(board.marker_px), dic)
+    return cv2.aruco.GridBoard(tuple(board.markers), float(board.marker_px), float(board.separation_px), dic)
+
+
+def screen_target_image(target) -> np.ndarray:
+    """The screen image to show, ``(SH, SW)`` uint8: the board on a white screen."""
+    target = screen_target_from(target)
+    b = target.board
+    w, h = b.extent_px
+    img = np.full(target.screen.size_px[::-1], 255, np.uint8)
+    x0, y0 = b.origin_px
+    img[y0:y0 + h, x0:x0 + w] = _cv_board(b).generateImage((w, h), marginSize=0)
+    return img
+
+
+def target_points(target) -> np.ndarray:
+    """Every corner the target defines, ``(N, 2)`` screen px (pixel-centre coordinates)."""
+    target = screen_target_from(target)
+    b = target.board
+    cvb = _cv_board(b)
+    if b.type == "charuco":
+        obj = np.asarray(cvb.getChessboardCorners(), float).reshape(-1, 3)
+    else:
+        obj = np.concatenate([np.asarray(o, float).reshape(-1, 3) for o in cvb.getObjPoints()])
+    return obj[:, :2] + np.array(b.origin_px, float) - 0.5
+
+
+def detect_screen_target(image, target, *, name: str = "image"):
+    """Corners of the screen target found in one image seen via a mirror.
+
+    The mirror flips the target left to right, so the image is searched flipped (and as
+    is, for a screen that shows the target mirrored); the view with more corners wins.
+
+    Returns
+    -------
+    screen_xy : (N, 2) float64
+        The corners' screen coordinates, screen px.
+    image_uv : (N, 2) float64
+        Where the camera sees them, image px (as distorted by the lens).
+    """
+    target = screen_target_from(target)
+    b = target.board
+    g = _read_grey(image) if not isinstance(image, np.ndarray) else np.asarray(image)
+    if g.ndim == 3:
+        g = cv2.cvtColor(g, cv2.COLOR_BGR2GRAY)
+    if g.dtype != np.uint8:
+        g = cv2.normalize(g, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    cvb = _cv_board(b)
+    W = g.shape[1]
+    best = (np.zeros((0, 2)), np.zeros((0, 2)))
+    for flipped in (True, False):
+        im = cv2.flip(g, 1) if flipped else g
+        if b.type == "charuco":
+            det = cv2.aruco.CharucoDetector(cvb)
+            cc, ci, _, _ = det.detectBoard(im)
+            if ci is None or len(ci) < 4:
+                continue
+            obj, imgp = cvb.matchImagePoints(cc, ci)
+        else:
+            params = cv2.aruco.DetectorParameters()
+            params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+            det = cv2.aruco.ArucoDetector(cvb.getDictionary(), params)
+            corners, ids, _ = det.detectMarkers(im)
+            if ids is None or len(ids) < 1:
+                continue
+            obj, imgp = cvb.matchImagePoints(corners, ids)
+        if obj is None or len(obj) == 0:
+            continue
+        obj = np.asarray(obj, float).reshape(-1, 3)[:, :2]
+        uv = np.asarray(imgp, float).reshape(-1, 2)
+        if flipped:
+            uv[:, 0] = (W - 1) - uv[:, 0]
+        if len(obj) > len(best[0]):
+            best = (obj + np.array(b.origin_px, float) - 0.5, uv)
+        if len(best[0]) >= 8:
+            break               # seen mirrored, as a mirror shows it: no need to look again
+    return best
+
+
+@dataclasses.dataclass(frozen=True)
+class MarkerScreenCalibration:
+    """The screen pose from a marker target seen via a flat mirror.
+
+    ``R`` (3, 3), ``t`` (3,) mm: screen pixel (x, y) lies at ``R @ [x px, y py, 0] + t``
+    (camera frame). ``cov`` (6, 6): the covariance of the pose, rad and mm, ordered
+    ``(rx, ry, rz, tx, ty, tz)``; the rotation part is that of a small rotation vector
+    ``delta`` with ``R_true = expm([delta]x) @ R`` (camera frame). ``std_rot_rad`` and
+    ``std_t_mm`` are its diagonal's square roots. ``mirrors``: each mirror plane (unit
+    normal toward the camera and the plane's point closest to the camera, mm) with its
+    view's name. ``rms_px``: RMS reprojection residual of all corners; ``sigma_px`` the
+    residual standard deviation the covariance is scaled by. ``n_points`` corners in
+    ``used`` views; ``rejected``: views with too few corners.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    cov: np.ndarray
+    std_rot_rad: np.ndarray
+    std_t_mm: np.ndarray
+    mirrors: list
+    rms_px: float
+    sigma_px: float
+    n_points: int
+    used: tuple
+    rejected: tuple
+    seconds: float
+
+    def screen_block(self, screen, base: Optional[dict] = None) -> dict:
+        """The station file's ``screen`` block: ``base`` (kept: gamma, response) with this pose."""
+        doc = dict(base or {"gamma": 1.0})
+        doc.update({"size_px": list(screen.size_px), "pitch_mm": list(screen.pitch_mm),
+                    "R": self.R.tolist(), "t": self.t.tolist()})
+        return doc
+
+
+def _skew(v):
+    """(N, 3) -> (N, 3, 3) cross-product matrices."""
+    z = np.zeros(v.shape[0])
+    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], -1), np.stack([v[:, 2], z, -v[:, 0]], -1),
+                     np.stack([-v[:, 1], v[:, 0], z], -1)], 1)
+
+
+def _left_jacobian(phi):
+    th = float(np.linalg.norm(phi))
+    Kx = _skew(phi[None])[0]
+    if th < 1e-8:
+        return np.eye(3) + 0.5 * Kx
+    return np.eye(3) + (1 - np.cos(th)) / th ** 2 * Kx + (th - np.sin(th)) / th ** 3 * (Kx @ Kx)
+
+
+class _MirrorProblem:
+    """Reprojection of screen points through per-view mirror planes; analytic Jacobian.
+
+    Parameters ``x = (delta (3), t (3), m_1 (3), ..., m_K (3))``: screen rotation
+    ``expm([delta]x) @ R0``, translation, and each mirror plane as its point closest to the
+    camera ``m`` (the plane is ``{X: m . X = |m|^2}``; a smooth chart with no pole).
+    """
+
+    def __init__(self, Q, view, uv, K, R0):
+        self.Q, self.view, self.uv = Q, view, uv
+        self.fx, self.fy, self.cx, self.cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        self.R0 = R0
+        self.nv = int(view.max()) + 1
+
+    def _parts(self, x):
+        R = _rot(x[:3]) @ self.R0
+        t = x[3:6]
+        M = x[6:].reshape(-1, 3)[self.view]
+        RQ = self.Q @ R.T
+        S = RQ + t
+        mu = np.einsum("ij,ij->i", M, M)
+        s = np.einsum("ij,ij->i", M, S)
+        alpha = s / mu - 1.0
+        V = S - 2.0 * alpha[:, None] * M
+        return R, RQ, S, M, mu, s, alpha, V
+
+    def project(self, V):
+        return np.stack([self.fx * V[:, 0] / V[:, 2] + self.cx, self.fy * V[:, 1] / V[:, 2] + self.cy], -1)
+
+    def residuals(self, x):
+        V = self._parts(x)[-1]
+        return (self.project(V) - self.uv).ravel()
+
+    def jacobian(self, x, *, local=False):
+        R, RQ, S, M, mu, s, alpha, V = self._parts(x)
+        N = len(V)
+        iz = 1.0 / V[:, 2]
+        dp = np.zeros((N, 2, 3))
+        dp[:, 0, 0] = self.fx * iz
+        dp[:, 0, 2] = -self.fx * V[:, 0] * iz ** 2
+        dp[:, 1, 1] = self.fy * iz
+        dp[:, 1, 2] = -self.fy * V[:, 1] * iz ** 2
+        H = np.eye(3)[None] - 2.0 * M[:, :, None] * M[:, None, :] / mu[:, None, None]
+        dS_rot = -_skew(RQ) @ (np.eye(3) if local else _left_jacobian(x[:3]))
+        g = S / mu[:, None] - 2.0 * (s / mu ** 2)[:, None] * M
+        dV_m = -2.0 * alpha[:, None, None] * np.eye(3)[None] - 2.0 * M[:, :, None] * g[:, None, :]
+        dpH = dp @ H
+        J = np.zeros((N, 2, 6 + 3 * self.nv))
+        J[:, :, 0:3] = dpH @ dS_rot
+        J[:, :, 3:6] = dpH
+        blk = dp @ dV_m
+        cols = 6 + 3 * self.view[:, None] + np.arange(3)[None]
+        rows = np.arange(N)
+        for c in range(3):
+            J[rows, :, cols[:, c]] = blk[:, :, c]
+        return J.reshape(2 * N, -1)
+
+
+def _planar_pose(Qxy, uv, K):
+    """Proper-rotation pose of a planar point set ``(x, y, 0)``: OpenCV IPPE then LM."""
+    obj = np.column_stack([Qxy, np.zeros(len(Qxy))]).astype(np.float64)
+    ok, rv, tv = cv2.solvePnP(obj, uv.astype(np.float64), K, None, flags=cv2.SOLVEPNP_IPPE)
+    if not ok:
+        return None
+    rv, tv = cv2.solvePnPRefineLM(obj, uv.astype(np.float64), K, None, rv, tv)
+    return _rot(np.asarray(rv, float).ravel()), np.asarray(tv, float).ravel()
+
+
+def _closed_form(virtual, names, min_angle_deg):
+    """Screen pose and mirror planes from the virtual (mirrored) poses, closed form.
+
+    The virtual pose of view i is the real one reflected: ``Rv_i = H_i R`` (improper) and
+    ``tv_i = H_i t + 2 d_i n_i`` with ``H_i = I - 2 n_i n_i^T``. For planar points the
+    proper rotation PnP returns is ``Rv_i diag(1, 1, -1)``, so ``Rp_i Rp_j^T = H_i H_j``:
+    a rotation about ``n_i x n_j`` by twice the angle between the mirrors. Each mirror
+    normal is thus perpendicular to the axes of all its pairwise rotations (Takahashi,
+    Nobuhara & Matsuyama, CVPR 2012, DOI 10.1109/CVPR.2012.6247787); R follows by
+    averaging ``H_i Rp_i diag(1, 1, -1)``, and t, d_i by linear least squares.
+    """
+    K = len(virtual)
+    axes = np.zeros((K, K, 3))
+    ang = np.zeros((K, K))
+    for i in range(K):
+        for j in range(K):
+            if i != j:
+                rv = Rotation.from_matrix(virtual[i][0] @ virtual[j][0].T).as_rotvec()
+                ang[i, j] = np.linalg.norm(rv)
+                axes[i, j] = rv
+    if np.degrees(ang.max()) / 2 < min_angle_deg:
+        raise InputError(", ".join(names), "", f"degenerate pose set: all mirrors within "
+                                               f"{np.degrees(ang.max()) / 2:.1f}° of parallel; tilt them by more "
+                                               f"than {min_angle_deg:g}° between poses")
+    normals = []
+    for i in range(K):
+        A = np.delete(axes[i], i, axis=0)
+        sv, vt = np.linalg.svd(A)[1:]
+        if sv.size < 2 or sv[1] < 0.05 * max(sv[0], 1e-12) or np.degrees(sv[1]) / 2 < 0.5 * min_angle_deg:
+            raise InputError(", ".join(names), "", "degenerate pose set: the mirrors were all tilted about one "
+                                                   "axis; tilt them about two different axes")
+        n = vt[-1]
+        if n @ virtual[i][2] > 0:          # toward the camera: the virtual points lie behind the mirror
+            n = -n
+        normals.append(n)
+    D = np.diag([1.0, 1.0, -1.0])
+    acc = np.zeros((3, 3))
+    for n, (Rp, _, _) in zip(normals, virtual):
+        acc += (np.eye(3) - 2 * np.outer(n, n)) @ Rp @ D
+    U, _, Vt = np.linalg.svd(acc)
+    R = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+    A = np.zeros((3 * K, 3 + K))
+    b = np.zeros(3 * K)
+    for i, (n, (_, tp, _)) in enumerate(zip(normals, virtual)):
+        A[3 * i:3 * i + 3, :3] = np.eye(3) - 2 * np.outer(n, n)
+        A[3 * i:3 * i + 3, 3 + i] = 2 * n
+        b[3 * i:3 * i + 3] = tp
+    sol = np.linalg.lstsq(A, b, rcond=None)[0]
+    return R, sol[:3], [n * d for n, d in zip(normals, sol[3:])]
+
+
+def screen_pose_from_corners(views, camera, pitch_mm, *, names=None, min_views: int = 3, min_corners: int = 8,
+                             min_angle_deg: float = 2.0) -> MarkerScreenCalibration:
+    """The screen pose from screen corners seen via a flat mirror in several poses.
+
+    Parameters
+    ----------
+    views : sequence of ((N_i, 2), (N_i, 2)) arrays
+        Per mirror pose, the corners' screen coordinates (screen px) and where the camera
+        saw them (image px, distorted as the lens does).
+    camera : Camera or dict
+        Intrinsics ``K`` and ``dist`` (known).
+    pitch_mm : (2,) float
+        Screen pixel pitch, mm.
+
+    Notes
+    -----
+    The closed form of :func:`_closed_form` from each view's planar PnP starts a bundle
+    adjustment over the screen pose and one plane per mirror that minimises the
+    reprojection error of every corner through its mirror (``least_squares``, analytic
+    Jacobian). The covariance is ``s^2 (J^T J)^-1`` at the solution with ``s^2`` the
+    residual variance (sum of squares over 2N - P).
+    """
+    import time
+
+    from .capture import Camera
+
+    t0 = time.perf_counter()
+    cam = camera if isinstance(camera, Camera) else Camera.model_validate(camera)
+    names = list(names) if names is not None else [f"view[{i}]" for i in range(len(views))]
+    used, rejected, kept = [], [], []
+    for name, (sxy, uv) in zip(names, views):
+        sxy, uv = np.asarray(sxy, float).reshape(-1, 2), np.asarray(uv, float).reshape(-1, 2)
+        if len(sxy) < min_corners:
+            rejected.append(f"{name} ({len(sxy)} corners)")
+            continue
+        used.append(name)
+        kept.append((sxy, uv))
+    if len(kept) < min_views:
+        why = f"; too few corners in {', '.join(rejected)}" if rejected else ""
+        raise InputError(", ".join(names) or "images", "", f"the target was found in {len(kept)} mirror pose(s) "
+                                                           f"with {min_corners}+ corners; the screen pose needs at "
+                                                           f"least {min_views}{why}")
+    Kmat = cam.K_array
+    dist = cam.dist_array
+    pts, virt, view = [], [], []
+    for k, (sxy, uv) in enumerate(kept):
+        if np.any(dist != 0):
+            uv = cv2.undistortPointsIter(uv.reshape(-1, 1, 2), Kmat, dist, None, Kmat,
+                                         (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)).reshape(-1, 2)
+        Qxy = sxy * np.asarray(pitch_mm, float)
+        pose = _planar_pose(Qxy, uv, Kmat)
+        if pose is None:
+            raise InputError(used[k], "", "the target's pose in this view cannot be found (PnP failed)")
+        centre = pose[0] @ np.append(Qxy.mean(0), 0.0) + pose[1]
+        virt.append((pose[0], pose[1], centre))
+        pts.append((Qxy, uv))
+        view.append(np.full(len(sxy), k))
+    R0, t0_, m0 = _closed_form(virt, used, min_angle_deg)
+    Q = np.column_stack([np.concatenate([p[0] for p in pts]), np.zeros(sum(len(p[0]) for p in pts))])
+    uv = np.concatenate([p[1] for p in pts])
+    prob = _MirrorProblem(Q, np.concatenate(view), uv, Kmat, R0)
+    x0 = np.concatenate([np.zeros(3), t0_, np.ravel(m0)])
+    sol = least_squares(prob.residuals, x0, jac=prob.jacobian, method="lm", x_scale="jac",
+                        xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200)
+    R = _rot(sol.x[:3]) @ R0
+    t = sol.x[3:6]
+    r = prob.residuals(sol.x)
+    J = prob.jacobian(sol.x, local=True)
+    dof = max(r.size - J.shape[1], 1)
+    s2 = float(r @ r) / dof
+    JtJ = J.T @ J
+    ev = np.linalg.eigvalsh(JtJ)
+    if ev[0] <= 1e-12 * ev[-1]:
+        raise InputError(", ".join(used), "", "degenerate pose set: the mirror poses do not determine the screen")
+    cov_all = s2 * np.linalg.inv(JtJ)
+    cov = cov_all[:6, :6]
+    mirrors = []
+    for name, m in zip(used, sol.x[6:].reshape(-1, 3)):
+        n = -m / np.linalg.norm(m)
+        mirrors.append({"view": name, "normal": n.tolist(), "point": m.tolist()})
+    return MarkerScreenCalibration(
+        R=R, t=t, cov=cov, std_rot_rad=np.sqrt(np.diag(cov)[:3]), std_t_mm=np.sqrt(np.diag(cov)[3:]),
+        mirrors=mirrors, rms_px=float(np.sqrt(np.mean(r ** 2))), sigma_px=float(np.sqrt(s2)), n_points=len(uv),
+        used=tuple(used), rejected=tuple(rejected), seconds=time.perf_counter() - t0)
+
+
+def calibrate_screen_markers(images, target, camera, *, min_views: int = 3, min_corners: int = 8,
+                             min_angle_deg: float = 2.0) -> MarkerScreenCalibration:
+    """The screen's pose from a marker target on the screen seen via a flat mirror.
+
+    Parameters
+    ----------
+    images : sequence of paths or (H, W) arrays
+        One image per mirror pose (at least ``min_views``), the mirror tilted about two
+        different axes between poses.
+    target : ScreenTarget, dict or path
+        The screen and the board it shows (:class:`ScreenTarget`).
+    camera : Camera or dict
+        Calibrated intrinsics (``size``, ``K``, ``dist``); images must have its size.
+
+    Raises
+    ------
+    InputError
+        One line: an image of the wrong size, too few views with enough corners, or a
+        degenerate pose set.
+    """
+    from .capture import Camera
+
+    target = load_screen_target(target) if isinstance(target, (str, Path)) else screen_target_from(target)
+    cam = camera if isinstance(camera, Camera) else Camera.model_validate(camera)
+    views, names = [], []
+    for k, im in enumerate(images):
+        name = str(im) if not isinstance(im, np.ndarray) else f"image[{k}]"
+        g = _read_grey(im) if not isinstance(im, np.ndarray) else np.asarray(im)
+        if (g.shape[1], g.shape[0]) != tuple(cam.size):
+            raise InputError(name, "", f"size {g.shape[1]} x {g.shape[0]} differs from the camera's "
+                                       f"{cam.size[0]} x {cam.size[1]} (camera.size)")
+        views.append(detect_screen_target(g, target, name=name))
+        names.append(name)
+    return screen_pose_from_corners(views, cam, target.screen.pitch_mm, names=names, min_views=min_views,
+                                    min_corners=min_corners, min_angle_deg=min_angle_deg)

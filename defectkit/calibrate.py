@@ -252,14 +252,26 @@ class StationFile(StrictModel):
 def apply_station(station_path, capture_path, out) -> Path:
     """Copy a capture to ``out`` with its ``camera``/``screen``/``prior`` from a station file.
 
-    Blocks the station file does not give are kept from the capture; the result is
-    validated as a capture before anything is written.
+    Blocks the station file does not give are kept from the capture. Everything is checked
+    before anything is written: the new ``capture.json``, the station camera's size against
+    the capture's frames (and part mask), and ``out`` not existing. The copy is made in a
+    hidden sibling folder and renamed to ``out`` only once it reads back as a capture, so a
+    failure leaves nothing behind.
     """
+    import os
+    import tempfile
+
+    from .capture import Capture
+
     st = load_document(station_path, StationFile)
     folder, json_path = _capture_paths(capture_path)
     doc = json.loads(Path(json_path).read_text(encoding="utf-8")) if Path(json_path).is_file() else None
     if doc is None:
         raise InputError(str(json_path), "", "no such file")
+    dest = Path(out)
+    if dest.exists():
+        raise InputError(str(dest), "", "exists already; refusing to overwrite it")
+    src = read_capture(folder)              # the capture as it is (its own frames and camera)
     for key in ("camera", "screen", "prior"):
         block = getattr(st, key)
         if block is not None:
@@ -269,13 +281,30 @@ def apply_station(station_path, capture_path, out) -> Path:
     if st.station:
         doc["station"] = st.station
     text = json.dumps(doc, indent=1)
-    read_capture_meta(str(Path(out) / "capture.json"), text=text)       # validate before writing
-    dest = Path(out)
-    if dest.exists():
-        raise InputError(str(dest), "", "exists already; refusing to overwrite it")
-    shutil.copytree(folder, dest)
-    (dest / "capture.json").write_text(text + "\n", encoding="utf-8")
-    read_capture(dest)          # the frames still match the (new) camera block
+    meta = read_capture_meta(str(dest / "capture.json"), text=text)       # validate before writing
+    H, W = src.frames.shape[1:]
+    if tuple(meta.camera.size) != (W, H):
+        raise InputError(str(station_path), "camera.size",
+                         f"{list(meta.camera.size)} differs from the capture's frames, {W} x {H} px: the station "
+                         f"was calibrated for another camera or resolution (capture {folder})")
+    Capture(frames=src.frames, meta=meta, truth=None, path=str(station_path))     # count, size, bit depth
+    part = getattr(meta, "part", None)
+    if part is not None and getattr(part, "mask", None):
+        m = cv2.imread(str(folder / part.mask), cv2.IMREAD_UNCHANGED)
+        if m is not None and (m.shape[1], m.shape[0]) != (W, H):
+            raise InputError(str(folder / part.mask), "", f"part mask {m.shape[1]} x {m.shape[0]} px differs "
+                                                          f"from the frames, {W} x {H} px")
+    if not dest.parent.is_dir():
+        raise InputError(str(dest), "", f"folder {dest.parent} does not exist")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".part", dir=dest.parent))
+    try:
+        shutil.copytree(folder, tmp, dirs_exist_ok=True)
+        (tmp / "capture.json").write_text(text + "\n", encoding="utf-8")
+        read_capture(tmp)          # the copy reads back as a capture
+        os.rename(tmp, dest)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     return dest
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
+from typing import Optional
 
 import typer
 
@@ -375,6 +376,76 @@ def calibrate_screen_cmd(captures: list[Path] = typer.Argument(..., help="captur
     _write_station(out, screen=res.screen_block(caps[0].screen))
     typer.echo(f"screen pose from {len(caps)} mirror poses: residual RMS {res.rms_mm * 1e3:.1f} µm "
                f"(max {res.max_mm * 1e3:.1f} µm) over {res.n_points} points -> {out}")
+
+
+@calibrate_app.command("screen-markers")
+def calibrate_screen_markers_cmd(
+        images: list[Path] = typer.Argument(..., help="images of the screen's marker target via a flat mirror, one "
+                                                      "per mirror pose (3+)"),
+        target: Path = typer.Option(..., "--target", help="screen target file (JSON): the screen's size and pitch "
+                                                          "and the board it shows"),
+        camera: Optional[Path] = typer.Option(None, "--camera", help="station file (or capture.json) whose camera "
+                                                                     "block gives the intrinsics; default: --out's"),
+        out: Path = typer.Option(Path("station.json"), "--out", help="station file to write or update")):
+    """The screen's pose from a ChArUco or ArUco target on the screen, seen via a flat mirror."""
+    import json as _json
+
+    from . import calibrate as cal
+    from ._validation import read_document
+
+    spec = _guard(cal.load_screen_target, target)
+    src = camera if camera is not None else out
+    if not src.exists():
+        _fail(f"{src}: --camera: no such file (give the station file with the calibrated camera)")
+    doc = _guard(read_document, src)
+    if not isinstance(doc, dict) or not isinstance(doc.get("camera"), dict):
+        _fail(f"{src}: camera: missing; calibrate the camera first (defectkit calibrate camera)")
+    cam = _guard(_camera_from, src, doc["camera"])
+    for im in images:
+        if not im.is_file():
+            _fail(f"{im}: no such file")
+    res = _guard(cal.calibrate_screen_markers, [str(i) for i in images], spec, cam)
+    base = None
+    if out.exists():
+        base = (_json.loads(out.read_text(encoding="utf-8")) or {}).get("screen")
+    _write_station(out, camera=doc["camera"] if camera is not None else None,
+                   screen=res.screen_block(spec.screen, base))
+    sr = res.std_rot_rad * 1e3
+    typer.echo(f"screen pose from {len(res.used)} mirror poses ({res.n_points} corners"
+               f"{', skipped ' + ', '.join(res.rejected) if res.rejected else ''}): reprojection RMS "
+               f"{res.rms_px:.3f} px; 1-sigma t ± {', '.join(f'{v:.3f}' for v in res.std_t_mm)} mm, "
+               f"rotation ± {', '.join(f'{v:.3f}' for v in sr)} mrad -> {out}")
+
+
+def _camera_from(src, block):
+    import pydantic
+
+    from ._errors import InputError
+    from ._validation import field_path
+    from .capture import Camera
+
+    try:
+        return Camera.model_validate(block)
+    except pydantic.ValidationError as exc:
+        e = exc.errors()[0]
+        raise InputError(str(src), "camera." + field_path(e["loc"]), e["msg"].removeprefix("Value error, ")) from None
+
+
+@calibrate_app.command("screen-target")
+def calibrate_screen_target_cmd(target: Path = typer.Argument(..., help="screen target file (JSON)"),
+                                out: Path = typer.Option(..., "--out", help="PNG file to write: the image to show "
+                                                                            "full-screen")):
+    """The screen image of a marker target, to show full-screen for 'calibrate screen-markers'."""
+    import cv2
+
+    from . import calibrate as cal
+
+    _check_out(out, suffix=".png")
+    spec = _guard(cal.load_screen_target, target)
+    img = _guard(cal.screen_target_image, spec)
+    if not cv2.imwrite(str(out), img):
+        _fail(f"{out}: --out: cannot be written")
+    typer.echo(f"{img.shape[1]} x {img.shape[0]} px target image -> {out}")
 
 
 @calibrate_app.command("prior")

@@ -53,6 +53,8 @@ BENCHMARKS = {
                                 (), ("--sizes", "64", "--errors-only", "--spp", "4", "16"), True),
     "validate_plan.py": Benchmark("Sensor planning validated against synthesis"),
     "bench_needs.py": Benchmark("Model only what a scene needs, measured", (), ("--size", "64")),
+    "bench_calibrate.py": Benchmark("Screen pose: the marker method against the fringe mirror method",
+                                    (), ("--trials", "10")),
 }
 
 

@@ -212,3 +212,15 @@ def test_station_apply_other_resolution_writes_nothing(tmp_path, make_capture):
     assert res.exit_code == 2 and res.stderr.count("\n") == 1, res.output
     assert "camera.size" in res.stderr and "another camera" in res.stderr
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == before      # nothing left behind
+
+
+def test_aruco_grid_target():
+    grid = {"screen": {"size_px": [1920, 1080], "pitch_mm": [0.25, 0.25]},
+            "board": {"type": "aruco_grid", "markers": [12, 7], "marker_px": 100, "separation_px": 40,
+                      "dictionary": "DICT_5X5_100", "origin_px": [100, 80]}}
+    ms = mirrors(POSES[:3], SMALL)
+    imgs = [render_mirror_target(SMALL_CAM, SMALL["screen"], m, grid, rng=k, supersample=2) for k, m in enumerate(ms)]
+    sc = calibrate_screen_markers(imgs, grid, SMALL_CAM)
+    e = np.concatenate([Rotation.from_matrix(R_TRUE @ sc.R.T).as_rotvec(), T_TRUE - sc.t])
+    assert sc.n_points > 900 and sc.rms_px < 0.5
+    assert (np.abs(e) < 3 * np.sqrt(np.diag(sc.cov))).all(), e / np.sqrt(np.diag(sc.cov))

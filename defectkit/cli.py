@@ -139,19 +139,62 @@ def normals(capture: Path = typer.Argument(..., help="capture folder (capture-fo
 @app.command()
 def reconstruct(capture: Path = typer.Argument(..., help="capture folder (capture-format.md)"),
                 out: Path = typer.Option(..., "--out", help="output .npz"),
-                method: str = typer.Option("dct", help="integrator: dct, fc, lsq or fem")):
-    """Part-frame heights (mm) and surface points from a capture, as .npz."""
+                method: str = typer.Option("dct", help="integrator: dct, fc, lsq or fem"),
+                remove: str = typer.Option(None, "--remove", help="remove a best-fit plane, sphere or poly2 "
+                                           "(least squares over the valid pixels, part-frame mm) from the heights")):
+    """Part-frame heights (mm) and surface points from a capture, as .npz.
+
+    The file also holds ``frame`` (4 x 3: the part frame's origin, then its x, y, z axes, camera
+    frame, mm); with --remove, ``height`` is the heights less the form, ``form`` the form
+    removed (mm) and ``remove`` its name.
+    """
+    import numpy as np
+
     from . import io
     from . import reconstruct as rec
 
     _check_out(out, suffix=".npz")
     if method not in rec.METHODS:
         _fail(f"--method: unknown method {method!r}; choose one of {', '.join(rec.METHODS)}")
+    if remove is not None and remove not in rec.FORMS:
+        _fail(f"--remove: unknown form {remove!r}; choose one of {', '.join(rec.FORMS)}")
     cap = _guard(io.read_capture, capture)
     result = _guard(rec.from_capture, cap, method=method)
-    _save_npz(out, result.arrays())
+    arrays = result.arrays()
+    fr = result.normals.frame
+    arrays["frame"] = np.vstack([fr.origin, fr.R.T])
     h = result.height[result.valid]
-    typer.echo(f"heights for {h.size} pixels, range {(h.max() - h.min()) * 1e3:.3g} µm -> {out}")
+    span = f"range {(h.max() - h.min()) * 1e3:.3g} µm" if h.size else "no valid pixel"
+    if remove is not None:
+        xy = fr.to_part(result.position)[..., :2]
+        fit = _guard(rec.remove_form, result.height, result.valid, xy, remove)
+        arrays.update(height=np.where(result.valid, fit.residual, np.nan), form=fit.form, remove=np.array(remove))
+        r = fit.residual[result.valid]
+        span += f"; {remove} removed: range {(r.max() - r.min()) * 1e3:.3g} µm, RMS {fit.rms_mm * 1e3:.3g} µm"
+    _save_npz(out, arrays)
+    typer.echo(f"heights for {h.size} pixels, {span} -> {out}")
+
+
+@app.command()
+def show(file: Path = typer.Argument(..., help="an .npz written by decode, normals, reconstruct or inspect --score-map"),
+         out: Path = typer.Option(None, "--out", help="output .png file (default: FILE.png beside the input)"),
+         capture: Path = typer.Option(None, "--capture", help="capture folder: its prior's part frame gives mm axes"),
+         remove: str = typer.Option("plane", "--remove", help="form removed from heights: plane, sphere or poly2"),
+         threshold: float = typer.Option(None, "--threshold", help="a score map's threshold (colours 0..2x it)"),
+         force: bool = typer.Option(False, "--force", help="replace an existing --out that show did not write")):
+    """Render an npz this tool writes as a PNG of labelled pictures.
+
+    The input is never overwritten; an existing PNG is replaced only when an earlier show
+    wrote it, or with --force. A file that is not one of ours: exit 2.
+    """
+    _need("show", "matplotlib")
+    from . import reconstruct as rec
+    from . import show as showing
+
+    if remove not in rec.FORMS:
+        _fail(f"--remove: unknown form {remove!r}; choose one of {', '.join(rec.FORMS)}")
+    png = _guard(showing.show, file, out, capture=capture, remove=remove, threshold=threshold, force=force)
+    typer.echo(f"{file} -> {png}")
 
 
 @app.command()
@@ -236,7 +279,7 @@ def _run_inspect(capture, model, zones, json_out, score_map, report, deadline_ms
     if report is not None:
         from .report import write_report
 
-        write_report(v, report)
+        write_report(v, report, capture=capture)
     return v, doc
 
 

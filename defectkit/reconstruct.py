@@ -25,7 +25,7 @@ from .decoding import decode
 from .geometry import footprint_gradients, normals_from_decoded, part_frame
 
 __all__ = ["integrate", "integrate_normals", "from_capture", "Reconstruction", "METHODS", "ImplicitSurface",
-           "implicit_surface", "fuse", "FusedSurface"]
+           "implicit_surface", "fuse", "FusedSurface", "remove_form", "FormFit", "FORMS"]
 
 
 # ----------------------------------------------------------------------------- end to end
@@ -69,6 +69,155 @@ def from_capture(capture, *, method: str = "dct", decoded=None, refine: bool = T
     _, residual = integrate(gu, gv, nf.valid, method="lsq" if not nf.valid.all() else method,
                             return_residual=True)
     return Reconstruction(height=nf.height, position=nf.position, valid=nf.valid, residual=residual, normals=nf)
+
+
+# ----------------------------------------------------------------------------- form removal
+
+FORMS = ("plane", "sphere", "poly2")
+
+
+@dataclasses.dataclass(frozen=True)
+class FormFit:
+    """A form fitted to heights and the heights without it.
+
+    Attributes
+    ----------
+    residual : (H, W) float64 array
+        ``height - form``, mm; NaN outside the mask.
+    form : (H, W) float64 array
+        The fitted form's height at every pixel whose ``xy`` is finite, mm.
+    kind : {'plane', 'sphere', 'poly2'}
+    params : dict
+        ``plane``: ``z0`` (mm), ``slope_x``, ``slope_y``; ``poly2``: the coefficients of
+        ``1, x, y, x², xy, y²`` (mm, part-frame mm); ``sphere``: ``radius_mm`` (signed:
+        positive where the surface is concave toward the camera, i.e. the heights curve
+        up), ``apex_mm`` (x, y, z of the apex).
+    rms_mm : float
+        RMS of the residual over the mask.
+    """
+
+    residual: np.ndarray
+    form: np.ndarray
+    kind: str
+    params: dict
+    rms_mm: float
+
+
+def remove_form(height, mask, xy, kind: str = "plane") -> FormFit:
+    """Remove a best-fit plane, sphere or quadratic from part-frame heights.
+
+    The form is fitted by least squares of the height residual over the valid pixels,
+    in part-frame millimetres (so the fit does not depend on the camera's perspective).
+
+    Parameters
+    ----------
+    height : (H, W) array
+        Part-frame heights, mm.
+    mask : (H, W) bool array or None
+        Pixels to fit (combined with the finite heights and coordinates).
+    xy : (H, W, 2) array
+        Part-frame x, y of every pixel, mm (``frame.to_part(position)[..., :2]``).
+    kind : {'plane', 'sphere', 'poly2'}
+        ``plane``: ``z0 + a x + b y``; ``poly2``: the full quadratic in x, y; ``sphere``: the
+        height of a sphere of any centre and radius (a tilted sphere is a sphere whose
+        apex is off-centre), fitted to the vertical residual; a field too flat to fix a
+        radius (below 1e-12 of curvature per mm) gives the plane.
+
+    Returns
+    -------
+    FormFit
+    """
+    if kind not in FORMS:
+        raise InputError("--remove", "", f"unknown form {kind!r}; choose one of {', '.join(FORMS)}")
+    h = np.ascontiguousarray(height, dtype=np.float64)
+    xy = np.ascontiguousarray(xy, dtype=np.float64)
+    if h.ndim != 2 or xy.shape != h.shape + (2,):
+        raise ValueError(f"height must be (H, W) and xy (H, W, 2); got {h.shape} and {xy.shape}")
+    ok = np.isfinite(h) & np.isfinite(xy).all(axis=-1)
+    if mask is not None:
+        ok &= np.asarray(mask, bool)
+    need = {"plane": 3, "poly2": 6, "sphere": 4}[kind]
+    if ok.sum() < need:
+        raise InputError("heights", "valid", f"{int(ok.sum())} valid pixels cannot fix a {kind}")
+    # Centre and scale the coordinates once: the quadratic's normal equations stay
+    # well conditioned on a metre-wide facet as on a 10 mm one.
+    c = xy[ok].mean(axis=0)
+    s = float(np.abs(xy[ok] - c).max()) or 1.0
+    X, Y = (xy[..., 0] - c[0]) / s, (xy[..., 1] - c[1]) / s
+
+    def design(n):
+        cols = [np.ones_like(X), X, Y, X * X, X * Y, Y * Y][:n]
+        return np.stack(cols, axis=-1)
+
+    def lsq(n):
+        D = design(n)
+        coef = np.linalg.lstsq(D[ok], h[ok], rcond=None)[0]
+        return coef, D @ coef
+
+    params: dict
+    if kind in ("plane", "poly2"):
+        coef, form = lsq(3 if kind == "plane" else 6)
+        if kind == "plane":
+            params = {"z0": float(coef[0] - coef[1] * c[0] / s - coef[2] * c[1] / s),
+                      "slope_x": float(coef[1] / s), "slope_y": float(coef[2] / s)}
+        else:
+            params = {"coefficients": _poly2_unscaled(coef, c, s)}
+    else:
+        form, params = _fit_sphere(h, ok, X, Y, c, s)
+        if form is None:
+            coef, form = lsq(3)
+            params = {"z0": float(coef[0] - coef[1] * c[0] / s - coef[2] * c[1] / s),
+                      "slope_x": float(coef[1] / s), "slope_y": float(coef[2] / s), "note": "too flat for a sphere"}
+    residual = np.where(ok, h - form, np.nan)
+    return FormFit(residual=residual, form=form, kind=kind, params=params,
+                   rms_mm=float(np.sqrt(np.mean(residual[ok] ** 2))))
+
+
+def _poly2_unscaled(coef, c, s):
+    """Coefficients of 1, x, y, x², xy, y² in unscaled part-frame mm."""
+    a0, a1, a2, a3, a4, a5 = coef
+    cx, cy = c
+    # p = a0 + a1 X + a2 Y + a3 X² + a4 XY + a5 Y², X = (x - cx)/s, Y = (y - cy)/s
+    xx, xy_, yy = a3 / s**2, a4 / s**2, a5 / s**2
+    x1 = a1 / s - 2 * xx * cx - xy_ * cy
+    y1 = a2 / s - 2 * yy * cy - xy_ * cx
+    k = a0 - a1 * cx / s - a2 * cy / s + xx * cx**2 + xy_ * cx * cy + yy * cy**2
+    return [float(v) for v in (k, x1, y1, xx, xy_, yy)]
+
+
+def _sphere_sag(p, X, Y, s):
+    """Height (mm) of a sphere with apex (x0, y0, z0) and curvature ``k / s`` per mm, at the
+    scaled coordinates ``X, Y`` (mm / s)."""
+    x0, y0, z0, k = p
+    r2 = (X - x0) ** 2 + (Y - y0) ** 2
+    with np.errstate(invalid="ignore"):
+        return z0 + s * k * r2 / (1.0 + np.sqrt(1.0 - k * k * r2))
+
+
+def _fit_sphere(h, ok, X, Y, c, s):
+    from scipy.optimize import least_squares
+
+    # Paraxial start: h ~ p0 + p1 X + p2 Y + q (X² + Y²), a sphere of curvature 2q.
+    D = np.stack([np.ones(ok.sum()), X[ok], Y[ok], X[ok] ** 2 + Y[ok] ** 2], axis=-1)
+    p0, p1, p2, q = np.linalg.lstsq(D, h[ok], rcond=None)[0]
+    if abs(2 * q / s**2) < 1e-12:
+        return None, {}
+    k = 2 * q / s
+    x0, y0 = -p1 / (2 * q), -p2 / (2 * q)
+    z0 = p0 - q * (x0 ** 2 + y0 ** 2)
+    hs, Xs, Ys = h[ok], X[ok], Y[ok]
+
+    def res(p):
+        r = _sphere_sag(p, Xs, Ys, s) - hs
+        return np.where(np.isfinite(r), r, 1e3 * (np.abs(hs).max() + 1.0))
+
+    fit = least_squares(res, [x0, y0, z0, k], method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000)
+    x0, y0, z0, k = fit.x
+    if not np.isfinite(fit.x).all() or abs(k) < 1e-300:
+        return None, {}
+    form = _sphere_sag(fit.x, X, Y, s)
+    # k = s / R; apex in mm
+    return form, {"radius_mm": float(s / k), "apex_mm": [float(x0 * s + c[0]), float(y0 * s + c[1]), float(z0)]}
 
 
 # ----------------------------------------------------------------------------- fusion

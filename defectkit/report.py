@@ -163,7 +163,9 @@ def _pictures(verdict, ex):
                 good[v0:v1 + 1, u0:u1 + 1] = False
             med = float(np.median(c[good])) if good.any() else 0.0
             half = F.robust_symmetric(c, good, k=4.0)
-            out.append(_map(f"mean curvature (1/m, smoothed {key[6:].replace('p', '.').rstrip('m')} mm): ±4 σ of the texture",
+            sm = key[6:]
+            sm = "unsmoothed" if float(sm or 0) == 0 else f"smoothed {sm} mm"
+            out.append(_map(f"mean curvature (1/m, {sm}): range ±4 σ of the texture",
                             grid, c, cmap="coolwarm", vmin=med - half, vmax=med + half, label="1/m",
                             defects=defects, zones=zl, names=names))
     if verdict.score_map is not None and np.isfinite(verdict.threshold):

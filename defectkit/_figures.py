@@ -270,6 +270,11 @@ def zones_overlay(ax, grid: Grid, label, names, colour="black"):
     for i in ids:
         m = np.pad((label == i).astype(np.uint8), 1)
         d = cv2.distanceTransform(m, cv2.DIST_L2, 3)[1:-1, 1:-1]
+        # keep the name off the scale bar's corner (lower left of the picture) where it can
+        keep = d.copy()
+        keep[(uu < 0.35 * W) & (vv > 0.78 * H)] = 0   # imshow puts pixel (0, H) at the lower left
+        if keep.max() > 0:
+            d = keep
         v, u = np.unravel_index(int(np.argmax(d)), d.shape)
         x, y = grid.to_data(u, v)
         name = names[int(i)] if int(i) < len(names) else str(i)

@@ -60,6 +60,16 @@ def _map(title, grid, img, *, defects=(), zones=None, names=(), note="", **kw):
     return _png64(fig), note
 
 
+def _panel(title, img, cmap="viridis", overlay=None, zones=None, defects=(), symmetric=False):
+    """One map in pixel axes as base64 PNG (the earlier helper, kept for callers and tests)."""
+    img = np.asarray(img, float)
+    kw = {}
+    if symmetric and np.isfinite(img).any():
+        v = float(np.nanpercentile(np.abs(img), 99))
+        kw = {"vmin": -v, "vmax": v}
+    return _map(title, F.grid_for(img.shape), img, cmap=cmap, defects=defects, zones=zones, **kw)[0]
+
+
 def _defect_line(d) -> str:
     where = f"zone {html.escape(str(d.get('zone')))}"
     if d.get("centroid_mm") is not None:

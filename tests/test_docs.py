@@ -211,3 +211,10 @@ def test_train_names_the_missing_classes(tmp_path):
     assert "no capture shows a defect (3 good only)" in err and "dent, scratch" in err and "at least 4" in err
     assert "features 3/3" in err               # progress lines in a log
     assert "sklearn" not in err and "n_splits" not in err and "Traceback" not in res.output
+
+
+def test_screen_target_example(tmp_path):
+    from defectkit.calibrate import load_screen_target
+
+    t = load_screen_target(_write(tmp_path, examples("screen-target")[0], "target.json"))
+    assert t.board.type == "charuco" and t.board.squares == (12, 8) and t.screen.pitch_mm == (0.25, 0.25)

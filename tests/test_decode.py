@@ -106,12 +106,17 @@ def test_unwrapping_right_where_noise_allows_and_flagged_beyond(make_capture):
     assert (dec.reason == ORDER).mean() > 0.99
 
 
-def test_coarsest_period_not_spanning_screen_is_ambiguous(make_capture):
+def test_coarsest_period_not_spanning_screen_is_ambiguous_when_temporal(make_capture):
+    """``unwrap='temporal'`` never guesses an absolute order: every pixel ambiguous."""
     cap, _ = make_capture(periods=(128, 16))
-    dec = defectkit.decode(cap)
+    dec = defectkit.decode(cap, unwrap="temporal")
     assert not dec.valid.any()
     assert (dec.reason == AMBIGUOUS).all()
     assert "ambiguous" in dec.info["axes"]["x"]["route"]
+    # The default decodes it relatively instead (spatial unwrapping), and says so.
+    auto = defectkit.decode(cap)
+    assert auto.info["axes"]["x"]["route"].startswith("spatial")
+    assert not auto.absolute.any() and auto.info["absolute"] == {"x": False, "y": False}
 
 
 @pytest.mark.parametrize("stripe_ratio", [1.0, 0.5])

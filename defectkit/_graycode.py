@@ -1,0 +1,135 @@
+"""Gray-code bits: margins, code index, and the coarsest phase period made absolute."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .patterns import gray_to_binary
+
+_TWO_PI = 2.0 * np.pi
+
+
+def _gray_margins(gray, flat, uniform, sigma):
+    """Per bit: signed margin (bit 1 positive) in units of its noise, (n_bits, P)."""
+    bits = sorted(gray["bits"])
+    white = [i for i, lv in uniform if lv == 1.0]
+    black = [i for i, lv in uniform if lv == 0.0]
+    thr = None
+    if white and black:
+        thr = 0.5 * (flat[white].astype(np.float64).mean(0) + flat[black].astype(np.float64).mean(0))
+    margins = []
+    for b in bits:
+        i0, i1 = gray["bits"][b]
+        x0 = flat[i0].astype(np.float64)
+        if i1 is not None:
+            margins.append((x0 - flat[i1]) / (np.sqrt(2.0) * sigma))
+        else:
+            margins.append((x0 - thr) / sigma)
+    return bits, np.array(margins)
+
+
+def _gray_code_index(bits, margins, stripe):
+    """Code index and effective stripe from the (contiguous) bits present."""
+    b_lo = bits[0]
+    if bits != list(range(b_lo, b_lo + len(bits))):
+        raise ValueError(f"gray bits {bits} are not contiguous")
+    g = np.zeros(margins.shape[1], dtype=np.int64)
+    for k, b in enumerate(bits):
+        g |= (margins[k] > 0).astype(np.int64) << (b - b_lo)
+    return gray_to_binary(g), stripe * 2 ** b_lo
+
+
+def _gray_span(gray) -> float:
+    """Screen extent the Gray code numbers uniquely, px."""
+    bits = sorted(gray["bits"])
+    return gray["stripe"] * 2 ** bits[0] * 2 ** len(bits)
+
+
+def _gray_decode(gray, flat, uniform, sigma):
+    """Bits present, their margins, the code index and the effective stripe, once per block."""
+    bits, margins = _gray_margins(gray, flat, uniform, sigma)
+    k, s_eff = _gray_code_index(bits, margins, gray["stripe"])
+    return bits, margins, k, s_eff
+
+
+def _gray_reference(code):
+    """Stripe centres and their uniform-distribution standard deviation, screen px."""
+    _, _, k, s_eff = code
+    c = (k + 0.5) * s_eff
+    return c, np.full(c.shape, s_eff / math.sqrt(12.0))
+
+
+def _gray_to_phase(code, cw, s0, p0, z_order):
+    """Unwrap the coarsest phase period from the Gray code.
+
+    Stripes of at most half the period: rounding from the stripe centre (the error bound
+    s/2 plus the blur at a boundary stays below p/2). Stripes equal to the period (code
+    boundaries at the phase wraps, the common design): the phase gives the position within
+    the period; near a wrap the boundary whose flipping bit is weaker is the one the pixel
+    is at, and the phase picks the side.
+    """
+    bits, margins, k, s_eff = code
+    c_ref = (k + 0.5) * s_eff
+    bad = np.zeros(k.size, dtype=bool)
+    if s_eff <= p0 / 2.0 * (1 + 1e-9):
+        m = np.rint((c_ref - cw) / p0)
+        c = cw + m * p0
+        with np.errstate(invalid="ignore"):
+            bad |= ~(np.abs(c - c_ref) <= s_eff / 2.0 + z_order * s0 + 0.25 * (p0 - s_eff))
+        return c, s0, bad
+    if abs(s_eff - p0) <= 1e-9 * p0:
+        absm = np.abs(margins)
+
+        def boundary_bit_margin(code):
+            # Bit that flips between code-1 and code: its lowest set bit (Gray property).
+            code = np.maximum(code, 1)
+            low = (code & -code).astype(np.int64)
+            bit = np.log2(low).astype(np.int64)
+            bit = np.clip(bit, 0, len(bits) - 1)
+            return absm[bit, np.arange(code.size)]
+
+        mL = boundary_bit_margin(k)           # left boundary of stripe k
+        mR = boundary_bit_margin(k + 1)       # right boundary of stripe k
+        strongest = absm.max(axis=0)
+        f = cw / p0                            # in [0, 1)
+        m = k.astype(np.float64).copy()
+        near_left = f < 0.25
+        near_right = f > 0.75
+        weakR = (mR < mL) & (mR < 0.5 * strongest)
+        weakL = (mL < mR) & (mL < 0.5 * strongest)
+        m = np.where(near_left & weakR, k + 1, m)
+        m = np.where(near_right & weakL, k - 1, m)
+        return cw + m * p0, s0, bad
+    bad[:] = True
+    return np.full(k.size, np.nan), s0, bad
+
+
+def weak_bits(code, x, z, *, phase_resolves: bool):
+    """Pixels whose Gray code cannot be trusted: a bit margin below ``z`` noise sigma.
+
+    A single weak bit is harmless only where it is the bit that flips between the two
+    neighbouring stripes the pixel lies between (a blurred edge) and the phase places
+    the pixel at that boundary (within a quarter stripe): either value of the bit then
+    gives a neighbouring stripe, and the phase decides. Any other weak bit (a blanked or
+    unreadable frame) could move the pixel by many stripes: flagged.
+    """
+    bits, margins, k, s_eff = code
+    weak = ~(np.abs(margins) >= z)          # NaN margins are weak too
+    n_weak = weak.sum(axis=0)
+    bad = n_weak > 1
+    one = n_weak == 1
+    if not phase_resolves:
+        return bad | one
+    if one.any():
+        b_idx = np.argmax(weak, axis=0)
+        g = k ^ (k >> 1)
+        g_alt = g ^ (np.int64(1) << b_idx.astype(np.int64))
+        k_alt = gray_to_binary(g_alt)
+        adjacent = np.abs(k_alt - k) == 1
+        boundary = np.maximum(k, k_alt) * s_eff
+        with np.errstate(invalid="ignore"):
+            near = np.abs(x - boundary) <= 0.25 * s_eff
+        bad |= one & ~(adjacent & near)
+    return bad

@@ -1,0 +1,361 @@
+"""Fringe orders and fusion, judged from what the data show.
+
+Temporal unwrapping chooses the fringe orders of all periods of an axis jointly, by maximum
+likelihood over the candidate orders (each level's nearest order and its neighbour, with
+the finer levels re-rounded after each alternative), with every period weighted by its
+*empirical* error: the predicted noise plus what the period pairs' unwrapping residuals
+show beyond it, measured over the field and locally (tiles). A smooth systematic offset
+between periods (the diffuse lobe of paint biasing the coarse periods) is measured, taken
+out before rounding and reported, never flagged. A pixel is flagged (reason 4) only where
+the best and the next-best choice of orders are not separated by ``z_order**2`` in
+chi-square and lead to different coordinates.
+
+Fusion weights each period by its empirical error, its measured local offset to the
+finest period included, and leaves out a period where it disagrees with the finest beyond
+``z_order`` standard deviations: the fused coordinate is never pulled off the finest
+period by a biased coarse one.
+
+Spatial unwrapping (relative decodes) unwraps the coarsest period with scikit-image's
+reliability-guided ``unwrap_phase`` on the pixels that carry signal, marks the seams
+where the result still jumps by more than half a period (reason 7) and separates the
+field into regions; each region's whole-period offset comes from the capture's
+``reference`` pixel, else from the screen points the prior predicts.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+_TWO_PI = 2.0 * np.pi
+
+
+def wrap_to(e, p):
+    """``e`` modulo ``p`` into [-p/2, p/2)."""
+    return e - p * np.floor(e / p + 0.5)
+
+
+# ----------------------------------------------------------------------------- local statistics
+
+class Tiles:
+    """Robust statistics of a per-pixel quantity over square tiles, interpolated back.
+
+    Medians and MAD-based standard deviations per ``tile x tile`` block (subsampled with
+    stride 2 on large fields), filled from the field's own statistics where a tile has
+    fewer than ``min_count`` usable pixels, and interpolated bilinearly between tile
+    centres so the maps are smooth.
+    """
+
+    def __init__(self, shape, tile: int = 16, min_count: int = 12):
+        self.H, self.W = shape
+        self.t = int(max(2, min(tile, self.H, self.W))) if min(shape) >= 8 else max(self.H, self.W, 1)
+        self.nty = -(-self.H // self.t)
+        self.ntx = -(-self.W // self.t)
+        self.stride = 2 if self.H * self.W >= (1 << 18) and self.t >= 8 else 1
+        self.min_count = min_count if self.nty * self.ntx > 1 else 1
+
+    def _blocks(self, d, use):
+        t, s = self.t, self.stride
+        a = np.full((self.nty * t, self.ntx * t), np.nan, dtype=np.float64)
+        a[:self.H, :self.W] = np.where(use, d, np.nan).reshape(self.H, self.W)
+        a = a[::s, ::s]
+        ts = t // s if t % s == 0 else -(-t // s)
+        a = a[:self.nty * ts, :self.ntx * ts]
+        return a.reshape(self.nty, ts, self.ntx, ts).transpose(0, 2, 1, 3).reshape(self.nty, self.ntx, ts * ts)
+
+    @staticmethod
+    def _median_sorted(srt, n):
+        lo = np.maximum((n - 1) // 2, 0)
+        hi = np.maximum(n // 2, 0)
+        a = np.take_along_axis(srt, lo[..., None], -1)[..., 0]
+        b = np.take_along_axis(srt, hi[..., None], -1)[..., 0]
+        return 0.5 * (a + b)
+
+    def stats(self, d, use):
+        """Per pixel: local median, local robust sigma, local count; and the field's (median, sigma, n)."""
+        sel = use & np.isfinite(d)
+        n_all = int(np.count_nonzero(sel))
+        if n_all == 0:
+            nanp = np.full(d.shape, np.nan)
+            return nanp, nanp, np.zeros(d.shape), (math.nan, math.nan, 0)
+        v = d[sel]
+        if v.size > 200000:
+            v = v[:: v.size // 100000]
+        g_med = float(np.median(v))
+        g_sig = float(1.4826 * np.median(np.abs(v - g_med)))
+        b = self._blocks(d, sel)
+        srt = np.sort(b, axis=-1)
+        n = np.count_nonzero(np.isfinite(b), axis=-1)
+        med = self._median_sorted(srt, n)
+        dev = np.sort(np.abs(b - med[..., None]), axis=-1)
+        sig = 1.4826 * self._median_sorted(dev, n)
+        few = n < self.min_count
+        med = np.where(few, g_med, med)
+        sig = np.where(few, g_sig, sig)
+        cnt = np.where(few, n_all, n * self.stride ** 2).astype(np.float64)
+        return (self.upsample(med).reshape(-1), self.upsample(sig).reshape(-1), self.upsample(cnt).reshape(-1),
+                (g_med, g_sig, n_all))
+
+    def upsample(self, m):
+        """Bilinear interpolation of a (nty, ntx) tile map to (H, W), tile centres as nodes."""
+        def axis_weights(n_px, n_t):
+            c = (np.arange(n_px) + 0.5) / self.t - 0.5
+            i0 = np.clip(np.floor(c).astype(np.int64), 0, n_t - 1)
+            i1 = np.clip(i0 + 1, 0, n_t - 1)
+            f = np.clip(c - i0, 0.0, 1.0)
+            f = np.where(i1 == i0, 0.0, f)
+            return i0, i1, f
+        r0, r1, fr = axis_weights(self.H, self.nty)
+        c0, c1, fc = axis_weights(self.W, self.ntx)
+        rows = m[r0] * (1 - fr)[:, None] + m[r1] * fr[:, None]
+        return rows[:, c0] * (1 - fc)[None, :] + rows[:, c1] * fc[None, :]
+
+
+# ----------------------------------------------------------------------------- temporal
+
+def _chain(levels, start, x, V, cost, out_abs):
+    """Greedy rounding from level ``start`` on; fills ``out_abs`` and returns (x, V, cost)."""
+    for k in range(start, len(levels)):
+        p, c, v = levels[k]
+        r = wrap_to(c - x, p)
+        out_abs[k] = x + r
+        s = V + v
+        cost = cost + r * r / s
+        g = V / s
+        x = x + r * g
+        V = V * (1.0 - g)
+    return x, V, cost
+
+
+def ml_orders(c0, v0, levels):
+    """Joint maximum-likelihood fringe orders of one axis.
+
+    Parameters
+    ----------
+    c0, v0 : (P,) arrays
+        The absolute reference (coarsest period or Gray code) and its variance, px, px^2.
+    levels : list of (period, wrapped coordinate (P,), variance (P,))
+        The finer periods, coarsest first; variances are the empirical ones.
+
+    Returns
+    -------
+    abs_c : list of (P,) arrays
+        Each level's coordinate with its chosen order (level 0 is ``c0``).
+    x, V : (P,) arrays
+        The maximum-likelihood coordinate and its variance under these variances.
+    dchi2 : (P,) array
+        Chi-square of the next-best candidate minus the best's (inf with one level).
+    dx : (P,) array
+        |coordinate of the next-best - coordinate of the best|, px.
+    """
+    lv = [(None, c0, v0)] + list(levels)
+    K = len(lv)
+    P = c0.shape[0]
+    best_abs = [c0] + [None] * (K - 1)
+    x, V, cost = _chain(lv, 1, c0, v0, np.zeros(P), best_abs)
+    if K == 1:
+        return best_abs, x, V, np.full(P, np.inf), np.zeros(P)
+    # Alternatives: at each level the other neighbouring order, finer levels re-rounded.
+    # The prefix state of the best chain is recomputed level by level.
+    px, pV, pcost = c0, v0, np.zeros(P)
+    second = np.full(P, np.inf)
+    second_x = x.copy()
+    for k in range(1, K):
+        p, c, v = lv[k]
+        r = wrap_to(c - px, p)
+        r_alt = r - np.where(r >= 0, p, -p)
+        alt_abs = list(best_abs)
+        alt_abs[k] = px + r_alt
+        s = pV + v
+        g = pV / s
+        ax, aV, acost = _chain(lv, k + 1, px + r_alt * g, pV * (1.0 - g), pcost + r_alt * r_alt / s, alt_abs)
+        better = acost < cost
+        if better.any():
+            # The alternative is the maximum-likelihood choice there: swap it in.
+            for j in range(K):
+                best_abs[j] = np.where(better, alt_abs[j], best_abs[j])
+            second = np.where(better, cost, np.minimum(second, acost))
+            second_x = np.where(better, x, np.where(acost < second, ax, second_x))
+            x = np.where(better, ax, x)
+            V = np.where(better, aV, V)
+            cost = np.where(better, acost, cost)
+        else:
+            upd = acost < second
+            second_x = np.where(upd, ax, second_x)
+            second = np.minimum(second, acost)
+        # advance the prefix along the (current) best chain
+        rb = best_abs[k] - px
+        pcost = pcost + rb * rb / s
+        px = px + rb * g
+        pV = pV * (1.0 - g)
+    return best_abs, x, V, second - cost, np.abs(second_x - x)
+
+
+def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, window=5):
+    """Orders from the empirical errors, then the fused coordinate; see the module text.
+
+    ``levels`` as in :func:`ml_orders` with the *predicted* variances. Returns
+    (coordinate, sigma, uncertain (P,) bool, info dict).
+    """
+    K = len(levels) + 1
+    periods = [None] + [p for p, _, _ in levels]
+    v_pred = [v0] + [v for _, _, v in levels]
+    info = {}
+    if K == 1:
+        return c0, np.sqrt(v0), np.zeros(c0.shape, bool), info
+    tiles = Tiles(shape, tile)
+    # Pass 1: greedy rounding with the predicted variances gives every period's coordinate.
+    abs1 = [c0] + [None] * (K - 1)
+    _chain([(None, c0, v0)] + list(levels), 1, c0, v0, np.zeros(c0.shape), abs1)
+    f = K - 1
+    ok = use & np.isfinite(abs1[f])
+    bias, extra = [], []
+    pairs = []
+    for j in range(f):
+        d = abs1[j] - abs1[f]
+        med, sig, cnt, (g_med, g_sig, n) = tiles.stats(d, ok)
+        pred = v_pred[j] + v_pred[f]
+        pmed, _, _, (gp, _, _) = tiles.stats(pred, ok)
+        # Excess spread beyond the prediction, charged to the coarser period; a ratio below
+        # 1.3 in variance is within the MAD's own scatter on a tile.
+        ex = np.where(sig * sig > 1.3 * pmed, sig * sig - pmed, 0.0)
+        ex = np.nan_to_num(ex, nan=0.0)
+        se = 1.2533 * np.sqrt(np.maximum(sig * sig, pmed)) / np.sqrt(np.maximum(cnt, 1.0))
+        b = np.nan_to_num(med, nan=0.0)
+        bias.append(b)
+        extra.append(ex)
+        sig_b = np.abs(b) > 3.0 * np.nan_to_num(se, nan=np.inf)
+        pairs.append((b, ex, sig_b))
+        name = f"{periods[j]:g}" if j else ("reference" if periods[0] is None else f"{periods[0]:g}")
+        if n:
+            info[f"{name} - {periods[f]:g}"] = {
+                "offset_px": round(g_med, 4),
+                "offset_p5_p95_px": [round(float(np.percentile(b[ok], 5)), 4), round(float(np.percentile(b[ok], 95)), 4)],
+                "spread_px": round(g_sig, 4),
+                "predicted_px": round(float(np.sqrt(gp)), 4),
+                "excess_share": round(float(np.mean((ex > 0)[ok])), 3),
+            }
+    # Pass 2: bias-corrected coordinates, empirical variances, joint maximum likelihood.
+    c0c = c0 - bias[0]
+    v0e = v0 + extra[0]
+    lv2 = []
+    for k in range(1, K):
+        p, c, v = levels[k - 1]
+        if k < f:
+            lv2.append((p, c - bias[k], v + extra[k]))
+        else:
+            lv2.append((p, c, v))
+    abs2, x, V, dchi2, dx = ml_orders(c0c, v0e, lv2)
+    abs_raw = [abs2[0] + bias[0]] + [abs2[k] + bias[k] if k < f else abs2[k] for k in range(1, K)]
+    sig_fused_ml = np.sqrt(V)
+    uncertain = (dchi2 < z_order * z_order) & (dx > sig_fused_ml)
+    if not fuse:
+        return abs_raw[f], np.sqrt(v_pred[f]), uncertain, dict(info, fusion="finest period only")
+    # Fusion: empirical weights. Each coarser period's error is its predicted noise, the
+    # excess spread its tile shows, and its offset to the finest measured in a small window
+    # (``window`` px square, the local mean of the difference less twice its standard
+    # error): a coherent deviation, however small against the noise of one pixel, takes
+    # the period's weight away there. A period disagreeing with the finest beyond z sigma
+    # at a pixel is left out there.
+    from scipy.ndimage import uniform_filter
+
+    vf = v_pred[f]
+    num = abs_raw[f] / vf
+    den = 1.0 / vf
+    shares = {}
+    okf = use & ~uncertain & np.isfinite(abs_raw[f])
+    H, W = shape
+    for j in range(f):
+        b, ex, _ = pairs[j]
+        d = abs_raw[j] - abs_raw[f]
+        okj = okf & np.isfinite(d) & np.isfinite(v_pred[j]) & (v_pred[j] < 1e20)
+        d0 = np.where(okj, d, 0.0).reshape(H, W)
+        cnt = uniform_filter(okj.reshape(H, W).astype(np.float64), window, mode="constant")
+        loc = uniform_filter(d0, window, mode="constant") / np.maximum(cnt, 1e-12)
+        pv = np.where(okj, v_pred[j] + ex + vf, 0.0).reshape(H, W)
+        se2 = uniform_filter(pv, window, mode="constant") / np.maximum(cnt, 1e-12) / np.maximum(cnt * window * window, 1.0)
+        b_loc2 = np.maximum(loc * loc - 4.0 * se2, 0.0).reshape(-1)
+        vj = v_pred[j] + ex + b_loc2
+        dev = d - b
+        keep = dev * dev <= z_order * z_order * (v_pred[j] + ex + vf)
+        w = np.where(keep & np.isfinite(vj), 1.0 / vj, 0.0)
+        num = num + np.nan_to_num(abs_raw[j] * w)
+        den = den + w
+        shares[j] = w
+    xf = num / den
+    for j, w in shares.items():
+        name = f"{periods[j]:g}" if j else ("reference" if periods[0] is None else f"{periods[0]:g}")
+        m = use & np.isfinite(xf)
+        info.setdefault(f"{name} - {periods[f]:g}", {})["weight_share_median"] = (
+            round(float(np.median((w / den)[m])), 4) if m.any() else None)
+    info["fusion"] = ("empirical weights: predicted noise + excess spread per tile + local offset to the finest; "
+                      "finest alone where a period disagrees beyond z")
+    return xf, 1.0 / np.sqrt(den), uncertain, info
+
+
+# ----------------------------------------------------------------------------- spatial
+
+def unwrap_spatial(wrapped, use, shape, *, min_region: int = 64):
+    """Spatially unwrapped phase (rad), per-pixel region labels and the unreliable seams.
+
+    Returns (phase (P,), label (P,) int, 0 = none, unreliable (P,) bool).
+    """
+    from scipy import ndimage
+    from skimage.restoration import unwrap_phase
+
+    H, W = shape
+    ph = np.where(use, wrapped, 0.0).reshape(H, W)
+    m = use.reshape(H, W)
+    out = np.full((H, W), np.nan)
+    if m.sum() >= 2:
+        ma = np.ma.masked_array(wrap_to(ph, _TWO_PI), mask=~m)
+        un = unwrap_phase(ma)
+        out = np.where(m, np.ma.getdata(un), np.nan)
+    # Seams: neighbours whose unwrapped phases still differ by more than pi.
+    seam = np.zeros((H, W), bool)
+    with np.errstate(invalid="ignore"):
+        dh = np.abs(np.diff(out, axis=1)) > np.pi
+        dv = np.abs(np.diff(out, axis=0)) > np.pi
+    seam[:, 1:] |= dh
+    seam[:, :-1] |= dh
+    seam[1:, :] |= dv
+    seam[:-1, :] |= dv
+    good = m & ~seam
+    lab, n = ndimage.label(good)
+    if n:
+        sizes = np.bincount(lab.ravel(), minlength=n + 1)
+        small = sizes < min_region
+        small[0] = False
+        drop = small[lab]
+        lab = np.where(drop, 0, lab)
+    else:
+        drop = np.zeros((H, W), bool)
+    unreliable = m & (seam | drop)
+    return out.reshape(-1), lab.reshape(-1), unreliable.reshape(-1)
+
+
+def region_offsets(c_rel, label, period, *, ref=None, predicted=None):
+    """Whole-period offset per region: from the reference pixel, else from the prior.
+
+    ``c_rel`` (P,) relative coordinate, px; ``ref`` (flat index, screen coordinate) or
+    None; ``predicted`` (P,) screen coordinate the prior predicts, or None. Returns the
+    offset per pixel (P,) and the source per region.
+    """
+    off = np.zeros(c_rel.shape)
+    sources = {}
+    for r in np.unique(label[label > 0]):
+        sel = label == r
+        k = None
+        if ref is not None and label[ref[0]] == r and np.isfinite(c_rel[ref[0]]):
+            k, src = np.rint((ref[1] - c_rel[ref[0]]) / period), "reference"
+        elif predicted is not None:
+            d = (predicted - c_rel)[sel]
+            d = d[np.isfinite(d)]
+            if d.size:
+                k, src = np.rint(np.median(d) / period), "prior"
+        if k is None:
+            k, src = 0.0, "none"
+        off[sel] = k * period
+        sources[int(r)] = src
+    return off, sources

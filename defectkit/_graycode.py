@@ -101,6 +101,11 @@ def _gray_to_phase(code, cw, s0, p0, z_order):
         weakL = (mL < mR) & (mL < 0.5 * strongest)
         m = np.where(near_left & weakR, k + 1, m)
         m = np.where(near_right & weakL, k - 1, m)
+        # Sharp edges (no boundary bit weak) within noise of a wrap: the code cannot tell the
+        # left end of stripe k from the right end of stripe k - 1 (or k from k + 1): flagged.
+        with np.errstate(invalid="ignore"):
+            at_wrap = np.minimum(cw, p0 - cw) < z_order * s0
+        bad |= at_wrap & ~(weakL | weakR)
         return cw + m * p0, s0, bad
     bad[:] = True
     return np.full(k.size, np.nan), s0, bad

@@ -356,11 +356,11 @@ def _fit_nonlinear(X, shifts, response, theta, A, B, clipped, iterations, var_li
 
 
 
-def profile_harmonic_ratio(response: ScreenResponse, n: int = 1024) -> float:
-    """Second over first harmonic of ``r(0.5 + 0.5 cos phi)``: what the frames show of a response."""
+def profile_harmonic_ratio(response: ScreenResponse, n: int = 1024, k: int = 2) -> float:
+    """k-th over first harmonic of ``r(0.5 + 0.5 cos phi)``: what the frames show of a response."""
     phi = np.arange(n) * (_TWO_PI / n)
     g = response(0.5 + 0.5 * np.cos(phi))
-    return float(np.mean(g * np.cos(2 * phi)) / np.mean(g * np.cos(phi)))
+    return float(np.mean(g * np.cos(k * phi)) / np.mean(g * np.cos(phi)))
 
 
 @functools.lru_cache(maxsize=1)
@@ -375,7 +375,7 @@ def gamma_from_ratio(h: float) -> float:
     return float(np.interp(h, r, g))
 
 
-def harmonic_evidence(X, shifts, fit) -> tuple[float, float]:
+def harmonic_evidence(X, shifts, fit, k: int = 2) -> tuple[float, float]:
     """Least-squares second-harmonic ratio B2 / B1 the samples show, and its weight.
 
     The residual of the first-harmonic fit is regressed, over all pixels given, on the
@@ -390,11 +390,13 @@ def harmonic_evidence(X, shifts, fit) -> tuple[float, float]:
     D = _design(shifts)
     Q, _ = np.linalg.qr(D)
     Pp = np.eye(len(shifts)) - Q @ Q.T
-    u = Pp @ np.cos(2 * shifts)
-    w = Pp @ (-np.sin(2 * shifts))
+    u = Pp @ np.cos(k * shifts)
+    w = Pp @ (-np.sin(k * shifts))
+    if u @ u + w @ w < 1e-9 * len(shifts):
+        return math.nan, 0.0
     Xf = np.asarray(X, dtype=np.float64)
     xu, xw = u @ Xf, w @ Xf
-    c2, s2 = np.cos(2 * fit.phase), np.sin(2 * fit.phase)
+    c2, s2 = np.cos(k * fit.phase), np.sin(k * fit.phase)
     B = fit.amplitude
     num = B * (c2 * xu + s2 * xw)
     den = B * B * (c2 * c2 * (u @ u) + 2 * c2 * s2 * (u @ w) + s2 * s2 * (w @ w))
@@ -403,3 +405,38 @@ def harmonic_evidence(X, shifts, fit) -> tuple[float, float]:
     if d <= 0:
         return math.nan, 0.0
     return float(np.sum(num[ok]) / d), d
+
+
+def rss_without_harmonic(X, shifts, fit) -> np.ndarray:
+    """Residual sum of squares of a first-harmonic fit with the field's 2nd and 3rd harmonics out.
+
+    An uncorrected or imperfectly stated screen response leaves a second harmonic in phase
+    with the fundamental; with four shifts it is the whole residual. Its field-wide ratio
+    (:func:`harmonic_evidence`, one parameter for all pixels: no pixel loses a degree of
+    freedom) is removed before the residual is read as noise. Pixels the fit refitted for
+    clipping keep the fit's own RSS.
+    """
+    shifts = np.asarray(shifts, dtype=np.float64)
+    rss = np.asarray(fit.rss, dtype=np.float64).copy()
+    if len(shifts) < 4:
+        return rss
+    D = _design(shifts)
+    Q, _ = np.linalg.qr(D)
+    Pp = np.eye(len(shifts)) - Q @ Q.T
+    r = Pp @ np.asarray(X, dtype=np.float64)
+    removed = False
+    for k in (2, 3):
+        if k > len(shifts) - 2 and k != 2:
+            break
+        h, d = harmonic_evidence(X, shifts, fit, k)
+        if not (d > 0 and np.isfinite(h)):
+            continue
+        u = Pp @ np.cos(k * shifts)
+        w = Pp @ (-np.sin(k * shifts))
+        r -= h * fit.amplitude[None, :] * (np.cos(k * fit.phase)[None, :] * u[:, None]
+                                           + np.sin(k * fit.phase)[None, :] * w[:, None])
+        removed = True
+    if not removed:
+        return rss
+    plain = (fit.dof_px == len(shifts) - 3) & np.isfinite(fit.amplitude)
+    return np.where(plain, np.einsum("ij,ij->j", r, r), rss)

@@ -29,6 +29,7 @@ import math
 import numpy as np
 
 _TWO_PI = 2.0 * np.pi
+_BIG = 1e29   # variances at or above it: a period without information
 
 
 def wrap_to(e, p):
@@ -171,19 +172,21 @@ def ml_orders(c0, v0, levels):
         g = pV / s
         ax, aV, acost = _chain(lv, k + 1, px + r_alt * g, pV * (1.0 - g), pcost + r_alt * r_alt / s, alt_abs)
         better = acost < cost
+        # Only a candidate that moves the coordinate is a rival: flipping the order of a
+        # period without information (its variance all but infinite) changes nothing.
+        material = np.abs(ax - x) > np.sqrt(np.maximum(V, aV))
+        cand_cost = np.where(better, cost, acost)
+        cand_x = np.where(better, x, ax)
+        upd = material & (cand_cost < second)
+        second = np.where(upd, cand_cost, second)
+        second_x = np.where(upd, cand_x, second_x)
         if better.any():
             # The alternative is the maximum-likelihood choice there: swap it in.
             for j in range(K):
                 best_abs[j] = np.where(better, alt_abs[j], best_abs[j])
-            second = np.where(better, cost, np.minimum(second, acost))
-            second_x = np.where(better, x, np.where(acost < second, ax, second_x))
             x = np.where(better, ax, x)
             V = np.where(better, aV, V)
             cost = np.where(better, acost, cost)
-        else:
-            upd = acost < second
-            second_x = np.where(upd, ax, second_x)
-            second = np.minimum(second, acost)
         # advance the prefix along the (current) best chain
         rb = best_abs[k] - px
         pcost = pcost + rb * rb / s
@@ -248,50 +251,116 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, win
             lv2.append((p, c, v))
     abs2, x, V, dchi2, dx = ml_orders(c0c, v0e, lv2)
     abs_raw = [abs2[0] + bias[0]] + [abs2[k] + bias[k] if k < f else abs2[k] for k in range(1, K)]
-    sig_fused_ml = np.sqrt(V)
-    uncertain = (dchi2 < z_order * z_order) & (dx > sig_fused_ml)
+    uncertain = dchi2 < z_order * z_order
+    resolved, contradicted = _neighbour_evidence(x, V, dx, uncertain, use, shape, z_order)
+    info["orders_by_neighbours"] = {"resolved": int(np.count_nonzero(resolved)),
+                                    "contradicted": int(np.count_nonzero(contradicted))}
+    uncertain = (uncertain & ~resolved) | contradicted
     if not fuse:
         return abs_raw[f], np.sqrt(v_pred[f]), uncertain, dict(info, fusion="finest period only")
-    # Fusion: empirical weights. Each coarser period's error is its predicted noise, the
-    # excess spread its tile shows, and its offset to the finest measured in a small window
-    # (``window`` px square, the local mean of the difference less twice its standard
-    # error): a coherent deviation, however small against the noise of one pixel, takes
-    # the period's weight away there. A period disagreeing with the finest beyond z sigma
-    # at a pixel is left out there.
+    # Fusion: empirical weights. The anchor at each pixel is its most precise period (the
+    # finest, as a rule). Every other period's error is its predicted noise, the excess
+    # spread its tile shows, and its offset to the anchor measured locally (the mean of the
+    # difference over a 5 x 5 box and over 1 x 7 and 7 x 1 lines, less twice its standard
+    # error, the largest of the three): a coherent deviation, a band or a stripe, however
+    # small against one pixel's noise, takes the period's weight away there. A period that
+    # disagrees with the anchor beyond z sigma at a pixel is left out there.
     from scipy.ndimage import uniform_filter
 
-    vf = v_pred[f]
-    num = abs_raw[f] / vf
-    den = 1.0 / vf
-    shares = {}
-    okf = use & ~uncertain & np.isfinite(abs_raw[f])
     H, W = shape
-    for j in range(f):
-        b, ex, _ = pairs[j]
-        d = abs_raw[j] - abs_raw[f]
-        okj = okf & np.isfinite(d) & np.isfinite(v_pred[j]) & (v_pred[j] < 1e20)
+    vp = [np.where(np.isfinite(v), v, _BIG) for v in v_pred]
+    vp = [vp[0] + extra[0]] + [vp[k] + (extra[k] if k < f else 0.0) for k in range(1, K)]
+    anchor = np.argmin(np.stack(vp), axis=0)
+    x_a = np.choose(anchor, abs_raw)
+    v_a = np.choose(anchor, vp)
+    b_all = bias + [np.zeros_like(c0)]
+    b_a = np.choose(anchor, b_all)
+    okf = use & ~uncertain & np.isfinite(x_a)
+    num = np.zeros_like(c0)
+    den = np.zeros_like(c0)
+    shares = {}
+    for j in range(K):
+        is_a = anchor == j
+        d = abs_raw[j] - x_a
+        okj = okf & np.isfinite(d) & (vp[j] < _BIG)
         d0 = np.where(okj, d, 0.0).reshape(H, W)
-        cnt = uniform_filter(okj.reshape(H, W).astype(np.float64), window, mode="constant")
-        loc = uniform_filter(d0, window, mode="constant") / np.maximum(cnt, 1e-12)
-        pv = np.where(okj, v_pred[j] + ex + vf, 0.0).reshape(H, W)
-        se2 = uniform_filter(pv, window, mode="constant") / np.maximum(cnt, 1e-12) / np.maximum(cnt * window * window, 1.0)
-        b_loc2 = np.maximum(loc * loc - 4.0 * se2, 0.0).reshape(-1)
-        vj = v_pred[j] + ex + b_loc2
-        dev = d - b
-        keep = dev * dev <= z_order * z_order * (v_pred[j] + ex + vf)
-        w = np.where(keep & np.isfinite(vj), 1.0 / vj, 0.0)
-        num = num + np.nan_to_num(abs_raw[j] * w)
+        m0 = okj.reshape(H, W).astype(np.float64)
+        pv = np.where(okj, vp[j] + v_a, 0.0).reshape(H, W)
+        b_loc2 = np.zeros((H, W))
+        for size in ((5, 5), (1, 7), (7, 1), (1, 31), (31, 1)):
+            cnt = uniform_filter(m0, size, mode="constant")
+            loc = uniform_filter(d0, size, mode="constant") / np.maximum(cnt, 1e-12)
+            n_eff = np.maximum(cnt * size[0] * size[1], 1.0)
+            se2 = uniform_filter(pv, size, mode="constant") / np.maximum(cnt, 1e-12) / n_eff
+            b_loc2 = np.maximum(b_loc2, np.where(n_eff >= 3, loc * loc - 4.0 * se2, 0.0))
+        vj = vp[j] + b_loc2.reshape(-1)
+        dev = d - (b_all[j] - b_a)
+        keep = is_a | (dev * dev <= z_order * z_order * (vp[j] + v_a))
+        w = np.where(keep & (vp[j] < _BIG), 1.0 / np.where(is_a, vp[j], vj), 0.0)
+        num = num + np.where(w > 0, abs_raw[j] * w, 0.0)
         den = den + w
         shares[j] = w
     xf = num / den
+    m = use & np.isfinite(xf)
     for j, w in shares.items():
+        if j == f:
+            continue
         name = f"{periods[j]:g}" if j else ("reference" if periods[0] is None else f"{periods[0]:g}")
-        m = use & np.isfinite(xf)
         info.setdefault(f"{name} - {periods[f]:g}", {})["weight_share_median"] = (
             round(float(np.median((w / den)[m])), 4) if m.any() else None)
+    info["finest_share_median"] = round(float(np.median((shares[f] / den)[m])), 4) if m.any() else None
     info["fusion"] = ("empirical weights: predicted noise + excess spread per tile + local offset to the finest; "
                       "finest alone where a period disagrees beyond z")
     return xf, 1.0 / np.sqrt(den), uncertain, info
+
+
+def _neighbour_evidence(x, V, dx, uncertain, use, shape, z):
+    """What the neighbours say of each pixel's order: (resolved, contradicted) (P,) bool.
+
+    The field is smooth at the scale of a pixel: the mean of each opposite pair of
+    confident neighbours predicts a pixel's coordinate exactly for a linear field. Where
+    that prediction agrees with the best candidate and, added to the temporal evidence,
+    separates it from the runner-up (``x +- dx``) by ``z**2`` in chi-square, an uncertain
+    order is resolved. Where it contradicts the best candidate and the runner-up fits it
+    by ``z**2`` better, the order is contradicted (a confident choice the neighbours show
+    to be a period off). The prediction's variance is the scatter of the pair means (which
+    carries the field's curvature and any defect), never below the neighbours' own noise;
+    a pixel with fewer than two pairs is left as it is.
+    """
+    H, W = shape
+    conf = use & ~uncertain & np.isfinite(x)
+    xs = np.pad(np.where(conf, x, np.nan).reshape(H, W), 1, constant_values=np.nan)
+    vs = np.pad(np.where(conf, V, np.nan).reshape(H, W), 1, constant_values=np.nan)
+
+    def at(dy, dx_, a):
+        return a[1 + dy:1 + dy + H, 1 + dx_:1 + dx_ + W]
+
+    s1 = np.zeros((H, W))
+    s2 = np.zeros((H, W))
+    sv = np.zeros((H, W))
+    n = np.zeros((H, W))
+    for (ay, ax), (by, bx) in (((0, -1), (0, 1)), ((-1, 0), (1, 0)), ((-1, -1), (1, 1)), ((-1, 1), (1, -1))):
+        m = 0.5 * (at(ay, ax, xs) + at(by, bx, xs))
+        v = 0.25 * (at(ay, ax, vs) + at(by, bx, vs))
+        ok = np.isfinite(m) & np.isfinite(v)
+        m = np.where(ok, m, 0.0)
+        s1 += m
+        s2 += m * m
+        sv += np.where(ok, v, 0.0)
+        n += ok
+    nn = np.maximum(n, 1.0)
+    x_nb = s1 / nn
+    spread = np.maximum(s2 / nn - x_nb * x_nb, 0.0) * nn / np.maximum(n - 1.0, 1.0) / nn
+    var_nb = np.maximum(spread, sv / nn / nn).reshape(-1)
+    x_nb = x_nb.reshape(-1)
+    have = (n >= 2).reshape(-1) & (dx > 0) & np.isfinite(dx)
+    tot = var_nb + V
+    d_best = (x - x_nb) ** 2
+    d_alt = np.minimum((x + dx - x_nb) ** 2, (x - dx - x_nb) ** 2)
+    zz = z * z
+    resolved = uncertain & have & (d_best <= zz * tot) & ((d_alt - d_best) / tot >= zz)
+    contradicted = ~uncertain & use & have & (d_best > zz * tot) & ((d_best - d_alt) / tot >= zz)
+    return resolved, contradicted
 
 
 # ----------------------------------------------------------------------------- spatial

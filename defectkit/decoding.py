@@ -36,7 +36,8 @@ from ._errors import CaptureError
 from ._graycode import _gray_decode, _gray_reference, _gray_span, _gray_to_phase, weak_bits
 from ._noise import _chi2_median_ratio, _noise_from_residuals, _noise_spatial  # noqa: F401  (re-exported)
 from ._phase import (_BLOCK, _PhaseFit, _profile_at, _projector, fit_phase,  # noqa: F401  (re-exported)
-                     gamma_from_ratio, harmonic_evidence, profile_harmonic_ratio)
+                     gamma_from_ratio, harmonic_evidence, profile_harmonic_ratio,
+                     rss_without_harmonic)
 from ._unwrap import region_offsets, unwrap_spatial, unwrap_temporal
 from .capture import Capture, GrayPattern, PhasePattern, UniformPattern
 from .patterns import ScreenResponse
@@ -359,8 +360,18 @@ def _choose_response(flat_s, plans, stated: ScreenResponse, opts, clip_kwargs, s
         return (ScreenResponse(), "linear (frames are sinusoidal: the stated response does not fit them)",
                 f"stated {desc} does not fit the frames; they are sinusoidal (fitted gamma {g:.2f}): decoded as such",
                 rinfo)
-    return (ScreenResponse(gamma=g), f"fitted gamma {g:.2f} (the stated response does not fit the frames)",
-            f"stated {desc} does not fit the frames; fitted {g:.2f}", rinfo)
+    warning = f"stated {desc} does not fit the frames; fitted {g:.2f}"
+    # With N shifts the first harmonic that aliases onto the fundamental is the (N-1)-th:
+    # where the fitted profile has next to none of it, plain sinusoids are unbiased and
+    # robust to any response shape (a harmonic-insensitive estimate); else the fitted gamma.
+    fitted = ScreenResponse(gamma=g)
+    n_min = min(len(sh) for _, _, sh in periods)
+    alias = max(abs(profile_harmonic_ratio(fitted, k=n - 1)) for n in {len(sh) for _, _, sh in periods})
+    rinfo["aliased_harmonic_ratio"] = round(alias, 5)
+    if alias < 0.003:
+        return (ScreenResponse(), f"linear (harmonic-insensitive with {n_min} or more shifts; the stated response "
+                                  f"does not fit the frames, fitted gamma {g:.2f})", warning, rinfo)
+    return fitted, f"fitted gamma {g:.2f} (the stated response does not fit the frames)", warning, rinfo
 
 
 def _describe_response(screen) -> str:
@@ -413,9 +424,14 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         level_s = _level(fs, black, cols.size)
         rss = np.zeros(cols.size)
         dof = np.zeros(cols.size)
-        for f in fs.values():
-            ok = np.isfinite(f.rss)
-            rss += np.where(ok, f.rss, 0.0)
+        for (axis, p), f in fs.items():
+            # Noise from the plain sinusoid's residual with the field's harmonics taken out:
+            # a response model's own residual (Gauss-Newton on few shifts) reads the
+            # brightness-dependent noise of the samples it leans on, not sigma_I.
+            idx, sh = next((i, s_) for p_, i, s_ in plans[axis].phases if p_ == p)
+            r = rss_without_harmonic(flat_s[idx], sh, f.linear if f.linear is not None else f)
+            ok = np.isfinite(r)
+            rss += np.where(ok, r, 0.0)
             dof += np.where(ok, f.dof_px, 0)
         if noise_source == "radiometry":
             shot = np.maximum(level_s, 0.0) / rad.e_per_dn if rad.e_per_dn else 0.0
@@ -499,12 +515,12 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
             minv = _projector(sh)[1]
             B2 = f.amplitude.astype(np.float64) ** 2
             noise2 = sigma * sigma * (minv[1, 1] + minv[2, 2])
-            B2u = B2 - noise2
-            v = f.var_unit.astype(np.float64) * sigma * sigma * (p / _TWO_PI) ** 2 * (B2 / B2u)
-            # A period whose amplitude is not detected at z sigma (B^2 against its chi-square
+            B2e = _local_power(B2 - noise2, (H, W))
+            v = f.var_unit.astype(np.float64) * sigma * sigma * (p / _TWO_PI) ** 2 * (B2 / B2e)
+            # A period whose amplitude is not detected at 3 sigma (B^2 against its chi-square
             # with two degrees of freedom under no fringe) has a uniform phase: it carries no
-            # information (an all but infinite variance), it does not gate the pixel.
-            v = np.where(B2 >= 0.5 * opts.z_order ** 2 * noise2, v, _UNINFORMATIVE)
+            # information (an all but infinite variance); it does not gate the pixel.
+            v = np.where(B2e >= 3.5 * noise2, v, _UNINFORMATIVE)
             per.append((p, f.phase * (p / _TWO_PI), v))
         if plan.phases:
             finest = fits[(axis, plan.phases[-1][0])]
@@ -582,6 +598,23 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         info=info,
         absolute=absolute,
     )
+
+
+def _local_power(B2u, shape):
+    """Fringe power B^2 for the phase variance: the 3 x 3 mean of the noise-corrected B^2.
+
+    One pixel's B^2 is noisy at low modulation and its phase variance with it; the mean over
+    its neighbours is the better estimate of the true amplitude, except where the pixel's
+    own power is far below it (a scratch, an edge): there its own value is kept.
+    """
+    from scipy.ndimage import uniform_filter
+
+    H, W = shape
+    ok = np.isfinite(B2u)
+    a = np.where(ok, B2u, 0.0).reshape(H, W)
+    n = uniform_filter(ok.reshape(H, W).astype(np.float64), 3, mode="constant")
+    loc = (uniform_filter(a, 3, mode="constant") / np.maximum(n, 1e-12)).reshape(-1)
+    return np.where(~ok, np.nan, np.where(B2u < 0.1 * loc, B2u, loc))
 
 
 def _level(fits, black, size):

@@ -1,7 +1,304 @@
-"""The sequence checked against the frames: input mistakes named in one line."""
+"""The sequence checked against the frames: input mistakes named in one line.
+
+Each check looks for the signature of one mistake and raises :class:`CaptureError` (one
+line naming the field) only on clear evidence; real stations' quirks pass:
+
+- **uniform references**: the level-1 frame darker than the level-0 frame over the lit
+  field (swapped, or not the frames the sequence says);
+- **phase order**: a period's frames leave residuals far above the noise under the stated
+  shifts once what a station legitimately adds is taken out (the field's 2nd and 3rd
+  harmonics, a per-frame brightness offset and gain: flicker, exposure drift), and, where
+  some order of the same frames fits, that order is named;
+- **reversed shifts**: one period's phase runs against the others' over the field;
+  the whole axis against the calibrated geometry (the screen points the prior predicts);
+- **x and y swapped**: the decoded axes vary along the directions the geometry predicts
+  for the other axis.
+
+A frame 10 DN brighter than its repeat, a repeated shift, a 25 % second harmonic: none of
+them raises.
+"""
 
 from __future__ import annotations
 
+import itertools
+
+import numpy as np
+
+from ._errors import CaptureError
+
+_TWO_PI = 2.0 * np.pi
+
+
+def _bands(H, W, n_bands=8, rows=6, max_px=1 << 16):
+    """Flat indices of a few full-width bands of rows spread over the field, and their shape."""
+    rows = min(rows, H)
+    n_bands = max(1, min(n_bands, H // max(rows, 1), max_px // max(rows * W, 1)))
+    starts = np.linspace(0, H - rows, n_bands).astype(np.int64)
+    idx = np.concatenate([(np.arange(s, s + rows)[:, None] * W + np.arange(W)[None, :]).ravel() for s in starts])
+    return idx, (n_bands, rows, W)
+
+
+def _strong(f, frac=0.3):
+    B = f.amplitude
+    ok = np.isfinite(B) & ~f.saturated
+    if not ok.any():
+        return ok
+    return ok & (B >= np.percentile(B[ok], 100 * (1 - frac))) & (B > 0)
+
+
+def _order_residual(X, shifts, A):
+    """Median residual variance under ``shifts`` after harmonics and per-frame gain/offset, DN^2."""
+    from ._phase import _design, fit_phase, rss_without_harmonic
+
+    f = fit_phase(X, shifts, need_rss=True)
+    rss = rss_without_harmonic(X, shifts, f)
+    # Per-frame offset and gain (flicker, exposure drift): regress each frame's residual on
+    # [1, A] over the pixels and take it out (2 N numbers for the whole field).
+    D = _design(np.asarray(shifts, dtype=np.float64))
+    coef = np.stack([f.offset, f.amplitude * np.cos(f.phase), f.amplitude * np.sin(f.phase)])
+    r = X - D @ coef
+    G = np.stack([np.ones_like(A), A], 1)
+    beta, *_ = np.linalg.lstsq(G, r.T, rcond=None)
+    r2 = r - (G @ beta).T
+    dof = len(shifts) - 3
+    # The gain/offset removal can only lower the residual; take the smaller reading.
+    v = np.minimum(rss, np.sum(r2 * r2, axis=0)) / max(dof, 1)
+    return float(np.median(v)), f
+
 
 def check_sequence(capture, plans, uniform, flat_s, cols, black):
-    return None
+    """Raise a one-line :class:`CaptureError` when the frames contradict the sequence."""
+    src = capture.path or "capture"
+    frames = capture.frames
+    F, H, W = frames.shape
+    _check_uniform(src, frames, uniform, black)
+    idx, shape = _bands(H, W)
+    flat = frames.reshape(F, -1)
+    Xb = flat[:, idx].astype(np.float64)
+    _check_name_order(src, capture, plans, flat, idx)
+    # The noise the order check compares with: the smaller of the periods' median residual
+    # (most periods are in order even when one is not) and the white frame's high-pass.
+    stats = []
+    for axis, plan in plans.items():
+        for p, fidx, sh in plan.phases:
+            if len(sh) < 4:
+                continue
+            X = Xb[fidx]
+            A = X.mean(axis=0)
+            _, f = _order_residual(X, sh, A)
+            strong = _strong(f)
+            if np.count_nonzero(strong) < 32:
+                continue
+            v, f = _order_residual(X[:, strong], sh, A[strong])
+            stats.append((axis, p, fidx, sh, strong, v, float(np.median(f.amplitude ** 2))))
+    if not stats:
+        _check_directions(src, capture, plans, Xb, idx, shape)
+        return
+    noise2 = max(1.0 / 12.0, min(float(np.median([t[5] for t in stats])), _noise_floor(Xb, shape, uniform)))
+    for axis, p, fidx, sh, strong, v, B2 in stats:
+        # Under the stated shifts the residual is noise; frames out of order leave a share
+        # of the fringe itself: demand both.
+        if not (v > 25.0 * noise2 and v > 0.002 * B2):
+            continue
+        Xs = Xb[fidx][:, strong]
+        As = Xs.mean(axis=0)
+        where = f"sequence[{fidx[0]}..{fidx[-1]}]"
+        best = _best_order(Xs, sh, As)
+        if best is not None and best[0] < 0.25 * v:
+            order = [fidx[i] for i in best[1]]
+            raise CaptureError(src, where, (
+                f"the frames of axis {axis} period {p:g} px do not follow the stated phase shifts "
+                f"(residual {np.sqrt(v):.1f} DN rms against noise {np.sqrt(noise2):.1f} DN) but fit them in the "
+                f"order of frames {order}: frames out of order"))
+        raise CaptureError(src, where, (
+            f"the frames of axis {axis} period {p:g} px do not follow the stated phase shifts (residual "
+            f"{np.sqrt(v):.1f} DN rms against noise {np.sqrt(noise2):.1f} DN, fringe amplitude "
+            f"{np.sqrt(B2):.0f} DN): frames out of order or from another sequence"))
+    _check_directions(src, capture, plans, Xb, idx, shape)
+
+
+def _noise_floor(Xb, shape, uniform):
+    """A generous intensity noise^2 (DN^2) for the order check: spatial, from a flat frame.
+
+    The high-pass (pixel minus its 4-neighbour mean) of the white reference within the
+    bands, or of the first frame; texture and fringes only raise it (fewer alarms).
+    """
+    nb, rows, W = shape
+    white = [i for i, lv in uniform if lv >= 0.5]
+    f = Xb[white[-1] if white else 0].reshape(nb, rows, W)
+    if rows < 3 or W < 3:
+        return 1.0
+    lap = f[:, 1:-1, 1:-1] - 0.25 * (f[:, :-2, 1:-1] + f[:, 2:, 1:-1] + f[:, 1:-1, :-2] + f[:, 1:-1, 2:])
+    lap = lap.ravel()
+    mad = np.median(np.abs(lap - np.median(lap)))
+    s = 1.4826 * mad / np.sqrt(1.25)
+    return max(s * s, 1.0)
+
+
+def _check_uniform(src, frames, uniform, black):
+    lv = {}
+    for i, level in uniform:
+        lv.setdefault(level, i)
+    if 0.0 not in lv or 1.0 not in lv:
+        return
+    i0, i1 = lv[0.0], lv[1.0]
+    w = frames[i1].astype(np.float64)
+    b = frames[i0].astype(np.float64)
+    d = w - b
+    lit = np.maximum(w, b) > black + 0.1 * (np.percentile(np.maximum(w, b), 99) - black)
+    if np.count_nonzero(lit) < 32:
+        return
+    med = float(np.median(d[lit]))
+    spread = float(np.percentile(np.abs(d[lit]), 90))
+    if med < 0 and -med > 0.3 * spread:
+        raise CaptureError(src, f"sequence[{i1}]", (
+            f"the uniform level-1.0 frame is darker than the level-0.0 frame sequence[{i0}] over the lit field "
+            f"(median {med:.0f} DN): the white and black references are swapped"))
+
+
+def _best_order(X, shifts, A):
+    """(residual, permutation) of the frames that fits the stated shifts best, or None."""
+    n = len(shifts)
+    if n > 7:
+        perms = [_svd_order(X, shifts)]
+        perms = [p for p in perms if p is not None]
+    else:
+        perms = list(itertools.permutations(range(n)))
+    scored = [(_order_residual(X[list(perm)], shifts, A)[0], list(perm)) for perm in perms]
+    if not scored:
+        return None
+    v_best = min(v for v, _ in scored)
+    # A cyclic rotation or a reversal of an order fits as well (a phase offset, a sign):
+    # name the one that moves the fewest frames.
+    near = [(sum(i != j for i, j in enumerate(perm)), v, perm) for v, perm in scored if v <= 1.2 * v_best]
+    _, v, perm = min(near, key=lambda t: (t[0], t[1]))
+    return v, perm
+
+
+def _svd_order(X, shifts):
+    """The frame order the data imply: each frame's angle in the fringe's 2-D subspace."""
+    Y = X - X.mean(axis=0, keepdims=True)
+    Y = Y - Y.mean(axis=1, keepdims=True)
+    try:
+        U, S, _ = np.linalg.svd(Y, full_matrices=False)
+    except np.linalg.LinAlgError:
+        return None
+    ang = np.arctan2(U[:, 1] * S[1], U[:, 0] * S[0])
+    target = np.argsort(np.mod(np.asarray(shifts) - shifts[0], _TWO_PI))
+    order = np.argsort(np.mod(ang - ang[0], _TWO_PI))
+    perm = [0] * len(shifts)
+    for t, o in zip(target, order):
+        perm[t] = int(o)
+    return perm
+
+
+def _check_name_order(src, capture, plans, flat, idx):
+    """Frame files listed sorted as text (frame_10 before frame_2) where numeric order fits."""
+    import re
+
+    names = capture.meta.frames
+    if not isinstance(names, list) or len(names) < 2:
+        return
+
+    def key(s):
+        return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s)]
+    natural = sorted(range(len(names)), key=lambda i: key(names[i]))
+    if natural == list(range(len(names))) or names != sorted(names):
+        return
+    # The numeric order of the files, shown in the sequence's slots.
+    X = flat[:, idx].astype(np.float64)
+    Xn = X[natural]
+
+    def total(Y):
+        out = 0.0
+        for plan in plans.values():
+            for _, fidx, sh in plan.phases:
+                if len(sh) >= 4:
+                    Z = Y[fidx]
+                    out += _order_residual(Z, sh, Z.mean(axis=0))[0]
+        return out
+    listed, numeric = total(X), total(Xn)
+    if numeric < 0.5 * listed:
+        raise CaptureError(src, "frames", (
+            f"lists the frame files sorted as text ({names[0]}, {names[1]}, {names[2] if len(names) > 2 else ''} ...): "
+            f"in numeric order they fit the sequence ({np.sqrt(numeric / max(listed, 1e-12)):.2f} of the residual); "
+            "list them in the order shown"))
+
+
+def _phase_grad(f, shape):
+    """Mean phase gradient per pixel (d/du, d/dv) from phasor products within bands, rad/px."""
+    nb, rows, W = shape
+    z = np.exp(1j * f.phase).reshape(nb, rows, W) * np.nan_to_num(f.amplitude.reshape(nb, rows, W))
+    gu = np.angle(z[:, :, 1:] * np.conj(z[:, :, :-1]))
+    gv = np.angle(z[:, 1:, :] * np.conj(z[:, :-1, :]))
+    gu = np.pad(gu, ((0, 0), (0, 0), (0, 1)), constant_values=np.nan)
+    gv = np.pad(gv, ((0, 0), (0, 1), (0, 0)), constant_values=np.nan)
+    return gu.reshape(-1), gv.reshape(-1)
+
+
+def _check_directions(src, capture, plans, Xb, idx, shape):
+    """Reversed shifts (one period against the others, or an axis against the geometry), x/y swapped."""
+    from ._phase import fit_phase
+
+    grads = {}
+    for axis, plan in plans.items():
+        prev = None
+        for p, fidx, sh in plan.phases:
+            f = fit_phase(Xb[fidx], sh, need_rss=False)
+            gu, gv = _phase_grad(f, shape)
+            g = np.stack([gu, gv], 1) * (p / _TWO_PI)          # screen px per camera px
+            # Only periods whose step per camera pixel stays well below pi carry a clean gradient.
+            hyp = np.hypot(gu, gv)
+            hyp = hyp[np.isfinite(hyp)]
+            if hyp.size < 64 or np.median(hyp) >= 1.0:
+                continue
+            if prev is not None:
+                pp, pg = prev
+                dot = np.nansum(g * pg, axis=1)
+                ok = np.isfinite(dot) & (np.abs(dot) > 0)
+                if np.count_nonzero(ok) >= 64:
+                    neg = float(np.mean(dot[ok] < 0))
+                    if neg > 0.9:
+                        raise CaptureError(src, f"sequence[{fidx[0]}..{fidx[-1]}]", (
+                            f"the phase of axis {axis} period {p:g} px runs against period {pp:g} px over "
+                            f"{100 * neg:.0f} % of the field: its shifts are reversed"))
+            prev = (p, g)
+            grads[axis] = g
+    if capture.meta.prior is None or not grads:
+        return
+    from .decoding import prior_screen_xy
+
+    try:
+        pred = prior_screen_xy(capture.meta.camera, capture.meta.screen, capture.meta.prior).reshape(-1, 2)[idx]
+    except Exception:
+        return
+    nb, rows, W = shape
+    pg = {}
+    for j, a in enumerate("xy"):
+        c = pred[:, j].reshape(nb, rows, W)
+        gu = np.pad(np.diff(c, axis=2), ((0, 0), (0, 0), (0, 1)), constant_values=np.nan)
+        gv = np.pad(np.diff(c, axis=1), ((0, 0), (0, 1), (0, 0)), constant_values=np.nan)
+        pg[a] = np.stack([gu.reshape(-1), gv.reshape(-1)], 1)
+
+    def cos(a, b):
+        dot = np.nansum(a * b, axis=1)
+        na = np.sqrt(np.nansum(a * a, axis=1))
+        nb_ = np.sqrt(np.nansum(b * b, axis=1))
+        ok = np.isfinite(dot) & (na > 0) & (nb_ > 0)
+        if np.count_nonzero(ok) < 64:
+            return np.nan
+        return float(np.median(dot[ok] / (na[ok] * nb_[ok])))
+
+    if set(grads) == {"x", "y"}:
+        same = abs(cos(grads["x"], pg["x"])) + abs(cos(grads["y"], pg["y"]))
+        cross = abs(cos(grads["x"], pg["y"])) + abs(cos(grads["y"], pg["x"]))
+        if np.isfinite(same) and np.isfinite(cross) and cross > 1.4 and same < 0.6:
+            raise CaptureError(src, "sequence", (
+                "the frames stated as axis x vary along the screen's y and those stated as y along its x "
+                "(against the calibrated geometry): the x and y blocks are swapped"))
+    for a, g in grads.items():
+        c = cos(g, pg[a])
+        if np.isfinite(c) and c < -0.7:
+            raise CaptureError(src, "sequence", (
+                f"the decoded screen {a} runs against the calibrated geometry (direction cosine {c:.2f} with the "
+                f"screen points the prior predicts): the phase shifts of axis {a} are reversed"))

@@ -410,33 +410,40 @@ def harmonic_evidence(X, shifts, fit, k: int = 2) -> tuple[float, float]:
 def rss_without_harmonic(X, shifts, fit) -> np.ndarray:
     """Residual sum of squares of a first-harmonic fit with the field's 2nd and 3rd harmonics out.
 
-    An uncorrected or imperfectly stated screen response leaves a second harmonic in phase
-    with the fundamental; with four shifts it is the whole residual. Its field-wide ratio
-    (:func:`harmonic_evidence`, one parameter for all pixels: no pixel loses a degree of
-    freedom) is removed before the residual is read as noise. Pixels the fit refitted for
-    clipping keep the fit's own RSS.
+    An uncorrected or imperfectly stated screen response leaves harmonics in phase with
+    the fundamental; with four shifts the second is the whole residual. Their field-wide
+    ratios to the fundamental (two numbers for all pixels, fitted jointly by least squares:
+    no pixel loses a degree of freedom) are removed before the residual is read as noise.
+    Pixels the fit refitted for clipping keep the fit's own RSS.
     """
     shifts = np.asarray(shifts, dtype=np.float64)
     rss = np.asarray(fit.rss, dtype=np.float64).copy()
-    if len(shifts) < 4:
+    n = len(shifts)
+    if n < 4:
         return rss
     D = _design(shifts)
     Q, _ = np.linalg.qr(D)
-    Pp = np.eye(len(shifts)) - Q @ Q.T
-    r = Pp @ np.asarray(X, dtype=np.float64)
-    removed = False
+    Pp = np.eye(n) - Q @ Q.T
+    Xf = np.asarray(X, dtype=np.float64)
+    r = Pp @ Xf
+    plain = (fit.dof_px == n - 3) & np.isfinite(fit.amplitude) & np.isfinite(fit.phase)
+    regs = []
     for k in (2, 3):
-        if k > len(shifts) - 2 and k != 2:
-            break
-        h, d = harmonic_evidence(X, shifts, fit, k)
-        if not (d > 0 and np.isfinite(h)):
-            continue
         u = Pp @ np.cos(k * shifts)
         w = Pp @ (-np.sin(k * shifts))
-        r -= h * fit.amplitude[None, :] * (np.cos(k * fit.phase)[None, :] * u[:, None]
-                                           + np.sin(k * fit.phase)[None, :] * w[:, None])
-        removed = True
-    if not removed:
+        if u @ u + w @ w < 1e-9 * n:
+            continue
+        B = np.where(plain, fit.amplitude, 0.0)
+        th = np.where(plain, fit.phase, 0.0)
+        regs.append(B[None, :] * (np.cos(k * th)[None, :] * u[:, None] + np.sin(k * th)[None, :] * w[:, None]))
+    if not regs:
         return rss
-    plain = (fit.dof_px == len(shifts) - 3) & np.isfinite(fit.amplitude)
+    G = np.array([[np.sum(a * b) for b in regs] for a in regs])
+    rhs = np.array([np.sum(a * np.where(plain, r, 0.0)) for a in regs])
+    try:
+        h = np.linalg.lstsq(G, rhs, rcond=1e-10)[0]
+    except np.linalg.LinAlgError:
+        return rss
+    for hk, a in zip(h, regs):
+        r -= hk * a
     return np.where(plain, np.einsum("ij,ij->j", r, r), rss)

@@ -63,15 +63,25 @@ def _save_npz(out: Path, arrays: dict) -> None:
 @app.command()
 def decode(capture: Path = typer.Argument(..., help="capture folder (capture-format.md)"),
            out: Path = typer.Option(..., "--out", help="output .npz"),
-           fuse: bool = typer.Option(True, help="inverse-variance fusion of all periods")):
+           fuse: bool = typer.Option(True, help="fuse all periods with their empirical weights"),
+           unwrap: str = typer.Option("auto", "--unwrap",
+                                      help="auto | temporal | spatial: how fringe orders are found")):
     """Decode screen coordinates per camera pixel and write them as .npz."""
     from . import decoding, io
 
     _check_out(out, suffix=".npz")
+    if unwrap not in ("auto", "temporal", "spatial"):
+        _fail(f"--unwrap: must be auto, temporal or spatial, got {unwrap!r}")
     cap = _guard(io.read_capture, capture)
-    dec = _guard(decoding.decode, cap, fuse=fuse)
+    dec = _guard(decoding.decode, cap, fuse=fuse, unwrap=unwrap)
     _save_npz(out, dec.arrays())
     n = dec.valid.size
+    if dec.info.get("response_warning"):
+        typer.echo(f"defectkit: {capture}: warning: {dec.info['response_warning']}", err=True)
+    rel = [a for a, ok in dec.info.get("absolute", {}).items() if not ok]
+    if rel:
+        src = ", ".join(f"{a}: offset from {dec.info['axes'][a].get('offset_source', 'none')}" for a in rel)
+        typer.echo(f"defectkit: {capture}: note: relative decode (spatially unwrapped; {src})", err=True)
     typer.echo(f"decoded {int(dec.valid.sum())} of {n} pixels valid ({100.0 * dec.valid.mean():.1f} %) -> {out}")
 
 

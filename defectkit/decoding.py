@@ -334,7 +334,10 @@ def _choose_response(flat_s, plans, stated: ScreenResponse, opts, clip_kwargs, s
         X = flat_s[idx]
         f = fit_phase(X, sh, need_rss=False, **clip_kwargs)
         B = f.amplitude
-        lit = np.isfinite(B) & ~f.saturated & (B >= 0.3 * np.nanpercentile(B, 95))
+        fin = np.isfinite(B) & ~f.saturated
+        if np.count_nonzero(fin) < 16:
+            continue
+        lit = fin & (B >= 0.3 * np.percentile(B[fin], 95))
         if clip_kwargs.get("clip_hi") is not None:
             lit &= X.max(axis=0) < clip_kwargs["clip_hi"]
         if np.count_nonzero(lit) < 16:

@@ -29,7 +29,7 @@ from ._errors import CaptureError
 _TWO_PI = 2.0 * np.pi
 
 
-def _bands(H, W, n_bands=8, rows=6, max_px=1 << 16):
+def _bands(H, W, n_bands=6, rows=5, max_px=1 << 15):
     """Flat indices of a few full-width bands of rows spread over the field, and their shape."""
     rows = min(rows, H)
     n_bands = max(1, min(n_bands, H // max(rows, 1), max_px // max(rows * W, 1)))
@@ -68,6 +68,8 @@ def _order_residual(X, shifts, A):
 
 def check_sequence(capture, plans, uniform, flat_s, cols, black):
     """Raise a one-line :class:`CaptureError` when the frames contradict the sequence."""
+    from ._phase import fit_phase
+
     src = capture.path or "capture"
     frames = capture.frames
     F, H, W = frames.shape
@@ -85,10 +87,14 @@ def check_sequence(capture, plans, uniform, flat_s, cols, black):
                 continue
             X = Xb[fidx]
             A = X.mean(axis=0)
-            _, f = _order_residual(X, sh, A)
-            strong = _strong(f)
+            strong = _strong(fit_phase(X, sh, need_rss=False))
             if np.count_nonzero(strong) < 32:
                 continue
+            sel = np.flatnonzero(strong)
+            if sel.size > 4096:
+                sel = sel[:: sel.size // 4096 + 1]
+                strong = np.zeros_like(strong)
+                strong[sel] = True
             v, f = _order_residual(X[:, strong], sh, A[strong])
             stats.append((axis, p, fidx, sh, strong, v, float(np.median(f.amplitude ** 2))))
     if not stats:
@@ -170,8 +176,13 @@ def _best_order(X, shifts, A):
     v_best = min(v for v, _ in scored)
     # A cyclic rotation or a reversal of an order fits as well (a phase offset, a sign):
     # name the one that moves the fewest frames.
-    near = [(sum(i != j for i, j in enumerate(perm)), v, perm) for v, perm in scored if v <= 1.2 * v_best]
-    _, v, perm = min(near, key=lambda t: (t[0], t[1]))
+    # Ties (a swap of the middle frames fits like a swap of the outer ones, reversed):
+    # keep the earliest frames in place.
+    def first_moved(perm):
+        return next((i for i, j in enumerate(perm) if i != j), len(perm))
+    near = [(sum(i != j for i, j in enumerate(perm)), -first_moved(perm), v, perm)
+            for v, perm in scored if v <= 1.2 * v_best]
+    *_, v, perm = min(near, key=lambda t: (t[0], t[1], t[2]))
     return v, perm
 
 

@@ -53,7 +53,8 @@ class Tiles:
         self.t = int(max(2, min(tile, self.H, self.W))) if min(shape) >= 8 else max(self.H, self.W, 1)
         self.nty = -(-self.H // self.t)
         self.ntx = -(-self.W // self.t)
-        self.stride = 2 if self.H * self.W >= (1 << 18) and self.t >= 8 else 1
+        # At most about 64 samples per tile: the medians' cost stays a fraction of a pass.
+        self.stride = max(1, int(self.t // 8)) if self.H * self.W >= (1 << 16) else 1
         self.min_count = min_count if self.nty * self.ntx > 1 else 1
 
     def _blocks(self, d, use):
@@ -73,13 +74,13 @@ class Tiles:
         b = np.take_along_axis(srt, hi[..., None], -1)[..., 0]
         return 0.5 * (a + b)
 
-    def stats(self, d, use):
-        """Per pixel: local median, local robust sigma, local count; and the field's (median, sigma, n)."""
+    def tile_stats(self, d, use):
+        """Tile maps (nty, ntx) of median and robust sigma of ``d`` over ``use``, and the field's (median, sigma, n)."""
         sel = use & np.isfinite(d)
         n_all = int(np.count_nonzero(sel))
         if n_all == 0:
-            nanp = np.full(d.shape, np.nan)
-            return nanp, nanp, np.zeros(d.shape), (math.nan, math.nan, 0)
+            nan = np.full((self.nty, self.ntx), np.nan)
+            return nan, nan, (math.nan, math.nan, 0)
         v = d[sel]
         if v.size > 200000:
             v = v[:: v.size // 100000]
@@ -94,9 +95,27 @@ class Tiles:
         few = n < self.min_count
         med = np.where(few, g_med, med)
         sig = np.where(few, g_sig, sig)
-        cnt = np.where(few, n_all, n * self.stride ** 2).astype(np.float64)
-        return (self.upsample(med).reshape(-1), self.upsample(sig).reshape(-1), self.upsample(cnt).reshape(-1),
-                (g_med, g_sig, n_all))
+        return med, sig, (g_med, g_sig, n_all)
+
+    def stats(self, d, use):
+        """Per pixel: local median and robust sigma; and the field's (median, sigma, n)."""
+        med, sig, g = self.tile_stats(d, use)
+        return self.upsample(med).reshape(-1), self.upsample(sig).reshape(-1), g
+
+    def tile_mean(self, d, use):
+        """Tile map of the mean of ``d`` over ``use`` (the field's where a tile has too few), and the field's."""
+        sel = use & np.isfinite(d) & (np.abs(d) < 1e29)
+        if not sel.any():
+            return np.full((self.nty, self.ntx), np.nan), math.nan
+        g = float(np.mean(d[sel]))
+        t = self.t
+        a = np.zeros((self.nty * t, self.ntx * t))
+        n = np.zeros((self.nty * t, self.ntx * t))
+        a[:self.H, :self.W] = np.where(sel, d, 0.0).reshape(self.H, self.W)
+        n[:self.H, :self.W] = sel.reshape(self.H, self.W)
+        sa = a.reshape(self.nty, t, self.ntx, t).sum(axis=(1, 3))
+        sn = n.reshape(self.nty, t, self.ntx, t).sum(axis=(1, 3))
+        return np.where(sn >= self.min_count, sa / np.maximum(sn, 1.0), g), g
 
     def upsample(self, m):
         """Bilinear interpolation of a (nty, ntx) tile map to (H, W), tile centres as nodes."""
@@ -129,7 +148,7 @@ def _chain(levels, start, x, V, cost, out_abs):
     return x, V, cost
 
 
-def ml_orders(c0, v0, levels):
+def ml_orders(c0, v0, levels, threshold=np.inf):
     """Joint maximum-likelihood fringe orders of one axis.
 
     Parameters
@@ -138,6 +157,11 @@ def ml_orders(c0, v0, levels):
         The absolute reference (coarsest period or Gray code) and its variance, px, px^2.
     levels : list of (period, wrapped coordinate (P,), variance (P,))
         The finer periods, coarsest first; variances are the empirical ones.
+    threshold : float
+        Chi-square separation beyond which a pixel's choice is certain. Where the greedy
+        choice's margins already prove it (every alternative is at least this much worse:
+        each level's margin less the chi-square of the levels after it), the alternatives
+        are not enumerated; ``dchi2`` is then that lower bound.
 
     Returns
     -------
@@ -148,17 +172,64 @@ def ml_orders(c0, v0, levels):
     dchi2 : (P,) array
         Chi-square of the next-best candidate minus the best's (inf with one level).
     dx : (P,) array
-        |coordinate of the next-best - coordinate of the best|, px.
+        |coordinate of the next-best - coordinate of the best|, px (for pixels proven
+        certain: the period of the level whose alternative comes closest).
     """
     lv = [(None, c0, v0)] + list(levels)
     K = len(lv)
     P = c0.shape[0]
     best_abs = [c0] + [None] * (K - 1)
-    x, V, cost = _chain(lv, 1, c0, v0, np.zeros(P), best_abs)
     if K == 1:
-        return best_abs, x, V, np.full(P, np.inf), np.zeros(P)
-    # Alternatives: at each level the other neighbouring order, finer levels re-rounded.
-    # The prefix state of the best chain is recomputed level by level.
+        return best_abs, c0, v0, np.full(P, np.inf), np.zeros(P)
+    # Greedy chain with each level's margin to its neighbouring order.
+    x, V, cost = c0, v0, np.zeros(P)
+    margins, costs = [], []
+    for k in range(1, K):
+        p, c, v = lv[k]
+        r = wrap_to(c - x, p)
+        best_abs[k] = x + r
+        s_ = V + v
+        ck = r * r / s_
+        costs.append(ck)
+        margins.append(p * (p - 2.0 * np.abs(r)) / s_)
+        cost = cost + ck
+        g = V / s_
+        x = x + r * g
+        V = V * (1.0 - g)
+    rest = np.zeros(P)
+    bound = np.full(P, np.inf)
+    arg = np.zeros(P, dtype=np.int64)
+    for k in range(K - 2, -1, -1):
+        bk = margins[k] - rest
+        lower = bk < bound
+        bound = np.where(lower, bk, bound)
+        arg = np.where(lower, k, arg)
+        rest = rest + costs[k]
+    periods = np.array([p for p, _, _ in lv[1:]])
+    dchi2 = bound.copy()
+    dx = periods[arg].astype(np.float64)
+    todo = np.flatnonzero(~(bound >= threshold))
+    if todo.size == 0:
+        return best_abs, x, V, dchi2, dx
+    # Alternatives where the margins do not prove the choice: at each level the other
+    # neighbouring order, the finer levels re-rounded; the best of all is the ML choice.
+    sub = [(p_, c_[todo], v_[todo]) for p_, c_, v_ in [(None, c0, v0)] + list(levels)]
+    s_abs, s_x, s_V, s_d, s_dx = _ml_alternatives(sub, [a[todo] for a in best_abs], x[todo], V[todo], cost[todo])
+    for j in range(K):
+        best_abs[j] = best_abs[j].copy()
+        best_abs[j][todo] = s_abs[j]
+    x = x.copy()
+    V = V.copy()
+    x[todo], V[todo], dchi2[todo], dx[todo] = s_x, s_V, s_d, s_dx
+    return best_abs, x, V, dchi2, dx
+
+
+def _ml_alternatives(lv, best_abs, x, V, cost):
+    """Enumerate the alternatives of :func:`ml_orders` on a subset of pixels."""
+    K = len(lv)
+    c0, v0 = lv[0][1], lv[0][2]
+    P = c0.shape[0]
+    best_abs = list(best_abs)
     px, pV, pcost = c0, v0, np.zeros(P)
     second = np.full(P, np.inf)
     second_x = x.copy()
@@ -214,30 +285,26 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, win
     f = K - 1
     ok = use & np.isfinite(abs1[f])
     bias, extra = [], []
-    pairs = []
     for j in range(f):
         d = abs1[j] - abs1[f]
-        med, sig, cnt, (g_med, g_sig, n) = tiles.stats(d, ok)
-        pred = v_pred[j] + v_pred[f]
-        pmed, _, _, (gp, _, _) = tiles.stats(pred, ok)
+        med, sig, (g_med, g_sig, n) = tiles.tile_stats(d, ok)
+        pmed, gp = tiles.tile_mean(v_pred[j] + v_pred[f], ok)
         # Excess spread beyond the prediction, charged to the coarser period; a ratio below
         # 1.3 in variance is within the MAD's own scatter on a tile.
-        ex = np.where(sig * sig > 1.3 * pmed, sig * sig - pmed, 0.0)
-        ex = np.nan_to_num(ex, nan=0.0)
-        se = 1.2533 * np.sqrt(np.maximum(sig * sig, pmed)) / np.sqrt(np.maximum(cnt, 1.0))
-        b = np.nan_to_num(med, nan=0.0)
+        ex_t = np.nan_to_num(np.where(sig * sig > 1.3 * pmed, sig * sig - pmed, 0.0), nan=0.0)
+        b_t = np.nan_to_num(med, nan=0.0)
+        b = tiles.upsample(b_t).reshape(-1)
+        ex = tiles.upsample(ex_t).reshape(-1)
         bias.append(b)
         extra.append(ex)
-        sig_b = np.abs(b) > 3.0 * np.nan_to_num(se, nan=np.inf)
-        pairs.append((b, ex, sig_b))
         name = f"{periods[j]:g}" if j else ("reference" if periods[0] is None else f"{periods[0]:g}")
         if n:
             info[f"{name} - {periods[f]:g}"] = {
                 "offset_px": round(g_med, 4),
-                "offset_p5_p95_px": [round(float(np.percentile(b[ok], 5)), 4), round(float(np.percentile(b[ok], 95)), 4)],
+                "offset_p5_p95_px": [round(float(np.percentile(b_t, 5)), 4), round(float(np.percentile(b_t, 95)), 4)],
                 "spread_px": round(g_sig, 4),
                 "predicted_px": round(float(np.sqrt(gp)), 4),
-                "excess_share": round(float(np.mean((ex > 0)[ok])), 3),
+                "excess_share": round(float(np.mean(ex_t > 0)), 3),
             }
     # Pass 2: bias-corrected coordinates, empirical variances, joint maximum likelihood.
     c0c = c0 - bias[0]
@@ -249,10 +316,10 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, win
             lv2.append((p, c - bias[k], v + extra[k]))
         else:
             lv2.append((p, c, v))
-    abs2, x, V, dchi2, dx = ml_orders(c0c, v0e, lv2)
+    abs2, x, V, dchi2, dx = ml_orders(c0c, v0e, lv2, threshold=z_order * z_order)
     abs_raw = [abs2[0] + bias[0]] + [abs2[k] + bias[k] if k < f else abs2[k] for k in range(1, K)]
     uncertain = dchi2 < z_order * z_order
-    resolved, contradicted = _neighbour_evidence(x, V, dx, uncertain, use, shape, z_order)
+    resolved, contradicted = _neighbour_evidence(x, V, dx, uncertain, use, shape, z_order, dchi2=dchi2)
     info["orders_by_neighbours"] = {"resolved": int(np.count_nonzero(resolved)),
                                     "contradicted": int(np.count_nonzero(contradicted))}
     uncertain = (uncertain & ~resolved) | contradicted
@@ -261,7 +328,7 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, win
     # Fusion: empirical weights. The anchor at each pixel is its most precise period (the
     # finest, as a rule). Every other period's error is its predicted noise, the excess
     # spread its tile shows, and its offset to the anchor measured locally (the mean of the
-    # difference over a 5 x 5 box and over 1 x 7 and 7 x 1 lines, less twice its standard
+    # difference over a 5 x 5 box and over 1 x 15 and 15 x 1 lines, less twice its standard
     # error, the largest of the three): a coherent deviation, a band or a stripe, however
     # small against one pixel's noise, takes the period's weight away there. A period that
     # disagrees with the anchor beyond z sigma at a pixel is left out there.
@@ -270,30 +337,41 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, win
     H, W = shape
     vp = [np.where(np.isfinite(v), v, _BIG) for v in v_pred]
     vp = [vp[0] + extra[0]] + [vp[k] + (extra[k] if k < f else 0.0) for k in range(1, K)]
-    anchor = np.argmin(np.stack(vp), axis=0)
-    x_a = np.choose(anchor, abs_raw)
-    v_a = np.choose(anchor, vp)
     b_all = bias + [np.zeros_like(c0)]
-    b_a = np.choose(anchor, b_all)
+    anchor = np.full(c0.shape, f, dtype=np.int8)
+    x_a, v_a, b_a = abs_raw[f], vp[f], b_all[f]
+    for j in range(f):
+        lower = vp[j] < v_a
+        if lower.any():
+            anchor[lower] = j
+            x_a = np.where(lower, abs_raw[j], x_a)
+            v_a = np.where(lower, vp[j], v_a)
+            b_a = np.where(lower, b_all[j], b_a)
     okf = use & ~uncertain & np.isfinite(x_a)
     num = np.zeros_like(c0)
     den = np.zeros_like(c0)
     shares = {}
+    windows = ((5, 5), (1, 15), (15, 1))
+    m0 = okf.reshape(H, W).astype(np.float32)
+    counts = [np.maximum(uniform_filter(m0, size, mode="constant") * (size[0] * size[1]), 1e-6) for size in windows]
     for j in range(K):
         is_a = anchor == j
         d = abs_raw[j] - x_a
         okj = okf & np.isfinite(d) & (vp[j] < _BIG)
-        d0 = np.where(okj, d, 0.0).reshape(H, W)
-        m0 = okj.reshape(H, W).astype(np.float64)
-        pv = np.where(okj, vp[j] + v_a, 0.0).reshape(H, W)
-        b_loc2 = np.zeros((H, W))
-        for size in ((5, 5), (1, 7), (7, 1), (1, 31), (31, 1)):
-            cnt = uniform_filter(m0, size, mode="constant")
-            loc = uniform_filter(d0, size, mode="constant") / np.maximum(cnt, 1e-12)
-            n_eff = np.maximum(cnt * size[0] * size[1], 1.0)
-            se2 = uniform_filter(pv, size, mode="constant") / np.maximum(cnt, 1e-12) / n_eff
-            b_loc2 = np.maximum(b_loc2, np.where(n_eff >= 3, loc * loc - 4.0 * se2, 0.0))
-        vj = vp[j] + b_loc2.reshape(-1)
+        ratio = np.where(okj & ~is_a, v_a / vp[j], 0.0)
+        b_loc2 = 0.0
+        # A period whose weight stays below 0.1 % of the anchor's everywhere cannot move the
+        # coordinate by more than a small share of its noise (the z test caps its deviation):
+        # its local offsets need no measuring.
+        if okj.any() and np.count_nonzero(~is_a & okj) and float(np.max(ratio)) > 1e-3:
+            d0 = np.where(okj, d, 0.0).astype(np.float32).reshape(H, W)
+            pv = (vp[j] + v_a).reshape(H, W)
+            b2 = np.zeros((H, W), dtype=np.float32)
+            for size, n_eff in zip(windows, counts):
+                loc = uniform_filter(d0, size, mode="constant") * (size[0] * size[1]) / n_eff
+                b2 = np.maximum(b2, np.where(n_eff >= 3, loc * loc - 4.0 * pv / n_eff, 0.0))
+            b_loc2 = b2.reshape(-1).astype(np.float64)
+        vj = vp[j] + b_loc2
         dev = d - (b_all[j] - b_a)
         keep = is_a | (dev * dev <= z_order * z_order * (vp[j] + v_a))
         w = np.where(keep & (vp[j] < _BIG), 1.0 / np.where(is_a, vp[j], vj), 0.0)
@@ -314,7 +392,7 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, win
     return xf, 1.0 / np.sqrt(den), uncertain, info
 
 
-def _neighbour_evidence(x, V, dx, uncertain, use, shape, z):
+def _neighbour_evidence(x, V, dx, uncertain, use, shape, z, dchi2=None, recheck=100.0):
     """What the neighbours say of each pixel's order: (resolved, contradicted) (P,) bool.
 
     The field is smooth at the scale of a pixel: the mean of each opposite pair of
@@ -325,23 +403,29 @@ def _neighbour_evidence(x, V, dx, uncertain, use, shape, z):
     by ``z**2`` better, the order is contradicted (a confident choice the neighbours show
     to be a period off). The prediction's variance is the scatter of the pair means (which
     carries the field's curvature and any defect), never below the neighbours' own noise;
-    a pixel with fewer than two pairs is left as it is.
+    a pixel with fewer than two pairs is left as it is. Only uncertain pixels and those
+    whose separation is below ``recheck`` are examined.
     """
     H, W = shape
+    P = H * W
+    resolved = np.zeros(P, dtype=bool)
+    contradicted = np.zeros(P, dtype=bool)
+    cand = uncertain | (use & (dchi2 < recheck)) if dchi2 is not None else uncertain | use
+    idx = np.flatnonzero(cand & (dx > 0) & np.isfinite(dx))
+    if idx.size == 0:
+        return resolved, contradicted
     conf = use & ~uncertain & np.isfinite(x)
     xs = np.pad(np.where(conf, x, np.nan).reshape(H, W), 1, constant_values=np.nan)
     vs = np.pad(np.where(conf, V, np.nan).reshape(H, W), 1, constant_values=np.nan)
-
-    def at(dy, dx_, a):
-        return a[1 + dy:1 + dy + H, 1 + dx_:1 + dx_ + W]
-
-    s1 = np.zeros((H, W))
-    s2 = np.zeros((H, W))
-    sv = np.zeros((H, W))
-    n = np.zeros((H, W))
+    r = idx // W + 1
+    c = idx % W + 1
+    s1 = np.zeros(idx.size)
+    s2 = np.zeros(idx.size)
+    sv = np.zeros(idx.size)
+    n = np.zeros(idx.size)
     for (ay, ax), (by, bx) in (((0, -1), (0, 1)), ((-1, 0), (1, 0)), ((-1, -1), (1, 1)), ((-1, 1), (1, -1))):
-        m = 0.5 * (at(ay, ax, xs) + at(by, bx, xs))
-        v = 0.25 * (at(ay, ax, vs) + at(by, bx, vs))
+        m = 0.5 * (xs[r + ay, c + ax] + xs[r + by, c + bx])
+        v = 0.25 * (vs[r + ay, c + ax] + vs[r + by, c + bx])
         ok = np.isfinite(m) & np.isfinite(v)
         m = np.where(ok, m, 0.0)
         s1 += m
@@ -350,16 +434,16 @@ def _neighbour_evidence(x, V, dx, uncertain, use, shape, z):
         n += ok
     nn = np.maximum(n, 1.0)
     x_nb = s1 / nn
-    spread = np.maximum(s2 / nn - x_nb * x_nb, 0.0) * nn / np.maximum(n - 1.0, 1.0) / nn
-    var_nb = np.maximum(spread, sv / nn / nn).reshape(-1)
-    x_nb = x_nb.reshape(-1)
-    have = (n >= 2).reshape(-1) & (dx > 0) & np.isfinite(dx)
-    tot = var_nb + V
-    d_best = (x - x_nb) ** 2
-    d_alt = np.minimum((x + dx - x_nb) ** 2, (x - dx - x_nb) ** 2)
+    spread = np.maximum(s2 / nn - x_nb * x_nb, 0.0) / np.maximum(n - 1.0, 1.0)
+    var_nb = np.maximum(spread, sv / nn / nn)
+    xi, Vi, dxi, unc = x[idx], V[idx], dx[idx], uncertain[idx]
+    have = n >= 2
+    tot = var_nb + Vi
+    d_best = (xi - x_nb) ** 2
+    d_alt = np.minimum((xi + dxi - x_nb) ** 2, (xi - dxi - x_nb) ** 2)
     zz = z * z
-    resolved = uncertain & have & (d_best <= zz * tot) & ((d_alt - d_best) / tot >= zz)
-    contradicted = ~uncertain & use & have & (d_best > zz * tot) & ((d_best - d_alt) / tot >= zz)
+    resolved[idx] = unc & have & (d_best <= zz * tot) & ((d_alt - d_best) / tot >= zz)
+    contradicted[idx] = ~unc & use[idx] & have & (d_best > zz * tot) & ((d_best - d_alt) / tot >= zz)
     return resolved, contradicted
 
 

@@ -518,7 +518,10 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
             minv = _projector(sh)[1]
             B2 = f.amplitude.astype(np.float64) ** 2
             noise2 = sigma * sigma * (minv[1, 1] + minv[2, 2])
-            B2e = _local_power(B2 - noise2, (H, W))
+            B2u = B2 - noise2
+            # The 3 x 3 mean matters only at low modulation, where one pixel's B^2 is noisy.
+            low = B2u < 100.0 * noise2
+            B2e = _local_power(B2u, (H, W)) if np.count_nonzero(low) > 0.001 * P else B2u
             v = f.var_unit.astype(np.float64) * sigma * sigma * (p / _TWO_PI) ** 2 * (B2 / B2e)
             # A period whose amplitude is not detected at 3 sigma (B^2 against its chi-square
             # with two degrees of freedom under no fringe) has a uniform phase: it carries no
@@ -614,9 +617,9 @@ def _local_power(B2u, shape):
 
     H, W = shape
     ok = np.isfinite(B2u)
-    a = np.where(ok, B2u, 0.0).reshape(H, W)
-    n = uniform_filter(ok.reshape(H, W).astype(np.float64), 3, mode="constant")
-    loc = (uniform_filter(a, 3, mode="constant") / np.maximum(n, 1e-12)).reshape(-1)
+    a = np.where(ok, B2u, 0.0).astype(np.float32).reshape(H, W)
+    n = uniform_filter(ok.reshape(H, W).astype(np.float32), 3, mode="constant")
+    loc = (uniform_filter(a, 3, mode="constant") / np.maximum(n, 1e-6)).reshape(-1).astype(np.float64)
     return np.where(~ok, np.nan, np.where(B2u < 0.1 * loc, B2u, loc))
 
 

@@ -111,14 +111,18 @@ def _gray_to_phase(code, cw, s0, p0, z_order):
     return np.full(k.size, np.nan), s0, bad
 
 
-def weak_bits(code, x, z, *, phase_resolves: bool):
+def weak_bits(code, x, z, *, phase_resolves: bool, shape=None):
     """Pixels whose Gray code cannot be trusted: a bit margin below ``z`` noise sigma.
 
     A single weak bit is harmless only where it is the bit that flips between the two
-    neighbouring stripes the pixel lies between (a blurred edge) and the phase places
-    the pixel at that boundary (within a quarter stripe): either value of the bit then
-    gives a neighbouring stripe, and the phase decides. Any other weak bit (a blanked or
-    unreadable frame) could move the pixel by many stripes: flagged.
+    neighbouring stripes the pixel lies between (a blurred edge) and the phase places the
+    pixel close enough to that boundary for the blur to explain the weakness: a linear edge
+    over the pixel's footprint (half the local screen step per camera pixel, from the
+    decoded coordinates) lowers the margin in proportion to the distance, so the distance
+    may be at most ``footprint * (|margin| + z) / full margin + 0.5 px`` (the full margin:
+    the median of the pixel's other bits). Either value of the bit then gives a neighbouring stripe,
+    and the phase decides. Any other weak bit (a blanked or unreadable frame) could move
+    the pixel by many stripes: flagged.
     """
     bits, margins, k, s_eff = code
     weak = ~(np.abs(margins) >= z)          # NaN margins are weak too
@@ -134,7 +138,34 @@ def weak_bits(code, x, z, *, phase_resolves: bool):
         k_alt = gray_to_binary(g_alt)
         adjacent = np.abs(k_alt - k) == 1
         boundary = np.maximum(k, k_alt) * s_eff
-        with np.errstate(invalid="ignore"):
-            near = np.abs(x - boundary) <= 0.25 * s_eff
+        am = np.abs(margins)
+        m_w = np.take_along_axis(am, b_idx[None, :], 0)[0]
+        if am.shape[0] > 1:
+            # median of the strong bits (the weak one set to the largest, then the upper median)
+            srt = np.sort(np.where(weak, -np.inf, am), axis=0)[1:]
+            m_full = srt[(srt.shape[0] - 1) // 2]
+        else:
+            m_full = np.full(k.shape, np.inf)
+        foot = _footprint(x, shape) if shape is not None else np.full(k.shape, 0.25 * s_eff)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            # + 0.5 px: a footprint of a few samples or a pixelated screen steps, not ramps.
+            reach = np.minimum(foot * (np.nan_to_num(m_w) + z) / m_full + 0.5, 0.25 * s_eff)
+            near = np.abs(x - boundary) <= np.nan_to_num(reach, nan=0.0)
         bad |= one & ~(adjacent & near)
     return bad
+
+
+def _footprint(x, shape):
+    """Half the screen step per camera pixel (px), from the decoded coordinate's neighbours, + 0.5 px."""
+    H, W = shape
+    a = x.reshape(H, W)
+    gu = np.full((H, W), np.nan)
+    gv = np.full((H, W), np.nan)
+    if W > 2:
+        gu[:, 1:-1] = np.abs(a[:, 2:] - a[:, :-2]) / 2
+    if H > 2:
+        gv[1:-1, :] = np.abs(a[2:, :] - a[:-2, :]) / 2
+    step = np.fmax(gu, gv)
+    # A stripe-sized step is an order jump, not a footprint: cap what the neighbours can claim.
+    out = 0.5 * np.nan_to_num(step, nan=0.0) + 0.5
+    return out.reshape(-1)

@@ -548,7 +548,7 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
                 flag(bad, ORDER)
                 x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
                                                    tile=opts.tile, fuse=opts.fuse)
-                flag(weak_bits(code, x, opts.z_order, phase_resolves=True), ORDER)
+                flag(weak_bits(code, x, opts.z_order, phase_resolves=True, shape=(H, W)), ORDER)
             else:
                 x, s = _gray_reference(code)
                 unc = weak_bits(code, x, opts.z_order, phase_resolves=False)

@@ -299,24 +299,28 @@ def test_single_frequency_offset_from_the_prior():
 
 # ----------------------------------------------------------------------------- Gray code
 
-def test_blanked_gray_bit_is_never_valid_and_wrong():
-    """One Gray bit (and its inverse) blanked to mid-grey over a block."""
+@pytest.mark.parametrize("bit", [1, 4])
+def test_blanked_gray_bit_is_never_valid_and_wrong(bit):
+    """One Gray bit (and its inverse) blanked to mid-grey over a block: no pixel valid and wrong."""
     p = 16.0
-    seq = phase_sequence([p], steps=4, gray_stripe=p, gray_bits=6)
-    h, w = 48, 64
-    xy = field_xy(h, w, sx=9.0, sy=8.0, x0=20.0, y0=30.0)
+    seq = phase_sequence([p], steps=4, gray_stripe=p, gray_bits=7)
+    h, w = 64, 80
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    xy = np.stack([20 + u * (900.0 / w), 30 + v * (700.0 / h)], -1)
     sensor = Sensor(bit_depth=8, full_well_dn=220.0, black_dn=5.0, e_per_dn=None, read_noise_dn=1.0)
     cap = capture_from_screen_xy(xy, seq, camera=default_camera(w, h), screen=default_screen(), sensor=sensor, rng=7)
     frames = cap.frames.copy()
     from defectkit.capture import GrayPattern
     for i, e in enumerate(seq):
-        if isinstance(e, GrayPattern) and e.axis == "x" and e.bit == 4:
-            frames[i, 10:40, 10:50] = 115
-    cap = Capture(frames=frames, meta=cap.meta)
-    dec = defectkit.decode(cap)
+        if isinstance(e, GrayPattern) and e.axis == "x" and e.bit == bit:
+            frames[i, 12:52, 12:68] = 115
+    dec = defectkit.decode(Capture(frames=frames, meta=cap.meta))
     err = np.abs(dec.screen_xy - xy)
     assert not np.any(dec.valid & np.any(err > p / 2, axis=-1))
-    assert dec.valid[:, 52:].mean() > 0.95          # outside the block it still decodes
+    outside = np.ones((h, w), bool)
+    outside[12:52, 12:68] = False
+    assert dec.valid[outside].mean() > 0.97          # outside the block it still decodes
+    assert (dec.reason[14:50, 14:66] == 4).mean() > 0.5
 
 
 # ----------------------------------------------------------------------------- a real station

@@ -1,0 +1,339 @@
+"""Decoding the cases real stations and rough surfaces give, against a textbook decoder.
+
+The cases (issue 18; frames synthesised from the capture-format formulas by
+``tests/test_decode_cases.py``, which asserts the same bars on smaller images):
+
+- paint / rough metal: a diffuse lobe biases the coarse periods by up to a quarter of the
+  next period (with and without ``camera.radiometry``);
+- a screen of true gamma 1.8, 2.2, 2.6 stated as gamma 1.0 (4 and 8 shifts);
+- low modulation, B/A 0.03-0.1;
+- a coarse period more precise than the finest (B/A 0.05 at the finest, 0.95 at the others);
+- one phase frequency (20 px, 8 and 16 shifts, no Gray code): relative decodes, the baseline
+  being scikit-image's ``unwrap_phase`` of the textbook's wrapped phase with the best
+  whole-period offset;
+- a Gray bit blanked to mid-grey over a block;
+- OpenCSP's SOFAST capture (``shared/data/sofast-facet``; the peer's decoding as reference).
+
+The bar: coverage >= 0.97 where the textbook reads (its error below half the finest
+period), RMS <= 1.02x the textbook's over the pixels both read, fringe-order errors
+(more than half the finest period) <= 1e-4.
+
+The timing table decodes 48-frame stacks of every kind (with and without radiometry, phase
+only or Gray + phase, equal or unequal steps) and gives each as a ratio to the float32
+floor ``frames.astype(np.float32).sum(axis=0)`` (minimum of 5 runs, same process).
+
+Run: ``python benchmarks/bench_decode_cases.py [--size 256] [--timing-sizes 1024]
+[--baseline-ref GITREF] [--fringes PATH]``. ``--baseline-ref`` also runs the decoder as it
+was at a git ref (``defectkit/decoding.py`` of that commit); ``--fringes`` a folder where
+the GPL Fringes package is installed (``pip install --target``), benchmarks only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import defectkit
+from defectkit.capture import Capture, GrayPattern
+from defectkit.patterns import phase_sequence
+from defectkit.sensor import Sensor
+from defectkit.synth.analytic import capture_from_screen_xy, default_camera, default_screen
+
+ROOT = Path(__file__).resolve().parents[1]
+TWO_PI = 2 * np.pi
+
+
+def _load_cases():
+    spec = importlib.util.spec_from_file_location("decode_cases", ROOT / "tests" / "test_decode_cases.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _load_baseline(ref):
+    """``defectkit.decoding`` as it was at git ``ref``, as a module beside the current package."""
+    src = subprocess.run(["git", "-C", str(ROOT), "show", f"{ref}:defectkit/decoding.py"], check=True,
+                         capture_output=True, text=True).stdout
+    path = Path("/tmp") / f"defectkit_decoding_{ref}.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location(f"defectkit._decoding_{ref}", path)
+    mod = importlib.util.module_from_spec(spec)
+    mod.__package__ = "defectkit"
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def tmin(fn, repeat):
+    best, out = np.inf, None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+# ----------------------------------------------------------------------------- cases
+
+def cases(C, n):
+    """(name, capture, truth xy, finest period, relative, decode kwargs) at about n x 1.25 n."""
+    h, w = n, int(1.25 * n)
+    out = []
+    for frac in (0.1, 0.25):
+        for rad in (True, False):
+            cap, xy, pf = C.paint_case(h, w, bias_frac=frac, radiometry=rad, rng=1)
+            out.append((f"paint, coarse bias {frac:g} of next period{'' if rad else ', no radiometry'}",
+                        cap, xy, pf, False, {}))
+    xy = C.field_xy(h, w)
+    for steps in (4, 8):
+        for g in (1.8, 2.2, 2.6):
+            cap = C.synth(xy, phase_sequence((1024, 64), steps=steps), sensor=C.SENSOR8, gamma=g, stated_gamma=1.0,
+                          radiometry=False, rng=2)
+            out.append((f"true gamma {g} stated 1.0, {steps} shifts", cap, xy, 64.0, False, {}))
+    sensor12 = Sensor(bit_depth=12, full_well_dn=3000.0, black_dn=40.0, e_per_dn=4.0, read_noise_dn=2.0)
+    for ba in (0.03, 0.05, 0.1):
+        albedo = 2 * ba / (1 + ba) * 0.6
+        cap = C.synth(xy, phase_sequence((1024, 256, 64, 16), steps=8), sensor=sensor12, albedo=albedo,
+                      ambient=0.6 - albedo / 2, rng=3)
+        out.append((f"B/A {ba:g} (periods 1024/256/64/16, 8 shifts)", cap, xy, 16.0, False, {}))
+    cap = C.synth(xy, phase_sequence((1024, 40, 32), steps=8), sensor=sensor12, albedo=0.95, amp={32.0: 0.05 / 0.95},
+                  rng=4)
+    out.append(("coarse more precise: B/A 0.05 at 32 px, 0.95 at 40 px", cap, xy, 32.0, False, {}))
+    xs = C.field_xy(h, w, sx=2.5 * 64 / w, sy=2.2 * 48 / h, x0=300.0, y0=250.0)
+    for steps in (8, 16):
+        cap = C.synth(xs, phase_sequence((20,), steps=steps), sensor=C.SENSOR8, rng=5)
+        ref = (w // 2, h // 2, *xs[h // 2, w // 2])
+        out.append((f"single frequency 20 px, {steps} shifts (reference pixel)", cap, xs, 20.0, True,
+                    {"reference": ref}))
+    return out
+
+
+def single_frequency_baseline(tb, xy, p):
+    from skimage.restoration import unwrap_phase
+
+    base = np.empty_like(tb)
+    for j in range(2):
+        un = unwrap_phase(tb[..., j] * TWO_PI / p) * p / TWO_PI
+        base[..., j] = un + np.rint(np.median(xy[..., j] - un) / p) * p
+    return base
+
+
+def blanked_bit_case(n):
+    p = 16.0
+    seq = phase_sequence([p], steps=4, gray_stripe=p, gray_bits=7)
+    h, w = n, int(1.25 * n)
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    xy = np.stack([20 + u * (900.0 / w), 30 + v * (700.0 / h)], -1)
+    sensor = Sensor(bit_depth=8, full_well_dn=220.0, black_dn=5.0, e_per_dn=None, read_noise_dn=1.0)
+    cap = capture_from_screen_xy(xy, seq, camera=default_camera(w, h), screen=default_screen(), sensor=sensor, rng=7)
+    frames = cap.frames.copy()
+    for i, e in enumerate(seq):
+        if isinstance(e, GrayPattern) and e.axis == "x" and e.bit == 4:
+            frames[i, h // 5:4 * h // 5, w // 6:5 * w // 6] = 115
+    return Capture(frames=frames, meta=cap.meta), xy, p
+
+
+def run_cases(C, n, baseline):
+    rows = []
+    for name, cap, xy, pf, relative, kw in cases(C, n):
+        tb = C.textbook_decode(cap.frames, cap.sequence)
+        if relative:
+            tb = single_frequency_baseline(tb, xy, pf)
+        t, dec = tmin(lambda: defectkit.decode(cap, **kw), 1)
+        s = C.score(dec.screen_xy, dec.valid, tb, xy, pf)
+        old = None
+        if baseline is not None:
+            try:
+                d0 = baseline.decode(cap)
+                old = C.score(d0.screen_xy, d0.valid, tb, xy, pf)["coverage"]
+            except Exception as exc:     # the old decoder may refuse what the new one reads
+                old = f"error: {type(exc).__name__}"
+        rows.append((name, s, old, dec.info.get("response_warning"), t))
+    cap, xy, p = blanked_bit_case(n)
+    dec = defectkit.decode(cap)
+    err = np.abs(dec.screen_xy - xy)
+    wrong = int(np.sum(dec.valid & np.any(err > p / 2, axis=-1)))
+    old_wrong = None
+    if baseline is not None:
+        d0 = baseline.decode(cap)
+        e0 = np.abs(d0.screen_xy - xy)
+        old_wrong = (int(np.sum(d0.valid & np.any(e0 > p / 2, axis=-1))), float(np.nanmax(np.where(d0.valid[..., None], e0, 0))))
+    return rows, (wrong, float(dec.valid.mean()), old_wrong)
+
+
+def sofast(C, data, baseline):
+    folder = data / "sofast-facet"
+    if not folder.is_dir():
+        return None
+    cap = defectkit.read_capture(folder)
+    exp = np.load(folder / "expected.npz")
+    mask = exp["mask"].astype(bool)
+    out = {}
+    decs = {"fused": defectkit.decode(cap), "finest only": defectkit.decode(cap, fuse=False)}
+    if baseline is not None:
+        decs["baseline fused"] = baseline.decode(cap)
+    tb = C.textbook_decode(cap.frames, cap.sequence)
+    for name, d in list(decs.items()) + [("textbook", None)]:
+        xyd = tb if d is None else d.screen_xy
+        valid = np.ones(mask.shape, bool) if d is None else d.valid
+        both = mask & valid
+        e = np.abs(xyd[both] - exp["screen_xy"][both])
+        sig = None if d is None else np.median(d.sigma_xy[both], axis=0)
+        out[name] = (float(valid[mask].mean()), np.median(e, axis=0), np.percentile(e, 99, axis=0), sig)
+    return out
+
+
+# ----------------------------------------------------------------------------- timing
+
+def timing_captures(n, rng=1):
+    """Every kind of 48-frame capture at n x n: (label, capture)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_decode import mirror_xy
+
+    xy = mirror_xy(n)
+    sensor = Sensor(bit_depth=8, full_well_dn=200.0, black_dn=5.0, e_per_dn=20.0, read_noise_dn=0.8)
+    screen = default_screen((1920, 1080))
+    unequal = np.array([0.0, 0.7, 1.5, 2.4, 3.2, 3.9, 4.8, 5.6])
+    def gray_phase(shifts):
+        # per axis: 6 Gray bits of 32 px stripes with inverses (12), 8 shifts of 32 px, 4 of 256 px
+        seq = []
+        for axis in ("x", "y"):
+            seq += phase_sequence((32.0,), shifts=shifts, gray_stripe=32, gray_bits=6, axes=(axis,), uniform=False)
+            seq += phase_sequence((256.0,), steps=4, axes=(axis,), uniform=False)
+        return seq
+
+    equal = np.arange(8) * TWO_PI / 8
+    kinds = {
+        "phase, equal steps": phase_sequence((2048.0, 256.0, 32.0), shifts=equal, uniform=False),
+        "phase, unequal steps": phase_sequence((2048.0, 256.0, 32.0), shifts=unequal, uniform=False),
+        "Gray + phase, equal steps": gray_phase(equal),
+        "Gray + phase, unequal steps": gray_phase(unequal),
+    }
+    out = []
+    for label, seq in kinds.items():
+        assert len(seq) == 48, (label, len(seq))
+        cap = capture_from_screen_xy(xy, seq, camera=default_camera(n, n), screen=screen, sensor=sensor, rng=rng)
+        out.append((label, cap))
+    return out
+
+
+def run_timing(n, repeat, baseline):
+    rows = []
+    for label, cap in timing_captures(n):
+        frames = cap.frames
+        t_floor, _ = tmin(lambda: frames.astype(np.float32).sum(axis=0), 5)
+        no_rad = Capture(frames=frames, meta=cap.meta.model_copy(
+            update={"camera": cap.meta.camera.model_copy(update={"radiometry": None})}))
+        defectkit.decode(cap)          # warm-up
+        t_r, d = tmin(lambda: defectkit.decode(cap), repeat)
+        t_n, _ = tmin(lambda: defectkit.decode(no_rad), repeat)
+        old = (None, None)
+        if baseline is not None:
+            baseline.decode(cap)
+            o_r, _ = tmin(lambda: baseline.decode(cap), repeat)
+            o_n, _ = tmin(lambda: baseline.decode(no_rad), repeat)
+            old = (o_r / t_floor, o_n / t_floor)
+        rows.append((label, n, t_floor, t_r, t_n, float(d.valid.mean()), old))
+    return rows
+
+
+# ----------------------------------------------------------------------------- Fringes (optional, GPL)
+
+def fringes_case(path, n):
+    """Fringes' own patterns seen through the paint case's mirror: compile time, RMS (px)."""
+    sys.path.append(str(path))
+    import fringes   # noqa: PLC0415  (GPL: benchmarks only, never a dependency)
+
+    h, w = n, int(1.25 * n)
+    f = fringes.Fringes(X=1024, Y=768)
+    patt = f.encode()                    # (T, Y, X, C) or (T, Y, X)
+    patt = np.asarray(patt, dtype=np.float64).reshape(patt.shape[0], 768, 1024, -1)[..., 0]
+    C = _load_cases()
+    xy = C.field_xy(h, w)
+    xi = np.clip(np.rint(xy[..., 0]).astype(int), 0, 1023)
+    yi = np.clip(np.rint(xy[..., 1]).astype(int), 0, 767)
+    frames = patt[:, yi, xi] / patt.max()
+    I = C.SENSOR8.expose(frames, rng=9)[..., None]
+    t = time.perf_counter()
+    dec = f.decode(I)
+    t_first = time.perf_counter() - t
+    t = time.perf_counter()
+    dec = f.decode(I)
+    t_second = time.perf_counter() - t
+    reg = np.asarray(getattr(dec, "registration", dec[0] if isinstance(dec, tuple) else dec), dtype=np.float64)
+    reg = reg.reshape(2, h, w, -1)[..., 0]
+    e = np.stack([reg[0] - np.rint(xy[..., 0]), reg[1] - np.rint(xy[..., 1])], -1)
+    return t_first, t_second, float(np.sqrt(np.mean(e ** 2))), f
+
+
+# ----------------------------------------------------------------------------- report
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=192, help="case image height (width 1.25x)")
+    ap.add_argument("--timing-sizes", type=int, nargs="*", default=[1024])
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--baseline-ref", default=None, help="also run defectkit/decoding.py at this git ref")
+    ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
+    ap.add_argument("--fringes", type=Path, default=None, help="folder with Fringes installed (--target)")
+    args = ap.parse_args(argv)
+    C = _load_cases()
+    baseline = _load_baseline(args.baseline_ref) if args.baseline_ref else None
+    print(f"# bench_decode_cases: independent cases at {args.size} x {int(1.25 * args.size)} px")
+    print(f"machine: {platform.machine()}, {platform.python_version()}, numpy {np.__version__}\n")
+    rows, (wrong, valid, old_wrong) = run_cases(C, args.size, baseline)
+    base = f" | {args.baseline_ref} coverage" if baseline else ""
+    print(f"| case | coverage where the textbook reads | RMS (px) | RMS / textbook | order errors | textbook reads{base} |")
+    print("|---|---|---|---|---|---|" + ("---|" if baseline else ""))
+    for name, s, old, warn, t in rows:
+        ok = s["coverage"] >= 0.97 and s["ratio"] <= 1.02 and s["order_err"] <= 1e-4
+        o = "" if baseline is None else (f" | {old:.3f}" if isinstance(old, float) else f" | {old}")
+        print(f"| {name}{'' if ok else ' **(bar missed)**'} | {s['coverage']:.4f} | {s['rms']:.4f} | {s['ratio']:.3f} | "
+              f"{s['order_err']:.1e} | {s['tb_reads']:.4f}{o} |")
+    warns = sorted({w for *_, w, _ in rows if w})
+    if warns:
+        print("\nResponse warnings printed (one line each): " + "; ".join(f"\"{w}\"" for w in warns[:3]) + " ...")
+    print(f"\nBlanked Gray bit (bit 4 of 7, and its inverse, mid-grey over the middle of the field): "
+          f"{wrong} pixels valid with an error above half a stripe; {100 * valid:.1f} % valid"
+          + (f"; {args.baseline_ref}: {old_wrong[0]} such pixels, errors up to {old_wrong[1]:.0f} px" if old_wrong else "")
+          + ".\n")
+    sf = sofast(C, args.data, baseline)
+    if sf:
+        print("## SOFAST (OpenCSP facet): agreement with the peer's decoding\n")
+        print("| decoder | valid on mask | median abs diff x / y (px) | 99th pct x / y (px) | sigma_xy median x / y (px) |")
+        print("|---|---|---|---|---|")
+        for name, (cov, med, p99, sig) in sf.items():
+            sg = "" if sig is None else f"{sig[0]:.3f} / {sig[1]:.3f}"
+            print(f"| {name} | {100 * cov:.2f} % | {med[0]:.4f} / {med[1]:.4f} | {p99[0]:.4f} / {p99[1]:.4f} | {sg} |")
+        f99, n99 = sf["fused"][2], sf["finest only"][2]
+        print(f"\nFused 99th percentile minus finest-only: {f99[0] - n99[0]:+.4f} / {f99[1] - n99[1]:+.4f} px "
+              "(bar: <= +0.005); the peer is not ground truth.\n")
+    if args.fringes:
+        try:
+            t1, t2, rms, _ = fringes_case(args.fringes, args.size)
+            print(f"Fringes (GPL, benchmark only) on its own default patterns through the same mirror: first call "
+                  f"{t1:.1f} s (numba compile), then {t2:.2f} s; RMS {rms:.3f} px against the nearest screen pixel.\n")
+        except Exception as exc:
+            print(f"Fringes did not run: {type(exc).__name__}: {' '.join(str(exc).split())[:200]}\n")
+    for n in args.timing_sizes:
+        trows = run_timing(n, args.repeat, baseline)
+        print(f"## Timing: 48 frames at {n} x {n} ({n * n / 1e6:.1f} MP), ratio to the float32 floor\n")
+        ob = f" | {args.baseline_ref} with / without radiometry" if baseline else ""
+        print(f"| kind | floor (ms) | with radiometry | without | without / with | valid{ob} |")
+        print("|---|---|---|---|---|---|" + ("---|" if baseline else ""))
+        for label, _, tf, tr, tn, v, old in trows:
+            o = "" if baseline is None else f" | {old[0]:.1f}x / {old[1]:.1f}x"
+            print(f"| {label} | {1e3 * tf:.0f} | {tr / tf:.1f}x ({1e3 * tr:.0f} ms) | {tn / tf:.1f}x ({1e3 * tn:.0f} ms) | "
+                  f"{tn / tr:.2f} | {v:.3f}{o} |")
+        print()
+
+
+if __name__ == "__main__":
+    main()

@@ -246,31 +246,37 @@ def run_timing(n, repeat, baseline):
 
 # ----------------------------------------------------------------------------- Fringes (optional, GPL)
 
-def fringes_case(path, n):
-    """Fringes' own patterns seen through the paint case's mirror: compile time, RMS (px)."""
+def fringes_case(path, n, ba=1.0):
+    """Fringes' own default patterns (mode 'precise') seen through the cases' mirror.
+
+    Its patterns are sampled at the screen pixel each camera pixel sees, exposed with the
+    cases' 8-bit sensor (ambient light sets B/A), decoded by Fringes; RMS against that
+    pixel. Returns (first call s, second call s, RMS px, the Fringes parameters).
+    """
     sys.path.append(str(path))
     import fringes   # noqa: PLC0415  (GPL: benchmarks only, never a dependency)
 
     h, w = n, int(1.25 * n)
     f = fringes.Fringes(X=1024, Y=768)
-    patt = f.encode()                    # (T, Y, X, C) or (T, Y, X)
-    patt = np.asarray(patt, dtype=np.float64).reshape(patt.shape[0], 768, 1024, -1)[..., 0]
+    f.mode = "precise"
+    patt = np.asarray(f.encode(), dtype=np.float64)
+    patt = patt.reshape(patt.shape[0], 768, 1024, -1)[..., 0] / 255.0
     C = _load_cases()
     xy = C.field_xy(h, w)
     xi = np.clip(np.rint(xy[..., 0]).astype(int), 0, 1023)
     yi = np.clip(np.rint(xy[..., 1]).astype(int), 0, 767)
-    frames = patt[:, yi, xi] / patt.max()
-    I = C.SENSOR8.expose(frames, rng=9)[..., None]
+    albedo = 2 * ba / (1 + ba) * 0.6 if ba < 1 else 1.0
+    ambient = 0.6 - albedo / 2 if ba < 1 else 0.0
+    I = C.SENSOR8.expose(patt[:, yi, xi] * albedo + ambient, rng=9)[..., None]
     t = time.perf_counter()
     dec = f.decode(I)
     t_first = time.perf_counter() - t
     t = time.perf_counter()
     dec = f.decode(I)
     t_second = time.perf_counter() - t
-    reg = np.asarray(getattr(dec, "registration", dec[0] if isinstance(dec, tuple) else dec), dtype=np.float64)
-    reg = reg.reshape(2, h, w, -1)[..., 0]
-    e = np.stack([reg[0] - np.rint(xy[..., 0]), reg[1] - np.rint(xy[..., 1])], -1)
-    return t_first, t_second, float(np.sqrt(np.mean(e ** 2))), f
+    reg = np.asarray(dec.x, dtype=np.float64).reshape(2, h, w, -1)[..., 0]
+    e = np.stack([reg[0] - xi, reg[1] - yi], -1)
+    return t_first, t_second, float(np.sqrt(np.mean(e ** 2))), {"N": f.N.tolist(), "v": f.v.tolist(), "T": int(f.T)}
 
 
 # ----------------------------------------------------------------------------- report
@@ -317,9 +323,11 @@ def main(argv=None):
               "(bar: <= +0.005); the peer is not ground truth.\n")
     if args.fringes:
         try:
-            t1, t2, rms, _ = fringes_case(args.fringes, args.size)
-            print(f"Fringes (GPL, benchmark only) on its own default patterns through the same mirror: first call "
-                  f"{t1:.1f} s (numba compile), then {t2:.2f} s; RMS {rms:.3f} px against the nearest screen pixel.\n")
+            for ba in (1.0, 0.05):
+                t1, t2, rms, par = fringes_case(args.fringes, args.size, ba)
+                print(f"Fringes `precise` (GPL, benchmark only), its own default patterns {par} through the same "
+                      f"mirror, B/A {ba:g}: first call {t1:.1f} s (numba compile on the first case), then {t2:.2f} s; "
+                      f"RMS {rms:.3f} px against the screen pixel seen.\n")
         except Exception as exc:
             print(f"Fringes did not run: {type(exc).__name__}: {' '.join(str(exc).split())[:200]}\n")
     for n in args.timing_sizes:

@@ -134,6 +134,38 @@ class Tiles:
 
 # ----------------------------------------------------------------------------- temporal
 
+#: Pixels per block of the pointwise passes: temporaries stay in cache.
+_BLOCK = 1 << 14
+
+
+def _chain_abs(c0, v0, levels):
+    """Every level's greedily rounded coordinate (pass 1), block by block."""
+    P = c0.shape[0]
+    out = [c0] + [np.empty(P) for _ in levels]
+    for a in range(0, P, _BLOCK):
+        sl = slice(a, min(P, a + _BLOCK))
+        tmp = [None] * (len(levels) + 1)
+        _chain([(None, c0[sl], v0[sl])] + [(p, c[sl], v[sl]) for p, c, v in levels], 1, c0[sl], v0[sl],
+               np.zeros(sl.stop - sl.start), tmp)
+        for k in range(1, len(levels) + 1):
+            out[k][sl] = tmp[k]
+    return out
+
+
+def ml_orders_blocks(c0, v0, levels, threshold):
+    """:func:`ml_orders` block by block (it is pointwise)."""
+    P = c0.shape[0]
+    K = len(levels) + 1
+    best = [np.empty(P) for _ in range(K)]
+    x, V, d, dx = (np.empty(P) for _ in range(4))
+    for a in range(0, P, _BLOCK):
+        sl = slice(a, min(P, a + _BLOCK))
+        b_abs, bx, bV, bd, bdx = ml_orders(c0[sl], v0[sl], [(p, c[sl], v[sl]) for p, c, v in levels], threshold)
+        for k in range(K):
+            best[k][sl] = b_abs[k]
+        x[sl], V[sl], d[sl], dx[sl] = bx, bV, bd, bdx
+    return best, x, V, d, dx
+
 def _chain(levels, start, x, V, cost, out_abs):
     """Greedy rounding from level ``start`` on; fills ``out_abs`` and returns (x, V, cost)."""
     for k in range(start, len(levels)):
@@ -280,8 +312,7 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, win
         return c0, np.sqrt(v0), np.zeros(c0.shape, bool), info
     tiles = Tiles(shape, tile)
     # Pass 1: greedy rounding with the predicted variances gives every period's coordinate.
-    abs1 = [c0] + [None] * (K - 1)
-    _chain([(None, c0, v0)] + list(levels), 1, c0, v0, np.zeros(c0.shape), abs1)
+    abs1 = _chain_abs(c0, v0, levels)
     f = K - 1
     ok = use & np.isfinite(abs1[f])
     bias, extra = [], []
@@ -316,7 +347,7 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, win
             lv2.append((p, c - bias[k], v + extra[k]))
         else:
             lv2.append((p, c, v))
-    abs2, x, V, dchi2, dx = ml_orders(c0c, v0e, lv2, threshold=z_order * z_order)
+    abs2, x, V, dchi2, dx = ml_orders_blocks(c0c, v0e, lv2, z_order * z_order)
     abs_raw = [abs2[0] + bias[0]] + [abs2[k] + bias[k] if k < f else abs2[k] for k in range(1, K)]
     uncertain = dchi2 < z_order * z_order
     resolved, contradicted = _neighbour_evidence(x, V, dx, uncertain, use, shape, z_order, dchi2=dchi2)
@@ -335,61 +366,85 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, win
     from scipy.ndimage import uniform_filter
 
     H, W = shape
-    vp = [np.where(np.isfinite(v), v, _BIG) for v in v_pred]
-    vp = [vp[0] + extra[0]] + [vp[k] + (extra[k] if k < f else 0.0) for k in range(1, K)]
+    P = c0.shape[0]
+    vp = [np.where(np.isfinite(v), v, _BIG) + (extra[k] if k < f else 0.0) for k, v in enumerate(v_pred)]
     b_all = bias + [np.zeros_like(c0)]
-    anchor = np.full(c0.shape, f, dtype=np.int8)
-    x_a, v_a, b_a = abs_raw[f], vp[f], b_all[f]
+    zz = z_order * z_order
+    okf = use & ~uncertain & np.isfinite(abs_raw[f])
+    # Local offsets (full field: they need neighbours) only for the periods that can pull the
+    # coordinate: weight above 0.1 % of the most precise period's somewhere.
+    v_min = vp[f].copy()
     for j in range(f):
-        lower = vp[j] < v_a
-        if lower.any():
-            anchor[lower] = j
-            x_a = np.where(lower, abs_raw[j], x_a)
-            v_a = np.where(lower, vp[j], v_a)
-            b_a = np.where(lower, b_all[j], b_a)
-    okf = use & ~uncertain & np.isfinite(x_a)
-    num = np.zeros_like(c0)
-    den = np.zeros_like(c0)
-    shares = {}
+        np.minimum(v_min, vp[j], out=v_min)
     windows = ((5, 5), (1, 15), (15, 1))
-    m0 = okf.reshape(H, W).astype(np.float32)
-    counts = [np.maximum(uniform_filter(m0, size, mode="constant") * (size[0] * size[1]), 1e-6) for size in windows]
+    b_loc2 = {}
+    counts = None
     for j in range(K):
-        is_a = anchor == j
-        d = abs_raw[j] - x_a
-        okj = okf & np.isfinite(d) & (vp[j] < _BIG)
-        ratio = np.where(okj & ~is_a, v_a / vp[j], 0.0)
-        b_loc2 = 0.0
-        # A period whose weight stays below 0.1 % of the anchor's everywhere cannot move the
-        # coordinate by more than a small share of its noise (the z test caps its deviation):
-        # its local offsets need no measuring.
-        if okj.any() and np.count_nonzero(~is_a & okj) and float(np.max(ratio)) > 1e-3:
-            d0 = np.where(okj, d, 0.0).astype(np.float32).reshape(H, W)
-            pv = (vp[j] + v_a).reshape(H, W)
-            b2 = np.zeros((H, W), dtype=np.float32)
-            for size, n_eff in zip(windows, counts):
-                loc = uniform_filter(d0, size, mode="constant") * (size[0] * size[1]) / n_eff
-                b2 = np.maximum(b2, np.where(n_eff >= 3, loc * loc - 4.0 * pv / n_eff, 0.0))
-            b_loc2 = b2.reshape(-1).astype(np.float64)
-        vj = vp[j] + b_loc2
-        dev = d - (b_all[j] - b_a)
-        keep = is_a | (dev * dev <= z_order * z_order * (vp[j] + v_a))
-        w = np.where(keep & (vp[j] < _BIG), 1.0 / np.where(is_a, vp[j], vj), 0.0)
-        num = num + np.where(w > 0, abs_raw[j] * w, 0.0)
-        den = den + w
-        shares[j] = w
-    xf = num / den
+        ratio = np.where(okf, v_min / vp[j], 0.0)
+        if float(np.max(ratio, initial=0.0)) <= 1e-3 or (j == f and np.all(vp[f][okf] <= v_min[okf])):
+            continue
+        if counts is None:
+            m0 = okf.reshape(H, W).astype(np.float32)
+            counts = [np.maximum(uniform_filter(m0, size, mode="constant") * (size[0] * size[1]), 1e-6)
+                      for size in windows]
+        # against the anchor (the most precise period at each pixel)
+        x_a = _anchor(abs_raw, vp, v_min)
+        d0 = np.where(okf, abs_raw[j] - x_a, 0.0).astype(np.float32).reshape(H, W)
+        pv = (vp[j] + v_min).reshape(H, W)
+        b2 = np.zeros((H, W), dtype=np.float32)
+        for size, n_eff in zip(windows, counts):
+            loc = uniform_filter(d0, size, mode="constant") * (size[0] * size[1]) / n_eff
+            b2 = np.maximum(b2, np.where(n_eff >= 3, loc * loc - 4.0 * pv / n_eff, 0.0))
+        b_loc2[j] = b2.reshape(-1)
+    xf = np.empty(P)
+    den = np.empty(P)
+    shares = {j: np.empty(P, dtype=np.float32) for j in range(K)}
+    for a0 in range(0, P, _BLOCK):
+        sl = slice(a0, min(P, a0 + _BLOCK))
+        vb = [v[sl] for v in vp]
+        vmin = v_min[sl]
+        ab = [c[sl] for c in abs_raw]
+        bb = [b[sl] for b in b_all]
+        # the anchor: the most precise period at each pixel (ties to the finest)
+        anc = np.full(vmin.shape, f)
+        for j in range(f - 1, -1, -1):
+            anc = np.where((vb[j] <= vmin) & (vb[f] > vmin), j, anc)
+        xa = np.choose(anc, ab)
+        ba = np.choose(anc, bb)
+        num = np.zeros(vmin.shape)
+        dn = np.zeros(vmin.shape)
+        for j in range(K):
+            is_a = anc == j
+            vj = vb[j] + b_loc2[j][sl] if j in b_loc2 else vb[j]
+            dev = ab[j] - xa - (bb[j] - ba)
+            keep = is_a | (dev * dev <= zz * (vb[j] + vmin))
+            w = np.where(keep & (vb[j] < _BIG), 1.0 / np.where(is_a, vb[j], vj), 0.0)
+            num += np.where(w > 0, ab[j] * w, 0.0)
+            dn += w
+            shares[j][sl] = w
+        xf[sl] = num / dn
+        den[sl] = dn
     m = use & np.isfinite(xf)
+    msub = np.flatnonzero(m)[::16]
     for j, w in shares.items():
         if j == f:
             continue
         name = f"{periods[j]:g}" if j else ("reference" if periods[0] is None else f"{periods[0]:g}")
         info.setdefault(f"{name} - {periods[f]:g}", {})["weight_share_median"] = (
-            round(float(np.median((w / den)[m])), 4) if m.any() else None)
-    info["finest_share_median"] = round(float(np.median((shares[f] / den)[m])), 4) if m.any() else None
-    info["fusion"] = ("empirical weights: predicted noise + excess spread per tile + local offset to the finest; "
-                      "finest alone where a period disagrees beyond z")
+            round(float(np.median(w[msub] / den[msub])), 4) if msub.size else None)
+    info["finest_share_median"] = round(float(np.median(shares[f][msub] / den[msub])), 4) if msub.size else None
+    info["fusion"] = ("empirical weights: predicted noise + excess spread per tile + local offset to the most precise "
+                      "period; that period alone where another disagrees beyond z")
     return xf, 1.0 / np.sqrt(den), uncertain, info
+
+
+def _anchor(abs_raw, vp, v_min):
+    """The coordinate of each pixel's most precise period (the finest where tied)."""
+    f = len(abs_raw) - 1
+    x = abs_raw[f]
+    for j in range(f - 1, -1, -1):
+        x = np.where((vp[j] <= v_min) & (vp[f] > v_min), abs_raw[j], x)
+    return x
 
 
 def _neighbour_evidence(x, V, dx, uncertain, use, shape, z, dchi2=None, recheck=100.0):

@@ -588,7 +588,19 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
     bad = reason != 0
     screen_xy[bad] = np.nan
     sigma_xy[bad] = np.nan
+    # What reason 4 means here, for health checks: uncertain orders are not evidence of
+    # motion (that is a shift between the periods' mean images); the periods' measured
+    # smooth offset says whether a diffuse lobe or defocus is at work.
+    lit = reason != NO_SIGNAL
+    share4 = float(np.mean(reason[lit] == ORDER)) if lit.any() else 0.0
+    offs = [max(abs(v) for v in c["offset_p5_p95_px"]) for a in axes_info.values()
+            for c in a.get("periods_compared", {}).values() if isinstance(c, dict) and "offset_p5_p95_px" in c]
+    order_flags = {"share_of_lit": round(share4, 4), "largest_period_offset_px": round(max(offs), 3) if offs else None,
+                   "cause": ("fringe orders uncertain where the periods disagree beyond their measured errors "
+                             "(low modulation, a diffuse lobe, defocus or a sequence mistake); not evidence of motion, "
+                             "which shows as a shift between the periods' mean images") if share4 > 0 else None}
     info = {"options": opts.as_dict(), "axes": axes_info, "noise": noise_source, "black_dn": black,
+            "order_flags": order_flags,
             "response_model": response_model, "response_warning": warning, "response": rinfo,
             "absolute": {a: bool(absolute[{"x": 0, "y": 1}[a]]) for a in plans}}
     valid = reason == 0

@@ -344,3 +344,50 @@ def test_sofast_fusion_never_worse_than_the_finest(shared_data):
     tb = textbook_decode(cap.frames, cap.sequence)
     both = mask & fused.valid
     assert np.median(np.abs(tb[both] - expected["screen_xy"][both])) < 0.03
+
+
+def test_relative_decode_regions_offsets_and_reason_7():
+    """Two regions split by a dark band: each gets its offset from the prior; a small island is reason 7."""
+    from defectkit.decoding import SPATIAL, prior_screen_xy
+
+    h, w = 48, 64
+    cam = default_camera(w, h, f_px=400.0)
+    scr = default_screen((1024, 768))
+    prior = {"type": "plane", "point": [0.0, 0.0, 100.0], "normal": [0.0, 0.0, -1.0]}
+    seq = phase_sequence((20,), steps=8)
+    probe = capture_from_screen_xy(np.zeros((h, w, 2)), seq, camera=cam, screen=scr, sensor=SENSOR8, prior=prior,
+                                   noise=False)
+    xy = prior_screen_xy(probe.meta.camera, probe.meta.screen, probe.meta.prior)
+    albedo = np.ones((h, w))
+    albedo[:, 30:34] = 0.0                     # a dark band: two regions
+    albedo[4:16, 40:52] = 0.0                  # a dark ring around a 6 x 6 island
+    albedo[7:13, 43:49] = 1.0
+    cap = capture_from_screen_xy(xy, seq, camera=cam, screen=scr, sensor=SENSOR8, prior=prior, albedo=albedo, rng=8)
+    dec = defectkit.decode(cap)
+    ax = dec.info["axes"]["x"]
+    assert ax["offset_source"] == "prior" and ax["regions"] >= 2
+    assert (dec.reason[8:12, 44:48] == SPATIAL).all()
+    err = np.abs(dec.screen_xy - xy)[dec.valid]
+    assert dec.valid[:, :28].mean() > 0.97 and dec.valid[:, 36:].mean() > 0.8
+    assert_allclose(err.max(), 0.0, rtol=0, atol=0.5)
+    out = dec.arrays()
+    assert out["absolute"].dtype == bool and out["absolute"].shape == (2,) and not out["absolute"].any()
+
+
+def test_cli_decode_prints_the_response_warning_and_takes_unwrap(tmp_path):
+    from typer.testing import CliRunner
+
+    from defectkit.cli import app
+    from defectkit.io import write_capture
+
+    xy = field_xy(32, 40)
+    cap = synth(xy, phase_sequence((1024, 64), steps=4), sensor=SENSOR8, gamma=2.2, stated_gamma=1.0, rng=1)
+    folder = write_capture(tmp_path / "cap", cap)
+    out = tmp_path / "d.npz"
+    res = CliRunner().invoke(app, ["decode", str(folder), "--out", str(out), "--unwrap", "temporal"])
+    assert res.exit_code == 0, res.output
+    assert "warning: stated gamma 1 does not fit the frames; fitted 2." in res.output
+    with np.load(out) as z:
+        assert z["absolute"].tolist() == [True, True]
+    bad = CliRunner().invoke(app, ["decode", str(folder), "--out", str(out), "--unwrap", "sideways"])
+    assert bad.exit_code == 2 and "--unwrap" in bad.output

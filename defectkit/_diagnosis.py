@@ -29,7 +29,7 @@ from ._errors import CaptureError
 _TWO_PI = 2.0 * np.pi
 
 
-def _bands(H, W, n_bands=6, rows=5, max_px=1 << 15):
+def _bands(H, W, n_bands=5, rows=5, max_px=1 << 14):
     """Flat indices of a few full-width bands of rows spread over the field, and their shape."""
     rows = min(rows, H)
     n_bands = max(1, min(n_bands, H // max(rows, 1), max_px // max(rows * W, 1)))
@@ -57,9 +57,16 @@ def _order_residual(X, shifts, A):
     D = _design(np.asarray(shifts, dtype=np.float64))
     coef = np.stack([f.offset, f.amplitude * np.cos(f.phase), f.amplitude * np.sin(f.phase)])
     r = X - D @ coef
-    G = np.stack([np.ones_like(A), A], 1)
-    beta, *_ = np.linalg.lstsq(G, r.T, rcond=None)
-    r2 = r - (G @ beta).T
+    # least squares of each frame's residual on [1, A] by the 2 x 2 normal equations
+    n_, sa, saa = float(A.size), float(np.sum(A)), float(np.sum(A * A))
+    det = n_ * saa - sa * sa
+    if det > 1e-9 * max(n_ * saa, 1.0):
+        sr, sar = r.sum(axis=1), r @ A
+        b0 = (saa * sr - sa * sar) / det
+        b1 = (n_ * sar - sa * sr) / det
+        r2 = r - b0[:, None] - b1[:, None] * A[None, :]
+    else:
+        r2 = r - r.mean(axis=1, keepdims=True)
     dof = len(shifts) - 3
     # The gain/offset removal can only lower the residual; take the smaller reading.
     v = np.minimum(rss, np.sum(r2 * r2, axis=0)) / max(dof, 1)

@@ -384,9 +384,7 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, win
         if float(np.max(ratio, initial=0.0)) <= 1e-3 or (j == f and np.all(vp[f][okf] <= v_min[okf])):
             continue
         if counts is None:
-            m0 = okf.reshape(H, W).astype(np.float32)
-            counts = [np.maximum(uniform_filter(m0, size, mode="constant") * (size[0] * size[1]), 1e-6)
-                      for size in windows]
+            counts = _window_counts(okf.reshape(H, W), windows)
         # against the anchor (the most precise period at each pixel)
         x_a = _anchor(abs_raw, vp, v_min)
         d0 = np.where(okf, abs_raw[j] - x_a, 0.0).astype(np.float32).reshape(H, W)
@@ -436,6 +434,27 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, win
     info["fusion"] = ("empirical weights: predicted noise + excess spread per tile + local offset to the most precise "
                       "period; that period alone where another disagrees beyond z")
     return xf, 1.0 / np.sqrt(den), uncertain, info
+
+
+def _window_counts(mask, windows):
+    """Number of ``mask`` pixels in each window around every pixel (zero padding), float32."""
+    from scipy.ndimage import uniform_filter
+
+    H, W = mask.shape
+    out = []
+    for size in windows:
+        if mask.all():
+            # separable and analytic: the window's overlap with the field, row by column
+            def overlap(n, k):
+                i = np.arange(n)
+                lo = np.maximum(i - k // 2, 0)
+                hi = np.minimum(i + (k - 1 - k // 2), n - 1)
+                return (hi - lo + 1).astype(np.float32)
+            out.append(overlap(H, size[0])[:, None] * overlap(W, size[1])[None, :])
+        else:
+            m0 = mask.astype(np.float32)
+            out.append(np.maximum(uniform_filter(m0, size, mode="constant") * (size[0] * size[1]), 1e-6))
+    return out
 
 
 def _anchor(abs_raw, vp, v_min):

@@ -495,6 +495,7 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         flag(f.saturated, SATURATED)
     flag(~(signal_level >= opts.min_signal_snr * sigma), NO_SIGNAL)
 
+    s2_32 = (sigma * sigma).astype(np.float32)
     screen_xy = np.full((P, 2), np.nan)
     sigma_xy = np.full((P, 2), np.nan)
     modulation = np.full((P, 2), np.nan)
@@ -516,17 +517,18 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         for p, idx, sh in plan.phases:
             f = fits[(axis, p)]
             minv = _projector(sh)[1]
-            B2 = f.amplitude.astype(np.float64) ** 2
-            noise2 = sigma * sigma * (minv[1, 1] + minv[2, 2])
+            # Variances in float32 (weights and tests only; coordinates stay float64).
+            B2 = np.square(f.amplitude, dtype=np.float32)
+            noise2 = s2_32 * np.float32(minv[1, 1] + minv[2, 2])
             B2u = B2 - noise2
             # The 3 x 3 mean matters only at low modulation, where one pixel's B^2 is noisy.
             low = B2u < 100.0 * noise2
             B2e = _local_power(B2u, (H, W)) if np.count_nonzero(low) > 0.001 * P else B2u
-            v = f.var_unit.astype(np.float64) * sigma * sigma * (p / _TWO_PI) ** 2 * (B2 / B2e)
+            v = f.var_unit * s2_32 * np.float32((p / _TWO_PI) ** 2) * (B2 / B2e)
             # A period whose amplitude is not detected at 3 sigma (B^2 against its chi-square
             # with two degrees of freedom under no fringe) has a uniform phase: it carries no
             # information (an all but infinite variance); it does not gate the pixel.
-            v = np.where(B2e >= 3.5 * noise2, v, _UNINFORMATIVE)
+            v = np.where(B2e >= 3.5 * noise2, v, np.float32(_UNINFORMATIVE))
             per.append((p, f.phase * (p / _TWO_PI), v))
         if plan.phases:
             finest = fits[(axis, plan.phases[-1][0])]
@@ -632,7 +634,7 @@ def _local_power(B2u, shape):
     a = np.where(ok, B2u, 0.0).astype(np.float32).reshape(H, W)
     n = uniform_filter(ok.reshape(H, W).astype(np.float32), 3, mode="constant")
     loc = (uniform_filter(a, 3, mode="constant") / np.maximum(n, 1e-6)).reshape(-1).astype(np.float64)
-    return np.where(~ok, np.nan, np.where(B2u < 0.1 * loc, B2u, loc))
+    return np.where(~ok, np.nan, np.where(B2u < 0.1 * loc, B2u, loc)).astype(np.float32)
 
 
 def _level(fits, black, size):

@@ -132,6 +132,11 @@ class DecodeOptions:
         if p not in ("float32", "float64"):
             raise ValueError(f"precision must be float32 or float64, got {self.precision!r}")
         object.__setattr__(self, "precision", p)
+        if self.reference is not None:
+            ref = tuple(float(v) for v in self.reference)
+            if len(ref) != 4:
+                raise ValueError("reference must be (u, v, x, y): a camera pixel and the screen point it sees")
+            object.__setattr__(self, "reference", ref)
 
     def as_dict(self) -> dict:
         out = dataclasses.asdict(self)

@@ -391,3 +391,21 @@ def test_cli_decode_prints_the_response_warning_and_takes_unwrap(tmp_path):
         assert z["absolute"].tolist() == [True, True]
     bad = CliRunner().invoke(app, ["decode", str(folder), "--out", str(out), "--unwrap", "sideways"])
     assert bad.exit_code == 2 and "--unwrap" in bad.output
+
+
+def test_options_are_one_frozen_record_in_info():
+    import dataclasses
+    import json
+
+    from defectkit.decoding import DecodeOptions
+
+    cap, xy, pf = paint_case(24, 32)
+    opts = DecodeOptions(z_order=4.5, fuse=False)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        opts.z_order = 3.0
+    dec = defectkit.decode(cap, opts, tile=8)
+    assert dec.info["options"]["z_order"] == 4.5 and dec.info["options"]["tile"] == 8
+    assert dec.info["options"]["fuse"] is False
+    json.dumps(dec.info)                                  # provenance-ready
+    with pytest.raises(ValueError, match="unwrap"):
+        DecodeOptions(unwrap="sideways")

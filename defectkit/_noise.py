@@ -8,6 +8,7 @@ import numpy as np
 
 from ._phase import fit_phase
 
+
 def _chi2_median_ratio(dof: np.ndarray) -> np.ndarray:
     """median(chi2_k) / k, for turning a median of residual variances into sigma**2.
 
@@ -17,7 +18,10 @@ def _chi2_median_ratio(dof: np.ndarray) -> np.ndarray:
     from scipy.special import gammaincinv
 
     dof = np.maximum(np.asarray(dof, dtype=np.float64), 1.0)
-    return 2.0 * gammaincinv(dof / 2.0, 0.5) / dof
+    # Degrees of freedom take a handful of values (shifts less three, per period summed):
+    # evaluate the inverse once per distinct value, not once per pixel.
+    vals, inv = np.unique(dof, return_inverse=True)
+    return (2.0 * gammaincinv(vals / 2.0, 0.5) / vals)[inv].reshape(dof.shape)
 
 
 def _noise_from_residuals(level, rss, dof, usable):

@@ -414,36 +414,52 @@ def rss_without_harmonic(X, shifts, fit) -> np.ndarray:
     the fundamental; with four shifts the second is the whole residual. Their field-wide
     ratios to the fundamental (two numbers for all pixels, fitted jointly by least squares:
     no pixel loses a degree of freedom) are removed before the residual is read as noise.
-    Pixels the fit refitted for clipping keep the fit's own RSS.
+    Pixels the fit refitted for clipping keep the fit's own RSS. Everything is formed from
+    per-pixel projections (the residual never materialises): a handful of passes over the
+    pixels.
     """
     shifts = np.asarray(shifts, dtype=np.float64)
-    rss = np.asarray(fit.rss, dtype=np.float64).copy()
+    rss = np.asarray(fit.rss, dtype=np.float64)
     n = len(shifts)
     if n < 4:
-        return rss
+        return rss.copy()
     D = _design(shifts)
     Q, _ = np.linalg.qr(D)
     Pp = np.eye(n) - Q @ Q.T
+    plain = (fit.dof_px == n - 3) & np.isfinite(fit.amplitude) & np.isfinite(fit.phase) & np.isfinite(rss)
+    B = np.where(plain, fit.amplitude, 0.0).astype(np.float64)
+    th = np.where(plain, fit.phase, 0.0)
     Xf = np.asarray(X, dtype=np.float64)
-    r = Pp @ Xf
-    plain = (fit.dof_px == n - 3) & np.isfinite(fit.amplitude) & np.isfinite(fit.phase)
-    regs = []
+    basis = []      # per harmonic: (u, w) residual-space vectors
     for k in (2, 3):
         u = Pp @ np.cos(k * shifts)
         w = Pp @ (-np.sin(k * shifts))
-        if u @ u + w @ w < 1e-9 * n:
-            continue
-        B = np.where(plain, fit.amplitude, 0.0)
-        th = np.where(plain, fit.phase, 0.0)
-        regs.append(B[None, :] * (np.cos(k * th)[None, :] * u[:, None] + np.sin(k * th)[None, :] * w[:, None]))
-    if not regs:
-        return rss
-    G = np.array([[np.sum(a * b) for b in regs] for a in regs])
-    rhs = np.array([np.sum(a * np.where(plain, r, 0.0)) for a in regs])
+        if u @ u + w @ w >= 1e-9 * n:
+            basis.append((k, u, w))
+    if not basis:
+        return rss.copy()
+    # r . a_k per pixel, with a_k = B (cos k th u_k + sin k th w_k) and r = Pp X.
+    ra, cs = [], []
+    for k, u, w in basis:
+        c, s_ = np.cos(k * th), np.sin(k * th)
+        cs.append((c, s_))
+        ra.append(B * (c * (u @ Xf) + s_ * (w @ Xf)))
+    m = len(basis)
+
+    def aa(i, j):
+        (_, ui, wi), (_, uj, wj) = basis[i], basis[j]
+        (ci, si), (cj, sj) = cs[i], cs[j]
+        return B * B * (ci * cj * (ui @ uj) + ci * sj * (ui @ wj) + si * cj * (wi @ uj) + si * sj * (wi @ wj))
+    A = [[aa(i, j) for j in range(m)] for i in range(m)]
+    G = np.array([[float(np.sum(A[i][j])) for j in range(m)] for i in range(m)])
+    rhs = np.array([float(np.sum(ra[i])) for i in range(m)])
     try:
         h = np.linalg.lstsq(G, rhs, rcond=1e-10)[0]
     except np.linalg.LinAlgError:
-        return rss
-    for hk, a in zip(h, regs):
-        r -= hk * a
-    return np.where(plain, np.einsum("ij,ij->j", r, r), rss)
+        return rss.copy()
+    out = rss.copy()
+    for i in range(m):
+        out = out - 2.0 * h[i] * ra[i]
+        for j in range(m):
+            out = out + h[i] * h[j] * A[i][j]
+    return np.where(plain, np.maximum(out, 0.0), rss)

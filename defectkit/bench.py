@@ -36,6 +36,8 @@ BENCHMARKS = {
     "bench_decode.py": Benchmark("Decoding: error against time, against the noise floor and against OpenCV",
                                  (), ("--size", "256", "--repeat", "1"), True),
     "bench_real_decode.py": Benchmark("Decoding a real station's capture (OpenCSP SOFAST)", (), ("--repeat", "1")),
+    "bench_decode_cases.py": Benchmark("Decoding the cases real stations and rough surfaces give (issue 18)",
+                                       (), ("--size", "64", "--timing-sizes", "256", "--repeat", "1")),
     "bench_reconstruct.py": Benchmark("Integrators: error against time on synthetic and public normal-integration data",
                                       (), ("--size", "256", "--repeat", "1", "--methods", "lsq,dct"), True),
     "bench_features.py": Benchmark("Features: time per family, against scikit-image per tile", (), ("--size", "256")),

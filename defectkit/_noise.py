@@ -6,8 +6,6 @@ import math
 
 import numpy as np
 
-from ._phase import fit_phase
-
 
 def _chi2_median_ratio(dof: np.ndarray) -> np.ndarray:
     """median(chi2_k) / k, for turning a median of residual variances into sigma**2.
@@ -61,43 +59,3 @@ def _noise_spatial(frames) -> float:
     lap = f[1:-1, 1:-1] - 0.25 * (f[:-2, 1:-1] + f[2:, 1:-1] + f[1:-1, :-2] + f[1:-1, 2:])
     mad = np.median(np.abs(lap - np.median(lap)))
     return float(1.4826 * mad / math.sqrt(1.25))
-
-
-def _radiometry_check(flat, plans, fit_kwargs, rad, black, q2, runs: int = 8, run: int = 512) -> float:
-    """Ratio (>= 1) by which the fit residuals exceed the radiometric noise model.
-
-    Fitted on ``runs`` contiguous runs of ``run`` pixels spread over the field (contiguous
-    runs are cheap to gather from a large stack); only pixels with fringes count, and only
-    a clear excess (above 1.3 in standard deviation) changes anything.
-    """
-    P = flat.shape[1]
-    if not any(len(idx) > 3 for plan in plans.values() for _, idx, _ in plan.phases):
-        return 1.0
-    starts = np.linspace(0, max(P - run, 0), runs).astype(np.int64)
-    cols = np.unique(np.concatenate([np.arange(s0, min(P, s0 + run)) for s0 in starts]))
-    kw = dict(fit_kwargs, need_rss=True)
-    ratios = []
-    for plan in plans.values():
-        for _, idx, shifts in plan.phases:
-            if len(idx) <= 3:
-                continue
-            f = fit_phase(flat[np.ix_(idx, cols)], shifts, **kw)
-            level = np.maximum(f.offset - black, 0.0)
-            pred = rad.read_noise_dn ** 2 + (level / rad.e_per_dn if rad.e_per_dn else 0.0 * level) + q2
-            lit = np.isfinite(f.rss) & (f.dof_px > 0) & (f.amplitude > 3.0 * np.sqrt(pred)) & ~f.saturated
-            if np.count_nonzero(lit) >= 32:
-                r = f.rss[lit] / f.dof_px[lit] / pred[lit] / _chi2_median_ratio(f.dof_px[lit])
-                ratios.append(float(np.median(r)))
-    if not ratios:
-        return 1.0
-    k = float(np.sqrt(np.median(ratios)))
-    return k if k > 1.3 else 1.0
-
-
-def _level(fits, black, size):
-    """Mean black-corrected fringe offset over all periods, DN: the level noise depends on."""
-    level = np.zeros(size)
-    for f in fits.values():
-        level += np.nan_to_num(f.offset - black)
-    return level / max(len(fits), 1)
-

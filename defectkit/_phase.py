@@ -59,19 +59,6 @@ class _PhaseFit:
 _BLOCK = 1 << 15
 
 
-def _fit_blocks(flat, idx, shifts, **kwargs) -> _PhaseFit:
-    """:func:`fit_phase` over column blocks of ``flat[idx]`` without copying the group."""
-    P = flat.shape[1]
-    out = None
-    for start in range(0, P, _BLOCK):
-        sl = slice(start, min(P, start + _BLOCK))
-        f = fit_phase(flat[idx, sl], shifts, **kwargs)
-        if out is None:
-            out = _PhaseFit.empty_like(f, P)
-        out.store(sl, f)
-    return out
-
-
 def _design(shifts: np.ndarray) -> np.ndarray:
     """Rows ``[1, cos d, -sin d]``: I = A + (B cos t) cos d + (B sin t)(-sin d)."""
     return np.stack([np.ones_like(shifts), np.cos(shifts), -np.sin(shifts)], axis=1)

@@ -56,11 +56,22 @@ class ModelCard(StrictModel):
     # Range of the training (or teach-in) captures' pixel footprints on the part, mm:
     # tiles and filter widths are in pixels, so a model judges only near this scale.
     pixel_mm: Optional[tuple[float, float]] = None
+    # Per feature, the least and largest value among the tiles the model was fitted on.
+    # An RBF model says nothing trustworthy far outside them (its kernels all vanish and
+    # a gross defect may score as good): such tiles score +inf (see OnnxModel.score).
+    feature_range: Optional[tuple[tuple[float, ...], tuple[float, ...]]] = None
     training_manifest_sha256: Optional[str] = None
     metrics: dict = {}
     packages: dict = {}
     created: str = ""
     command: str = ""
+
+
+def _feature_range(tiles):
+    if tiles is None:
+        return None
+    x = np.asarray(tiles, dtype=np.float64)
+    return tuple(float(v) for v in x.min(axis=0)), tuple(float(v) for v in x.max(axis=0))
 
 
 def sha256_file(path) -> str:
@@ -87,29 +98,61 @@ class OnnxModel:
     def sha256(self) -> str:
         return self.card.onnx_sha256
 
+    def out_of_range(self, X) -> np.ndarray:
+        """(n,) bool: tiles with a feature far outside the range the model was fitted on.
+
+        Far means beyond the fitted range by its own span plus half the feature's
+        magnitude: a margin no station-to-station spread reaches, which a gross defect
+        (curvature tens of robust sigmas beyond any training tile) exceeds.
+        """
+        if self.card.feature_range is None:
+            return np.zeros(len(X), dtype=bool)
+        lo, hi = (np.asarray(r, dtype=np.float64) for r in self.card.feature_range)
+        margin = (hi - lo) + 0.5 * np.maximum(np.abs(lo), np.abs(hi)) + 1e-9
+        X = np.asarray(X, dtype=np.float64)
+        return np.any((X > hi + margin) | (X < lo - margin), axis=1)
+
     def _run(self, X):
-        X = np.ascontiguousarray(X, dtype=np.float32)
+        X = np.asarray(X, dtype=np.float64)
         if X.ndim != 2 or X.shape[1] != len(self.card.feature_names):
             raise InputError(str(self.path), "feature_names",
                              f"model expects {len(self.card.feature_names)} features, got shape {X.shape}")
+        if self.card.feature_range is not None:
+            # Beyond the fitted range an RBF model extrapolates to its priors; the tile is
+            # scored as the most extreme fitted tile of its direction would be.
+            X = np.clip(X, *(np.asarray(r, dtype=np.float64) for r in self.card.feature_range))
+        X = np.ascontiguousarray(X, dtype=np.float32)
         name = self.session.get_inputs()[0].name
         outs = self.session.run(None, {name: X})
         by_name = {o.name: v for o, v in zip(self.session.get_outputs(), outs)}
         return by_name
 
-    def score(self, X) -> np.ndarray:
+    def _guarded(self, X, s, guard):
+        far = self.out_of_range(X)
+        if guard is not None:
+            far &= np.asarray(guard, dtype=bool)
+        return np.where(far, np.inf, s)
+
+    def score(self, X, *, guard=None) -> np.ndarray:
+        """Inhomogeneity per tile (higher = worse); +inf where :meth:`out_of_range`.
+
+        ``guard`` (n,) bool limits the out-of-range rule to those tiles (inspection leaves
+        out tiles with too few pixels for their statistics to mean anything).
+        """
         out = self._run(X)[self.card.output]
         if self.card.score_rule == "negate":
-            return -np.asarray(out, dtype=np.float64).ravel()
-        return 1.0 - np.asarray(out, dtype=np.float64)[:, 0]
+            s = -np.asarray(out, dtype=np.float64).ravel()
+        else:
+            s = 1.0 - np.asarray(out, dtype=np.float64)[:, 0]
+        return self._guarded(X, s, guard)
 
-    def classify(self, X):
+    def classify(self, X, *, guard=None):
         """Scores and, for supervised models, the most probable defect class per tile."""
         out = self._run(X)
         if self.card.kind != "supervised":
-            return self.score(X), np.array(["inhomogeneous"] * len(X), dtype=object)
+            return self.score(X, guard=guard), np.array(["inhomogeneous"] * len(X), dtype=object)
         proba = np.asarray(out[self.card.output], dtype=np.float64)
-        score = 1.0 - proba[:, 0]
+        score = self._guarded(X, 1.0 - proba[:, 0], guard)
         cls = np.array(self.card.classes, dtype=object)[1 + np.argmax(proba[:, 1:], axis=1)] \
             if proba.shape[1] > 1 else np.array(["defect"] * len(X), dtype=object)
         return score, cls
@@ -196,14 +239,16 @@ def _register_converters() -> None:
 
 def export_model(estimator, out_dir, *, kind, spec, feature_names, threshold, threshold_rule, name="model",
                  classes=(), metrics=None, manifest_sha256=None, command="", overwrite=False,
-                 pixel_mm=None) -> Path:
+                 pixel_mm=None, fitted_tiles=None) -> Path:
     """Convert a fitted scikit-learn pipeline to ONNX and write the model directory.
 
     ``kind='supervised'``: a classifier with ``predict_proba`` whose first class is
     ``good``; the score is ``1 - P(good)``. ``kind='one_class'``: a pipeline whose ONNX
     ``scores`` output is the SVM decision (positive inside); the score is its negation.
     ``pixel_mm``: (least, largest) pixel footprint on the part among the captures it was
-    fitted on, mm; inspection refuses captures far outside it.
+    fitted on, mm; inspection refuses captures far outside it. ``fitted_tiles``: the
+    (n, features) matrix the model was fitted on; its range per feature goes into the card,
+    and tiles far outside it score +inf.
     """
     from skl2onnx import to_onnx     # optional: exporting is offline (the 'train' extra)
 
@@ -231,6 +276,7 @@ def export_model(estimator, out_dir, *, kind, spec, feature_names, threshold, th
                      feature_spec_sha256=spec.fingerprint(), features_version=spec.version,
                      feature_names=tuple(feature_names), threshold=float(threshold), threshold_rule=threshold_rule,
                      pixel_mm=None if pixel_mm is None else (float(pixel_mm[0]), float(pixel_mm[1])),
+                     feature_range=_feature_range(fitted_tiles),
                      training_manifest_sha256=manifest_sha256, metrics=metrics or {}, packages=_package_versions(),
                      created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                      command=command)

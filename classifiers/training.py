@@ -9,6 +9,7 @@ defect, the defect's type when enough of its pixels lie on one, and left out oth
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -28,7 +29,7 @@ from defectkit._errors import InputError
 from defectkit._progress import progress as _progress
 from defectkit.decoding import decode
 from defectkit.features import FeatureSpec, RobustZScaler, extract
-from defectkit.checks import prior_footprint_mm
+from defectkit.checks import part_core, part_mask, prior_footprint_mm
 from defectkit.geometry import INLINE_BLOCK_MM, normals_from_decoded
 from defectkit.io import read_capture
 
@@ -66,12 +67,15 @@ def tile_labels(truth, tf, *, min_pixels: int = 3, min_fraction: float = 0.02):
 def capture_tiles(capture, spec):
     """Decode, normals and tile features of one capture: ``(TileFeatures, decoded, normals)``.
 
-    Normals are refined as inline inspection refines them (``INLINE_BLOCK_MM``), so a
-    model sees at training time the features it will score.
+    Normals are refined as inline inspection refines them (``INLINE_BLOCK_MM``) and the
+    features leave out the part's rim as inspection does (``checks.part_core`` of the
+    automatic part mask), so a model sees at training time the features it will score.
     """
     dec = decode(capture)
     nf = normals_from_decoded(capture, dec, coarse_block_mm=INLINE_BLOCK_MM)
-    return extract(dec, nf, spec=spec), dec, nf
+    part, _ = part_mask(dec, capture.part_mask)
+    core = dataclasses.replace(nf, valid=nf.valid & part_core(part))
+    return extract(dec, core, spec=spec), dec, nf
 
 
 def _manifest(dataset):
@@ -241,7 +245,12 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
                                         f"1 - P(good) of each of {len(held_good)} held-back good captures: a "
                                         f"part-level false-call rate of {false_call_rate}"),
                         name=name, classes=classes, metrics=metrics, manifest_sha256=data["sha256"],
-                        command=command, overwrite=overwrite, pixel_mm=data["pixel_mm"])
+                        command=command, overwrite=overwrite, pixel_mm=data["pixel_mm"],
+                        # The supervised RBF model's probabilities extrapolate to its priors far
+                        # from every fitted tile: the card keeps the range (train and held-back
+                        # tiles) beyond which a tile scores +inf. A one-class model needs no
+                        # such guard: its decision falls on its own far from the good tiles.
+                        fitted_tiles=X)
 
 
 def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str = "teach-in",

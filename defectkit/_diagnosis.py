@@ -21,10 +21,13 @@ them raises.
 from __future__ import annotations
 
 import itertools
+import re
 
 import numpy as np
 
 from ._errors import CaptureError
+from ._phase import _design, fit_phase, rss_without_harmonic
+from .geometry import prior_screen_xy
 
 _TWO_PI = 2.0 * np.pi
 
@@ -48,7 +51,6 @@ def _strong(f, frac=0.3):
 
 def _order_residual(X, shifts, A):
     """Median residual variance under ``shifts`` after harmonics and per-frame gain/offset, DN^2."""
-    from ._phase import _design, fit_phase, rss_without_harmonic
 
     f = fit_phase(X, shifts, need_rss=True)
     rss = rss_without_harmonic(X, shifts, f)
@@ -75,7 +77,6 @@ def _order_residual(X, shifts, A):
 
 def check_sequence(capture, plans, uniform, flat_s, cols, black):
     """Raise a one-line :class:`CaptureError` when the frames contradict the sequence."""
-    from ._phase import fit_phase
 
     src = capture.path or "capture"
     frames = capture.frames
@@ -212,7 +213,6 @@ def _svd_order(X, shifts):
 
 def _check_name_order(src, capture, plans, flat, idx):
     """Frame files listed sorted as text (frame_10 before frame_2) where numeric order fits."""
-    import re
 
     names = capture.meta.frames
     if not isinstance(names, list) or len(names) < 2:
@@ -256,7 +256,6 @@ def _phase_grad(f, shape):
 
 def _check_directions(src, capture, plans, Xb, idx, shape):
     """Reversed shifts (one period against the others, or an axis against the geometry), x/y swapped."""
-    from ._phase import fit_phase
 
     grads = {}
     for axis, plan in plans.items():
@@ -264,6 +263,12 @@ def _check_directions(src, capture, plans, Xb, idx, shape):
         for p, fidx, sh in plan.phases:
             f = fit_phase(Xb[fidx], sh, need_rss=False)
             gu, gv = _phase_grad(f, shape)
+            # Only pixels that carry fringes count: dark ones (background, a black pocket)
+            # have no phase, and their zero gradients would let an aliased period through
+            # the gate below.
+            B = np.where(np.isfinite(f.amplitude) & ~f.saturated, f.amplitude, 0.0)
+            lit = B > 0.2 * np.percentile(B, 90)
+            gu, gv = np.where(lit, gu, np.nan), np.where(lit, gv, np.nan)
             g = np.stack([gu, gv], 1) * (p / _TWO_PI)          # screen px per camera px
             # Only periods whose step per camera pixel stays well below pi carry a clean gradient.
             hyp = np.hypot(gu, gv)
@@ -284,7 +289,6 @@ def _check_directions(src, capture, plans, Xb, idx, shape):
             grads[axis] = g
     if capture.meta.prior is None or not grads:
         return
-    from .decoding import prior_screen_xy
 
     try:
         pred = prior_screen_xy(capture.meta.camera, capture.meta.screen, capture.meta.prior).reshape(-1, 2)[idx]

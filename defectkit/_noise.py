@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.special import gammaincinv
 
 
 def _chi2_median_ratio(dof: np.ndarray) -> np.ndarray:
@@ -13,8 +14,6 @@ def _chi2_median_ratio(dof: np.ndarray) -> np.ndarray:
     median(chi2_k) = 2 P^-1(k/2, 1/2) (the regularised incomplete gamma's inverse):
     scipy.special, not scipy.stats, whose import alone costs an inline process ~0.5 s.
     """
-    from scipy.special import gammaincinv
-
     dof = np.maximum(np.asarray(dof, dtype=np.float64), 1.0)
     # Degrees of freedom take a handful of values (shifts less three, per period summed):
     # evaluate the inverse once per distinct value, not once per pixel.

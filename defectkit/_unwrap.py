@@ -27,6 +27,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy import ndimage
+from scipy.ndimage import uniform_filter
 
 _TWO_PI = 2.0 * np.pi
 _BIG = 1e29   # variances at or above it: a period without information
@@ -363,7 +365,6 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, win
     # error, the largest of the three): a coherent deviation, a band or a stripe, however
     # small against one pixel's noise, takes the period's weight away there. A period that
     # disagrees with the anchor beyond z sigma at a pixel is left out there.
-    from scipy.ndimage import uniform_filter
 
     H, W = shape
     P = c0.shape[0]
@@ -438,7 +439,6 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, win
 
 def _window_counts(mask, windows):
     """Number of ``mask`` pixels in each window around every pixel (zero padding), float32."""
-    from scipy.ndimage import uniform_filter
 
     H, W = mask.shape
     out = []
@@ -528,8 +528,7 @@ def unwrap_spatial(wrapped, use, shape, *, min_region: int = 64):
 
     Returns (phase (P,), label (P,) int, 0 = none, unreliable (P,) bool).
     """
-    from scipy import ndimage
-    from skimage.restoration import unwrap_phase
+    from skimage.restoration import unwrap_phase     # only relative decodes need it: off the usual path
 
     H, W = shape
     ph = np.where(use, wrapped, 0.0).reshape(H, W)

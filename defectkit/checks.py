@@ -18,7 +18,7 @@ from ._errors import CannotJudge, InputError
 from .geometry import camera_to_screen, intersect_plane, part_frame, project_points, sight_rays
 
 __all__ = ["SCALE_MARGIN", "MAX_PRIOR_DEVIATION_DEG", "MAX_FIELD_OF_VIEW_DEG", "MAX_SPREAD_FACTOR",
-           "check_camera", "prior_footprint_mm", "check_scale", "check_frames", "part_mask", "check_decoded",
+           "check_camera", "prior_footprint_mm", "check_scale", "check_frames", "part_mask", "part_core", "check_decoded",
            "check_normals", "motion_px", "frame_health", "decoded_health", "predicted_screen_xy",
            "check_screen_region"]
 
@@ -176,6 +176,18 @@ def part_mask(decoded, given=None, *, source: str = "part_mask", kind: str = "op
             raise InputError(source, "", f"a {m.shape[::-1]} mask for a {decoded.valid.shape[::-1]} camera")
         return m.astype(bool), kind
     return ndimage.binary_fill_holes(np.asarray(decoded.valid, bool)), "automatic"
+
+
+def part_core(part) -> np.ndarray:
+    """The part less its outermost ring of pixels where the part's edge lies in the image.
+
+    A pixel on the part's edge sees the part and the background beside it: its decoded
+    point is a mixture, and its slopes are not the surface's. Features leave that ring
+    out (its tile is still judged, on its inner pixels); along the image border the part
+    continues, and nothing is left out.
+    """
+    core = ndimage.binary_erosion(part, border_value=1)
+    return core
 
 
 def check_decoded(decoded, part) -> None:

@@ -30,6 +30,7 @@ import math
 from collections import defaultdict
 
 import numpy as np
+from scipy.ndimage import uniform_filter
 
 from . import _diagnosis
 from ._errors import CaptureError
@@ -40,6 +41,7 @@ from ._phase import (_BLOCK, _PhaseFit, _profile_at, _projector, fit_phase,  # n
                      rss_without_harmonic)
 from ._unwrap import region_offsets, unwrap_spatial, unwrap_temporal
 from .capture import Capture, GrayPattern, PhasePattern, UniformPattern
+from .geometry import prior_screen_xy  # noqa: F401  (re-exported: the tests and diagnoses use it)
 from .patterns import ScreenResponse
 
 __all__ = ["Decoded", "DecodeOptions", "decode", "REASONS", "fit_phase"]
@@ -632,7 +634,6 @@ def _local_power(B2u, shape):
     its neighbours is the better estimate of the true amplitude, except where the pixel's
     own power is far below it (a scratch, an edge): there its own value is kept.
     """
-    from scipy.ndimage import uniform_filter
 
     H, W = shape
     ok = np.isfinite(B2u)
@@ -680,41 +681,3 @@ def _prior_screen(capture, axis):
     return xy[..., 0 if axis == "x" else 1].reshape(-1)
 
 
-def prior_screen_xy(camera, screen, prior) -> np.ndarray:
-    """Screen px (H, W, 2) each pixel sees by reflection in the prior's plane (ray-plane math).
-
-    The sight ray of every pixel (undistorted) meets the plane through the prior's point
-    normal to its normal; reflected there, it meets the screen plane.
-    """
-    H, W = camera.height, camera.width
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-    K = camera.K_array
-    pts = np.stack([u.ravel(), v.ravel()], 1)
-    dist = camera.dist_array
-    if np.any(dist != 0):
-        import cv2
-
-        und = cv2.undistortPoints(pts.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
-    else:
-        und = np.stack([(pts[:, 0] - K[0, 2] - K[0, 1] * (pts[:, 1] - K[1, 2]) / K[1, 1]) / K[0, 0],
-                        (pts[:, 1] - K[1, 2]) / K[1, 1]], 1)
-    d = np.concatenate([und, np.ones((und.shape[0], 1))], 1)
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    n = np.asarray(prior.normal, dtype=np.float64)
-    n = n / np.linalg.norm(n)
-    if getattr(prior, "type", "plane") == "point":
-        ray = np.array([(prior.pixel[0] - K[0, 2]) / K[0, 0], (prior.pixel[1] - K[1, 2]) / K[1, 1], 1.0])
-        point = ray * prior.z_mm
-    else:
-        point = np.asarray(prior.point, dtype=np.float64)
-    lam = (point @ n) / (d @ n)
-    x = d * lam[:, None]
-    r = d - 2.0 * (d @ n)[:, None] * n
-    R, t = screen.R_array, screen.t_array
-    sn = R[:, 2]
-    mu = ((t - x) @ sn) / (r @ sn)
-    hit = x + r * mu[:, None]
-    local = (hit - t) @ R
-    out = np.stack([local[:, 0] / screen.pitch_mm[0], local[:, 1] / screen.pitch_mm[1]], 1)
-    out[~((lam > 0) & (mu > 0))] = np.nan
-    return out.reshape(H, W, 2)

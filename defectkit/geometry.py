@@ -38,6 +38,7 @@ __all__ = [
     "measured_normals",
     "part_frame",
     "intersect_plane",
+    "prior_screen_xy",
     "normals_from_decoded",
     "normal_disparity",
     "two_view_surface",
@@ -216,6 +217,26 @@ def part_frame(prior, camera: Camera | None = None) -> PartFrame:
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return PartFrame(origin=origin, R=np.stack([x, y, z], axis=1))
+
+
+def prior_screen_xy(camera: Camera, screen: Screen, prior) -> np.ndarray:
+    """Screen px (H, W, 2) each pixel would see by reflection in the prior's plane.
+
+    Every pixel's sight ray meets the plane through the prior's point normal to its normal
+    and is reflected there onto the screen plane: what a part lying on its prior shows.
+    NaN where the plane or the screen lies behind the ray. The decoder takes a relative
+    decode's whole-period offset from it, and its diagnoses the expected axis orientation.
+    """
+    frame = part_frame(prior, camera)
+    n = frame.normal
+    d = _unit(sight_rays(camera))
+    x = intersect_plane(d, frame.origin, n)
+    r = d - 2.0 * (d @ n)[..., None] * n
+    sn = screen.R_array[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mu = ((screen.t_array - x) @ sn) / (r @ sn)
+    hit = x + r * np.where(mu > 0, mu, np.nan)[..., None]
+    return camera_to_screen(screen, hit)
 
 
 def intersect_plane(rays, point, normal) -> np.ndarray:

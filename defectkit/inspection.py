@@ -247,16 +247,20 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     clock.lap("geometry_checks")
 
     spec = mdl.spec
-    fm = feature_maps(dec, nf, spec=spec)
+    fm = feature_maps(dec, dataclasses.replace(nf, valid=nf.valid & checks.part_core(part)), spec=spec)
     tf = tile_features(fm, spec=spec)
     mdl.check_names(tf.names)
     clock.lap("features")
 
-    score, cls = mdl.classify(tf.X)
+    # The fitted-range guard applies to tiles whose statistics rest on at least half a tile
+    # of pixels: a sliver of the part's rim in a corner tile has extreme statistics of
+    # nothing, not a defect.
+    full = tf.valid_fraction * np.bincount(tf.index.ravel(), minlength=len(tf.X)) >= 0.5 * spec.tile_px ** 2
+    score, cls = mdl.classify(tf.X, guard=full)
     score = np.where(_judged_tiles(tf, part, nf.valid, mdl.card), score, np.nan)
     smap = np.where(part, score[tf.index], np.nan)
     run["score_map"] = smap
-    judged = np.isfinite(smap)
+    judged = ~np.isnan(smap)            # +inf: a tile beyond the model's fitted range, judged a defect
     judged_fraction = run["judged_fraction"] = float(judged.sum() / part.sum())
     clock.lap("classify")
 

@@ -439,7 +439,8 @@ def test_judged_fraction_over_the_captures_part_mask_with_a_scratch(tmp_path):
     assert doc["provenance"]["part_mask"] == "capture"
     assert doc["judged_fraction"] == pytest.approx(1.0, abs=0.005)
     score = np.load(tmp_path / "s.npz")["score"]
-    assert np.isfinite(score[truth_part]).all() and np.isnan(score[~truth_part]).all()
+    # Judged everywhere on the part (+inf: a tile beyond the model's fitted range, a defect).
+    assert not np.isnan(score[truth_part]).any() and np.isnan(score[~truth_part]).all()
     on_scratch = cap.truth.defect_mask > 0
     hit = [d for d in doc["defects"] if d["severity"] == "reject"
            and on_scratch[d["bbox_px"][1]:d["bbox_px"][3] + 1, d["bbox_px"][0]:d["bbox_px"][2] + 1].any()]

@@ -1,0 +1,118 @@
+"""The feature speed-ups keep every feature of FEATURES_VERSION 2 (the shipped model's).
+
+``tests/data/features_v2_reference.npz`` holds the tile feature matrices and samples of
+every dense map (z-score and raw) computed by the version-2 code as it stood at main
+d3f3e66, before any speed-up, on the fixed synthetic fields below (a few hundred kpx each,
+non-uniform footprint, holes, NaN slopes, one-axis modulation). Every value must agree to
+1e-9 relative (or 1e-9 of the column's robust scale). Regenerate it only together with a
+FEATURES_VERSION bump: ``python -P tests/test_speed_equivalence.py --write``.
+"""
+
+from __future__ import annotations
+
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REF = Path(__file__).parent / "data" / "features_v2_reference.npz"
+# (H, W, mm per px, seed): border tiles ragged in the second; the third at a finer
+# footprint, so the 1.2 mm scale runs undecimated-adjacent widths.
+FIELDS = ((480, 640, 0.08, 1), (357, 449, 0.079, 2), (300, 400, 0.05, 3))
+N_SAMPLES = 3000
+
+
+def _smooth_noise(rng, shape, sigma):
+    from scipy.ndimage import gaussian_filter
+    return gaussian_filter(rng.standard_normal(shape), sigma)
+
+
+def make_field(H, W, px_mm, seed):
+    """A decoded-like and a normals-like object: orange peel, a dent, a scratch, holes."""
+    rng = np.random.default_rng(seed)
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    # A mildly perspective, sheared footprint (x, y in mm).
+    x = px_mm * (u + 0.02 * u * v / H + 0.3 * np.sin(v / 50.0))
+    y = px_mm * (v * (1.0 + 0.05 * u / W) + 0.1 * u)
+    z = 0.001 * np.sin(x / 3.0) * np.cos(y / 4.0)
+    pos = np.stack([x, y, z], -1)
+    h = 2e-4 * _smooth_noise(rng, (H, W), 3.0) + 3e-4 * _smooth_noise(rng, (H, W), 12.0)
+    cx, cy = x[H // 2, W // 3], y[H // 2, W // 3]
+    h -= 0.004 * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * 0.6 ** 2))        # dent
+    h -= 0.002 * np.exp(-((u - 0.7 * W) - 0.5 * (v - 0.3 * H)) ** 2 / 2.0) * (np.abs(v - 0.4 * H) < 0.2 * H)
+    hy, hx = np.gradient(h, axis=(0, 1))
+    slopes = np.stack([hx / px_mm, hy / px_mm], -1) + 1e-5 * rng.standard_normal((H, W, 2))
+    valid = np.ones((H, W), bool)
+    for _ in range(12):                                   # holes: blocks of invalid pixels
+        h0, w0 = rng.integers(3, 40, 2)
+        r0, c0 = rng.integers(0, H - h0), rng.integers(0, W - w0)
+        valid[r0:r0 + h0, c0:c0 + w0] = False
+    valid &= rng.random((H, W)) > 0.003                   # scattered single pixels
+    valid[:, :5] = False                                  # an invalid border strip
+    bad = rng.random((H, W)) < 0.001                      # valid-flagged but NaN slopes
+    slopes[bad] = np.nan
+    slopes[~valid] = np.nan
+    refl = 0.6 + 0.05 * _smooth_noise(rng, (H, W), 2.0)
+    mod = np.stack([0.3 + 0.02 * rng.standard_normal((H, W)), 0.32 + 0.02 * rng.standard_normal((H, W))], -1)
+    mod[rng.random((H, W)) < 0.01, 1] = np.nan            # one axis did not decode
+    frame = types.SimpleNamespace(to_part=lambda p: np.asarray(p))
+    normals = types.SimpleNamespace(valid=valid, slopes=slopes, position=pos, frame=frame)
+    decoded = types.SimpleNamespace(reflectance=refl, modulation=mod)
+    return decoded, normals
+
+
+def compute(H, W, px_mm, seed):
+    from defectkit.features import FeatureSpec, feature_maps, tile_features
+    spec = FeatureSpec()
+    dec, nf = make_field(H, W, px_mm, seed)
+    fm = feature_maps(dec, nf, spec=spec)
+    tf = tile_features(fm, spec=spec)
+    idx = np.random.default_rng(100 + seed).choice(H * W, N_SAMPLES, replace=False)
+    out = {"X": tf.X, "names": np.array(tf.names), "vf": tf.valid_fraction}
+    for k in fm.maps:
+        out[f"z:{k}"] = fm.maps[k].ravel()[idx]
+        out[f"raw:{k}"] = fm.raw[k].ravel()[idx]
+    return out
+
+
+def _close(a, b, what):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    assert a.shape == b.shape, what
+    assert np.array_equal(np.isnan(a), np.isnan(b)), f"{what}: NaN pattern differs"
+    ok = np.isfinite(b)
+    if not ok.any():
+        return
+    a, b = a[ok], b[ok]
+    scale = np.median(np.abs(b - np.median(b))) * 1.4826
+    tol = 1e-9 * np.maximum(np.abs(b), scale) + 1e-300
+    err = np.abs(a - b)
+    assert np.all(err <= tol), f"{what}: max abs error {err.max():.3g}, worst relative {np.max(err / tol) * 1e-9:.3g}"
+
+
+@pytest.mark.parametrize("field", FIELDS, ids=lambda f: f"{f[0]}x{f[1]}")
+def test_features_equal_version_2_reference(field):
+    ref = np.load(REF)
+    key = "f{}x{}_".format(*field[:2])
+    new = compute(*field)
+    assert tuple(new["names"]) == tuple(ref[key + "names"])
+    X, Xr = new["X"], ref[key + "X"]
+    assert X.shape == Xr.shape
+    for c, name in enumerate(new["names"]):
+        _close(X[:, c], Xr[:, c], f"tile feature {name}")
+    _close(new["vf"], ref[key + "vf"], "valid_fraction")
+    for k in new:
+        if k.startswith(("z:", "raw:")):
+            _close(new[k], ref[key + k], f"map {k}")
+
+
+if __name__ == "__main__" and "--write" in sys.argv:
+    out = {}
+    for f in FIELDS:
+        key = "f{}x{}_".format(*f[:2])
+        for k, v in compute(*f).items():
+            out[key + k] = v
+    REF.parent.mkdir(exist_ok=True)
+    np.savez_compressed(REF, **out)
+    print("wrote", REF, REF.stat().st_size, "bytes")

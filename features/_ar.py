@@ -45,7 +45,17 @@ def neighbourhood(order: int, kind: str = "causal") -> np.ndarray:
 
 def _design(field, valid, offs):
     """Neighbour values (n, p) and centres (n,) of pixels whose neighbourhood is valid."""
-    H, W = field.shape
+    vv, uu = _design_pixels(valid, offs)
+    return _gather(field, vv, uu, offs), field[vv, uu], (vv, uu)
+
+
+def _gather(field, vv, uu, offs):
+    return np.stack([field[vv + dv, uu + du] for dv, du in offs], axis=1) if len(offs) else np.zeros((vv.size, 0))
+
+
+def _design_pixels(valid, offs):
+    """Rows and columns of the pixels whose whole neighbourhood is valid (``_design``'s rows)."""
+    H, W = valid.shape
     r = int(np.max(np.abs(offs))) if len(offs) else 0
     core = np.zeros_like(valid)
     core[r:H - r, r:W - r] = True
@@ -56,9 +66,7 @@ def _design(field, valid, offs):
         shifted[max(0, -dv):H + min(0, -dv), max(0, -du):W + min(0, -du)] = \
             valid[max(0, dv):H + min(0, dv), max(0, du):W + min(0, du)]
         ok &= shifted
-    vv, uu = np.nonzero(ok)
-    X = np.stack([field[vv + dv, uu + du] for dv, du in offs], axis=1) if len(offs) else np.zeros((vv.size, 0))
-    return X, field[vv, uu], (vv, uu)
+    return np.nonzero(ok)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,14 +115,16 @@ def fit_ar(field, mask=None, *, learn=None, max_order: int = 2, kind: str = "cau
     crit = {}
     for order in range(1, max_order + 1):
         offs = neighbourhood(order, kind)
-        X, y, _ = _design(g, lr, offs)
-        n = y.size
+        # The design rows of the subsample only: the same rows as subsampling ``_design``.
+        vv, uu = _design_pixels(lr, offs)
+        n = vv.size
         if n <= len(offs) + 1:
             continue
         if n > max_samples:
             sel = rng.choice(n, max_samples, replace=False)
-            X, y = X[sel], y[sel]
+            vv, uu = vv[sel], uu[sel]
             n = max_samples
+        X, y = _gather(g, vv, uu, offs), g[vv, uu]
         w = np.ones(n)
         for _ in range(4 if robust else 1):
             a = _solve(X, y, w, ridge)

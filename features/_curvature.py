@@ -18,7 +18,7 @@ import numpy as np
 
 from defectkit._validation import as_float_image, combine_mask
 
-from ._utils import grid_gradient, grid_jacobian, masked_gaussian, px_per_mm
+from ._utils import grid_jacobian, masked_gaussian, px_per_mm
 
 __all__ = ["Curvature", "curvature", "curvature_scales"]
 
@@ -82,33 +82,121 @@ def curvature(slopes, *, xy=None, spacing=None, mask=None, sigma_mm: float = 0.0
         sig_px = float(sigma_mm * density) if np.isfinite(density) else 0.0
     p = masked_gaussian(p, m, sig_px)
     q = masked_gaussian(q, m, sig_px)
-    pu, pv = grid_gradient(p)
-    qu, qv = grid_gradient(q)
-    # Chain rule: [f_x, f_y] = [f_u, f_v] @ inv.
-    px = pu * inv[..., 0, 0] + pv * inv[..., 1, 0]
-    py = pu * inv[..., 0, 1] + pv * inv[..., 1, 1]
-    qx = qu * inv[..., 0, 0] + qv * inv[..., 1, 0]
-    qy = qu * inv[..., 0, 1] + qv * inv[..., 1, 1]
-    hxy = 0.5 * (py + qx)              # symmetrise: the slopes may carry a little curl
-    w2 = 1.0 + p * p + q * q
-    w = np.sqrt(w2)
-    # S = -(I + g g^T)^{-1} Hess / w, with (I + g g^T)^{-1} = I - g g^T / w^2.
-    a00, a01, a11 = 1 - p * p / w2, -p * q / w2, 1 - q * q / w2
-    s00 = -(a00 * px + a01 * hxy) / w
-    s01 = -(a00 * hxy + a01 * qy) / w
-    s10 = -(a01 * px + a11 * hxy) / w
-    s11 = -(a01 * hxy + a11 * qy) / w
-    mean = 0.5 * (s00 + s11)
-    gauss = s00 * s11 - s01 * s10
-    disc = np.sqrt(np.maximum(mean * mean - gauss, 0.0))
-    k1, k2 = mean + disc, mean - disc
-    curved = np.sqrt(0.5 * (k1 * k1 + k2 * k2))
-    bad = ~(m & np.isfinite(mean) & np.isfinite(gauss))
-    for a in (mean, gauss, k1, k2, curved):
-        a[bad] = np.nan
-    return Curvature(mean=mean, gaussian=gauss, k1=k1, k2=k2, curvedness=curved)
+    out = _shape_operator(p, q, m, _inv_components(inv), want=("mean", "gaussian", "k1", "k2", "curvedness"))
+    return Curvature(**out)
+
+
+def _inv_components(inv):
+    """The four ``inv[..., r, c]`` planes as C-contiguous arrays (00, 01, 10, 11)."""
+    if isinstance(inv, tuple):
+        return inv
+    return tuple(np.ascontiguousarray(inv[..., r, c]) for r in (0, 1) for c in (0, 1))
+
+
+def _diff(f, axis):
+    """``defectkit._grid``'s central differences (one-sided at edges and next to NaN), value
+    for value, on a 2-D field without its axis moves: the NaN fallbacks are patched only
+    where the central difference is NaN."""
+    H, W = f.shape
+    out = np.empty((H, W))
+    n = W if axis == 1 else H
+    if n < 2:
+        out.fill(np.nan)
+        return out
+    if axis == 1:
+        fwd = f[:, 1:] - f[:, :-1]
+        inner, a, b = out[:, 1:-1], fwd[:, 1:], fwd[:, :-1]
+        np.add(a, b, out=inner)
+        inner *= 0.5
+        bad = np.nonzero(np.isnan(inner))
+        av, bv = a[bad], b[bad]
+        inner[bad] = np.where(np.isnan(av), bv, av)
+        out[:, 0], out[:, -1] = fwd[:, 0], fwd[:, -1]
+    else:
+        fwd = f[1:] - f[:-1]
+        inner, a, b = out[1:-1], fwd[1:], fwd[:-1]
+        np.add(a, b, out=inner)
+        inner *= 0.5
+        bad = np.nonzero(np.isnan(inner))
+        av, bv = a[bad], b[bad]
+        inner[bad] = np.where(np.isnan(av), bv, av)
+        out[0], out[-1] = fwd[0], fwd[-1]
+    return out
+
+
+#: Elements per chunk of the pointwise shape-operator algebra: its dozen temporaries
+#: then stay in cache instead of streaming a field-sized array each.
+_CHUNK = 1 << 14
+
+
+def _shape_operator(p, q, m, inv, want=("mean", "curvedness")):
+    """The shape-operator maps named in ``want`` from smoothed slopes ``p, q`` (NaN
+    outside), the valid mask and the inverse Jacobian planes; NaN where not defined.
+
+    Same formulas, in the same order, as the version-2 code: elementwise, so evaluating
+    them row block by row block changes no value.
+    """
+    pu, pv = _diff(p, 1), _diff(p, 0)
+    qu, qv = _diff(q, 1), _diff(q, 0)
+    i00, i01, i10, i11 = inv
+    H, W = p.shape
+    res = {k: np.empty((H, W)) for k in want}
+    rows = max(1, _CHUNK // max(W, 1))
+    for r0 in range(0, H, rows):
+        sl = slice(r0, min(H, r0 + rows))
+        P, Q = p[sl], q[sl]
+        Pu, Pv, Qu, Qv = pu[sl], pv[sl], qu[sl], qv[sl]
+        I00, I01, I10, I11 = i00[sl], i01[sl], i10[sl], i11[sl]
+        # Chain rule: [f_x, f_y] = [f_u, f_v] @ inv.
+        px = Pu * I00 + Pv * I10
+        py = Pu * I01 + Pv * I11
+        qx = Qu * I00 + Qv * I10
+        qy = Qu * I01 + Qv * I11
+        hxy = 0.5 * (py + qx)              # symmetrise: the slopes may carry a little curl
+        w2 = 1.0 + P * P + Q * Q
+        w = np.sqrt(w2)
+        # S = -(I + g g^T)^{-1} Hess / w, with (I + g g^T)^{-1} = I - g g^T / w^2.
+        a00, a01, a11 = 1 - P * P / w2, -P * Q / w2, 1 - Q * Q / w2
+        s00 = -(a00 * px + a01 * hxy) / w
+        s01 = -(a00 * hxy + a01 * qy) / w
+        s10 = -(a01 * px + a11 * hxy) / w
+        s11 = -(a01 * hxy + a11 * qy) / w
+        mean = 0.5 * (s00 + s11)
+        gauss = s00 * s11 - s01 * s10
+        disc = np.sqrt(np.maximum(mean * mean - gauss, 0.0))
+        k1, k2 = mean + disc, mean - disc
+        bad = ~(m[sl] & np.isfinite(mean) & np.isfinite(gauss))
+        vals = {"mean": mean, "gaussian": gauss, "k1": k1, "k2": k2}
+        if "curvedness" in want:
+            vals["curvedness"] = np.sqrt(0.5 * (k1 * k1 + k2 * k2))
+        for k in want:
+            a = vals[k]
+            a[bad] = np.nan
+            res[k][sl] = a
+    return res
 
 
 def curvature_scales(slopes, scales_mm, **kwargs) -> dict:
     """:func:`curvature` at several smoothing scales: ``{sigma_mm: Curvature}``."""
     return {float(s): curvature(slopes, sigma_mm=float(s), **kwargs) for s in scales_mm}
+
+
+def mean_and_curvedness(slopes, *, xy, mask, scales_mm, jacobian, density=None) -> dict:
+    """``{sigma_mm: {"mean", "curvedness"}}``: what the feature maps read of
+    :func:`curvature` at each scale, value for value, with the footprint's planes and
+    density taken once for every scale and the unused maps never formed."""
+    s = as_float_image(slopes, name="slopes", ndim=3)
+    m = combine_mask(s, mask, data_name="slopes")
+    m &= np.isfinite(np.asarray(xy, dtype=np.float64)).all(axis=-1)
+    comps = _inv_components(jacobian)
+    out = {}
+    for sigma_mm in scales_mm:
+        sig_px = 0.0
+        if sigma_mm > 0:
+            if density is None:
+                density = px_per_mm(jacobian)
+            sig_px = float(sigma_mm * density) if np.isfinite(density) else 0.0
+        p = masked_gaussian(s[..., 0], m, sig_px)
+        q = masked_gaussian(s[..., 1], m, sig_px)
+        out[sigma_mm] = _shape_operator(p, q, m, comps)
+    return out

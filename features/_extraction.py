@@ -20,10 +20,10 @@ from pydantic import Field
 from defectkit._errors import InputError
 from defectkit._validation import StrictModel
 
-from ._utils import grid_jacobian, median_mad, tile_index
+from ._utils import MAD_TO_SIGMA, grid_jacobian, median_mad, px_per_mm, tile_index
 from ._ar import ar_residual, fit_ar, local_contrast, local_energy
-from ._curvature import curvature
-from ._inclination import inclination
+from ._curvature import curvature, mean_and_curvedness  # noqa: F401 (curvature: the public one)
+from ._inclination import deviation_magnitude, inclination  # noqa: F401
 from ._texture import GLCM_PROPERTIES, glcm_properties, glcm_tiles, lbp_histograms, quantize
 
 __all__ = ["FEATURES_VERSION", "FAMILIES", "FeatureSpec", "FeatureMaps", "TileFeatures", "feature_maps",
@@ -108,18 +108,21 @@ def feature_maps(decoded, normals, *, spec: FeatureSpec | None = None) -> Featur
     mask = np.asarray(normals.valid, dtype=bool) & np.isfinite(normals.slopes).all(axis=-1)
     xy = normals.frame.to_part(normals.position)[..., :2]
     jac = grid_jacobian(np.where(mask[..., None], xy, np.nan))    # once for every map
+    density = px_per_mm(jac)                                    # px per mm, likewise
     raw, maps = {}, {}
     fam = set(spec.families)
     need_curv = fam & {"curvature", "ar", "lbp", "glcm"}
     if "inclination" in fam:
-        inc = inclination(normals.slopes, xy=xy, mask=mask, highpass_mm=spec.highpass_mm, jacobian=jac)
-        raw["incl_dev"] = inc.deviation_magnitude
+        raw["incl_dev"] = deviation_magnitude(normals.slopes, mask=mask, highpass_mm=spec.highpass_mm,
+                                              jacobian=jac, density=density)
     if need_curv:
         # Texture families read only the base scale; every scale only for "curvature".
-        for s in (spec.scales_mm if "curvature" in fam else spec.scales_mm[:1]):
-            c = curvature(normals.slopes, xy=xy, mask=mask, sigma_mm=s, jacobian=jac)
-            raw[f"curv_s{_scale_key(s)}"] = c.mean
-            raw[f"curvedness_s{_scale_key(s)}"] = c.curvedness
+        scales = spec.scales_mm if "curvature" in fam else spec.scales_mm[:1]
+        curv = mean_and_curvedness(normals.slopes, xy=xy, mask=mask, scales_mm=scales, jacobian=jac,
+                                   density=density)
+        for s in scales:
+            raw[f"curv_s{_scale_key(s)}"] = curv[s]["mean"]
+            raw[f"curvedness_s{_scale_key(s)}"] = curv[s]["curvedness"]
     base = raw.get(f"curv_s{_scale_key(spec.scales_mm[0])}") if need_curv else None
     if "ar" in fam:
         model = fit_ar(base, mask, max_order=spec.ar_order, kind=spec.ar_kind)

@@ -68,3 +68,17 @@ def inclination(slopes, *, xy=None, mask=None, highpass_mm: float = 2.0, jacobia
     f = lambda a: np.where(m if a.ndim == 2 else m[..., None], a, np.nan)  # noqa: E731
     return Inclination(slope=f(np.stack([p, q], -1)), magnitude=f(mag), deviation=f(dev),
                        deviation_magnitude=f(np.hypot(dp, dq)))
+
+
+def deviation_magnitude(slopes, *, mask, highpass_mm: float, jacobian=None, density=None) -> np.ndarray:
+    """``inclination(...).deviation_magnitude`` alone (what the feature maps read), value
+    for value, without forming the slope, magnitude and deviation stacks."""
+    s = as_float_image(slopes, name="slopes", ndim=3)
+    m = combine_mask(s, mask, data_name="slopes")
+    if density is None:
+        density = px_per_mm(jacobian)
+    sig = highpass_mm * (density if np.isfinite(density) else 1.0)
+    p, q = s[..., 0], s[..., 1]
+    dp = p - masked_gaussian(p, m, sig)
+    dq = q - masked_gaussian(q, m, sig)
+    return np.where(m, np.hypot(dp, dq), np.nan)

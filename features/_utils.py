@@ -20,9 +20,33 @@ def median_mad(a, axis=None):
     The one robust-scale kernel: ``robust_z`` (dense maps) and ``RobustZScaler`` (tile
     features, a pipeline step) both call it and differ only in what a zero scale becomes.
     """
+    if axis is None:
+        return _median_mad_flat(a)
     med = np.median(a, axis=axis)
     dev = np.abs(a - (med if axis is None else np.expand_dims(med, axis)))
     return med, MAD_TO_SIGMA * np.median(dev, axis=axis)
+
+
+def _median_inplace(x):
+    """``np.median`` of a finite 1-D float array, partitioning ``x`` itself."""
+    n = x.size
+    k = n // 2
+    if n % 2:
+        x.partition(k)
+        return x[k]
+    x.partition((k - 1, k))
+    return (x[k - 1] + x[k]) / 2.0          # np.median's mean of the two middle values
+
+
+def _median_mad_flat(a):
+    x = np.array(a, dtype=np.float64).ravel()       # one working copy, partitioned in place
+    if x.size == 0 or not np.isfinite(x).all():
+        med = np.median(a)
+        return med, MAD_TO_SIGMA * np.median(np.abs(a - med))
+    med = _median_inplace(x)
+    np.subtract(x, med, out=x)
+    np.abs(x, out=x)
+    return med, MAD_TO_SIGMA * _median_inplace(x)
 
 
 def _gaussian(a, sigma):

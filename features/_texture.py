@@ -67,32 +67,38 @@ def glcm_tiles(q, tile: int, levels: int, *, distances=(1,), angles=(0.0,), symm
     """Grey-level co-occurrence matrices of every tile, ``(n_tiles, L, L, nd, na)``.
 
     Equal to ``skimage.feature.graycomatrix`` on each tile alone: pairs are counted only
-    when both pixels lie in the same tile and are valid (``q >= 0``).
+    when both pixels lie in the same tile and are valid (``q >= 0``). The array is a view
+    of one laid out ``(nd, na, n_tiles, L, L)``, each matrix contiguous, which
+    :func:`glcm_properties` reads without a copy.
     """
+    q = np.asarray(q)
     H, W = q.shape
-    idx, (ny, nx), _ = tile_index(q.shape, tile)
+    _, (ny, nx), _ = tile_index(q.shape, tile)
     nt = ny * nx
     L = levels
-    out = np.zeros((nt, L, L, len(distances), len(angles)))
+    trow = np.minimum(np.arange(H) // tile, ny - 1)
+    tcol = np.minimum(np.arange(W) // tile, nx - 1)
+    valid = q >= 0
+    # (tile, i) part of every pixel's key; the neighbour adds its own level j.
+    base = (trow[:, None] * nx + tcol[None, :]) * (L * L) + np.where(valid, q, 0) * L
+    qj_all = np.where(valid, q, 0)
+    out = np.zeros((len(distances), len(angles), nt, L, L))
     for di, d in enumerate(distances):
         for ai, a in enumerate(angles):
             dr, dc = _offset(d, a)
             r0, r1 = max(0, -dr), H - max(0, dr)
             c0, c1 = max(0, -dc), W - max(0, dc)
-            i = q[r0:r1, c0:c1]
-            j = q[r0 + dr:r1 + dr, c0 + dc:c1 + dc]
-            ti = idx[r0:r1, c0:c1]
-            tj = idx[r0 + dr:r1 + dr, c0 + dc:c1 + dc]
-            ok = (i >= 0) & (j >= 0) & (ti >= 0) & (ti == tj)
-            key = (ti[ok] * L + i[ok]) * L + j[ok]
+            same = (trow[r0:r1] == trow[r0 + dr:r1 + dr])[:, None] & (tcol[c0:c1] == tcol[c0 + dc:c1 + dc])[None, :]
+            ok = valid[r0:r1, c0:c1] & valid[r0 + dr:r1 + dr, c0 + dc:c1 + dc] & same
+            key = base[r0:r1, c0:c1][ok] + qj_all[r0 + dr:r1 + dr, c0 + dc:c1 + dc][ok]
             cnt = np.bincount(key, minlength=nt * L * L).reshape(nt, L, L).astype(np.float64)
             if symmetric:
                 cnt = cnt + cnt.transpose(0, 2, 1)
             if normed:
                 s = cnt.sum(axis=(1, 2), keepdims=True)
                 cnt = np.divide(cnt, s, out=np.zeros_like(cnt), where=s > 0)
-            out[..., di, ai] = cnt
-    return out
+            out[di, ai] = cnt
+    return np.moveaxis(out, (0, 1), (3, 4))
 
 
 def glcm_properties(P, props=GLCM_PROPERTIES) -> dict:
@@ -106,9 +112,13 @@ def glcm_properties(P, props=GLCM_PROPERTIES) -> dict:
     """
     n, L = P.shape[0], P.shape[1]
     rest = P.shape[3:]
-    flat = np.moveaxis(P, (1, 2), (-2, -1)).reshape(-1, L * L)       # (n nd na, L L)
+    # Rows ordered (nd, na, n): free for glcm_tiles' layout; each row is one matrix, so
+    # the order changes no property.
+    nr = len(rest)
+    lead = np.moveaxis(P, tuple(range(3, 3 + nr)) + (0,), tuple(range(nr + 1)))   # (nd, na, n, L, L)
+    flat = lead.reshape(-1, L * L)
     i, j = np.mgrid[0:L, 0:L].astype(np.float64)
-    shape = (n,) + rest
+    shape = tuple(rest) + (n,)
     out = {}
     linear = {"contrast": (i - j) ** 2, "dissimilarity": np.abs(i - j), "homogeneity": 1.0 / (1.0 + (i - j) ** 2)}
     for prop in props:
@@ -133,4 +143,4 @@ def glcm_properties(P, props=GLCM_PROPERTIES) -> dict:
             out[prop] = -np.einsum("ij,ij->i", flat, np.log(np.where(flat > 0, flat, 1.0))).reshape(shape)
         else:
             raise ValueError(f"unknown GLCM property {prop!r}")
-    return out
+    return {k: np.moveaxis(v, -1, 0) for k, v in out.items()}                     # (n, nd, na)

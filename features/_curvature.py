@@ -44,7 +44,8 @@ class Curvature:
     curvedness: np.ndarray
 
 
-def curvature(slopes, *, xy=None, spacing=None, mask=None, sigma_mm: float = 0.0, jacobian=None) -> Curvature:
+def curvature(slopes, *, xy=None, spacing=None, mask=None, sigma_mm: float = 0.0, jacobian=None,
+              density=None, maps=None) -> Curvature:
     """Curvatures from part-frame slopes.
 
     Parameters
@@ -60,7 +61,13 @@ def curvature(slopes, *, xy=None, spacing=None, mask=None, sigma_mm: float = 0.0
     sigma_mm : float
         Gaussian smoothing of the slopes before differentiation, mm (the scale).
     jacobian : (H, W, 2, 2) array, optional
-        ``grid_jacobian(xy)`` computed once for several calls on one field.
+        ``grid_jacobian(xy)`` computed once for several calls on one field; with
+        ``density`` given, also its four planes ``(inv00, inv01, inv10, inv11)`` as a tuple.
+    density : float, optional
+        ``px_per_mm(jacobian)``, when already known.
+    maps : tuple of str, optional
+        Only these of ``mean, gaussian, k1, k2, curvedness`` (the others are None):
+        the same values, without forming what the caller does not read.
     """
     s = as_float_image(slopes, name="slopes", ndim=3)
     m = combine_mask(s, mask, data_name="slopes")
@@ -78,12 +85,14 @@ def curvature(slopes, *, xy=None, spacing=None, mask=None, sigma_mm: float = 0.0
     inv = grid_jacobian(np.where(m[..., None], xy, np.nan)) if jacobian is None else jacobian
     sig_px = 0.0
     if sigma_mm > 0:
-        density = px_per_mm(inv)
+        if density is None:
+            density = px_per_mm(inv)
         sig_px = float(sigma_mm * density) if np.isfinite(density) else 0.0
     p = masked_gaussian(p, m, sig_px)
     q = masked_gaussian(q, m, sig_px)
-    out = _shape_operator(p, q, m, _inv_components(inv), want=("mean", "gaussian", "k1", "k2", "curvedness"))
-    return Curvature(**out)
+    names = ("mean", "gaussian", "k1", "k2", "curvedness")
+    out = _shape_operator(p, q, m, _inv_components(inv), want=names if maps is None else tuple(maps))
+    return Curvature(**{k: out.get(k) for k in names})
 
 
 def _inv_components(inv):
@@ -180,23 +189,3 @@ def curvature_scales(slopes, scales_mm, **kwargs) -> dict:
     """:func:`curvature` at several smoothing scales: ``{sigma_mm: Curvature}``."""
     return {float(s): curvature(slopes, sigma_mm=float(s), **kwargs) for s in scales_mm}
 
-
-def mean_and_curvedness(slopes, *, xy, mask, scales_mm, jacobian, density=None) -> dict:
-    """``{sigma_mm: {"mean", "curvedness"}}``: what the feature maps read of
-    :func:`curvature` at each scale, value for value, with the footprint's planes and
-    density taken once for every scale and the unused maps never formed."""
-    s = as_float_image(slopes, name="slopes", ndim=3)
-    m = combine_mask(s, mask, data_name="slopes")
-    m &= np.isfinite(np.asarray(xy, dtype=np.float64)).all(axis=-1)
-    comps = _inv_components(jacobian)
-    out = {}
-    for sigma_mm in scales_mm:
-        sig_px = 0.0
-        if sigma_mm > 0:
-            if density is None:
-                density = px_per_mm(jacobian)
-            sig_px = float(sigma_mm * density) if np.isfinite(density) else 0.0
-        p = masked_gaussian(s[..., 0], m, sig_px)
-        q = masked_gaussian(s[..., 1], m, sig_px)
-        out[sigma_mm] = _shape_operator(p, q, m, comps)
-    return out

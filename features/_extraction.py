@@ -22,8 +22,8 @@ from defectkit._validation import StrictModel
 
 from ._utils import MAD_TO_SIGMA, grid_jacobian, median_mad, px_per_mm, tile_index
 from ._ar import ar_residual, fit_ar, local_contrast, local_energy
-from ._curvature import curvature, mean_and_curvedness  # noqa: F401 (curvature: the public one)
-from ._inclination import deviation_magnitude, inclination  # noqa: F401
+from ._curvature import _inv_components, curvature
+from ._inclination import inclination
 from ._texture import GLCM_PROPERTIES, glcm_properties, glcm_tiles, lbp_histograms, quantize
 
 __all__ = ["FEATURES_VERSION", "FAMILIES", "FeatureSpec", "FeatureMaps", "TileFeatures", "feature_maps",
@@ -113,16 +113,17 @@ def feature_maps(decoded, normals, *, spec: FeatureSpec | None = None) -> Featur
     fam = set(spec.families)
     need_curv = fam & {"curvature", "ar", "lbp", "glcm"}
     if "inclination" in fam:
-        raw["incl_dev"] = deviation_magnitude(normals.slopes, mask=mask, highpass_mm=spec.highpass_mm,
-                                              jacobian=jac, density=density)
+        inc = inclination(normals.slopes, xy=xy, mask=mask, highpass_mm=spec.highpass_mm, jacobian=jac,
+                          density=density, deviation_only=True)
+        raw["incl_dev"] = inc.deviation_magnitude
     if need_curv:
         # Texture families read only the base scale; every scale only for "curvature".
-        scales = spec.scales_mm if "curvature" in fam else spec.scales_mm[:1]
-        curv = mean_and_curvedness(normals.slopes, xy=xy, mask=mask, scales_mm=scales, jacobian=jac,
-                                   density=density)
-        for s in scales:
-            raw[f"curv_s{_scale_key(s)}"] = curv[s]["mean"]
-            raw[f"curvedness_s{_scale_key(s)}"] = curv[s]["curvedness"]
+        planes = _inv_components(jac)                              # contiguous, once for every scale
+        for s in (spec.scales_mm if "curvature" in fam else spec.scales_mm[:1]):
+            c = curvature(normals.slopes, xy=xy, mask=mask, sigma_mm=s, jacobian=planes, density=density,
+                          maps=("mean", "curvedness"))
+            raw[f"curv_s{_scale_key(s)}"] = c.mean
+            raw[f"curvedness_s{_scale_key(s)}"] = c.curvedness
     base = raw.get(f"curv_s{_scale_key(spec.scales_mm[0])}") if need_curv else None
     if "ar" in fam:
         model = fit_ar(base, mask, max_order=spec.ar_order, kind=spec.ar_kind)

@@ -36,7 +36,8 @@ class Inclination:
     deviation_magnitude: np.ndarray
 
 
-def inclination(slopes, *, xy=None, mask=None, highpass_mm: float = 2.0, jacobian=None) -> Inclination:
+def inclination(slopes, *, xy=None, mask=None, highpass_mm: float = 2.0, jacobian=None, density=None,
+                deviation_only: bool = False) -> Inclination:
     """Slopes, inclination and the local deviation (a band separated at ``highpass_mm``).
 
     Parameters
@@ -49,36 +50,32 @@ def inclination(slopes, *, xy=None, mask=None, highpass_mm: float = 2.0, jacobia
         Sigma of the local reference, mm. Waviness longer than this stays in the reference.
     jacobian : (H, W, 2, 2) array, optional
         ``grid_jacobian(xy)``, when already computed for the field.
+    density : float, optional
+        ``px_per_mm(jacobian)``, when already known.
+    deviation_only : bool
+        Only ``deviation_magnitude`` (the others None): the same values, without the
+        slope, magnitude and deviation stacks.
     """
     s = as_float_image(slopes, name="slopes", ndim=3)
     m = combine_mask(s, mask, data_name="slopes")
     p, q = s[..., 0], s[..., 1]
     scale = 1.0
     if xy is not None:
-        inv = jacobian
-        if inv is None:
-            inv = grid_jacobian(np.where(m[..., None], np.asarray(xy, dtype=np.float64), np.nan))
-        density = px_per_mm(inv)
+        if density is None:
+            inv = jacobian
+            if inv is None:
+                inv = grid_jacobian(np.where(m[..., None], np.asarray(xy, dtype=np.float64), np.nan))
+            density = px_per_mm(inv)
         scale = density if np.isfinite(density) else 1.0
     sig = highpass_mm * scale
     dp = p - masked_gaussian(p, m, sig)
     dq = q - masked_gaussian(q, m, sig)
+    if deviation_only:
+        return Inclination(slope=None, magnitude=None, deviation=None,
+                           deviation_magnitude=np.where(m, np.hypot(dp, dq), np.nan))
     mag = np.arctan(np.hypot(p, q))
     dev = np.stack([dp, dq], -1)
     f = lambda a: np.where(m if a.ndim == 2 else m[..., None], a, np.nan)  # noqa: E731
     return Inclination(slope=f(np.stack([p, q], -1)), magnitude=f(mag), deviation=f(dev),
                        deviation_magnitude=f(np.hypot(dp, dq)))
 
-
-def deviation_magnitude(slopes, *, mask, highpass_mm: float, jacobian=None, density=None) -> np.ndarray:
-    """``inclination(...).deviation_magnitude`` alone (what the feature maps read), value
-    for value, without forming the slope, magnitude and deviation stacks."""
-    s = as_float_image(slopes, name="slopes", ndim=3)
-    m = combine_mask(s, mask, data_name="slopes")
-    if density is None:
-        density = px_per_mm(jacobian)
-    sig = highpass_mm * (density if np.isfinite(density) else 1.0)
-    p, q = s[..., 0], s[..., 1]
-    dp = p - masked_gaussian(p, m, sig)
-    dq = q - masked_gaussian(q, m, sig)
-    return np.where(m, np.hypot(dp, dq), np.nan)

@@ -34,14 +34,15 @@ def pixel_area_map(normals) -> np.ndarray:
     return pixel_area_mm2(grid_jacobian(np.where(normals.valid[..., None], xy, np.nan)))
 
 
-def _region_record(core, weight, area_map, normals, score, cls, tiles):
+def _region_record(core, weight, area_map, normals, score, cls, tiles, xy=None):
     vv, uu = np.nonzero(core)
     ww = weight[vv, uu]
     if not np.sum(ww) > 0:
         ww = np.ones(vv.size)
     cu, cv = float(np.sum(uu * ww) / np.sum(ww)), float(np.sum(vv * ww) / np.sum(ww))
     area = float(np.nansum(area_map[core])) if np.isfinite(area_map[core]).any() else float("nan")
-    xy = normals.frame.to_part(normals.position)[..., :2]
+    if xy is None:
+        xy = normals.frame.to_part(normals.position)[..., :2]
     ok = core & normals.valid
     centroid_mm = None
     if ok.any():
@@ -76,6 +77,7 @@ def defect_regions(threshold, tiles, tile_score, tile_class, fmaps, normals, are
     if z is None:
         z = next(iter(fmaps.maps.values()))
     az_all = np.abs(np.nan_to_num(z))
+    xy = normals.frame.to_part(normals.position)[..., :2] if n else None
     out = []
     for k in range(1, n + 1):
         in_region = np.flatnonzero(lab.ravel() == k)
@@ -88,7 +90,7 @@ def defect_regions(threshold, tiles, tile_score, tile_class, fmaps, normals, are
             core = region & (az >= np.max(az) * 0.5)
         best = in_region[np.argmax(tile_score[in_region])]
         out.append(_region_record(core, az * core, area_map, normals, tile_score[in_region].max(),
-                                  str(tile_class[best]), in_region))
+                                  str(tile_class[best]), in_region, xy=xy))
     return out
 
 
@@ -102,15 +104,24 @@ def scatter_regions(part, normals, area_map, *, min_px: int = MIN_SCATTER_PX) ->
     lab, n = ndimage.label(holes)
     if n == 0:
         return []
-    # Undecoded pixels have no surface point: give them the median footprint nearby.
-    fill = ndimage.median_filter(np.nan_to_num(area_map, nan=np.nanmedian(area_map)), size=9)
+    # Undecoded pixels have no surface point: give them the median footprint nearby (a
+    # 9 px median filter, evaluated only on each pocket's box grown by its half width:
+    # the same values as filtering the whole field, at a fraction of its cost).
+    filled = np.nan_to_num(area_map, nan=np.nanmedian(area_map))
+    H, W = part.shape
+    half = 9 // 2
+    xy = normals.frame.to_part(normals.position)[..., :2]
     out = []
     for k, sl in enumerate(ndimage.find_objects(lab), start=1):
         core = np.zeros(part.shape, bool)
         core[sl] = lab[sl] == k
         if core.sum() < min_px:
             continue
-        out.append(_region_record(core, core.astype(np.float64), fill, normals, np.inf, "scatter", np.array([])))
+        v0, v1 = max(0, sl[0].start - half), min(H, sl[0].stop + half)
+        u0, u1 = max(0, sl[1].start - half), min(W, sl[1].stop + half)
+        fill = np.full(part.shape, np.nan)
+        fill[v0:v1, u0:u1] = ndimage.median_filter(filled[v0:v1, u0:u1], size=9)
+        out.append(_region_record(core, core.astype(np.float64), fill, normals, np.inf, "scatter", np.array([]), xy=xy))
     return out
 
 
@@ -136,7 +147,9 @@ def local_depth_um(normals, region, cls: str, *, margin_px: int = 6) -> float | 
     ok = valid & np.isfinite(gu) & np.isfinite(gv)
     if ok.sum() < 20:
         return None
-    h = integrate(gu, gv, ok, method="lsq")
+    # A window with every pixel valid is a full rectangle: the DCT solves its discrete
+    # Poisson problem exactly and directly; holes need the sparse least squares.
+    h = integrate(gu, gv, ok, method="dct" if ok.all() else "lsq")
     inside = ndimage.binary_dilation(region[win], iterations=2)
     ring = ok & ~ndimage.binary_dilation(region[win], iterations=max(3, grow // 2))
     if ring.sum() < 12:

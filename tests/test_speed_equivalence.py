@@ -116,3 +116,42 @@ if __name__ == "__main__" and "--write" in sys.argv:
     REF.parent.mkdir(exist_ok=True)
     np.savez_compressed(REF, **out)
     print("wrote", REF, REF.stat().st_size, "bytes")
+
+
+def test_scatter_regions_equal_whole_field_median_filter():
+    """The pockets' footprint fill, filtered per pocket box, equals the whole-field filter."""
+    from scipy import ndimage
+
+    from defectkit import measure
+    _, nf = make_field(300, 400, 0.05, 3)
+    area = measure.pixel_area_map(nf)
+    part = np.ones(nf.valid.shape, bool)
+    new = measure.scatter_regions(part, nf, area)
+    assert len(new) > 5
+    fill = ndimage.median_filter(np.nan_to_num(area, nan=np.nanmedian(area)), size=9)    # the old formula
+    for r in new:
+        assert r["area_mm2"] == float(np.nansum(fill[r["region"]]))
+
+
+def test_local_depth_dct_on_full_windows_equals_lsq():
+    """A fully valid window is integrated by the exact DCT; the depth equals the sparse LSQ one."""
+    from defectkit import measure
+    from defectkit._integrate import integrate
+    dec, nf = make_field(300, 400, 0.05, 3)
+    nf.valid = np.ones(nf.valid.shape, bool)
+    nf.slopes = np.nan_to_num(nf.slopes)
+    region = np.zeros(nf.valid.shape, bool)
+    H, W = region.shape
+    v, u = np.mgrid[0:H, 0:W]
+    x, y = nf.position[..., 0], nf.position[..., 1]
+    cx, cy = x[H // 2, W // 3], y[H // 2, W // 3]
+    region = (x - cx) ** 2 + (y - cy) ** 2 < 0.5 ** 2                # the dent's core
+    new = measure.local_depth_um(nf, region, "dent")
+    real = measure.integrate
+    try:
+        measure.integrate = lambda gu, gv, ok, method: integrate(gu, gv, ok, method="lsq")
+        old = measure.local_depth_um(nf, region, "dent")
+    finally:
+        measure.integrate = real
+    assert new > 1.0
+    assert abs(new - old) <= 1e-6 * abs(old) + 1e-6, (new, old)

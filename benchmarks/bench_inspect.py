@@ -7,6 +7,9 @@ otherwise with a teach-in model fitted in the run on three good captures of the 
 station (what a station at another scale does). The floor is one pass reading the stack
 into float32 and summing it, measured in the same run.
 
+A second table times the same capture with its radiometry stripped and 12 dark 24 px
+blocks that do not decode (issue 17's harder case), against its own float32 floor.
+
 Run: ``python benchmarks/bench_inspect.py [--size 1024] [--repeat 3] [--plots DIR]``.
 """
 
@@ -68,11 +71,45 @@ def main(argv=None):
           + (" of a few-part teach-in (see `defectkit teach`'s resolvable false-call rate): this benchmark "
              "measures the chain's cost, `bench_model.py` the shipped model's quality." if "teach-in" in model_note
              else "."))
+    _hard_run(cap, model, floor_copy, args.repeat)
     fig, ax = figure(figsize=(5.5, 3.2))
     ax.barh(stages, [best.timing_ms[k] / (floor_copy * 1e3) for k in stages])
     ax.set_xlabel("time per stage / float32 convert-and-sum of the stack (same run)")
     ax.set_title(f"inline inspection, {n} x {n}, 48 frames", fontsize=9)
     save(fig, args.plots, "inline-stages.png", "inline latency per stage")
+
+
+def _without_radiometry_with_holes(cap, n_blocks: int = 12, block: int = 24, seed: int = 7):
+    """The same capture as a station that states no radiometry, with dark blocks (dust,
+    scatter) that do not decode: the harder inline case of issue 17."""
+    rng = np.random.default_rng(seed)
+    frames = cap.frames.copy()
+    H, W = frames.shape[1:]
+    for _ in range(n_blocks):
+        v0, u0 = int(rng.integers(0, H - block)), int(rng.integers(0, W - block))
+        frames[:, v0:v0 + block, u0:u0 + block] = 0
+    cam = cap.meta.camera.model_copy(update={"radiometry": None})
+    return type(cap)(frames=frames, meta=cap.meta.model_copy(update={"camera": cam}), truth=cap.truth, path=None)
+
+
+def _hard_run(cap, model, floor_ref, repeat):
+    """Per-stage table of the capture without stated radiometry and with holes; its own
+    float32 floor (``frames.astype(np.float32).sum(axis=0)``, min of 5) in the same run."""
+    hard = _without_radiometry_with_holes(cap)
+    floor, _ = timed(lambda: hard.frames.astype(np.float32).sum(axis=0), 5)
+    defectkit.inspect(hard, model=model)
+    runs = [defectkit.inspect(hard, model=model) for _ in range(repeat)]
+    best = min(runs, key=lambda v: v.timing_ms["total"])
+    hits, n_def = _on_truth(best, hard)
+    print(f"\n## Without stated radiometry, 12 undecodable 24 px blocks\n\nverdict: {best.verdict}; {n_def} "
+          f"defect region(s), {hits} on the true dent" + (f" ({best.reason})" if best.verdict == "error" else "") + "\n")
+    print("| stage | time (ms) | ratio to the float32 floor |")
+    print("|---|---|---|")
+    print(f"| floor: `frames.astype(np.float32).sum(axis=0)`, min of 5 | {floor * 1e3:.1f} | 1.0 |")
+    for k, v in best.timing_ms.items():
+        print(f"| {k} | {v:.1f} | {v / 1e3 / floor:.1f} |")
+    print(f"\nThe whole inspection is {best.timing_ms['total'] / 1e3 / floor:.0f}x the float32 floor of this run "
+          f"(normals refinement: {best.provenance.get('normals', {}).get('refinement')}).")
 
 
 def _on_truth(verdict, cap):

@@ -20,9 +20,9 @@ from pydantic import Field
 from defectkit._errors import InputError
 from defectkit._validation import StrictModel
 
-from ._utils import grid_jacobian, median_mad, tile_index
+from ._utils import MAD_TO_SIGMA, grid_jacobian, median_mad, px_per_mm, tile_index
 from ._ar import ar_residual, fit_ar, local_contrast, local_energy
-from ._curvature import curvature
+from ._curvature import _inv_components, curvature
 from ._inclination import inclination
 from ._texture import GLCM_PROPERTIES, glcm_properties, glcm_tiles, lbp_histograms, quantize
 
@@ -108,16 +108,20 @@ def feature_maps(decoded, normals, *, spec: FeatureSpec | None = None) -> Featur
     mask = np.asarray(normals.valid, dtype=bool) & np.isfinite(normals.slopes).all(axis=-1)
     xy = normals.frame.to_part(normals.position)[..., :2]
     jac = grid_jacobian(np.where(mask[..., None], xy, np.nan))    # once for every map
+    density = px_per_mm(jac)                                    # px per mm, likewise
     raw, maps = {}, {}
     fam = set(spec.families)
     need_curv = fam & {"curvature", "ar", "lbp", "glcm"}
     if "inclination" in fam:
-        inc = inclination(normals.slopes, xy=xy, mask=mask, highpass_mm=spec.highpass_mm, jacobian=jac)
+        inc = inclination(normals.slopes, xy=xy, mask=mask, highpass_mm=spec.highpass_mm, jacobian=jac,
+                          density=density, deviation_only=True)
         raw["incl_dev"] = inc.deviation_magnitude
     if need_curv:
         # Texture families read only the base scale; every scale only for "curvature".
+        planes = _inv_components(jac)                              # contiguous, once for every scale
         for s in (spec.scales_mm if "curvature" in fam else spec.scales_mm[:1]):
-            c = curvature(normals.slopes, xy=xy, mask=mask, sigma_mm=s, jacobian=jac)
+            c = curvature(normals.slopes, xy=xy, mask=mask, sigma_mm=s, jacobian=planes, density=density,
+                          maps=("mean", "curvedness"))
             raw[f"curv_s{_scale_key(s)}"] = c.mean
             raw[f"curvedness_s{_scale_key(s)}"] = c.curvedness
     base = raw.get(f"curv_s{_scale_key(spec.scales_mm[0])}") if need_curv else None

@@ -443,8 +443,14 @@ def bench(quick: bool = typer.Option(False, "--quick", help="small sizes: a few 
 
     The committed docs/benchmarks.md is a full run: defectkit bench --out docs/benchmarks.md
     """
+    from importlib.util import find_spec
+
     from . import bench as benching
 
+    missing = [d for m, d in (("mitsuba", "mitsuba"), ("skfem", "scikit-fem")) if find_spec(m) is None]
+    if missing:
+        _fail(f"bench needs {', '.join(missing)} (its synthesis and FEM benchmarks), which this install lacks: "
+              "from the repository root, pip install \".[bench]\"")
     if out.suffix != ".md" or out.is_dir():
         _fail(f"{out}: --out: must be a file ending in .md")      # its folder is created
     unknown = sorted(set(only or ()) - set(benching.BENCHMARKS))

@@ -133,6 +133,19 @@ def test_report_without_matplotlib_is_one_line_naming_pip(monkeypatch, tmp_path)
     assert "Traceback" not in res.output and not (tmp_path / "r.html").exists()
 
 
+def test_bench_without_its_extra_is_one_line_naming_pip(monkeypatch, tmp_path):
+    typer_testing = pytest.importorskip("typer.testing")
+    from defectkit import cli
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "mitsuba" else real(name, *a))
+    res = typer_testing.CliRunner().invoke(cli.app, ["bench", "--quick", "--out", str(tmp_path / "b.md")])
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert res.exit_code == 2 and len(lines) == 1, res.output
+    assert "bench needs mitsuba" in lines[0] and 'pip install ".[bench]"' in lines[0]
+    assert not (tmp_path / "b.md").exists()
+
+
 _PLOT = """
 import sys
 import numpy as np

@@ -40,6 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
+from _common import timed  # noqa: E402  (benchmarks/ is the script's folder)
+
 import defectkit
 from defectkit.capture import Capture, GrayPattern
 from defectkit.patterns import phase_sequence
@@ -69,15 +71,6 @@ def _load_baseline(ref):
     sys.modules[spec.name] = mod
     spec.loader.exec_module(mod)
     return mod
-
-
-def tmin(fn, repeat):
-    best, out = np.inf, None
-    for _ in range(repeat):
-        t = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t)
-    return best, out
 
 
 # ----------------------------------------------------------------------------- cases
@@ -146,7 +139,7 @@ def run_cases(C, n, baseline):
         tb = C.textbook_decode(cap.frames, cap.sequence)
         if relative:
             tb = single_frequency_baseline(tb, xy, pf)
-        t, dec = tmin(lambda: defectkit.decode(cap, **kw), 1)
+        t, dec = timed(lambda: defectkit.decode(cap, **kw), 1)
         s = C.score(dec.screen_xy, dec.valid, tb, xy, pf)
         old = None
         if baseline is not None:
@@ -228,17 +221,17 @@ def run_timing(n, repeat, baseline):
     rows = []
     for label, cap in timing_captures(n):
         frames = cap.frames
-        t_floor, _ = tmin(lambda: frames.astype(np.float32).sum(axis=0), 5)
+        t_floor, _ = timed(lambda: frames.astype(np.float32).sum(axis=0), 5)
         no_rad = Capture(frames=frames, meta=cap.meta.model_copy(
             update={"camera": cap.meta.camera.model_copy(update={"radiometry": None})}))
         defectkit.decode(cap)          # warm-up
-        t_r, d = tmin(lambda: defectkit.decode(cap), repeat)
-        t_n, _ = tmin(lambda: defectkit.decode(no_rad), repeat)
+        t_r, d = timed(lambda: defectkit.decode(cap), repeat)
+        t_n, _ = timed(lambda: defectkit.decode(no_rad), repeat)
         old = (None, None)
         if baseline is not None:
             baseline.decode(cap)
-            o_r, _ = tmin(lambda: baseline.decode(cap), repeat)
-            o_n, _ = tmin(lambda: baseline.decode(no_rad), repeat)
+            o_r, _ = timed(lambda: baseline.decode(cap), repeat)
+            o_n, _ = timed(lambda: baseline.decode(no_rad), repeat)
             old = (o_r / t_floor, o_n / t_floor)
         rows.append((label, n, t_floor, t_r, t_n, float(d.valid.mean()), old))
     return rows

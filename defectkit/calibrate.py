@@ -470,13 +470,10 @@ class _ScreenBlock(StrictModel):
                     Annotated[float, Field(gt=0, allow_inf_nan=False)]]
 
 
-class ScreenCharuco(StrictModel):
-    """A ChArUco board shown on the screen, in screen pixels."""
+class _ScreenBoard(StrictModel):
+    """What every marker target shown on the screen has: its ArUco dictionary and where
+    its top-left pixel sits on the screen."""
 
-    type: Literal["charuco"]
-    squares: tuple[Annotated[int, Field(ge=3)], Annotated[int, Field(ge=3)]]         # (x, y)
-    square_px: Annotated[int, Field(ge=8)]
-    marker_px: Annotated[int, Field(ge=6)]
     dictionary: str = "DICT_5X5_250"
     origin_px: tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=0)]] = (0, 0)
 
@@ -484,6 +481,15 @@ class ScreenCharuco(StrictModel):
     @classmethod
     def _dict(cls, v):
         return _aruco_dictionary(v)
+
+
+class ScreenCharuco(_ScreenBoard):
+    """A ChArUco board shown on the screen, in screen pixels."""
+
+    type: Literal["charuco"]
+    squares: tuple[Annotated[int, Field(ge=3)], Annotated[int, Field(ge=3)]]         # (x, y)
+    square_px: Annotated[int, Field(ge=8)]
+    marker_px: Annotated[int, Field(ge=6)]
 
     @model_validator(mode="after")
     def _fits(self):
@@ -500,20 +506,13 @@ class ScreenCharuco(StrictModel):
         return self.squares[0] * self.square_px, self.squares[1] * self.square_px
 
 
-class ScreenArucoGrid(StrictModel):
+class ScreenArucoGrid(_ScreenBoard):
     """A grid of ArUco markers shown on the screen, in screen pixels."""
 
     type: Literal["aruco_grid"]
     markers: tuple[Annotated[int, Field(ge=2)], Annotated[int, Field(ge=2)]]         # (x, y)
     marker_px: Annotated[int, Field(ge=6)]
     separation_px: Annotated[int, Field(ge=1)]
-    dictionary: str = "DICT_5X5_250"
-    origin_px: tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=0)]] = (0, 0)
-
-    @field_validator("dictionary")
-    @classmethod
-    def _dict(cls, v):
-        return _aruco_dictionary(v)
 
     @model_validator(mode="after")
     def _fits(self):

@@ -447,15 +447,17 @@ def bench(quick: bool = typer.Option(False, "--quick", help="small sizes: a few 
 
     from . import bench as benching
 
-    missing = [d for m, d in (("mitsuba", "mitsuba"), ("skfem", "scikit-fem")) if find_spec(m) is None]
-    if missing:
-        _fail(f"bench needs {', '.join(missing)} (its synthesis and FEM benchmarks), which this install lacks: "
-              "from the repository root, pip install \".[bench]\"")
     if out.suffix != ".md" or out.is_dir():
         _fail(f"{out}: --out: must be a file ending in .md")      # its folder is created
     unknown = sorted(set(only or ()) - set(benching.BENCHMARKS))
     if unknown:
         _fail(f"--only: unknown benchmark(s) {', '.join(unknown)}; known: {', '.join(benching.BENCHMARKS)}")
+    missing = [d for m, d in (("mitsuba", "mitsuba"), ("skfem", "scikit-fem")) if find_spec(m) is None]
+    if missing and scripts is None:
+        # The project's own benchmarks render with Mitsuba and integrate with scikit-fem; a
+        # --scripts folder of one's own runs as it is.
+        _fail(f"bench needs {', '.join(missing)} (its synthesis and FEM benchmarks), which this install lacks: "
+              "from the repository root, pip install \".[bench]\"")
     report = _guard(benching.run_benchmarks, out, quick=quick, scripts=scripts, only=only or None)
     failed = len(report.failed)
     typer.echo(f"report -> {report.path}" + (f" ({failed} benchmark(s) failed: {', '.join(report.failed)})"

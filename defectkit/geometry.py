@@ -297,11 +297,16 @@ def pixel_footprint_mm(normals: NormalField) -> float:
     From the surface points: the area of the parallelogram spanned by the points'
     derivatives along image columns and rows, ``|P_u x P_v|``. NaN without valid pixels.
     """
-    P = np.where(normals.valid[..., None], normals.position, np.nan)
-    du, dv = (np.stack(d, -1) for d in zip(*(grid_gradient(P[..., k]) for k in range(3))))
-    area = np.linalg.norm(np.cross(du, dv), axis=-1)
+    area = _footprint_areas(np.where(normals.valid[..., None], normals.position, np.nan))
     ok = np.isfinite(area)
     return float(np.sqrt(np.median(area[ok]))) if ok.any() else float("nan")
+
+
+def _footprint_areas(P) -> np.ndarray:
+    """``|P_u x P_v|`` per pixel of a grid of surface points (H, W, 3): the area, in the
+    points' units squared, of the parallelogram a grid step spans on the surface."""
+    du, dv = (np.stack(d, -1) for d in zip(*(grid_gradient(P[..., k]) for k in range(3))))
+    return np.linalg.norm(np.cross(du, dv), axis=-1)
 
 
 def slopes_from_normals(normals_part) -> np.ndarray:
@@ -417,9 +422,7 @@ def normals_from_decoded(capture: Capture, decoded, *, refine: bool = True, tol_
 def _block_factor(pts, valid, block_mm) -> int:
     """Pixels per refinement block: ``block_mm`` over the median pixel footprint on the
     prior (sampled every 8th pixel: the footprint varies smoothly)."""
-    P = np.where(valid[..., None], pts, np.nan)[::8, ::8]
-    du, dv = (np.stack(d, -1) for d in zip(*(grid_gradient(P[..., k]) for k in range(3))))
-    area = np.linalg.norm(np.cross(du, dv), axis=-1)
+    area = _footprint_areas(np.where(valid[..., None], pts, np.nan)[::8, ::8])
     ok = np.isfinite(area) & (area > 0)
     if not ok.any():
         return 1

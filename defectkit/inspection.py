@@ -270,12 +270,13 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     regions += measure.scatter_regions(part & judged, nf, area)
     curv_key = next((k for k in fm.raw if k.startswith("curv_s")), None)
     curv = fm.raw.get(curv_key)
+    in_zone = [zlab == zi for zi in range(len(zlist))]       # once: defects and zones both use them
     defects = []
     for i, r in enumerate(regions, start=1):
         cu, cv = r["centroid_px"]
         zi = int(zlab[min(int(round(cv)), zlab.shape[0] - 1), min(int(round(cu)), zlab.shape[1] - 1)])
         depth = measure.local_depth_um(nf, r["region"], r["class"])
-        contrast = measure.curvature_contrast(curv, r["region"], (zlab == zi) & nf.valid & ~r["region"])
+        contrast = measure.curvature_contrast(curv, r["region"], in_zone[zi] & nf.valid & ~r["region"])
         defects.append({"id": i, "class": r["class"], "score": r["score"],
                         "centroid_px": [round(cu, 2), round(cv, 2)],
                         "centroid_mm": None if r["centroid_mm"] is None else [round(x, 4) for x in r["centroid_mm"]],
@@ -288,7 +289,7 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
 
     zones_out, unjudged = [], []
     for zi, z in enumerate(zlist):
-        zpart = part & (zlab == zi)
+        zpart = part & in_zone[zi]
         share = float(judged[zpart].mean()) if zpart.any() else None
         need = min_judged_fraction(z)
         if share is not None and share < need:
@@ -297,7 +298,7 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
         rules = z.rules
         crowd = False
         if rules.max_defects_per_100cm2 is not None and ds:
-            zmm2 = float(np.nansum(area[(zlab == zi) & nf.valid]))
+            zmm2 = float(np.nansum(area[in_zone[zi] & nf.valid]))
             crowd = len(ds) / max(zmm2 / 1e4, 1e-12) > rules.max_defects_per_100cm2
         for d in ds:
             sev, why = judge_defect(d, rules)

@@ -33,11 +33,15 @@ class _PhaseFit:
     _ARRAYS = ("phase", "offset", "amplitude", "var_unit", "rss", "dof_px", "saturated")
 
     @classmethod
-    def empty_like(cls, f: "_PhaseFit", size: int) -> "_PhaseFit":
+    def allocate(cls, size: int, dof: int) -> "_PhaseFit":
         # Only the phase needs float64 (screen px = phase * period / 2 pi); the statistics
         # are stored in float32, which halves the memory touched per pixel.
         dtypes = {"phase": np.float64, "dof_px": np.int16, "saturated": bool}
-        out = cls(**{k: np.empty(size, dtype=dtypes.get(k, np.float32)) for k in cls._ARRAYS}, dof=f.dof)
+        return cls(**{k: np.empty(size, dtype=dtypes.get(k, np.float32)) for k in cls._ARRAYS}, dof=dof)
+
+    @classmethod
+    def empty_like(cls, f: "_PhaseFit", size: int) -> "_PhaseFit":
+        out = cls.allocate(size, f.dof)
         if f.linear is not None:
             out.linear = cls.empty_like(f.linear, size)
         return out
@@ -155,7 +159,7 @@ def fit_phase(samples, shifts, *, response: ScreenResponse | None = None, clip_l
     n = len(shifts)
     if n < 3:
         raise ValueError("at least three phase shifts are needed per period")
-    proj, minv = _projector(shifts)
+    proj, _ = _projector(shifts)
     D = _design(shifts)
     X = np.asarray(samples)
     P = X.shape[1]
@@ -168,6 +172,26 @@ def fit_phase(samples, shifts, *, response: ScreenResponse | None = None, clip_l
     else:
         rss = np.full(P, np.nan)
     del Xf
+    xmax = X.max(axis=0) if (clip_hi is not None or clip_lo is not None) else None
+    xmin = X.min(axis=0) if clip_lo is not None else None
+    return fit_from_projection(coef, rss, xmax, xmin, lambda: X, shifts, response=response, clip_lo=clip_lo,
+                               clip_hi=clip_hi, gn_iterations=gn_iterations)
+
+
+def fit_from_projection(coef, rss, xmax, xmin, samples, shifts, *, response=None, clip_lo=None, clip_hi=None,
+                        gn_iterations: int = 8) -> _PhaseFit:
+    """The rest of :func:`fit_phase` from the linear projection already made.
+
+    ``coef`` (3, P) the projector's ``A, B cos t, B sin t``; ``rss`` (P,) or NaN; ``xmax``,
+    ``xmin`` (P,) each pixel's extreme samples (None where no clipping limit is given);
+    ``samples`` a callable returning the (N, P) samples, called only where clipped pixels
+    are refitted or a response model is fitted.
+    """
+    n = len(shifts)
+    _, minv = _projector(shifts)
+    D = _design(shifts)
+    P = coef.shape[1]
+    rss = np.asarray(rss, dtype=np.float64)
     dof_px = np.full(P, n - 3, dtype=np.int64)
     saturated = np.zeros(P, dtype=bool)
     A = coef[0].astype(np.float64)
@@ -182,14 +206,12 @@ def fit_phase(samples, shifts, *, response: ScreenResponse | None = None, clip_l
         var_unit = (s_ * s_ * minv[1, 1] - 2 * s_ * c_ * minv[1, 2] + c_ * c_ * minv[2, 2]) / (B * B)
 
     # Clipped samples: refit only the pixels that have any, with those samples left out.
-    clipped = None
     any_clipped = np.zeros(P, dtype=bool)
-    xmax = X.max(axis=0) if (clip_hi is not None or clip_lo is not None) else None
     if clip_hi is not None:
         any_clipped |= xmax >= clip_hi
     if clip_lo is not None:
         lo_all = xmax <= clip_lo
-        any_clipped |= X.min(axis=0) <= clip_lo
+        any_clipped |= xmin <= clip_lo
         # Black in every shift: a dark pixel (no signal), not one to refit.
         if lo_all.any():
             any_clipped &= ~lo_all
@@ -198,30 +220,10 @@ def fit_phase(samples, shifts, *, response: ScreenResponse | None = None, clip_l
             rss[lo_all] = np.nan
             dof_px[lo_all] = 0
     bad = np.flatnonzero(any_clipped)
+    X = samples() if (bad.size or not (response is None or response.is_linear)) else None
+    clipped = None
     if bad.size:
-        Xb = X[:, bad].astype(np.float64)
-        cl = np.zeros(Xb.shape, dtype=bool)
-        if clip_hi is not None:
-            cl |= Xb >= clip_hi
-        if clip_lo is not None:
-            cl |= Xb <= clip_lo
-        W = (~cl).astype(np.float64)
-        cb, inv, det = _weighted_linear_fit(Xb, D, W)
-        nuse = W.sum(axis=0)
-        scale = np.maximum(1.0, np.sum(W * D[:, 1:2] ** 2, axis=0))
-        ok = (nuse >= 3) & (np.abs(det) > 1e-6 * scale ** 3) & np.isfinite(det)
-        cb = np.where(ok, cb, np.nan)
-        rb = W * (Xb - D @ np.nan_to_num(cb))
-        rss[bad] = np.sum(rb * rb, axis=0)
-        Bb = np.hypot(cb[1], cb[2])
-        tb = np.mod(np.arctan2(cb[2], cb[1]), _TWO_PI)
-        sb, cbs = np.sin(tb), np.cos(tb)
-        A[bad], B[bad], theta[bad] = cb[0], Bb, tb
-        var_unit[bad] = np.where(ok, (sb * sb * inv[3] - 2 * sb * cbs * inv[4] + cbs * cbs * inv[5]) / (Bb * Bb),
-                                 np.nan)
-        dof_px[bad] = np.maximum(nuse - 3, 0).astype(np.int64)
-        saturated[bad] = ~ok
-        clipped = (bad, cl)
+        clipped = refit_clipped(X, bad, D, clip_lo, clip_hi, A, B, theta, var_unit, rss, dof_px, saturated)
 
     linear = _PhaseFit(phase=theta, offset=A, amplitude=B, var_unit=var_unit, rss=rss, dof=n - 3,
                        dof_px=dof_px, saturated=saturated)
@@ -234,6 +236,39 @@ def fit_phase(samples, shifts, *, response: ScreenResponse | None = None, clip_l
     nonlinear.linear = linear
     return nonlinear
 
+
+
+def refit_clipped(X, bad, D, clip_lo, clip_hi, A, B, theta, var_unit, rss, dof_px, saturated):
+    """Refit the pixels ``bad`` with their clipped samples left out, in place.
+
+    ``X`` (N, P) samples, ``D`` (N, 3) design; the per-pixel outputs are written at
+    ``bad``: offset, amplitude, phase (rad in [0, 2 pi)), unit variance, RSS, degrees of
+    freedom and ``saturated`` (fewer than three usable samples, or a singular fit).
+    Returns ``(bad, clipped samples (N, nbad) bool)`` for the response-model fit.
+    """
+    Xb = X[:, bad].astype(np.float64)
+    cl = np.zeros(Xb.shape, dtype=bool)
+    if clip_hi is not None:
+        cl |= Xb >= clip_hi
+    if clip_lo is not None:
+        cl |= Xb <= clip_lo
+    W = (~cl).astype(np.float64)
+    cb, inv, det = _weighted_linear_fit(Xb, D, W)
+    nuse = W.sum(axis=0)
+    scale = np.maximum(1.0, np.sum(W * D[:, 1:2] ** 2, axis=0))
+    ok = (nuse >= 3) & (np.abs(det) > 1e-6 * scale ** 3) & np.isfinite(det)
+    cb = np.where(ok, cb, np.nan)
+    rb = W * (Xb - D @ np.nan_to_num(cb))
+    rss[bad] = np.sum(rb * rb, axis=0)
+    Bb = np.hypot(cb[1], cb[2])
+    tb = np.mod(np.arctan2(cb[2], cb[1]), _TWO_PI)
+    sb, cbs = np.sin(tb), np.cos(tb)
+    A[bad], B[bad], theta[bad] = cb[0], Bb, tb
+    var_unit[bad] = np.where(ok, (sb * sb * inv[3] - 2 * sb * cbs * inv[4] + cbs * cbs * inv[5]) / (Bb * Bb),
+                             np.nan)
+    dof_px[bad] = np.maximum(nuse - 3, 0).astype(np.int64)
+    saturated[bad] = ~ok
+    return bad, cl
 
 def _profile_at(table, phi):
     """g and dg/dphi at ``phi`` by linear interpolation in ``ScreenResponse.phase_profile``.

@@ -36,9 +36,9 @@ from . import _diagnosis
 from ._errors import CaptureError
 from ._graycode import _gray_decode, _gray_reference, _gray_span, _gray_to_phase, weak_bits
 from ._noise import _chi2_median_ratio, _noise_from_residuals, _noise_spatial  # noqa: F401  (re-exported)
-from ._phase import (_BLOCK, _PhaseFit, _profile_at, _projector, fit_phase,  # noqa: F401  (re-exported)
+from ._phase import (_BLOCK, _PhaseFit, _design, _profile_at, _projector, fit_from_projection, fit_phase,  # noqa: F401  (re-exported)
                      gamma_from_ratio, harmonic_evidence, profile_harmonic_ratio,
-                     rss_without_harmonic)
+                     refit_clipped, rss_without_harmonic)
 from ._unwrap import region_offsets, unwrap_spatial, unwrap_temporal
 from .capture import Capture, GrayPattern, PhasePattern, UniformPattern
 from .geometry import prior_screen_xy  # noqa: F401  (re-exported: the tests and diagnoses use it)
@@ -463,16 +463,7 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
                 spatial = math.hypot(_noise_spatial(frames), math.sqrt(q2))
                 level_model = lambda x: np.full(np.shape(x), spatial ** 2)  # noqa: E731
 
-    # Fits over the whole field, in blocks (temporaries stay in cache).
-    fits = {}
-    for start in range(0, P, _BLOCK):
-        sl = slice(start, min(P, start + _BLOCK))
-        for axis, plan in plans.items():
-            for p, idx, sh in plan.phases:
-                f = fit_phase(flat[idx, sl], sh, need_rss=False, **fit_kwargs)
-                if (axis, p) not in fits:
-                    fits[(axis, p)] = _PhaseFit.empty_like(f, P)
-                fits[(axis, p)].store(sl, f)
+    fits, frame_sum = _fit_field(flat, plans, fit_kwargs, precision)
 
     if given is not None:
         sigma = given.astype(np.float64)
@@ -485,7 +476,9 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
             sigma = np.sqrt(np.maximum(level_model(level), 0.0) + q2)
     sigma = np.broadcast_to(np.maximum(sigma, math.sqrt(q2)), (P,)).astype(np.float64)
 
-    mean = np.sum(flat, axis=0, dtype=np.float32 if F <= 256 else np.float64).astype(np.float64) / F
+    if frame_sum is None:
+        frame_sum = np.sum(flat, axis=0, dtype=np.float32 if F <= 256 else np.float64)
+    mean = frame_sum.astype(np.float64) / F
     reflectance = (mean - black) / max(full - black, 1.0)
 
     reason = np.zeros(P, dtype=np.uint8)
@@ -625,6 +618,77 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         info=info,
         absolute=absolute,
     )
+
+
+def _fit_field(flat, plans, fit_kwargs, precision):
+    """Every period's fit over the whole field, in blocks of pixels (temporaries stay in
+    cache); and the sum of all frames (P,) float32, or None where it was not formed.
+
+    In float32 the projections of all periods come from one compiled pass over the frames
+    (:func:`defectkit._decode_kernels.project_block`); float64 keeps numpy's products.
+    """
+    F, P = flat.shape
+    phases = [(axis, p, np.asarray(idx), sh) for axis, plan in plans.items() for p, idx, sh in plan.phases]
+    fits = {}
+    group = np.full(F, -1, dtype=np.int64)
+    weights = np.zeros((F, 3), dtype=np.float32)
+    shared = False
+    for g, (_, _, idx, sh) in enumerate(phases):
+        shared |= bool(np.any(group[idx] >= 0))
+        group[idx] = g
+        weights[idx] = _projector(sh)[0].T
+    if precision is not np.float32 or shared or F > 256 or not phases:
+        for start in range(0, P, _BLOCK):
+            sl = slice(start, min(P, start + _BLOCK))
+            for axis, p, idx, sh in phases:
+                f = fit_phase(flat[idx, sl], sh, need_rss=False, **fit_kwargs)
+                if (axis, p) not in fits:
+                    fits[(axis, p)] = _PhaseFit.empty_like(f, P)
+                fits[(axis, p)].store(sl, f)
+        return fits, None
+    from . import _decode_kernels as kern   # numba: compiled (or loaded from its cache) on first use
+
+    finish = {k: v for k, v in fit_kwargs.items() if k != "precision"}
+    response = finish.get("response")
+    linear = response is None or response.is_linear
+    clip_lo, clip_hi = finish.get("clip_lo"), finish.get("clip_hi")
+    lo_limit, hi_limit = clip_lo is not None, clip_hi is not None
+    frame_sum = np.empty(P, dtype=np.float32)
+    nan_rss = np.full(_BLOCK, np.nan)
+    refit = np.empty(_BLOCK, dtype=bool)
+    consts = []
+    for axis, p, idx, sh in phases:
+        minv = _projector(sh)[1]
+        consts.append((minv, bool(minv[1, 2] == 0.0 and minv[1, 1] == minv[2, 2]), _design(sh)))
+        if linear:
+            fits[(axis, p)] = _PhaseFit.allocate(P, len(sh) - 3)
+    for start in range(0, P, _BLOCK):
+        stop = min(P, start + _BLOCK)
+        sl = slice(start, stop)
+        coef, hi, lo, total = kern.project_block(flat, start, stop, group, weights, len(phases))
+        frame_sum[sl] = total
+        for g, (axis, p, idx, sh) in enumerate(phases):
+            if not linear:      # Gauss-Newton on the response model needs the samples anyway
+                f = fit_from_projection(coef[g], nan_rss[:stop - start], hi[g] if (lo_limit or hi_limit) else None,
+                                        lo[g] if lo_limit else None, lambda idx=idx, sl=sl: flat[idx, sl], sh,
+                                        **finish)
+                if (axis, p) not in fits:
+                    fits[(axis, p)] = _PhaseFit.empty_like(f, P)
+                fits[(axis, p)].store(sl, f)
+                continue
+            out = fits[(axis, p)]
+            minv, equal, D = consts[g]
+            theta = np.arctan2(coef[g, 2], coef[g, 1])
+            r = refit[:stop - start]
+            nref = kern.linear_fit_block(coef[g], theta, hi[g], lo[g], np.nan if clip_lo is None else float(clip_lo),
+                                         np.nan if clip_hi is None else float(clip_hi), minv, equal, len(sh) - 3,
+                                         start, out.phase, out.offset, out.amplitude, out.var_unit, out.dof_px,
+                                         out.saturated, out.rss, r)
+            if nref:
+                v = out.view(sl)
+                refit_clipped(flat[idx, sl], np.flatnonzero(r), D, clip_lo, clip_hi, v.offset, v.amplitude, v.phase,
+                              v.var_unit, v.rss, v.dof_px, v.saturated)
+    return fits, frame_sum
 
 
 def _local_power(B2u, shape):

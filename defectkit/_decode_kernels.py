@@ -1,0 +1,581 @@
+"""Compiled per-pixel kernels of the decoder (numba): the phase projection of every period
+in one pass over the frames, temporal unwrapping and fusion.
+
+The projection reads each frame once per block of pixels and accumulates every period's
+``A, B cos t, B sin t`` (the least-squares projector's rows), each period's extreme
+samples (for clipping) and the sum of all frames; numpy's per-period matrix products read
+the stack once per period, in float32 copies.
+
+The decoder's unwrapping (:mod:`defectkit._unwrap`) is a chain of a dozen pointwise steps
+per period; written as whole-field numpy expressions it made some 300 passes over float64
+fields at 1 MP, 13x the float32 floor on its own. These kernels run each step once per
+pixel with the temporaries in registers. They compute exactly what the module text of
+:mod:`defectkit._unwrap` describes; ``tests/test_unwrap_kernels.py`` holds the vectorised
+numpy formulation they replaced and compares the two.
+
+Compiled on first use and cached on disk (``cache=True``), so a station pays the compile
+once per installation, not once per process. Nothing here is imported until a capture is
+decoded: a refused capture never loads numba.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_BIG = 1e29
+#: Pixels per parallel chunk: large enough that a thread's launch is a small part of it.
+_CHUNK = 1 << 13
+
+
+@njit(cache=True, inline="always")
+def _chunks(n):
+    return max(1, -(-n // _CHUNK))
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def project_block(frames, start, stop, group, weights, n_groups):
+    """Least-squares projections of every period over pixels ``start:stop``.
+
+    ``frames`` (F, P) any real dtype; ``group`` (F,) int64: the period each frame belongs
+    to (-1: none); ``weights`` (F, 3) float32: the frame's column of its period's projector.
+    Returns ``coef`` (G, 3, n) float32 (A, B cos t, B sin t), the largest and smallest
+    sample of each period ``hi, lo`` (G, n) float32, and the sum of all F frames (n,)
+    float32.
+    """
+    F = frames.shape[0]
+    n = stop - start
+    coef = np.zeros((n_groups, 3, n), np.float32)
+    hi = np.full((n_groups, n), -np.inf, np.float32)
+    lo = np.full((n_groups, n), np.inf, np.float32)
+    total = np.zeros(n, np.float32)
+    for k in range(F):
+        row = frames[k, start:stop]
+        g = group[k]
+        if g < 0:
+            for i in range(n):
+                total[i] += np.float32(row[i])
+            continue
+        w0 = weights[k, 0]
+        w1 = weights[k, 1]
+        w2 = weights[k, 2]
+        a0 = coef[g, 0]
+        a1 = coef[g, 1]
+        a2 = coef[g, 2]
+        h = hi[g]
+        m = lo[g]
+        for i in range(n):
+            x = np.float32(row[i])
+            a0[i] += w0 * x
+            a1[i] += w1 * x
+            a2[i] += w2 * x
+            total[i] += x
+            if x > h[i]:
+                h[i] = x
+            if x < m[i]:
+                m[i] = x
+    return coef, hi, lo, total
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _wrap_to(e, p):
+    return e - p * math.floor(e / p + 0.5)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _nanmax2(a, b):
+    # np.maximum: NaN wins
+    if a != a or b != b:
+        return math.nan
+    return a if a >= b else b
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def linear_fit_block(coef, theta, hi, lo, clip_lo, clip_hi, minv, equal_steps, dof, start,
+                     phase, offset, amplitude, var_unit, dof_px, saturated, rss, refit):
+    """The linear fit's per-pixel statistics from a block's projection, written at ``start``.
+
+    ``coef`` (3, n) float32 from :func:`project_block`, ``theta`` (n,) float32 its
+    ``arctan2`` (numpy's vectorised one); ``hi, lo`` (n,) the period's extreme samples and
+    ``clip_lo, clip_hi`` the clipping limits (NaN: none). Writes phase (rad in [0, 2 pi)),
+    offset A, amplitude B, the phase variance per unit noise variance (``minv`` the
+    inverse normal matrix), degrees of freedom, and marks in ``refit`` (n,) the pixels with
+    a clipped sample (black in every shift: dark, NaN, not refitted). Returns their count.
+    """
+    n = coef.shape[1]
+    m11 = minv[1, 1]
+    m12 = minv[1, 2]
+    m22 = minv[2, 2]
+    has_lo = clip_lo == clip_lo
+    has_hi = clip_hi == clip_hi
+    nref = 0
+    for i in range(n):
+        j = start + i
+        c1 = coef[1, i]
+        c2 = coef[2, i]
+        B2 = np.float64(c1 * c1 + c2 * c2)
+        B = math.sqrt(B2)
+        A = np.float64(coef[0, i])
+        th = np.float64(theta[i])
+        if th < 0:
+            th += 2.0 * math.pi
+        if equal_steps:
+            vu = m11 / B2
+        else:
+            s_ = c2 / B
+            c_ = c1 / B
+            vu = (s_ * s_ * m11 - 2 * s_ * c_ * m12 + c_ * c_ * m22) / (B * B)
+        d = dof
+        clip = (has_hi and hi[i] >= clip_hi) or (has_lo and lo[i] <= clip_lo)
+        if has_lo and hi[i] <= clip_lo:
+            A = B = th = vu = math.nan
+            d = 0
+            clip = False
+        phase[j] = th
+        offset[j] = A
+        amplitude[j] = B
+        var_unit[j] = vu
+        dof_px[j] = d
+        saturated[j] = False
+        rss[j] = math.nan
+        refit[i] = clip
+        if clip:
+            nref += 1
+    return nref
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def chain_differences(c0, v0, C, Vv, periods):
+    """Pass 1: greedy rounding with the predicted variances, level by level.
+
+    ``c0, v0`` (P,) reference and its variance; ``C, Vv`` (L, P) the finer levels'
+    wrapped coordinates and variances, coarsest first; ``periods`` (L,). Returns ``D``
+    (L, P): each coarser level's coordinate minus the finest's (level 0 is the reference),
+    and the finest's coordinate (P,).
+    """
+    L, P = C.shape
+    D = np.empty((L, P))
+    fin = np.empty(P)
+    for ch in range(_chunks(P)):
+        a = np.empty(L + 1)
+        for i in range(ch * _CHUNK, min(P, (ch + 1) * _CHUNK)):
+            x = c0[i]
+            V = np.float64(v0[i])
+            a[0] = x
+            for k in range(L):
+                p = periods[k]
+                r = _wrap_to(C[k, i] - x, p)
+                a[k + 1] = x + r
+                s = V + Vv[k, i]
+                g = V / s
+                x = x + r * g
+                V = V * (1.0 - g)
+            f = a[L]
+            for j in range(L):
+                D[j, i] = a[j] - f
+            fin[i] = f
+    return D, fin
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def tile_median_sigma(d, sel, H, W, t, s, min_count, g_med, g_sig):
+    """Per-tile median and 1.4826 MAD of ``d`` over ``sel`` on a stride-``s`` subsample.
+
+    ``d`` (P,) float64, ``sel`` (P,) bool, row-major (H, W); tiles of ``t x t`` px, the
+    last ones ragged. A tile with fewer than ``min_count`` samples takes the field's
+    ``g_med, g_sig``.
+    """
+    nty = -(-H // t)
+    ntx = -(-W // t)
+    med = np.empty((nty, ntx))
+    sig = np.empty((nty, ntx))
+    nb = ((t + s - 1) // s) ** 2
+    for ty in range(nty):
+        buf = np.empty(nb)
+        dev = np.empty(nb)
+        for tx in range(ntx):
+            n = 0
+            for r in range(ty * t, min(H, (ty + 1) * t), s):
+                base = r * W
+                for c in range(tx * t, min(W, (tx + 1) * t), s):
+                    i = base + c
+                    if sel[i]:
+                        v = d[i]
+                        if v == v and abs(v) != math.inf:
+                            buf[n] = v
+                            n += 1
+            if n < min_count or n == 0:
+                med[ty, tx] = g_med
+                sig[ty, tx] = g_sig
+                continue
+            b = np.sort(buf[:n])
+            m = 0.5 * (b[(n - 1) // 2] + b[n // 2])
+            for k in range(n):
+                dev[k] = abs(b[k] - m)
+            e = np.sort(dev[:n])
+            med[ty, tx] = m
+            sig[ty, tx] = 1.4826 * (0.5 * (e[(n - 1) // 2] + e[n // 2]))
+    return med, sig
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def tile_mean(a, b, ok, H, W, t, min_count):
+    """Per-tile mean of the float32 sum ``a + b`` where ``ok`` and the sum is finite and
+    below 1e29 (the field's mean where a tile has too few); returns (tiles, field mean)."""
+    nty = -(-H // t)
+    ntx = -(-W // t)
+    sa = np.zeros((nty, ntx))
+    sn = np.zeros((nty, ntx))
+    for ty in range(nty):
+        for r in range(ty * t, min(H, (ty + 1) * t)):
+            base = r * W
+            for c in range(W):
+                i = base + c
+                if ok[i]:
+                    v = np.float64(a[i] + b[i])
+                    if abs(v) < 1e29:
+                        tx = c // t
+                        sa[ty, tx] += v
+                        sn[ty, tx] += 1.0
+    cnt = sn.sum()
+    out = np.empty((nty, ntx))
+    if cnt == 0:
+        out[:] = math.nan
+        return out, math.nan
+    g = sa.sum() / cnt
+    for ty in range(nty):
+        for tx in range(ntx):
+            out[ty, tx] = sa[ty, tx] / sn[ty, tx] if sn[ty, tx] >= min_count else g
+    return out, g
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def upsample(m, H, W, t):
+    """Bilinear interpolation of a tile map (nty, ntx) to (H * W,), tile centres as nodes."""
+    nty, ntx = m.shape
+    out = np.empty(H * W)
+    c0 = np.empty(W, np.int64)
+    c1 = np.empty(W, np.int64)
+    fc = np.empty(W)
+    for c in range(W):
+        cc = (c + 0.5) / t - 0.5
+        i0 = min(max(int(math.floor(cc)), 0), ntx - 1)
+        i1 = min(i0 + 1, ntx - 1)
+        f = min(max(cc - i0, 0.0), 1.0)
+        c0[c], c1[c], fc[c] = i0, i1, (0.0 if i1 == i0 else f)
+    for r in range(H):
+        rr = (r + 0.5) / t - 0.5
+        r0 = min(max(int(math.floor(rr)), 0), nty - 1)
+        r1 = min(r0 + 1, nty - 1)
+        fr = min(max(rr - r0, 0.0), 1.0)
+        if r1 == r0:
+            fr = 0.0
+        base = r * W
+        for c in range(W):
+            a = m[r0, c0[c]] * (1 - fr) + m[r1, c0[c]] * fr
+            b = m[r0, c1[c]] * (1 - fr) + m[r1, c1[c]] * fr
+            out[base + c] = a * (1 - fc[c]) + b * fc[c]
+    return out
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def ml_orders(c0, v0, C, Vv, periods, bias, extra, threshold):
+    """Pass 2: joint maximum-likelihood fringe orders of one axis.
+
+    Level 0 is the reference ``c0, v0``; ``C, Vv`` (L, P) the finer levels. ``bias`` and
+    ``extra`` (L, P) hold the measured offset to the finest level and the excess variance
+    of levels 0..L-1 (the finest has neither): they are taken out of the coordinate and
+    added to the variance before rounding, and the offset is put back into each level's
+    unwrapped coordinate.
+
+    Returns ``abs_raw`` (L + 1, P), each level's coordinate with its order, and ``x, V,
+    dchi2, dx`` (P,) as :func:`defectkit._unwrap.ml_orders` describes.
+    """
+    L, P = C.shape
+    K = L + 1
+    out = np.empty((K, P))
+    xo = np.empty(P)
+    Vo = np.empty(P)
+    do = np.empty(P)
+    dxo = np.empty(P)
+    for ch in range(_chunks(P)):
+        cc = np.empty(K)
+        vv = np.empty(K)
+        best = np.empty(K)
+        alt = np.empty(K)
+        costs = np.empty(L)
+        margins = np.empty(L)
+        for i in range(ch * _CHUNK, min(P, (ch + 1) * _CHUNK)):
+            cc[0] = c0[i] - bias[0, i]
+            vv[0] = np.float64(v0[i]) + extra[0, i]
+            for k in range(1, K):
+                if k < L:
+                    cc[k] = C[k - 1, i] - bias[k, i]
+                    vv[k] = np.float64(Vv[k - 1, i]) + extra[k, i]
+                else:
+                    cc[k] = C[k - 1, i]
+                    vv[k] = np.float64(Vv[k - 1, i])
+            # greedy chain with each level's margin to its neighbouring order
+            best[0] = cc[0]
+            x = cc[0]
+            V = vv[0]
+            cost = 0.0
+            for k in range(1, K):
+                p = periods[k - 1]
+                r = _wrap_to(cc[k] - x, p)
+                best[k] = x + r
+                s = V + vv[k]
+                ck = r * r / s
+                costs[k - 1] = ck
+                margins[k - 1] = p * (p - 2.0 * abs(r)) / s
+                cost = cost + ck
+                g = V / s
+                x = x + r * g
+                V = V * (1.0 - g)
+            rest = 0.0
+            bound = math.inf
+            arg = 0
+            for k in range(K - 2, -1, -1):
+                bk = margins[k] - rest
+                if bk < bound:
+                    bound = bk
+                    arg = k
+                rest = rest + costs[k]
+            dchi2 = bound
+            dx = periods[arg]
+            if not (bound >= threshold):
+                # every level's other neighbouring order, the finer levels re-rounded
+                px = cc[0]
+                pV = vv[0]
+                pcost = 0.0
+                second = math.inf
+                second_x = x
+                for k in range(1, K):
+                    p = periods[k - 1]
+                    r = _wrap_to(cc[k] - px, p)
+                    r_alt = r - (p if r >= 0 else -p)
+                    for j in range(K):
+                        alt[j] = best[j]
+                    alt[k] = px + r_alt
+                    s = pV + vv[k]
+                    g = pV / s
+                    ax = px + r_alt * g
+                    aV = pV * (1.0 - g)
+                    acost = pcost + r_alt * r_alt / s
+                    for kk in range(k + 1, K):
+                        q = periods[kk - 1]
+                        rr = _wrap_to(cc[kk] - ax, q)
+                        alt[kk] = ax + rr
+                        ss = aV + vv[kk]
+                        acost = acost + rr * rr / ss
+                        gg = aV / ss
+                        ax = ax + rr * gg
+                        aV = aV * (1.0 - gg)
+                    better = acost < cost
+                    material = abs(ax - x) > math.sqrt(_nanmax2(V, aV))
+                    cand_cost = cost if better else acost
+                    cand_x = x if better else ax
+                    if material and cand_cost < second:
+                        second = cand_cost
+                        second_x = cand_x
+                    if better:
+                        for j in range(K):
+                            best[j] = alt[j]
+                        x = ax
+                        V = aV
+                        cost = acost
+                    rb = best[k] - px
+                    pcost = pcost + rb * rb / s
+                    px = px + rb * g
+                    pV = pV * (1.0 - g)
+                dchi2 = second - cost
+                dx = abs(second_x - x)
+            for k in range(K):
+                out[k, i] = best[k] + bias[k, i] if k < L else best[k]
+            xo[i] = x
+            Vo[i] = V
+            do[i] = dchi2
+            dxo[i] = dx
+    return out, xo, Vo, do, dxo
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def variances_and_anchor(Vpred, extra, abs_raw, okf):
+    """Fusion's variances per level (non-finite -> _BIG, plus the excess of the coarser
+    ones), their minimum and the anchor's coordinate (the most precise level, the finest
+    where tied). Returns ``vp`` (K, P), ``v_min`` (P,), ``x_anchor`` (P,) and, per level,
+    the largest ``v_min / vp`` over ``okf`` and whether the finest is the anchor on all of
+    ``okf``."""
+    K, P = Vpred.shape
+    f = K - 1
+    vp = np.empty((K, P))
+    vmin = np.empty(P)
+    xa = np.empty(P)
+    nch = _chunks(P)
+    rmax_c = np.zeros((nch, K))
+    fin_c = np.ones(nch, np.bool_)
+    for ch in range(nch):
+        for i in range(ch * _CHUNK, min(P, (ch + 1) * _CHUNK)):
+            m = math.inf
+            for k in range(K):
+                v = np.float64(Vpred[k, i])
+                if not (abs(v) < math.inf):
+                    v = _BIG
+                if k < f:
+                    v = v + extra[k, i]
+                vp[k, i] = v
+                if v < m:
+                    m = v
+            vmin[i] = m
+            x = abs_raw[f, i]
+            for j in range(f - 1, -1, -1):
+                if vp[j, i] <= m and vp[f, i] > m:
+                    x = abs_raw[j, i]
+            xa[i] = x
+            if okf[i]:
+                for k in range(K):
+                    r = m / vp[k, i]
+                    if r > rmax_c[ch, k]:
+                        rmax_c[ch, k] = r
+                if not (vp[f, i] <= m):
+                    fin_c[ch] = False
+    rmax = np.zeros(K)
+    for ch in range(nch):
+        for k in range(K):
+            rmax[k] = max(rmax[k], rmax_c[ch, k])
+    return vp, vmin, xa, rmax, fin_c.all()
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _row_sums(a, h):
+    """Sums of ``a`` (H, W) over ``2 h + 1`` pixels along each row, zero outside."""
+    H, W = a.shape
+    out = np.empty((H, W))
+    for r in range(H):
+        s = 0.0
+        for c in range(min(h, W)):
+            s += a[r, c]
+        for c in range(W):
+            if c + h < W:
+                s += a[r, c + h]
+            if c - h - 1 >= 0:
+                s -= a[r, c - h - 1]
+            out[r, c] = s
+    return out
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _column_sums(a, h):
+    """Sums of ``a`` (H, W) over ``2 h + 1`` pixels down each column, zero outside (row-major passes)."""
+    H, W = a.shape
+    out = np.empty((H, W))
+    acc = np.zeros(W)
+    for r in range(min(h, H)):
+        for c in range(W):
+            acc[c] += a[r, c]
+    for r in range(H):
+        if r + h < H:
+            for c in range(W):
+                acc[c] += a[r + h, c]
+        if r - h - 1 >= 0:
+            for c in range(W):
+                acc[c] -= a[r - h - 1, c]
+        for c in range(W):
+            out[r, c] = acc[c]
+    return out
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def local_offset_power(abs_j, xa, vp_j, vmin, okf, H, W, all_valid):
+    """Squared local offset of a level to the anchor, less twice its standard error.
+
+    The mean of ``abs_j - xa`` over the ``okf`` pixels of a 5 x 5 box and of 1 x 15 and
+    15 x 1 lines around each pixel, squared, less 4 x its predicted variance; the largest
+    of the three, and 0 where no window holds 3 pixels. ``all_valid``: every pixel is in
+    ``okf`` (the counts are then the windows' overlap with the field). Returns (P,).
+    """
+    d = np.zeros((H, W))
+    m = np.zeros((H, W))
+    for r in range(H):
+        for c in range(W):
+            i = r * W + c
+            if okf[i]:
+                d[r, c] = abs_j[i] - xa[i]
+                m[r, c] = 1.0
+    box = _column_sums(_row_sums(d, 2), 2)
+    line_h = _row_sums(d, 7)
+    line_v = _column_sums(d, 7)
+    if not all_valid:
+        n_box = _column_sums(_row_sums(m, 2), 2)
+        n_h = _row_sums(m, 7)
+        n_v = _column_sums(m, 7)
+    b2 = np.zeros(H * W)
+    for r in range(H):
+        ry = min(r + 2, H - 1) - max(r - 2, 0) + 1
+        ry7 = min(r + 7, H - 1) - max(r - 7, 0) + 1
+        for c in range(W):
+            i = r * W + c
+            pv = 4.0 * (vp_j[i] + vmin[i])
+            if all_valid:
+                cx = min(c + 2, W - 1) - max(c - 2, 0) + 1
+                cx7 = min(c + 7, W - 1) - max(c - 7, 0) + 1
+                nb, nh, nv = np.float64(ry * cx), np.float64(cx7), np.float64(ry7)
+            else:
+                nb, nh, nv = n_box[r, c], n_h[r, c], n_v[r, c]
+            best = 0.0
+            if nb >= 3:
+                loc = box[r, c] / nb
+                best = max(best, loc * loc - pv / nb)
+            if nh >= 3:
+                loc = line_h[r, c] / nh
+                best = max(best, loc * loc - pv / nh)
+            if nv >= 3:
+                loc = line_v[r, c] / nv
+                best = max(best, loc * loc - pv / nv)
+            b2[i] = best
+    return b2
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def fuse(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz):
+    """Empirical-weight fusion around each pixel's anchor; see :mod:`defectkit._unwrap`.
+
+    ``abs_raw, vp`` (K, P); ``bias`` (K - 1, P) (the finest has none); ``b_loc2`` (K, P)
+    local offset powers, used for the levels where ``has_loc``. Returns the fused
+    coordinate, the sum of weights (P,) and each level's weight (K, P) float32.
+    """
+    K, P = abs_raw.shape
+    f = K - 1
+    xf = np.empty(P)
+    den = np.empty(P)
+    shares = np.empty((K, P), np.float32)
+    for ch in range(_chunks(P)):
+        for i in range(ch * _CHUNK, min(P, (ch + 1) * _CHUNK)):
+            m = vmin[i]
+            anc = f
+            for j in range(f - 1, -1, -1):
+                if vp[j, i] <= m and vp[f, i] > m:
+                    anc = j
+            xa = abs_raw[anc, i]
+            ba = bias[anc, i] if anc < f else 0.0
+            num = 0.0
+            dn = 0.0
+            for j in range(K):
+                vb = vp[j, i]
+                bj = bias[j, i] if j < f else 0.0
+                dev = abs_raw[j, i] - xa - (bj - ba)
+                is_a = anc == j
+                keep = is_a or (dev * dev <= zz * (vb + m))
+                w = 0.0
+                if keep and vb < _BIG:
+                    vj = vb + b_loc2[j, i] if (has_loc[j] and not is_a) else vb
+                    w = 1.0 / vj
+                if w > 0:
+                    num += abs_raw[j, i] * w
+                dn += w
+                shares[j, i] = w
+            xf[i] = num / dn
+            den[i] = dn
+    return xf, den, shares

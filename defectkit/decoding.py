@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import defaultdict
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from scipy.ndimage import uniform_filter
@@ -502,87 +503,47 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
     offsets = []
     absolute = np.ones(2, dtype=bool)
     axes_info = {}
-    gray_frames = None
+    # Per axis: its periods' coordinates and variances, and its own low-modulation flags,
+    # first; the two axes are then unwrapped side by side (the kernels and numpy release
+    # the GIL), each judging its statistics on the pixels flagged so far or by its own
+    # checks, and their flags are applied in axis order as before.
+    prepared = {}
     for axis, plan in plans.items():
         j = {"x": 0, "y": 1}[axis]
-        S = screen_size[axis]
         kind, desc = routes[axis]
-        ainfo = {"periods": [p for p, _, _ in plan.phases], "route": desc, "absolute": kind != "spatial"}
-        axes_info[axis] = ainfo
+        axes_info[axis] = {"periods": [p for p, _, _ in plan.phases], "route": desc, "absolute": kind != "spatial"}
+        flags = []
         if kind == "ambiguous":
-            flag(np.ones(P, dtype=bool), AMBIGUOUS)
-        # Per period: wrapped coordinate, predicted variance (px^2), with the amplitude's
-        # noise bias taken out of B^2 so that low modulation is not over-trusted.
-        per = []
-        for p, idx, sh in plan.phases:
-            f = fits[(axis, p)]
-            minv = _projector(sh)[1]
-            # Variances in float32 (weights and tests only; coordinates stay float64).
-            B2 = np.square(f.amplitude, dtype=np.float32)
-            noise2 = s2_32 * np.float32(minv[1, 1] + minv[2, 2])
-            B2u = B2 - noise2
-            # The 3 x 3 mean matters only at low modulation, where one pixel's B^2 is noisy.
-            low = B2u < 100.0 * noise2
-            B2e = _local_power(B2u, (H, W)) if np.count_nonzero(low) > 0.001 * P else B2u
-            v = f.var_unit * s2_32 * np.float32((p / _TWO_PI) ** 2) * (B2 / B2e)
-            # A period whose amplitude is not detected at 3 sigma (B^2 against its chi-square
-            # with two degrees of freedom under no fringe) has a uniform phase: it carries no
-            # information (an all but infinite variance); it does not gate the pixel.
-            v = np.where(B2e >= 3.5 * noise2, v, np.float32(_UNINFORMATIVE))
-            per.append((p, f.phase * (p / _TWO_PI), v))
+            flags.append((np.ones(P, dtype=bool), AMBIGUOUS))
+        per = _period_levels(axis, plan, fits, s2_32, (H, W))
         if plan.phases:
             finest = fits[(axis, plan.phases[-1][0])]
             modulation[:, j] = finest.amplitude / (finest.offset - black)
             offsets.append(finest.offset - black)
             inv = sum(1.0 / v for _, _, v in per)
-            v_fused = 1.0 / inv
-            p_f = plan.phases[-1][0]
-            q_eff = p_f / (_TWO_PI * np.sqrt(v_fused))
-            flag(~(q_eff >= opts.min_snr), LOW_MODULATION)
-        use = reason == 0
-        if kind in ("gray", "ambiguous") and plan.gray is not None:
-            if gray_frames is None:
-                gray_frames = flat
-            code = _gray_decode(plan.gray, gray_frames, uniform, sigma)
-            if per:
-                p0, cw, v0 = per[0]
-                c0, _, bad = _gray_to_phase(code, cw, np.sqrt(v0), p0, opts.z_order)
-                flag(bad, ORDER)
-                x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
-                                                   tile=opts.tile, fuse=opts.fuse)
-                flag(weak_bits(code, x, opts.z_order, phase_resolves=True, shape=(H, W)), ORDER)
-            else:
-                x, s = _gray_reference(code)
-                unc = weak_bits(code, x, opts.z_order, phase_resolves=False)
-                uinfo = {}
-            flag(unc, ORDER)
-        elif kind == "spatial":
-            p0, cw, v0 = per[0]
-            ph, label, unreliable = unwrap_spatial(cw * (_TWO_PI / p0), use, (H, W))
-            c_rel = ph * (p0 / _TWO_PI)
-            ref = _reference_index(capture, opts, axis, W, H)
-            predicted = _prior_screen(capture, axis)
-            off, sources = region_offsets(c_rel, label, p0, ref=ref, predicted=predicted)
-            flag(unreliable | (use & (label == 0)), SPATIAL)
-            c0 = c_rel + off
-            x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=reason == 0, z_order=opts.z_order,
-                                               tile=opts.tile, fuse=opts.fuse)
-            flag(unc, ORDER)
-            absolute[j] = False
-            srcs = sorted(set(sources.values()))
-            ainfo.update(offset_source="+".join(srcs) if srcs else "none", regions=len(sources))
-        else:
-            p0, c0w, v0 = per[0]
-            lo = (S - 1) / 2.0 - p0 / 2.0
-            c0 = np.where(c0w >= lo + p0, c0w - p0, c0w)
-            x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
-                                               tile=opts.tile, fuse=opts.fuse)
-            flag(unc, ORDER)
-        if uinfo:
-            ainfo["periods_compared"] = uinfo
-        flag(~np.isfinite(x) | ~np.isfinite(s), LOW_MODULATION)
-        if absolute[j]:
-            flag(~((x >= -0.5) & (x <= S - 0.5)), OFF_SCREEN)
+            q_eff = plan.phases[-1][0] / (_TWO_PI * np.sqrt(1.0 / inv))
+            flags.append((~(q_eff >= opts.min_snr), LOW_MODULATION))
+        prepared[axis] = (kind, per, flags)
+    base = reason == 0
+    work = {}
+    for axis, (kind, per, flags) in prepared.items():
+        use = base.copy()
+        for mask, _ in flags:
+            use &= ~mask
+        work[axis] = dict(axis=axis, plan=plans[axis], kind=kind, per=per, use=use, flat=flat, uniform=uniform,
+                          sigma=sigma, capture=capture, opts=opts, shape=(H, W), size=screen_size[axis])
+    if len(work) == 2 and P >= (1 << 16):
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            done = dict(zip(work, pool.map(lambda w: _decode_axis(**w), work.values())))
+    else:
+        done = {axis: _decode_axis(**w) for axis, w in work.items()}
+    for axis, (kind, per, flags) in prepared.items():
+        j = {"x": 0, "y": 1}[axis]
+        x, s, axis_flags, extra_info = done[axis]
+        for mask, code in flags + axis_flags:
+            flag(mask, code)
+        axes_info[axis].update(extra_info)
+        absolute[j] = kind != "spatial"
         screen_xy[:, j] = x
         sigma_xy[:, j] = s
 
@@ -618,6 +579,93 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         info=info,
         absolute=absolute,
     )
+
+
+def _period_levels(axis, plan, fits, s2_32, shape):
+    """Per period of an axis: (period, wrapped coordinate (P,) px, predicted variance (P,) px^2).
+
+    The amplitude's noise bias is taken out of B^2 so that low modulation is not
+    over-trusted; variances in float32 (weights and tests only; coordinates stay float64).
+    """
+    H, W = shape
+    P = H * W
+    per = []
+    for p, idx, sh in plan.phases:
+        f = fits[(axis, p)]
+        minv = _projector(sh)[1]
+        B2 = np.square(f.amplitude, dtype=np.float32)
+        noise2 = s2_32 * np.float32(minv[1, 1] + minv[2, 2])
+        B2u = B2 - noise2
+        # The 3 x 3 mean matters only at low modulation, where one pixel's B^2 is noisy.
+        low = B2u < 100.0 * noise2
+        B2e = _local_power(B2u, (H, W)) if np.count_nonzero(low) > 0.001 * P else B2u
+        v = f.var_unit * s2_32 * np.float32((p / _TWO_PI) ** 2) * (B2 / B2e)
+        # A period whose amplitude is not detected at 3 sigma (B^2 against its chi-square
+        # with two degrees of freedom under no fringe) has a uniform phase: it carries no
+        # information (an all but infinite variance); it does not gate the pixel.
+        v[~(B2e >= 3.5 * noise2)] = np.float32(_UNINFORMATIVE)
+        per.append((p, f.phase * (p / _TWO_PI), v))
+    return per
+
+
+def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, opts, shape, size):
+    """Unwrap and fuse one axis. Returns (coordinate (P,), sigma (P,), [(mask, reason code)]
+    in the order they apply, info). ``use``: the pixels not flagged before this axis."""
+    H, W = shape
+    P = H * W
+    S = size
+    flags = []
+    info = {}
+
+    def flag(mask, code):
+        flags.append((mask, code))
+
+    x = np.full(P, np.nan)
+    s = np.full(P, np.nan)
+    uinfo = {}
+    if kind in ("gray", "ambiguous") and plan.gray is not None:
+        code = _gray_decode(plan.gray, flat, uniform, sigma)
+        if per:
+            p0, cw, v0 = per[0]
+            c0, _, bad = _gray_to_phase(code, cw, np.sqrt(v0), p0, opts.z_order)
+            flag(bad, ORDER)
+            x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
+                                               tile=opts.tile, fuse=opts.fuse)
+            flag(weak_bits(code, x, opts.z_order, phase_resolves=True, shape=(H, W)), ORDER)
+        else:
+            x, s = _gray_reference(code)
+            unc = weak_bits(code, x, opts.z_order, phase_resolves=False)
+        flag(unc, ORDER)
+    elif kind == "spatial":
+        p0, cw, v0 = per[0]
+        ph, label, unreliable = unwrap_spatial(cw * (_TWO_PI / p0), use, (H, W))
+        c_rel = ph * (p0 / _TWO_PI)
+        ref = _reference_index(capture, opts, axis, W, H)
+        predicted = _prior_screen(capture, axis)
+        off, sources = region_offsets(c_rel, label, p0, ref=ref, predicted=predicted)
+        flag(unreliable | (use & (label == 0)), SPATIAL)
+        c0 = c_rel + off
+        use = use.copy()
+        for mask, _ in flags:
+            use &= ~mask
+        x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
+                                           tile=opts.tile, fuse=opts.fuse)
+        flag(unc, ORDER)
+        srcs = sorted(set(sources.values()))
+        info.update(offset_source="+".join(srcs) if srcs else "none", regions=len(sources))
+    elif per:
+        p0, c0w, v0 = per[0]
+        lo = (S - 1) / 2.0 - p0 / 2.0
+        c0 = np.where(c0w >= lo + p0, c0w - p0, c0w)
+        x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
+                                           tile=opts.tile, fuse=opts.fuse)
+        flag(unc, ORDER)
+    if uinfo:
+        info["periods_compared"] = uinfo
+    flag(~np.isfinite(x) | ~np.isfinite(s), LOW_MODULATION)
+    if kind != "spatial":
+        flag(~((x >= -0.5) & (x <= S - 0.5)), OFF_SCREEN)
+    return x, s, flags, info
 
 
 def _fit_field(flat, plans, fit_kwargs, precision):

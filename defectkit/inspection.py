@@ -268,6 +268,9 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     tile_score = np.nan_to_num(score, nan=-np.inf)
     regions = measure.defect_regions(threshold, tf, tile_score, cls, fm, nf, area)
     regions += measure.scatter_regions(part & judged, nf, area)
+    # One physical defect, one record: regions whose measured extents touch are joined,
+    # and each is measured from its height profile (measure.measure_regions).
+    regions = measure.measure_regions(regions, nf, area)
     curv_key = next((k for k in fm.raw if k.startswith("curv_s")), None)
     curv = fm.raw.get(curv_key)
     in_zone = [zlab == zi for zi in range(len(zlist))]       # once: defects and zones both use them
@@ -275,7 +278,8 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     for i, r in enumerate(regions, start=1):
         cu, cv = r["centroid_px"]
         zi = int(zlab[min(int(round(cv)), zlab.shape[0] - 1), min(int(round(cu)), zlab.shape[1] - 1)])
-        depth = measure.local_depth_um(nf, r["region"], r["class"])
+        prof = r["profile"]
+        depth = None if prof is None else prof["depth_um"]
         contrast = measure.curvature_contrast(curv, r["region"], in_zone[zi] & nf.valid & ~r["region"])
         defects.append({"id": i, "class": r["class"], "score": r["score"],
                         "centroid_px": [round(cu, 2), round(cv, 2)],
@@ -284,6 +288,7 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
                         "area_mm2": None if r["area_mm2"] is None else round(r["area_mm2"], 4),
                         "depth_um": None if depth is None else round(depth, 3),
                         "curvature_contrast": None if contrast is None else round(contrast, 2),
+                        **_extent_fields(r),
                         "zone": zlist[zi].name, "_zone_index": zi})
     clock.lap("measure")
 
@@ -324,6 +329,14 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
         if rejected else (f"{len(defects)} defect(s), all tolerated by their zones" if defects else "no defect found")
     return Verdict(verdict, reason, top, threshold, defects, zones_out, clock.total(), run["model"], prov,
                    run["path"], smap, extras, None, judged_fraction)
+
+
+def _extent_fields(r) -> dict:
+    """``length_mm`` and ``width_mm`` of a scratch: its measured extent along and across
+    (measure.measure_regions), mm."""
+    if r["class"] != "scratch" or r.get("length_mm") is None:
+        return {}
+    return {"length_mm": round(r["length_mm"], 3), "width_mm": round(r["width_mm"], 3)}
 
 
 def _error(reason, category, clock, run, smap=None, judged_fraction=None) -> Verdict:

@@ -1,11 +1,26 @@
 """Measuring defect regions: where, how large and how deep (the verdict's defect fields).
 
 Tiles whose score exceeds the model's threshold are joined into connected regions and
-refined to pixels by the curvature map; each region gets its centroid (px and part-frame
-mm), box, area (mm², from every pixel's true footprint on the part), depth from a local
-reconstruction (seed eq. 7 on a window around it) and its curvature contrast against the
-zone's good texture. Undecodable pockets inside the part (light scattered by a scratch or
-pore) are regions too: evidence, not gaps.
+refined to pixels by the curvature map (:func:`defect_regions`); undecodable pockets inside
+the part (light scattered by a scratch or pore) are regions too (:func:`scatter_regions`):
+evidence, not gaps. Those regions only say where to look. What is reported is measured
+from each defect's height profile (:func:`defect_profile`, :func:`measure_regions`): a
+local reconstruction (seed eq. 7) in a window sized to the defect in mm, less a quadratic
+nominal surface fitted on a ring outside it, gives
+
+- ``depth_um``: the profile's extreme, µm (positive below the nominal surface);
+- ``area_mm2``: the footprint on the part (mm², each pixel's true footprint) of the
+  defect's extent, the connected pixels where its height exceeds
+  :data:`PROFILE_FRACTION` (10 %) of its peak: the area a customer reads off a height
+  map, independent of the depth and of the classifier's threshold (for a Gaussian dent of
+  sigma s, ``2 pi s^2 ln 10``);
+- ``length_mm``, ``width_mm``: the extent along and across its principal axis (mm);
+- ``centroid_px``, ``centroid_mm``: the extent's centre, weighted by ``|height|``.
+
+Regions whose extents come within :data:`MERGE_GAP_MM` of each other are one physical
+defect and one record. Where no profile stands out of the texture (a black pocket on a
+flat part, a groove narrower than a pixel) the region's own pixels and footprint stand.
+The curvature contrast compares the region with the zone's good texture.
 """
 
 from __future__ import annotations
@@ -17,8 +32,9 @@ from ._grid import grid_jacobian, pixel_area_mm2
 from ._integrate import integrate
 from .geometry import footprint_gradients
 
-__all__ = ["pixel_area_map", "defect_regions", "scatter_regions", "local_depth_um", "curvature_contrast",
-           "DARK_CLASSES", "MIN_SCATTER_PX"]
+__all__ = ["pixel_area_map", "defect_regions", "scatter_regions", "measure_regions", "defect_profile",
+           "local_depth_um", "curvature_contrast", "DARK_CLASSES", "MIN_SCATTER_PX", "PROFILE_FRACTION",
+           "MARGIN_MM", "MERGE_GAP_MM"]
 
 #: Classes whose depth is the deepest point (dents and what scatters like them).
 DARK_CLASSES = frozenset({"dent", "crater", "pore", "scratch", "scatter"})
@@ -125,50 +141,349 @@ def scatter_regions(part, normals, area_map, *, min_px: int = MIN_SCATTER_PX) ->
     return out
 
 
+#: A defect's extent is where its height departs from the nominal surface by more than
+#: this share of its peak (a customer's "10 % of peak" contour; the capture format's
+#: ``defect_mask`` uses the same rule, synth/defects.py).
+PROFILE_FRACTION = 0.1
+
+#: Least distance (mm) from a defect's extent to the ring where the nominal surface is
+#: fitted, and least width (mm) of that ring: a quadratic fitted too close to the defect
+#: takes up its flanks and makes it shallower (the 40-62 % of issue 15).
+MARGIN_MM = 1.0
+
+#: Regions closer than this (mm, edge to edge, between their measured extents) are one
+#: physical defect: a scratch cut into tiles and its undecodable pockets, say.
+MERGE_GAP_MM = 1.0
+
+#: A height profile counts as measured when its peak exceeds this many times the robust
+#: spread (µm) of the heights on the nominal ring: below it the "extent" is texture.
+MIN_PROFILE_SNR = 4.0
+
+#: The extent's height level is at least this many times the ring's robust spread.
+TEXTURE_LEVEL = 2.0
+
+#: A dark defect whose extent is at least this many times longer than wide (and 3 mm
+#: long) is a scratch, whatever the tiles' classes said about its pieces.
+SCRATCH_ASPECT = 5.0
+
+
+def _window(shape, mask, grow):
+    vv, uu = np.nonzero(mask)
+    H, W = shape
+    v0, v1 = max(0, vv.min() - grow), min(H, vv.max() + grow + 1)
+    u0, u1 = max(0, uu.min() - grow), min(W, uu.max() + grow + 1)
+    return (slice(v0, v1), slice(u0, u1))
+
+
+def _half_width_px(mask) -> float:
+    """Half the narrow extent of a mask, px: ``2 sqrt`` of its least principal variance
+    (a disc's radius, about half a strip's width)."""
+    vv, uu = np.nonzero(mask)
+    if vv.size < 3:
+        return 0.5
+    c = np.cov(np.stack([uu, vv]).astype(np.float64))
+    return max(0.5, 2.0 * float(np.sqrt(max(np.linalg.eigvalsh(c)[0], 0.0))))
+
+
+def _axes_mm(xy, w):
+    """Length and width (mm) of a set of part-frame points: their extent along and across
+    the principal axis (plus one pixel pitch, the points being pixel centres)."""
+    c = np.average(xy, axis=0, weights=w)
+    d = xy - c
+    cov = (d * w[:, None]).T @ d / np.sum(w)
+    _, evecs = np.linalg.eigh(cov)
+    a, b = d @ evecs[:, 1], d @ evecs[:, 0]
+    return float(np.ptp(a)), float(np.ptp(b))
+
+
+def defect_profile(normals, region, cls: str = "", area_map=None, *, fraction: float = PROFILE_FRACTION,
+                   margin_mm: float = MARGIN_MM, margin_px: int = 6, max_iter: int = 6) -> dict | None:
+    """A defect's height profile from a local reconstruction: its depth, extent and area.
+
+    The slopes in a window around the defect are integrated with their true footprint
+    (seed eq. 7); a quadratic fitted on a ring around the defect, outside it, is the
+    nominal surface, and the difference is the defect's height profile ``d``. The defect's
+    extent is the connected set of pixels around its extreme where ``|d|`` exceeds
+    ``fraction`` of the peak, holes (undecodable pockets) included. The window is sized to
+    that extent, not to the region that seeded it: the ring lies at least half the
+    extent's half width (and ``margin_mm``) outside it, which for a Gaussian of sigma s
+    is beyond 3.2 s, where the dent is under 1 % of its depth, and the estimate is
+    repeated until the extent stops changing.
+
+    Parameters
+    ----------
+    normals : NormalField
+    region : (H, W) bool array
+        The pixels that seeded the defect (its curvature core, or an undecodable pocket).
+    cls : str
+        Its class; used only to choose the sign where pit and peak are equally strong.
+    area_map : (H, W) array, optional
+        :func:`pixel_area_map`, mm²; computed from the window's surface points when None.
+    fraction : float
+        The extent's height level, a share of the peak (0.1: the customer's 10 % contour).
+    margin_mm, margin_px : float, int
+        Least distance from the extent to the ring, and least ring width: mm on the part,
+        and px (whichever is more).
+    max_iter : int
+        Most re-sizings of the window.
+
+    Returns
+    -------
+    dict or None
+        None when fewer than 20 pixels could be integrated. Otherwise ``depth_um`` (µm,
+        positive below the nominal surface: dents, scratches; negative for bumps),
+        ``noise_um`` (robust spread of ``d`` on the ring, µm), ``measured`` (the peak is at
+        least :data:`MIN_PROFILE_SNR` times ``noise_um``: the extent is the defect's, not
+        the texture's), ``mask`` ((H, W) bool, the extent), ``area_mm2`` (the extent's
+        footprint on the part, mm², undecodable pixels given the median footprint around
+        them), ``length_mm`` and ``width_mm`` (the extent along and across its principal
+        axis, mm), ``centroid_px`` and ``centroid_mm`` (weighted by ``|d|``).
+    """
+    region = np.asarray(region, bool)
+    if not region.any():
+        return None
+    H, W = region.shape
+    extent = region
+    last = None
+    # mm -> px by the pixel pitch on the part around the seed.
+    box = _window(region.shape, region, max(margin_px, int(2 * _half_width_px(region))))
+    xy0 = normals.frame.to_part(normals.position[box])[..., :2]
+    am = pixel_area_mm2(grid_jacobian(np.where(normals.valid[box][..., None], xy0, np.nan)))
+    pitch = float(np.sqrt(np.nanmedian(am))) if np.isfinite(am).any() else 1.0
+    m = max(margin_px / 2.0, margin_mm / pitch)
+    for it in range(max_iter):
+        r = _half_width_px(extent)
+        gap = max(m, 0.6 * r)                     # extent -> ring
+        ring_w = max(2.0 * m, 1.0 * r)            # the ring's own width
+        win = _window(region.shape, extent | region, int(np.ceil(gap + ring_w)) + 1)
+        valid = normals.valid[win]
+        xy = normals.frame.to_part(normals.position[win])[..., :2]
+        gu, gv = footprint_gradients(normals.slopes[win], xy, valid)
+        ok = valid & np.isfinite(gu) & np.isfinite(gv)
+        if ok.sum() < 20:
+            return None
+        # A window with every pixel valid is a full rectangle: the DCT solves its discrete
+        # Poisson problem exactly and directly; with holes (a scratch's undecodable
+        # pockets) the same least squares by CG, the DCT its preconditioner, at a fraction
+        # of the sparse solver's time on the windows a long scratch needs.
+        h = integrate(gu, gv, ok, method="dct")
+        seen = (extent | region)[win]
+        dist = ndimage.distance_transform_edt(~seen)
+        ring = ok & (dist > gap)
+        if ring.sum() < 12:
+            ring = ok & (dist > 2)
+        if ring.sum() < 6:
+            return None
+        X, Y = xy[..., 0], xy[..., 1]
+        xc, yc = np.nanmean(X[ring]), np.nanmean(Y[ring])
+        Xc, Yc = np.nan_to_num(X - xc), np.nan_to_num(Y - yc)
+        A = np.stack([np.ones_like(Xc), Xc, Yc, Xc * Xc, Xc * Yc, Yc * Yc], -1)
+        coef, *_ = np.linalg.lstsq(A[ring], h[ring], rcond=None)
+        d = np.where(ok, h - A @ coef, np.nan)
+        res = d[ring]
+        noise = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+        # The extreme: first near the seed, then inside the current extent.
+        look = ok & (ndimage.binary_dilation(region[win], iterations=2) if it == 0 else extent[win])
+        if not look.any():
+            look = ok & (dist <= 2)
+        if not look.any():
+            return None
+        lo, hi = float(np.nanmin(d[look])), float(np.nanmax(d[look]))
+        if abs(lo) > abs(hi) or (abs(lo) == abs(hi) and cls in DARK_CLASSES):
+            sign, peak = -1.0, lo
+        else:
+            sign, peak = 1.0, hi
+        where = np.flatnonzero((d == peak).ravel() & look.ravel())[0]
+        pv, pu = np.unravel_index(where, d.shape)
+        # Where the fraction's contour sinks into the good texture, the extent is taken at
+        # the texture's level instead: below it the contour follows the texture, not the
+        # defect (a shallow scratch's runs off along the orange peel).
+        level = max(fraction * abs(peak), TEXTURE_LEVEL * noise)
+        above = ok & (sign * d > level)
+        # Pieces of the extent a pixel or two apart are one: a groove about a pixel wide
+        # is sampled into beads along its line.
+        lab, _ = ndimage.label(ndimage.binary_dilation(above, structure=np.ones((3, 3), bool)),
+                               structure=np.ones((3, 3), bool))
+        comp = ndimage.binary_fill_holes(above & (lab == lab[pv, pu]))
+        new = np.zeros(region.shape, bool)
+        new[win] = comp
+        result = (win, d, new, peak, noise, sign, xy, lo)
+        # The extent may run off the window only where the window is the field's edge.
+        cut = (comp[0].any() and win[0].start > 0) or (comp[-1].any() and win[0].stop < H) or \
+            (comp[:, 0].any() and win[1].start > 0) or (comp[:, -1].any() and win[1].stop < W)
+        stable = last is not None and abs(int(new.sum()) - int(last.sum())) <= 0.03 * max(int(last.sum()), 1)
+        last = extent = new
+        if (stable and not cut) or not abs(peak) > MIN_PROFILE_SNR * noise:
+            break                     # converged, or nothing but texture to follow
+    win, d, mask, peak, noise, sign, xy, lo = result
+    measured = bool(abs(peak) > MIN_PROFILE_SNR * noise)
+    if not measured and cls in DARK_CLASSES:
+        peak = lo                     # no profile: a dark class's depth, as its deepest point
+    # Footprints: undecodable pixels inside the extent take the window's median footprint.
+    if area_map is None:
+        fa = pixel_area_mm2(grid_jacobian(np.where(normals.valid[win][..., None], xy, np.nan)))
+    else:
+        fa = area_map[win]
+    fa = np.where(np.isfinite(fa), fa, np.nanmedian(fa) if np.isfinite(fa).any() else np.nan)
+    mw = mask[win]
+    area = float(np.sum(fa[mw]))
+    wgt = np.abs(np.nan_to_num(d))
+    vv, uu = np.nonzero(mw)
+    ww = wgt[vv, uu]
+    ww = ww if np.sum(ww) > 0 else np.ones(vv.size)
+    cpx = [float(np.sum((uu + win[1].start) * ww) / np.sum(ww)), float(np.sum((vv + win[0].start) * ww) / np.sum(ww))]
+    fin = np.isfinite(xy[vv, uu]).all(-1)
+    length = width = None
+    cmm = None
+    if fin.sum() >= 1:
+        pts, pw = xy[vv, uu][fin], ww[fin]
+        pw = pw if np.sum(pw) > 0 else np.ones(pw.size)
+        cmm = [float(np.sum(pts[:, k] * pw) / np.sum(pw)) for k in range(2)]
+        if fin.sum() >= 3:
+            length, width = _axes_mm(pts, np.ones(pts.shape[0]))
+            p = float(np.sqrt(np.nanmedian(fa)))
+            length, width = length + p, width + p
+            # The extent is a measured set of pixels: its area fixes the mean width better
+            # than the extent across of a strip one or two pixels wide.
+            width = min(width, area / length) if length > 0 else width
+    return {"depth_um": -peak * 1e3, "noise_um": noise * 1e3, "measured": measured,
+            "mask": mask, "area_mm2": area, "length_mm": length, "width_mm": width, "centroid_px": cpx,
+            "centroid_mm": cmm}
+
+
 def local_depth_um(normals, region, cls: str, *, margin_px: int = 6) -> float | None:
     """Defect depth (µm, positive for dents, negative for bumps) from a local reconstruction.
 
-    The slopes in a window around the region (its box grown by ``margin_px`` and by its own
-    size) are integrated with their true footprint; a quadratic fitted to the window's
-    border, outside the region, is the nominal surface; the extreme of the difference inside
-    the region is the depth.
+    :func:`defect_profile`'s ``depth_um``: the window and the ring where the nominal
+    quadratic is fitted are sized to the defect's measured extent (``margin_px`` and
+    :data:`MARGIN_MM` at least), not to the seed region, so a broad dent seen only by its
+    curvature core is not flattened by the fit.
     """
+    prof = defect_profile(normals, region, cls, margin_px=margin_px)
+    return None if prof is None else prof["depth_um"]
+
+
+def _grown_box(mask, grow, shape):
+    vv, uu = np.nonzero(mask)
+    return (max(0, vv.min() - grow), min(shape[0], vv.max() + grow + 1),
+            max(0, uu.min() - grow), min(shape[1], uu.max() + grow + 1))
+
+
+def _region_axes_mm(region, pitch):
+    """Length and width (mm) of a region from its pixel grid and the median pixel pitch."""
     vv, uu = np.nonzero(region)
-    if vv.size == 0:
-        return None
-    H, W = region.shape
-    grow = max(margin_px, int(0.75 * max(np.ptp(vv), np.ptp(uu))))
-    v0, v1 = max(0, vv.min() - grow), min(H, vv.max() + grow + 1)
-    u0, u1 = max(0, uu.min() - grow), min(W, uu.max() + grow + 1)
-    win = (slice(v0, v1), slice(u0, u1))
-    valid = normals.valid[win]
-    xy = normals.frame.to_part(normals.position[win])[..., :2]
-    gu, gv = footprint_gradients(normals.slopes[win], xy, valid)
-    ok = valid & np.isfinite(gu) & np.isfinite(gv)
-    if ok.sum() < 20:
-        return None
-    # A window with every pixel valid is a full rectangle: the DCT solves its discrete
-    # Poisson problem exactly and directly; holes need the sparse least squares.
-    h = integrate(gu, gv, ok, method="dct" if ok.all() else "lsq")
-    inside = ndimage.binary_dilation(region[win], iterations=2)
-    ring = ok & ~ndimage.binary_dilation(region[win], iterations=max(3, grow // 2))
-    if ring.sum() < 12:
-        ring = ok & ~inside
-    if ring.sum() < 6:
-        return None
-    X, Y = xy[..., 0], xy[..., 1]
-    A = np.stack([np.ones_like(X), X, Y, X * X, X * Y, Y * Y], -1)
-    coef, *_ = np.linalg.lstsq(A[ring], h[ring], rcond=None)
-    d = h - A @ coef
-    sel = ok & inside
-    if not sel.any():
-        return None
-    lo, hi = float(np.nanmin(d[sel])), float(np.nanmax(d[sel]))
-    if cls in DARK_CLASSES:
-        return -lo * 1e3
-    if cls in ("bump", "inclusion", "sag"):
-        return -hi * 1e3
-    return -lo * 1e3 if abs(lo) >= abs(hi) else -hi * 1e3
+    if vv.size < 3:
+        return None, None
+    L, Wd = _axes_mm(np.stack([uu, vv], -1).astype(np.float64) * pitch, np.ones(vv.size))
+    L, Wd = L + pitch, Wd + pitch
+    return L, min(Wd, vv.size * pitch ** 2 / L)
+
+
+def measure_regions(regions, normals, area_map, *, gap_mm: float = MERGE_GAP_MM) -> list[dict]:
+    """Measure each region's height profile and join the regions of one physical defect.
+
+    Two regions are one defect when their extents (:func:`defect_profile`'s ``mask``, or
+    the region itself where no profile could be measured) come within ``gap_mm`` of each
+    other: the tiles of one scratch, the undecodable pockets along it, a dent's core and
+    the ring of opposite curvature around it. A joined defect keeps the class and score of
+    its strongest scored member (``scatter`` only if all members are pockets) and is
+    measured again as a whole; a dark defect whose extent is :data:`SCRATCH_ASPECT` times
+    longer than wide (and 3 mm long) is a ``scratch``.
+
+    Parameters
+    ----------
+    regions : list of dict
+        :func:`defect_regions` and :func:`scatter_regions` records.
+    normals : NormalField
+    area_map : (H, W) array
+        :func:`pixel_area_map`, mm².
+    gap_mm : float
+        Largest gap (mm on the part) between the extents of regions of one defect.
+
+    Returns
+    -------
+    list of dict
+        The records, joined, each with ``profile`` (:func:`defect_profile`'s dict or None)
+        and, where the profile was measured, ``area_mm2``, ``centroid_px``, ``centroid_mm``,
+        ``bbox_px`` and ``area_px`` of the measured extent (the 10 % of peak contour)
+        instead of the thresholded region's; ``members`` (how many regions it joined).
+    """
+    if not regions:
+        return []
+    shape = regions[0]["region"].shape
+    pitch = float(np.sqrt(np.nanmedian(area_map))) if np.isfinite(area_map).any() else 1.0
+    grow = max(1, int(np.ceil(gap_mm / pitch)))
+    profs = [defect_profile(normals, r["region"], r["class"], area_map) for r in regions]
+
+    def extent(r, p):
+        return r["region"] | p["mask"] if p is not None and p["measured"] else r["region"]
+
+    ext = [extent(r, p) for r, p in zip(regions, profs)]
+    boxes = [_grown_box(e, grow, shape) for e in ext]
+    parent = list(range(len(regions)))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i in range(len(regions)):
+        for j in range(i + 1, len(regions)):
+            a, b = boxes[i], boxes[j]
+            if a[1] <= b[0] or b[1] <= a[0] or a[3] <= b[2] or b[3] <= a[2]:
+                continue
+            v0, v1, u0, u1 = min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3])
+            near = ndimage.distance_transform_edt(~ext[i][v0:v1, u0:u1]) <= grow
+            if (near & ext[j][v0:v1, u0:u1]).any():
+                parent[find(i)] = find(j)
+    groups = {}
+    for i in range(len(regions)):
+        groups.setdefault(find(i), []).append(i)
+    xy = normals.frame.to_part(normals.position)[..., :2]
+    out = []
+    for members in sorted(groups.values(), key=lambda g: g[0]):
+        if len(members) == 1:
+            rec, prof = dict(regions[members[0]]), profs[members[0]]
+        else:
+            scored = [i for i in members if regions[i]["class"] != "scatter"] or members
+            best = max(scored, key=lambda i: regions[i]["score"])
+            core = np.zeros(shape, bool)
+            for i in members:
+                core |= regions[i]["region"]
+            tiles = np.unique(np.concatenate([np.asarray(regions[i]["tiles"], dtype=np.int64) for i in members]))
+            rec = _region_record(core, core.astype(np.float64), area_map, normals, regions[best]["score"],
+                                 regions[best]["class"], tiles, xy=xy)
+            if regions[best]["class"] == "scatter":
+                # Pockets alone: their own footprint, as scatter_regions measures them.
+                rec["area_mm2"] = float(sum(regions[i]["area_mm2"] or 0.0 for i in members))
+            prof = defect_profile(normals, core, rec["class"], area_map)
+        rec["members"] = len(members)
+        rec["profile"] = prof
+        if prof is not None and prof["measured"]:
+            m = prof["mask"] | rec["region"]
+            vv, uu = np.nonzero(m)
+            rec.update(area_mm2=prof["area_mm2"], centroid_px=prof["centroid_px"],
+                       centroid_mm=prof["centroid_mm"] if prof["centroid_mm"] is not None else rec["centroid_mm"],
+                       bbox_px=[int(uu.min()), int(vv.min()), int(uu.max()) + 1, int(vv.max()) + 1],
+                       area_px=int(prof["mask"].sum()), region=m)
+        else:
+            # No height profile stands out of the texture (a groove narrower than a pixel
+            # averages out in the slopes; a black pocket has none): the extent is the
+            # region's own, undecodable pixels given the median footprint around them.
+            L, Wd = _region_axes_mm(rec["region"], pitch)
+            ok = np.isfinite(area_map[rec["region"]])
+            if len(members) > 1 and rec["region"].any():
+                rec["area_mm2"] = float(np.sum(area_map[rec["region"]][ok]) + (~ok).sum() * pitch ** 2)
+            rec["extent_mm"] = (L, Wd)
+        L, Wd = (prof["length_mm"], prof["width_mm"]) if prof is not None and prof["measured"] \
+            else rec.get("extent_mm", (None, None))
+        dark = prof is None or not prof["measured"] or prof["depth_um"] > 0
+        if dark and L is not None and Wd and L >= 3.0 and L >= SCRATCH_ASPECT * Wd:
+            rec["class"] = "scratch"
+        rec["length_mm"], rec["width_mm"] = L, Wd
+        out.append(rec)
+    return out
 
 
 def curvature_contrast(raw_curvature, region, good) -> float | None:

@@ -278,10 +278,18 @@ def defect_profile(normals, region, cls: str = "", area_map=None, *, fraction: f
         xc, yc = np.nanmean(X[ring]), np.nanmean(Y[ring])
         Xc, Yc = np.nan_to_num(X - xc), np.nan_to_num(Y - yc)
         A = np.stack([np.ones_like(Xc), Xc, Yc, Xc * Xc, Xc * Yc, Yc * Yc], -1)
-        coef, *_ = np.linalg.lstsq(A[ring], h[ring], rcond=None)
-        d = np.where(ok, h - A @ coef, np.nan)
-        res = d[ring]
-        noise = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+        # The nominal surface: a quadratic on the ring, refitted without the ring's
+        # outliers (a neighbouring defect, a pocket's rim) so that they do not tilt it.
+        fit = ring
+        for _ in range(3):
+            coef, *_ = np.linalg.lstsq(A[fit], h[fit], rcond=None)
+            d = np.where(ok, h - A @ coef, np.nan)
+            res = d[ring]
+            noise = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+            keep = ring & (np.abs(np.nan_to_num(d)) <= 3.0 * noise + 1e-12)
+            if keep.sum() < 12 or keep.sum() == fit.sum():
+                break
+            fit = keep
         # The extreme: first near the seed, then inside the current extent.
         look = ok & (ndimage.binary_dilation(region[win], iterations=2) if it == 0 else extent[win])
         if not look.any():
@@ -331,7 +339,10 @@ def defect_profile(normals, region, cls: str = "", area_map=None, *, fraction: f
     vv, uu = np.nonzero(mw)
     ww = wgt[vv, uu]
     ww = ww if np.sum(ww) > 0 else np.ones(vv.size)
-    cpx = [float(np.sum((uu + win[1].start) * ww) / np.sum(ww)), float(np.sum((vv + win[0].start) * ww) / np.sum(ww))]
+    cpx = None
+    if vv.size:                       # empty where the peak is below the texture's level
+        cpx = [float(np.sum((uu + win[1].start) * ww) / np.sum(ww)),
+               float(np.sum((vv + win[0].start) * ww) / np.sum(ww))]
     fin = np.isfinite(xy[vv, uu]).all(-1)
     length = width = None
     cmm = None
@@ -379,6 +390,69 @@ def _region_axes_mm(region, pitch):
     return L, min(Wd, vv.size * pitch ** 2 / L)
 
 
+def _extent_measures(mask, normals, area_map) -> dict:
+    """Area (mm²), length and width (mm) and centre (px, mm) of an extent's pixels."""
+    fa = np.where(np.isfinite(area_map), area_map, np.nanmedian(area_map))
+    vv, uu = np.nonzero(mask)
+    area = float(np.sum(fa[vv, uu]))
+    xy = normals.frame.to_part(normals.position[vv, uu])[..., :2]
+    fin = np.isfinite(xy).all(-1)
+    out = {"area_mm2": area, "centroid_px": [float(uu.mean()), float(vv.mean())], "centroid_mm": None,
+           "length_mm": None, "width_mm": None}
+    if fin.any():
+        out["centroid_mm"] = [float(np.mean(xy[fin, k])) for k in range(2)]
+    if fin.sum() >= 3:
+        L, Wd = _axes_mm(xy[fin], np.ones(int(fin.sum())))
+        p = float(np.sqrt(np.nanmedian(fa)))
+        out["length_mm"] = L + p
+        out["width_mm"] = min(Wd + p, area / (L + p))
+    return out
+
+
+def _near(mask, grow):
+    """Pixels within ``grow`` px of a mask (computed on its grown box only)."""
+    out = np.zeros(mask.shape, bool)
+    if not mask.any():
+        return out
+    v0, v1, u0, u1 = _grown_box(mask, grow, mask.shape)
+    out[v0:v1, u0:u1] = ndimage.distance_transform_edt(~mask[v0:v1, u0:u1]) <= grow
+    return out
+
+
+#: Most defects one region of tiles is split into.
+MAX_SPLIT = 8
+
+
+def _split_region(r, normals, area_map, grow):
+    """``(core, profile)`` for each defect in one region: the first from the whole core
+    (its strongest extreme), then from the largest piece of core left more than ``grow``
+    px from every extent found, while the piece's own profile is measured."""
+    core = r["region"]
+    prof = defect_profile(normals, core, r["class"], area_map)
+    if prof is None or not prof["measured"] or r["class"] == "scatter":
+        return [(core, prof)]
+    found = [prof]
+    left = core & ~_near(prof["mask"], grow)
+    while left.any() and len(found) < MAX_SPLIT:
+        lab, n = ndimage.label(left, structure=np.ones((3, 3), bool))
+        sizes = np.bincount(lab.ravel())[1:]
+        seed = lab == 1 + int(np.argmax(sizes))
+        if seed.sum() < MIN_SCATTER_PX:
+            break
+        left &= ~seed
+        q = defect_profile(normals, seed, r["class"], area_map)
+        if q is not None and q["measured"]:
+            found.append(q)
+            left &= ~_near(q["mask"], grow)
+    if len(found) == 1:
+        return [(core, prof)]
+    # Each core pixel goes with the extent it lies next to; the rest with the first.
+    near = [_near(q["mask"], grow) for q in found]
+    cores = [core & n for n in near]
+    cores[0] |= core & ~np.logical_or.reduce(near)
+    return [(c if c.any() else q["mask"], q) for c, q in zip(cores, found)]
+
+
 def measure_regions(regions, normals, area_map, *, gap_mm: float = MERGE_GAP_MM) -> list[dict]:
     """Measure each region's height profile and join the regions of one physical defect.
 
@@ -413,7 +487,15 @@ def measure_regions(regions, normals, area_map, *, gap_mm: float = MERGE_GAP_MM)
     shape = regions[0]["region"].shape
     pitch = float(np.sqrt(np.nanmedian(area_map))) if np.isfinite(area_map).any() else 1.0
     grow = max(1, int(np.ceil(gap_mm / pitch)))
-    profs = [defect_profile(normals, r["region"], r["class"], area_map) for r in regions]
+    # One region of tiles may hold several defects (tiles of two dents a few mm apart
+    # touch): what of its curvature core lies away from the first defect's extent seeds
+    # the next, kept where its own profile stands out of the texture.
+    parts = []
+    for r in regions:
+        for core, prof in _split_region(r, normals, area_map, grow):
+            parts.append((dict(r, region=core), prof))
+    regions = [r for r, _ in parts]
+    profs = [p for _, p in parts]
 
     def extent(r, p):
         return r["region"] | p["mask"] if p is not None and p["measured"] else r["region"]
@@ -457,7 +539,19 @@ def measure_regions(regions, normals, area_map, *, gap_mm: float = MERGE_GAP_MM)
             if regions[best]["class"] == "scatter":
                 # Pockets alone: their own footprint, as scatter_regions measures them.
                 rec["area_mm2"] = float(sum(regions[i]["area_mm2"] or 0.0 for i in members))
-            prof = defect_profile(normals, core, rec["class"], area_map)
+            meas = [profs[i] for i in members if profs[i] is not None and profs[i]["measured"]]
+            if meas:
+                # One defect of several measured parts: the union of their extents, as deep
+                # as the deepest.
+                # The curvature cores only joined them: smoothed over the features' scales
+                # they overrun a scratch's ends; its undecodable pockets are evidence.
+                union = np.logical_or.reduce([(profs[i]["mask"] if profs[i] is not None and profs[i]["measured"]
+                                               else False) | (regions[i]["region"] & ~normals.valid)
+                                              for i in members])
+                deepest = max(meas, key=lambda q: abs(q["depth_um"]))
+                prof = dict(deepest, mask=union, **_extent_measures(union, normals, area_map))
+            else:
+                prof = next((profs[i] for i in members if profs[i] is not None), None)
         rec["members"] = len(members)
         rec["profile"] = prof
         if prof is not None and prof["measured"]:

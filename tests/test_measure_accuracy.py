@@ -58,11 +58,12 @@ def _uv(cap, xy_mm):
     return project_points(cap.camera, frame.to_camera(np.array([xy_mm[0], xy_mm[1], 0.0])))
 
 
-def _measure_at(cap, centre_mm, sigma_mm, cls):
-    """The profile measured on the decoded normals, seeded at the true centre."""
+def _measure_at(cap, centre_mm, sigma_mm, cls, seed_sigmas=0.5):
+    """The profile measured on the decoded normals, seeded within ``seed_sigmas`` sigma
+    of the true centre."""
     nf = normals_from_decoded(cap, defectkit.decode(cap))
     xy = nf.frame.to_part(nf.position)[..., :2]
-    seed = np.hypot(xy[..., 0] - centre_mm[0], xy[..., 1] - centre_mm[1]) <= 0.5 * sigma_mm
+    seed = np.hypot(xy[..., 0] - centre_mm[0], xy[..., 1] - centre_mm[1]) <= seed_sigmas * sigma_mm
     seed &= nf.valid
     if not seed.any():                 # the seed's size is below a pixel: the nearest one
         d = np.hypot(xy[..., 0] - centre_mm[0], xy[..., 1] - centre_mm[1])
@@ -113,6 +114,26 @@ def test_dent_depth_and_area(sigma, depth, mm_per_px):
 @pytest.mark.parametrize("sigma, depth, mm_per_px", [(0.8, 6.0, 0.3), (1.6, 8.0, 0.2), (2.0, 3.0, 0.3)])
 def test_bump_height_and_area(sigma, depth, mm_per_px):
     _check_dent("bump", sigma, depth, mm_per_px)
+
+
+@pytest.mark.parametrize("sigma", [1.6, 2.0])
+def test_depth_does_not_depend_on_the_seed_region(sigma):
+    """The issue's shallow depths: the old window grew by the seed region's own size, so a
+    dent seen only by a small curvature core had its nominal quadratic fitted on its own
+    flanks (measured before this fix, 8 µm at 0.2 mm/px: 0.9-1.2 µm from a seed of half a
+    sigma, 5.5-5.7 µm from one sigma). The depth is now the same from any seed."""
+    cap = _render([{"type": "dent", "center_mm": [1.0, 0.5], "radius_mm": sigma, "depth_um": 8.0}], 0.2)
+    for k in (0.3, 0.5, 1.0, 1.5):
+        got = _measure_at(cap, (1.0, 0.5), sigma, "dent", seed_sigmas=k)
+        assert got["depth_um"] == pytest.approx(8.0, rel=DEPTH_RTOL), (k, got)
+        assert got["area_mm2"] == pytest.approx(2 * np.pi * sigma ** 2 * np.log(10), rel=AREA_RTOL), (k, got)
+
+
+def test_dent_at_the_field_edge():
+    """A dent whose nominal ring is cut by the field's edge (centre 2 mm inside it)."""
+    cap = _render([{"type": "dent", "center_mm": [10.8, 0.5], "radius_mm": 1.2, "depth_um": 6.0}], 0.2)
+    got = _measure_at(cap, (10.8, 0.5), 1.2, "dent")
+    assert got["depth_um"] == pytest.approx(6.0, rel=DEPTH_RTOL), got
 
 
 def test_area_does_not_grow_with_depth():

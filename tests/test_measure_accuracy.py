@@ -191,6 +191,15 @@ def test_scratch_is_one_defect_with_its_length(angle_deg):
     _check_scratch(0.3, 0.6, 20.0, 0.195, angle_deg)
 
 
+@pytest.mark.parametrize("angle_deg", [0.0, 30.0])
+def test_scratch_with_pockets_is_one_defect(angle_deg):
+    """A 0.1 mm wide, 2 µm deep, 20 mm long scratch at 0.195 mm/px scatters: dozens of its
+    pixels do not decode. Before this fix it was reported as 8 defects (a dent and 7
+    scatter pockets) along the x axis, 3 (a crater, 2 pockets) at 30 degrees; it is one
+    scratch, its length within 10 % (measured 20.7 and 21.1 mm of 20.2)."""
+    _check_scratch(0.1, 2.0, 20.0, 0.195, angle_deg)
+
+
 def test_scratch_at_coarse_scale():
     _check_scratch(0.4, 2.0, 14.0, 0.3, 20.0, cam=(128, 96))
 

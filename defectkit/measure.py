@@ -204,7 +204,9 @@ def defect_profile(normals, region, cls: str = "", area_map=None, *, fraction: f
     (seed eq. 7); a quadratic fitted on a ring around the defect, outside it, is the
     nominal surface, and the difference is the defect's height profile ``d``. The defect's
     extent is the connected set of pixels around its extreme where ``|d|`` exceeds
-    ``fraction`` of the peak, holes (undecodable pockets) included. The window is sized to
+    ``fraction`` of the peak (or :data:`TEXTURE_LEVEL` times the ring's spread, where that
+    is higher: below it the contour follows the texture), pieces up to two pixels apart
+    joined and holes (undecodable pockets) included. The window is sized to
     that extent, not to the region that seeded it: the ring lies at least half the
     extent's half width (and ``margin_mm``) outside it, which for a Gaussian of sigma s
     is beyond 3.2 s, where the dent is under 1 % of its depth, and the estimate is
@@ -458,11 +460,14 @@ def measure_regions(regions, normals, area_map, *, gap_mm: float = MERGE_GAP_MM)
 
     Two regions are one defect when their extents (:func:`defect_profile`'s ``mask``, or
     the region itself where no profile could be measured) come within ``gap_mm`` of each
-    other: the tiles of one scratch, the undecodable pockets along it, a dent's core and
-    the ring of opposite curvature around it. A joined defect keeps the class and score of
-    its strongest scored member (``scatter`` only if all members are pockets) and is
-    measured again as a whole; a dark defect whose extent is :data:`SCRATCH_ASPECT` times
-    longer than wide (and 3 mm long) is a ``scratch``.
+    other: the tiles of one scratch, the undecodable pockets along it. A joined defect
+    keeps the class and score of its strongest scored member (``scatter`` only if all
+    members are pockets); its extent is the union of its members' extents and its depth
+    the deepest of theirs. Conversely a region of tiles holding several defects (two dents
+    a few mm apart) is split: the part of its curvature core more than ``gap_mm`` from the
+    first defect's extent seeds the next, kept where its own profile is measured. A dark
+    defect whose extent is :data:`SCRATCH_ASPECT` times longer than wide (and 3 mm long)
+    is a ``scratch``.
 
     Parameters
     ----------
@@ -477,10 +482,12 @@ def measure_regions(regions, normals, area_map, *, gap_mm: float = MERGE_GAP_MM)
     Returns
     -------
     list of dict
-        The records, joined, each with ``profile`` (:func:`defect_profile`'s dict or None)
-        and, where the profile was measured, ``area_mm2``, ``centroid_px``, ``centroid_mm``,
-        ``bbox_px`` and ``area_px`` of the measured extent (the 10 % of peak contour)
-        instead of the thresholded region's; ``members`` (how many regions it joined).
+        The records, joined and split, each with ``profile`` (:func:`defect_profile`'s
+        dict or None) and, where the profile was measured, ``area_mm2``, ``centroid_px``,
+        ``centroid_mm``, ``bbox_px``, ``area_px`` and ``region`` of the measured extent (the
+        10 % of peak contour) instead of the thresholded region's; ``length_mm`` and
+        ``width_mm`` (the extent along and across, mm, or None); ``members`` (how many
+        parts it joined).
     """
     if not regions:
         return []
@@ -541,10 +548,10 @@ def measure_regions(regions, normals, area_map, *, gap_mm: float = MERGE_GAP_MM)
                 rec["area_mm2"] = float(sum(regions[i]["area_mm2"] or 0.0 for i in members))
             meas = [profs[i] for i in members if profs[i] is not None and profs[i]["measured"]]
             if meas:
-                # One defect of several measured parts: the union of their extents, as deep
-                # as the deepest.
-                # The curvature cores only joined them: smoothed over the features' scales
-                # they overrun a scratch's ends; its undecodable pockets are evidence.
+                # One defect of several measured parts: the union of their extents (and
+                # of their undecodable pockets, evidence too), as deep as the deepest. The
+                # curvature cores only joined them: smoothed over the features' scales,
+                # they overrun a scratch's ends.
                 union = np.logical_or.reduce([(profs[i]["mask"] if profs[i] is not None and profs[i]["measured"]
                                                else False) | (regions[i]["region"] & ~normals.valid)
                                               for i in members])
@@ -561,6 +568,7 @@ def measure_regions(regions, normals, area_map, *, gap_mm: float = MERGE_GAP_MM)
                        centroid_mm=prof["centroid_mm"] if prof["centroid_mm"] is not None else rec["centroid_mm"],
                        bbox_px=[int(uu.min()), int(vv.min()), int(uu.max()) + 1, int(vv.max()) + 1],
                        area_px=int(prof["mask"].sum()), region=m)
+            L, Wd = prof["length_mm"], prof["width_mm"]
         else:
             # No height profile stands out of the texture (a groove narrower than a pixel
             # averages out in the slopes; a black pocket has none): the extent is the
@@ -569,9 +577,6 @@ def measure_regions(regions, normals, area_map, *, gap_mm: float = MERGE_GAP_MM)
             ok = np.isfinite(area_map[rec["region"]])
             if len(members) > 1 and rec["region"].any():
                 rec["area_mm2"] = float(np.sum(area_map[rec["region"]][ok]) + (~ok).sum() * pitch ** 2)
-            rec["extent_mm"] = (L, Wd)
-        L, Wd = (prof["length_mm"], prof["width_mm"]) if prof is not None and prof["measured"] \
-            else rec.get("extent_mm", (None, None))
         dark = prof is None or not prof["measured"] or prof["depth_um"] > 0
         if dark and L is not None and Wd and L >= 3.0 and L >= SCRATCH_ASPECT * Wd:
             rec["class"] = "scratch"

@@ -147,6 +147,46 @@ def linear_fit_block(coef, theta, hi, lo, clip_lo, clip_hi, minv, equal_steps, d
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
+def period_power(amplitude, s2, c_noise):
+    """Noise-corrected fringe power ``B^2 - c sigma^2`` (P,) float32 and the count of pixels
+    where it is below 100 x the noise power (low modulation)."""
+    P = amplitude.shape[0]
+    out = np.empty(P, np.float32)
+    low = 0
+    for i in range(P):
+        a = amplitude[i]
+        n2 = s2[i] * c_noise
+        b = a * a - n2
+        out[i] = b
+        if b < np.float32(100.0) * n2:
+            low += 1
+    return out, low
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def period_variance(amplitude, var_unit, phase, s2, B2e, c_noise, c_var, scale, uninformative):
+    """A period's wrapped coordinate (P,) px and its predicted variance (P,) px^2 float32.
+
+    ``var_unit * sigma^2 * (period / 2 pi)^2 * B^2 / B^2_e``, and ``uninformative`` where the
+    amplitude is not detected at 3 sigma (``B^2_e < 3.5`` x its noise power).
+    """
+    P = amplitude.shape[0]
+    c = np.empty(P)
+    v = np.empty(P, np.float32)
+    for i in range(P):
+        a = amplitude[i]
+        B2 = a * a
+        n2 = s2[i] * c_noise
+        e = B2e[i]
+        if e >= np.float32(3.5) * n2:
+            v[i] = var_unit[i] * s2[i] * c_var * (B2 / e)
+        else:
+            v[i] = uninformative
+        c[i] = phase[i] * scale
+    return c, v
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
 def chain_differences(c0, v0, C, Vv, periods):
     """Pass 1: greedy rounding with the predicted variances, level by level.
 
@@ -210,13 +250,11 @@ def tile_median_sigma(d, sel, H, W, t, s, min_count, g_med, g_sig):
                 med[ty, tx] = g_med
                 sig[ty, tx] = g_sig
                 continue
-            b = np.sort(buf[:n])
-            m = 0.5 * (b[(n - 1) // 2] + b[n // 2])
+            m = np.median(buf[:n])
             for k in range(n):
-                dev[k] = abs(b[k] - m)
-            e = np.sort(dev[:n])
+                dev[k] = abs(buf[k] - m)
             med[ty, tx] = m
-            sig[ty, tx] = 1.4826 * (0.5 * (e[(n - 1) // 2] + e[n // 2]))
+            sig[ty, tx] = 1.4826 * np.median(dev[:n])
     return med, sig
 
 

@@ -63,6 +63,9 @@ OK, NO_SIGNAL, LOW_MODULATION, SATURATED, ORDER, OFF_SCREEN, AMBIGUOUS, SPATIAL 
 _TWO_PI = 2.0 * np.pi
 #: Variance (px^2) of a period that shows no fringe: it adds nothing to the likelihood.
 _UNINFORMATIVE = 1e30
+#: Threads that unwrap the two axes side by side (1: one after the other). Batch workers
+#: that already fill the cores set it to 1.
+AXIS_THREADS = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -532,7 +535,7 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
             use &= ~mask
         work[axis] = dict(axis=axis, plan=plans[axis], kind=kind, per=per, use=use, flat=flat, uniform=uniform,
                           sigma=sigma, capture=capture, opts=opts, shape=(H, W), size=screen_size[axis])
-    if len(work) == 2 and P >= (1 << 16):
+    if len(work) == 2 and P >= (1 << 16) and AXIS_THREADS > 1:
         with ThreadPoolExecutor(max_workers=2) as pool:
             done = dict(zip(work, pool.map(lambda w: _decode_axis(**w), work.values())))
     else:
@@ -589,22 +592,22 @@ def _period_levels(axis, plan, fits, s2_32, shape):
     """
     H, W = shape
     P = H * W
+    from . import _decode_kernels as kern
+
     per = []
     for p, idx, sh in plan.phases:
         f = fits[(axis, p)]
         minv = _projector(sh)[1]
-        B2 = np.square(f.amplitude, dtype=np.float32)
-        noise2 = s2_32 * np.float32(minv[1, 1] + minv[2, 2])
-        B2u = B2 - noise2
+        c_noise = np.float32(minv[1, 1] + minv[2, 2])
+        B2u, n_low = kern.period_power(f.amplitude, s2_32, c_noise)
         # The 3 x 3 mean matters only at low modulation, where one pixel's B^2 is noisy.
-        low = B2u < 100.0 * noise2
-        B2e = _local_power(B2u, (H, W)) if np.count_nonzero(low) > 0.001 * P else B2u
-        v = f.var_unit * s2_32 * np.float32((p / _TWO_PI) ** 2) * (B2 / B2e)
+        B2e = _local_power(B2u, (H, W)) if n_low > 0.001 * P else B2u
         # A period whose amplitude is not detected at 3 sigma (B^2 against its chi-square
         # with two degrees of freedom under no fringe) has a uniform phase: it carries no
         # information (an all but infinite variance); it does not gate the pixel.
-        v[~(B2e >= 3.5 * noise2)] = np.float32(_UNINFORMATIVE)
-        per.append((p, f.phase * (p / _TWO_PI), v))
+        c, v = kern.period_variance(f.amplitude, f.var_unit, f.phase, s2_32, B2e, c_noise,
+                                    np.float32((p / _TWO_PI) ** 2), p / _TWO_PI, np.float32(_UNINFORMATIVE))
+        per.append((p, c, v))
     return per
 
 

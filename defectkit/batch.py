@@ -16,6 +16,7 @@ import os
 from concurrent import futures
 from pathlib import Path
 
+from . import decoding
 from ._errors import InputError
 from .inspection import Verdict, inspect, verdict_json
 
@@ -46,10 +47,12 @@ def _load(model, zones):
 
 def _worker_init(model, zones, threads=None):
     if threads is not None:
-        # Worker processes share the cores: one OpenCV thread each, or they oversubscribe.
+        # Worker processes share the cores: one OpenCV thread and one decoder thread each,
+        # or they oversubscribe.
         import cv2
 
         cv2.setNumThreads(threads)
+        decoding.AXIS_THREADS = threads
     _STATE["model"], _STATE["zones"] = _load(model, zones)
 
 

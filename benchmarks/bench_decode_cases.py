@@ -22,7 +22,12 @@ The timing table decodes 48-frame stacks of every kind (with and without radiome
 only or Gray + phase, equal or unequal steps) and gives each as a ratio to the float32
 floor ``frames.astype(np.float32).sum(axis=0)`` (minimum of 5 runs, same process).
 
-Run: ``python benchmarks/bench_decode_cases.py [--size 256] [--timing-sizes 1024]
+The decoder unwraps the two axes in two threads (``defectkit.decoding.AXIS_THREADS``); the
+floor is numpy's single-threaded pass. Peak memory of one decode per size comes from a
+process of its own (Linux ``/proc``: resident set size, the peak reset after the frames
+are made).
+
+Run: ``python benchmarks/bench_decode_cases.py [--size 256] [--timing-sizes 1024 2236]
 [--baseline-ref GITREF] [--fringes PATH]``. ``--baseline-ref`` also runs the decoder as it
 was at a git ref (``defectkit/decoding.py`` of that commit); ``--fringes`` a folder where
 the GPL Fringes package is installed (``pip install --target``), benchmarks only.
@@ -32,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import platform
 import subprocess
 import sys
@@ -237,6 +243,35 @@ def run_timing(n, repeat, baseline):
     return rows
 
 
+def _status_mb(key):
+    with open("/proc/self/status", encoding="ascii") as fh:
+        for line in fh:
+            if line.startswith(key):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _rss_child(n, kind):
+    """In its own process: peak resident memory of one decode (Linux /proc), MB."""
+    label, cap = timing_captures(n)[kind]
+    defectkit.decode(timing_captures(256)[kind][1])          # kernels compiled or loaded first
+    before = _status_mb("VmRSS")
+    with open("/proc/self/clear_refs", "w", encoding="ascii") as fh:
+        fh.write("5")                                        # reset the peak (VmHWM) to the current RSS
+    defectkit.decode(cap)
+    return {"label": label, "stack_mb": cap.frames.nbytes / 2 ** 20, "before_mb": before,
+            "peak_mb": _status_mb("VmHWM")}
+
+
+def decode_peak_rss(n, kind):
+    """:func:`_rss_child` in a fresh interpreter; None where /proc is not there."""
+    if not Path("/proc/self/clear_refs").exists():
+        return None
+    out = subprocess.run([sys.executable, __file__, "--rss-child", str(n), str(kind)], capture_output=True,
+                         text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 # ----------------------------------------------------------------------------- Fringes (optional, GPL)
 
 def fringes_case(path, n, ba=1.0):
@@ -277,12 +312,18 @@ def fringes_case(path, n, ba=1.0):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=192, help="case image height (width 1.25x)")
-    ap.add_argument("--timing-sizes", type=int, nargs="*", default=[1024])
+    ap.add_argument("--timing-sizes", type=int, nargs="*", default=[1024, 2236],
+                    help="square sizes of the timing table (2236: 5.0 MP)")
+    ap.add_argument("--rss-child", type=int, nargs=2, default=None, metavar=("SIZE", "KIND"),
+                    help=argparse.SUPPRESS)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--baseline-ref", default=None, help="also run defectkit/decoding.py at this git ref")
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
     ap.add_argument("--fringes", type=Path, default=None, help="folder with Fringes installed (--target)")
     args = ap.parse_args(argv)
+    if args.rss_child:
+        print(json.dumps(_rss_child(*args.rss_child)))
+        return
     C = _load_cases()
     baseline = _load_baseline(args.baseline_ref) if args.baseline_ref else None
     print(f"# bench_decode_cases: independent cases at {args.size} x {int(1.25 * args.size)} px")
@@ -333,6 +374,12 @@ def main(argv=None):
             o = "" if baseline is None else f" | {old[0]:.1f}x / {old[1]:.1f}x"
             print(f"| {label} | {1e3 * tf:.0f} | {tr / tf:.1f}x ({1e3 * tr:.0f} ms) | {tn / tf:.1f}x ({1e3 * tn:.0f} ms) | "
                   f"{tn / tr:.2f} | {v:.3f}{o} |")
+        m = decode_peak_rss(n, 0)
+        if m:
+            print(f"\nPeak memory of one decode ({trows[0][0]}, with radiometry), measured in a process of its own "
+                  f"(resident set size, its peak reset after the frames are made): {m['peak_mb'] - m['before_mb']:.0f} MB "
+                  f"above the {m['before_mb']:.0f} MB held before it, {(m['peak_mb'] - m['before_mb']) / m['stack_mb']:.1f}x "
+                  f"the {m['stack_mb']:.0f} MB frame stack.")
         print()
 
 

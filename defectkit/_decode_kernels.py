@@ -535,13 +535,14 @@ def local_offset_power(abs_j, xa, vp_j, vmin, okf, H, W, all_valid):
     ``okf`` (the counts are then the windows' overlap with the field). Returns (P,).
     """
     d = np.zeros((H, W))
-    m = np.zeros((H, W))
+    m = np.zeros((H, W) if not all_valid else (1, 1))
     for r in range(H):
         for c in range(W):
             i = r * W + c
             if okf[i]:
                 d[r, c] = abs_j[i] - xa[i]
-                m[r, c] = 1.0
+                if not all_valid:
+                    m[r, c] = 1.0
     box = _column_sums(_row_sums(d, 2), 2)
     line_h = _row_sums(d, 7)
     line_v = _column_sums(d, 7)

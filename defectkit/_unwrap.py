@@ -141,8 +141,10 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True):
     # Pass 2: bias-corrected coordinates, empirical variances, joint maximum likelihood.
     zz = z_order * z_order
     abs_raw, x, V, dchi2, dx = kern.ml_orders(c0, Vpred[0], C, Vpred[1:], per, bias, extra, zz)
+    del C       # memory: at 5 MP every (levels, P) float64 array is 80 MB per level
     uncertain = dchi2 < zz
     resolved, contradicted = _neighbour_evidence(x, V, dx, uncertain, use, shape, z_order, dchi2=dchi2)
+    del x, V, dchi2, dx
     info["orders_by_neighbours"] = {"resolved": int(np.count_nonzero(resolved)),
                                     "contradicted": int(np.count_nonzero(contradicted))}
     uncertain = (uncertain & ~resolved) | contradicted
@@ -157,6 +159,7 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True):
     # disagrees with the anchor beyond z sigma at a pixel is left out there.
     okf = use & ~uncertain & np.isfinite(abs_raw[f])
     vp, v_min, x_a, rmax, finest_everywhere = kern.variances_and_anchor(Vpred, extra, abs_raw, okf)
+    del Vpred, extra
     all_valid = bool(okf.all())
     b_loc2 = np.zeros((K, 1))
     has_loc = np.zeros(K, dtype=bool)

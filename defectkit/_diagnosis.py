@@ -270,6 +270,14 @@ def _check_directions(src, capture, plans, Xb, idx, shape):
             lit = B > 0.2 * np.percentile(B, 90)
             gu, gv = np.where(lit, gu, np.nan), np.where(lit, gv, np.nan)
             g = np.stack([gu, gv], 1) * (p / _TWO_PI)          # screen px per camera px
+            if prev is not None:
+                # A period that aliases between neighbouring pixels (the coarser period's
+                # gradient predicts a step near pi or beyond) shows a wrapped, even reversed
+                # gradient; temporal decoding does not mind, so it says nothing here.
+                step = np.hypot(prev[1][:, 0], prev[1][:, 1]) * (_TWO_PI / p)
+                step = step[np.isfinite(step)]
+                if step.size and np.median(step) >= 1.0:
+                    continue
             # Only periods whose step per camera pixel stays well below pi carry a clean gradient.
             hyp = np.hypot(gu, gv)
             hyp = hyp[np.isfinite(hyp)]

@@ -137,3 +137,22 @@ def test_uniform_frames_only_at_level_one_pass():
     seq = phase_sequence((1024, 128, 16), steps=4, uniform=False) + [UniformPattern(type="uniform", level=1.0)]
     cap, _ = make(seq)
     assert defectkit.decode(cap).valid.mean() > 0.99
+
+
+def test_a_period_that_aliases_between_pixels_is_not_called_reversed():
+    """A camera pixel that sees about 7 screen px: the 8 px period steps ~5.6 rad from pixel
+    to pixel, so its spatial gradient wraps and points backwards. Temporal decoding does
+    not mind; the direction check must not call its shifts reversed (it did)."""
+    h, w = 48, 64
+    cam = default_camera(w, h, f_px=140.0)
+    scr = default_screen((1024, 768))
+    probe = capture_from_screen_xy(np.zeros((h, w, 2)), phase_sequence((1024,), steps=3), camera=cam, screen=scr,
+                                   sensor=SENSOR, prior=PRIOR, noise=False)
+    xy = prior_screen_xy(probe.meta.camera, probe.meta.screen, probe.meta.prior)
+    step = np.median(np.hypot(*np.gradient(xy[..., 0], axis=(1, 0))))
+    assert 6.5 < step < 7.5                      # screen px per camera px: the 8 px period aliases
+    cap = capture_from_screen_xy(xy, phase_sequence((1024, 64, 8), steps=4), camera=cam, screen=scr, sensor=SENSOR,
+                                 prior=PRIOR, rng=0)
+    dec = defectkit.decode(cap)
+    assert dec.valid.mean() > 0.99
+    np.testing.assert_allclose(dec.screen_xy[dec.valid], xy[dec.valid], rtol=0, atol=0.5)

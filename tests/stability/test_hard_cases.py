@@ -9,6 +9,8 @@ field that cannot be judged says why, by category, never ``pass``.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
@@ -233,9 +235,15 @@ def test_all_invalid_field():
 
 @pytest.mark.slow
 def test_4k_image_decodes_within_memory():
-    """A 3840 x 2160 (4k UHD) camera: decoding is blockwise, so its peak memory stays a
-    small multiple of the frame stack, and the result is as exact as at small sizes."""
-    import tracemalloc
+    """A 3840 x 2160 (4k UHD) camera: the result is as exact as at small sizes, and the
+    decode's peak resident memory (all allocations, numpy's and the compiled kernels')
+    stays a small multiple of the frame stack."""
+
+    def status_mb(key):
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(key):
+                return int(line.split()[1]) / 1024.0
+        raise KeyError(key)
 
     w, h = 3840, 2160
     v, u = np.mgrid[0:h, 0:w].astype(np.float32)
@@ -244,24 +252,27 @@ def test_4k_image_decodes_within_memory():
     cap = capture_from_screen_xy(xy, seq, camera=default_camera(w, h), screen=default_screen((1920, 1080)),
                                  sensor=Sensor(bit_depth=8, full_well_dn=200.0, read_noise_dn=0.8), rng=0)
     stack_mb = cap.frames.nbytes / 2 ** 20
-    tracemalloc.start()
+    measurable = Path("/proc/self/clear_refs").exists()
+    if measurable:
+        before = status_mb("VmRSS")
+        Path("/proc/self/clear_refs").write_text("5")       # the peak (VmHWM) starts again from here
     dec = defectkit.decode(cap)
-    peak_mb = tracemalloc.get_traced_memory()[1] / 2 ** 20
-    tracemalloc.stop()
+    peak_mb = status_mb("VmHWM") - before if measurable else None
     _no_nan_in_valid(dec)
     assert dec.valid.mean() > 0.99
-    # The outputs alone are ~20 float64/float32 values per pixel (~650 MB at 8.3 MP);
-    # the blockwise fit must not add a float copy of the whole stack on top.
-    out_mb = sum(getattr(dec, k).nbytes for k in ("screen_xy", "sigma_xy", "valid", "reason")) / 2 ** 20
     e = dec.screen_xy - xy
     assert_allclose(np.sqrt(np.nanmean(e ** 2, axis=(0, 1))), np.sqrt(np.nanmean(dec.sigma_xy ** 2, axis=(0, 1))),
                     rtol=0.1, atol=1e-3)
+    if peak_mb is None:
+        pytest.skip("no /proc here: the accuracy holds, the peak memory is not measured")
+    # The outputs alone are ~20 float64/float32 values per pixel (~650 MB at 8.3 MP).
+    out_mb = sum(getattr(dec, k).nbytes for k in ("screen_xy", "sigma_xy", "valid", "reason")) / 2 ** 20
     bound = out_mb + 4 * stack_mb + 1500
     if peak_mb >= bound:
-        # Known regression (issue 17, memory): the evidence-based decoder of issue 18 keeps
-        # every period's phase, amplitude and variances for the whole field, ~4.1 GB traced
-        # at 8.3 MP (seed 0) against this 2.3 GB bound. The accuracy above still holds.
-        pytest.xfail(f"decode peak {peak_mb:.0f} MB traced, bound {bound:.0f} MB: whole-field per-period arrays")
+        # Known regression (issue 17, memory): the decoder keeps every period's phase,
+        # amplitude and variances for the whole field and unwraps both axes at once.
+        pytest.xfail(f"decode peak {peak_mb:.0f} MB resident above the start, bound {bound:.0f} MB: "
+                     "whole-field per-period arrays")
     assert peak_mb < bound, (peak_mb, out_mb, stack_mb)
 
 

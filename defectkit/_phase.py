@@ -132,7 +132,7 @@ def _weighted_linear_fit(X, D, W):
 
 
 def fit_phase(samples, shifts, *, response: ScreenResponse | None = None, clip_lo=None, clip_hi=None,
-              precision=np.float32, gn_iterations: int = 8, need_rss: bool = True) -> _PhaseFit:
+              precision=np.float32, gn_iterations: int = 8, need_rss: bool = True, noise_var=None) -> _PhaseFit:
     """Fit ``I_k = a + b r(0.5 + 0.5 cos(theta + shift_k))`` per pixel.
 
     Parameters
@@ -154,6 +154,9 @@ def fit_phase(samples, shifts, *, response: ScreenResponse | None = None, clip_l
     need_rss : bool
         Compute the residual sum of squares (for noise estimation and model choice); the
         response-model fit always does.
+    noise_var : callable, optional
+        Noise variance of a sample by its grey value (DN -> DN^2); see
+        :func:`fit_from_projection`.
     """
     shifts = np.asarray(shifts, dtype=np.float64)
     n = len(shifts)
@@ -175,17 +178,19 @@ def fit_phase(samples, shifts, *, response: ScreenResponse | None = None, clip_l
     xmax = X.max(axis=0) if (clip_hi is not None or clip_lo is not None) else None
     xmin = X.min(axis=0) if clip_lo is not None else None
     return fit_from_projection(coef, rss, xmax, xmin, lambda: X, shifts, response=response, clip_lo=clip_lo,
-                               clip_hi=clip_hi, gn_iterations=gn_iterations)
+                               clip_hi=clip_hi, gn_iterations=gn_iterations, noise_var=noise_var)
 
 
 def fit_from_projection(coef, rss, xmax, xmin, samples, shifts, *, response=None, clip_lo=None, clip_hi=None,
-                        gn_iterations: int = 8) -> _PhaseFit:
+                        gn_iterations: int = 8, noise_var=None) -> _PhaseFit:
     """The rest of :func:`fit_phase` from the linear projection already made.
 
     ``coef`` (3, P) the projector's ``A, B cos t, B sin t``; ``rss`` (P,) or NaN; ``xmax``,
     ``xmin`` (P,) each pixel's extreme samples (None where no clipping limit is given);
     ``samples`` a callable returning the (N, P) samples, called only where clipped pixels
-    are refitted or a response model is fitted.
+    are refitted or a response model is fitted. ``noise_var``, optional: the noise variance
+    of a sample as a function of its grey value (DN -> DN^2); with a response model the
+    phase variance then weighs each sample by its own noise (see :func:`_fit_nonlinear`).
     """
     n = len(shifts)
     _, minv = _projector(shifts)
@@ -230,7 +235,7 @@ def fit_from_projection(coef, rss, xmax, xmin, samples, shifts, *, response=None
     if response is None or response.is_linear:
         return linear
     theta, A, B, var_unit, rss = _fit_nonlinear(X, shifts, response, theta, A, B, clipped,
-                                                 gn_iterations, var_unit, rss)
+                                                 gn_iterations, var_unit, rss, noise_var=noise_var)
     nonlinear = _PhaseFit(phase=theta, offset=A, amplitude=B, var_unit=var_unit, rss=rss, dof=n - 3,
                           dof_px=dof_px, saturated=saturated)
     nonlinear.linear = linear
@@ -309,11 +314,17 @@ def _gn_normal_equations(table, x, w, th, a, b, d, lam=0.0):
     return (m, rhs), rss
 
 
-def _fit_nonlinear(X, shifts, response, theta, A, B, clipped, iterations, var_lin, rss_lin):
+def _fit_nonlinear(X, shifts, response, theta, A, B, clipped, iterations, var_lin, rss_lin, noise_var=None):
     """Gauss-Newton on (a, b, theta) of ``I = a + b g(theta + shift)``, g = r(0.5+0.5cos).
 
     Starts from the first-harmonic solution; works in pixel blocks to bound memory. Returns
     the camera-domain offset and first-harmonic amplitude for B/A, as the linear model does.
+
+    The phase variance per unit noise variance is ``(J^T J)^-1`` at the solution. Under a
+    strong response the samples that carry the phase (steep ``g``) are the bright ones,
+    whose shot noise exceeds the mean level's: with ``noise_var`` (DN -> DN^2) the variance
+    is the sandwich ``(J^T J)^-1 J^T diag(var_k) J (J^T J)^-1``, expressed per unit of the
+    noise variance at the pixel's mean grey value, the unit the decoder multiplies it by.
     """
     gbar, h1 = response.fringe_profile()
     table = response.phase_profile()
@@ -366,16 +377,37 @@ def _fit_nonlinear(X, shifts, response, theta, A, B, clipped, iterations, var_li
             act = act[step_ok & (np.abs(dt) > tol[act])]
         (m, _), rss = _gn_normal_equations(table, xb, w, th, a, b, d)
         _, inv = _inv3_sym(*m)
+        theta_var = inv[5]
+        if noise_var is not None:
+            theta_var = _sandwich_theta_variance(table, xb, w, th, a, b, d, inv, noise_var)
         # b < 0 is theta + pi with a positive amplitude.
         flip = b < 0
         th = np.where(flip, th + np.pi, th)
         b = np.abs(b)
         theta_out[sl] = np.where(good, np.mod(th, _TWO_PI), np.nan)
-        var_out[sl] = np.where(good, inv[5], np.nan)
+        var_out[sl] = np.where(good, theta_var, np.nan)
         rss_out[sl] = np.where(good, rss, np.nan)
         a_out[sl], b_out[sl] = a, b
     return theta_out, a_out + b_out * gbar, b_out * h1, var_out, rss_out
 
+
+
+def _sandwich_theta_variance(table, x, w, th, a, b, d, inv, noise_var):
+    """Phase variance per unit of the mean level's noise variance with each sample's own noise.
+
+    ``u`` is the phase row of ``(J^T J)^-1``; the variance is ``sum_k w_k var_k (u . J_k)^2``
+    over the samples, divided by the noise variance at the pixel's mean grey value.
+    """
+    g, dg = _profile_at(table, th[None, :] + d)
+    model = a + b * g
+    var_k = noise_var(model)
+    j2 = b * dg
+    i02, i12, i22 = inv[2], inv[4], inv[5]
+    proj = i02 + i12 * g + i22 * j2                 # u . J_k, with J_k = (1, g_k, b g'_k)
+    wv = var_k if w is None else w * var_k
+    s = np.sum(wv * proj * proj, axis=0)
+    mean = np.mean(x if w is None else np.where(w > 0, x, model), axis=0)
+    return s / noise_var(mean)
 
 
 def profile_harmonic_ratio(response: ScreenResponse, n: int = 1024, k: int = 2) -> float:

@@ -467,7 +467,18 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
                 spatial = math.hypot(_noise_spatial(frames), math.sqrt(q2))
                 level_model = lambda x: np.full(np.shape(x), spatial ** 2)  # noqa: E731
 
-    fits, frame_sum = _fit_field(flat, plans, fit_kwargs, precision)
+    # Each sample's noise variance by its grey value (DN -> DN^2): a response-model fit
+    # weighs the samples that carry the phase by their own noise (shot noise grows with
+    # brightness, and under a gamma the bright samples carry the phase).
+    if given is not None:
+        noise_var = None
+    elif noise_source.startswith("radiometry"):
+        e_dn = rad.e_per_dn
+        noise_var = lambda dn: ((rad.read_noise_dn ** 2 + (np.maximum(dn - black, 0.0) / e_dn if e_dn else 0.0)  # noqa: E731
+                                 + q2) * noise_factor ** 2)
+    else:
+        noise_var = lambda dn: np.maximum(level_model(np.maximum(dn - black, 0.0)), 0.0) + q2  # noqa: E731
+    fits, frame_sum = _fit_field(flat, plans, dict(fit_kwargs, noise_var=noise_var), precision)
 
     if given is not None:
         sigma = given.astype(np.float64)

@@ -99,8 +99,11 @@ def test_uncorrected_gamma():
     assert_allclose(bias, 0.0, rtol=0, atol=1e-3)
 
 
-@pytest.mark.xfail(strict=True, reason="decoder: sigma_xy ignores the screen's gamma; under gamma 2.2 the "
-                                       "decoded error is 2.06-2.10x the predicted sigma (seeds 0-2)")
+@pytest.mark.xfail(strict=True, reason="decoder: under gamma 2.2 with 4 shifts the decoded error is 1.88-1.92x the "
+                                       "predicted sigma (seed 0; 2.06-2.10x before each sample's own noise entered "
+                                       "it): a phase-locked error of +-0.02 px, 4 cycles per period, the rendered "
+                                       "fringe's harmonics aliased by the 4 shifts, which the response model does "
+                                       "not predict; without it the ratio is 1.20")
 def test_uncorrected_gamma_sigma_predicts_the_error():
     cap = render(_scene(screen={"gamma": 2.2}, sensor={"bit_depth": 12, "full_well_dn": 3000.0})).capture
     z = _decodes_to_truth(defectkit.decode(cap), cap, min_valid=0.999, atol_px=0.25)

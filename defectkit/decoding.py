@@ -522,6 +522,12 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
     # the GIL), each judging its statistics on the pixels flagged so far or by its own
     # checks, and their flags are applied in axis order as before.
     prepared = {}
+    threads = len(plans) == 2 and P >= (1 << 16) and AXIS_THREADS > 1
+    if threads:
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            levels = dict(zip(plans, pool.map(lambda a: _period_levels(a, plans[a], fits, s2_32, (H, W)), plans)))
+    else:
+        levels = {a: _period_levels(a, plans[a], fits, s2_32, (H, W)) for a in plans}
     for axis, plan in plans.items():
         j = {"x": 0, "y": 1}[axis]
         kind, desc = routes[axis]
@@ -529,7 +535,7 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         flags = []
         if kind == "ambiguous":
             flags.append((np.ones(P, dtype=bool), AMBIGUOUS))
-        per = _period_levels(axis, plan, fits, s2_32, (H, W))
+        per = levels[axis]
         if plan.phases:
             finest = fits[(axis, plan.phases[-1][0])]
             modulation[:, j] = finest.amplitude / (finest.offset - black)
@@ -546,7 +552,7 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
             use &= ~mask
         work[axis] = dict(axis=axis, plan=plans[axis], kind=kind, per=per, use=use, flat=flat, uniform=uniform,
                           sigma=sigma, capture=capture, opts=opts, shape=(H, W), size=screen_size[axis])
-    if len(work) == 2 and P >= (1 << 16) and AXIS_THREADS > 1:
+    if threads:
         with ThreadPoolExecutor(max_workers=2) as pool:
             done = dict(zip(work, pool.map(lambda w: _decode_axis(**w), work.values())))
     else:
@@ -717,18 +723,21 @@ def _fit_field(flat, plans, fit_kwargs, precision):
     lo_limit, hi_limit = clip_lo is not None, clip_hi is not None
     frame_sum = np.empty(P, dtype=np.float32)
     nan_rss = np.full(_BLOCK, np.nan)
-    refit = np.empty(_BLOCK, dtype=bool)
     consts = []
     for axis, p, idx, sh in phases:
         minv = _projector(sh)[1]
         consts.append((minv, bool(minv[1, 2] == 0.0 and minv[1, 1] == minv[2, 2]), _design(sh)))
         if linear:
             fits[(axis, p)] = _PhaseFit.allocate(P, len(sh) - 3)
-    for start in range(0, P, _BLOCK):
+    lo_arg = np.nan if clip_lo is None else float(clip_lo)
+    hi_arg = np.nan if clip_hi is None else float(clip_hi)
+
+    def block(start):
         stop = min(P, start + _BLOCK)
         sl = slice(start, stop)
         coef, hi, lo, total = kern.project_block(flat, start, stop, group, weights, len(phases))
         frame_sum[sl] = total
+        refit = np.empty(stop - start, dtype=bool)
         for g, (axis, p, idx, sh) in enumerate(phases):
             if not linear:      # Gauss-Newton on the response model needs the samples anyway
                 f = fit_from_projection(coef[g], nan_rss[:stop - start], hi[g] if (lo_limit or hi_limit) else None,
@@ -741,15 +750,22 @@ def _fit_field(flat, plans, fit_kwargs, precision):
             out = fits[(axis, p)]
             minv, equal, D = consts[g]
             theta = np.arctan2(coef[g, 2], coef[g, 1])
-            r = refit[:stop - start]
-            nref = kern.linear_fit_block(coef[g], theta, hi[g], lo[g], np.nan if clip_lo is None else float(clip_lo),
-                                         np.nan if clip_hi is None else float(clip_hi), minv, equal, len(sh) - 3,
+            nref = kern.linear_fit_block(coef[g], theta, hi[g], lo[g], lo_arg, hi_arg, minv, equal, len(sh) - 3,
                                          start, out.phase, out.offset, out.amplitude, out.var_unit, out.dof_px,
-                                         out.saturated, out.rss, r)
+                                         out.saturated, out.rss, refit)
             if nref:
                 v = out.view(sl)
-                refit_clipped(flat[idx, sl], np.flatnonzero(r), D, clip_lo, clip_hi, v.offset, v.amplitude, v.phase,
-                              v.var_unit, v.rss, v.dof_px, v.saturated)
+                refit_clipped(flat[idx, sl], np.flatnonzero(refit), D, clip_lo, clip_hi, v.offset, v.amplitude,
+                              v.phase, v.var_unit, v.rss, v.dof_px, v.saturated)
+
+    starts = range(0, P, _BLOCK)
+    if linear and AXIS_THREADS > 1 and len(starts) > 1:
+        # Blocks write disjoint slices of the preallocated fits: two threads share them.
+        with ThreadPoolExecutor(max_workers=AXIS_THREADS) as pool:
+            list(pool.map(block, starts))
+    else:
+        for start in starts:
+            block(start)
     return fits, frame_sum
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["grid_gradient", "grid_jacobian", "px_per_mm", "pixel_area_mm2", "bilinear"]
+__all__ = ["grid_gradient", "grid_jacobian", "jacobian_planes", "px_per_mm", "pixel_area_mm2", "bilinear"]
 
 
 def bilinear(field, u, v, *, outside: str = "nan") -> np.ndarray:
@@ -57,6 +57,9 @@ def bilinear(field, u, v, *, outside: str = "nan") -> np.ndarray:
 
 def _diff(f, axis):
     """Central differences, one-sided at edges and next to NaN."""
+    f = np.asarray(f)
+    if f.ndim == 2 and f.dtype == np.float64:
+        return _diff2(f, axis)
     f = np.moveaxis(f, axis, -1)
     out = np.full(f.shape, np.nan)
     if f.shape[-1] >= 2:
@@ -66,6 +69,34 @@ def _diff(f, axis):
         out[..., 0] = fwd[..., 0]
         out[..., -1] = fwd[..., -1]
     return np.moveaxis(out, -1, axis)
+
+
+def _diff2(f, axis):
+    """:func:`_diff` of a 2-D field, value for value, without its axis moves and nested
+    ``where``: the one-sided fallbacks are patched only where the central difference is
+    NaN (a few pixels next to holes), which is what makes a 1 MP field several times
+    cheaper."""
+    H, W = f.shape
+    out = np.empty((H, W))
+    if (W if axis == 1 else H) < 2:
+        out.fill(np.nan)
+        return out
+    if axis == 1:
+        fwd = f[:, 1:] - f[:, :-1]
+        inner, a, b = out[:, 1:-1], fwd[:, 1:], fwd[:, :-1]
+    else:
+        fwd = f[1:] - f[:-1]
+        inner, a, b = out[1:-1], fwd[1:], fwd[:-1]
+    np.add(a, b, out=inner)
+    inner *= 0.5                          # 0.5 * (a + b), as _diff: the same rounding
+    bad = np.nonzero(np.isnan(inner))
+    av, bv = a[bad], b[bad]
+    inner[bad] = np.where(np.isnan(av), bv, av)
+    if axis == 1:
+        out[:, 0], out[:, -1] = fwd[:, 0], fwd[:, -1]
+    else:
+        out[0], out[-1] = fwd[0], fwd[-1]
+    return out
 
 
 def grid_gradient(f):
@@ -81,17 +112,40 @@ def grid_jacobian(xy):
     returns ``inv = J^-1`` (H, W, 2, 2), so ``[f_x, f_y] = [f_u, f_v] @ inv`` and
     derivatives respect each pixel's true footprint, sheared and rotated ones included.
     """
-    xu, xv = grid_gradient(xy[..., 0])
-    yu, yv = grid_gradient(xy[..., 1])
-    det = xu * yv - xv * yu
-    with np.errstate(invalid="ignore", divide="ignore"):
-        # J^-1 = [[yv, -xv], [-yu, xu]] / det (row-major: inv[..., row, col]).
-        inv = np.stack([np.stack([yv / det, -xv / det], -1), np.stack([-yu / det, xu / det], -1)], -2)
+    planes = jacobian_planes(xy)
+    inv = np.empty(planes[0].shape + (2, 2))
+    for k, a in enumerate(planes):
+        inv[..., k // 2, k % 2] = a
     return inv
 
 
+def jacobian_planes(xy, mask=None):
+    """:func:`grid_jacobian`'s four planes ``(inv00, inv01, inv10, inv11)``, each a
+    C-contiguous (H, W) array, the same values.
+
+    ``mask`` (H, W) bool, optional: positions outside it are NaN first (what callers of
+    ``grid_jacobian(np.where(mask[..., None], xy, np.nan))`` do), without the (H, W, 2)
+    temporary. The planes are what the chain rule reads; the stacked (H, W, 2, 2) array
+    costs a copy per plane on the way in and on the way out.
+    """
+    xy = np.asarray(xy)
+    x, y = xy[..., 0], xy[..., 1]
+    if mask is not None:
+        x, y = np.where(mask, x, np.nan), np.where(mask, y, np.nan)
+    xu, xv = grid_gradient(x)
+    yu, yv = grid_gradient(y)
+    det = xu * yv - xv * yu
+    with np.errstate(invalid="ignore", divide="ignore"):
+        # J^-1 = [[yv, -xv], [-yu, xu]] / det (row-major: inv[..., row, col]).
+        np.negative(xv, out=xv)
+        np.negative(yu, out=yu)
+        return yv / det, xv / det, yu / det, xu / det
+
+
 def _abs_det(inv):
-    return np.abs(inv[..., 0, 0] * inv[..., 1, 1] - inv[..., 0, 1] * inv[..., 1, 0])
+    """``|det inv|`` of an (H, W, 2, 2) array or of its four :func:`jacobian_planes`."""
+    i00, i01, i10, i11 = inv if isinstance(inv, tuple) else (inv[..., r, c] for r in (0, 1) for c in (0, 1))
+    return np.abs(i00 * i11 - i01 * i10)
 
 
 def px_per_mm(inv) -> float:

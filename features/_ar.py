@@ -17,7 +17,7 @@ import numpy as np
 
 from defectkit._validation import field_and_mask
 
-from ._utils import masked_gaussian
+from ._utils import masked_gaussian, masked_gaussians
 
 __all__ = ["ARModel", "neighbourhood", "fit_ar", "ar_residual", "local_energy", "local_contrast"]
 
@@ -157,15 +157,23 @@ def ar_residual(field, model: ARModel, mask=None) -> np.ndarray:
     pred = np.zeros((H, W))
     ok = m.copy()
     for (dv, du), a in zip(model.offsets, model.coef):
-        sh = np.zeros((H, W))
-        shm = np.zeros((H, W), dtype=bool)
         src = (slice(max(0, dv), H + min(0, dv)), slice(max(0, du), W + min(0, du)))
         dst = (slice(max(0, -dv), H + min(0, -dv)), slice(max(0, -du), W + min(0, -du)))
-        sh[dst] = g[src]
-        shm[dst] = m[src]
-        pred += a * sh
-        ok &= shm
+        # In place on the overlap: outside it the neighbour is off the image, the pixel is
+        # not predictable (ok False) and its prediction is never read.
+        pred[dst] += a * g[src]
+        ok[dst] &= m[src]
+        _clear_outside(ok, dst)
     return np.where(ok, g - pred, np.nan)
+
+
+def _clear_outside(a, box):
+    """Set ``a`` False outside the (row slice, column slice) ``box``."""
+    rs, cs = box
+    a[:rs.start] = False
+    a[rs.stop:] = False
+    a[:, :cs.start] = False
+    a[:, cs.stop:] = False
 
 
 def local_energy(residual, sigma_px: float = 2.0) -> np.ndarray:
@@ -178,6 +186,5 @@ def local_energy(residual, sigma_px: float = 2.0) -> np.ndarray:
 def local_contrast(field, mask=None, sigma_px: float = 2.0) -> np.ndarray:
     """Local standard deviation (Gaussian window): the contrast an AR model can miss."""
     f, m = field_and_mask(field, mask, name="field")
-    mean = masked_gaussian(f, m, sigma_px)
-    sq = masked_gaussian(np.where(m, f * f, 0.0), m, sigma_px)
+    mean, sq = masked_gaussians((f, np.where(m, f * f, 0.0)), m, sigma_px)   # one weight image for both
     return np.sqrt(np.maximum(sq - mean * mean, 0.0))

@@ -18,7 +18,9 @@ import numpy as np
 
 from defectkit._validation import as_float_image, combine_mask
 
-from ._utils import grid_jacobian, masked_gaussian, px_per_mm
+from defectkit._grid import _diff2 as _diff
+
+from ._utils import grid_jacobian, masked_gaussians, px_per_mm
 
 __all__ = ["Curvature", "curvature", "curvature_scales"]
 
@@ -88,11 +90,17 @@ def curvature(slopes, *, xy=None, spacing=None, mask=None, sigma_mm: float = 0.0
         if density is None:
             density = px_per_mm(inv)
         sig_px = float(sigma_mm * density) if np.isfinite(density) else 0.0
-    p = masked_gaussian(p, m, sig_px)
-    q = masked_gaussian(q, m, sig_px)
     names = ("mean", "gaussian", "k1", "k2", "curvedness")
-    out = _shape_operator(p, q, m, _inv_components(inv), want=names if maps is None else tuple(maps))
+    out = _smoothed_shape_operator(p, q, m, _inv_components(inv), sig_px, want=names if maps is None else tuple(maps))
     return Curvature(**{k: out.get(k) for k in names})
+
+
+def _smoothed_shape_operator(p, q, m, inv, sig_px, want):
+    """:func:`curvature`'s work once its mask, Jacobian planes and filter width are known
+    (``feature_maps`` finds those once for all its scales): the slopes smoothed under one
+    shared weight image, then :func:`_shape_operator`."""
+    p, q = masked_gaussians((p, q), m, sig_px)
+    return _shape_operator(p, q, m, inv, want=want)
 
 
 def _inv_components(inv):
@@ -100,37 +108,6 @@ def _inv_components(inv):
     if isinstance(inv, tuple):
         return inv
     return tuple(np.ascontiguousarray(inv[..., r, c]) for r in (0, 1) for c in (0, 1))
-
-
-def _diff(f, axis):
-    """``defectkit._grid``'s central differences (one-sided at edges and next to NaN), value
-    for value, on a 2-D field without its axis moves: the NaN fallbacks are patched only
-    where the central difference is NaN."""
-    H, W = f.shape
-    out = np.empty((H, W))
-    n = W if axis == 1 else H
-    if n < 2:
-        out.fill(np.nan)
-        return out
-    if axis == 1:
-        fwd = f[:, 1:] - f[:, :-1]
-        inner, a, b = out[:, 1:-1], fwd[:, 1:], fwd[:, :-1]
-        np.add(a, b, out=inner)
-        inner *= 0.5
-        bad = np.nonzero(np.isnan(inner))
-        av, bv = a[bad], b[bad]
-        inner[bad] = np.where(np.isnan(av), bv, av)
-        out[:, 0], out[:, -1] = fwd[:, 0], fwd[:, -1]
-    else:
-        fwd = f[1:] - f[:-1]
-        inner, a, b = out[1:-1], fwd[1:], fwd[:-1]
-        np.add(a, b, out=inner)
-        inner *= 0.5
-        bad = np.nonzero(np.isnan(inner))
-        av, bv = a[bad], b[bad]
-        inner[bad] = np.where(np.isnan(av), bv, av)
-        out[0], out[-1] = fwd[0], fwd[-1]
-    return out
 
 
 #: Elements per chunk of the pointwise shape-operator algebra: its dozen temporaries

@@ -20,9 +20,11 @@ from pydantic import Field
 from defectkit._errors import InputError
 from defectkit._validation import StrictModel
 
-from ._utils import MAD_TO_SIGMA, grid_jacobian, median_mad, px_per_mm, tile_index
+from defectkit._grid import jacobian_planes
+
+from ._utils import _median_mad_flat, px_per_mm, tile_index
 from ._ar import ar_residual, fit_ar, local_contrast, local_energy
-from ._curvature import _inv_components, curvature
+from ._curvature import _smoothed_shape_operator
 from ._inclination import inclination
 from ._texture import GLCM_PROPERTIES, glcm_properties, glcm_tiles, lbp_histograms, quantize
 
@@ -77,7 +79,7 @@ def robust_z(field, mask=None, *, floor: float = 0.0) -> np.ndarray:
     m = np.isfinite(f) if mask is None else (np.asarray(mask, bool) & np.isfinite(f))
     if not m.any():
         return np.full(f.shape, np.nan)
-    med, mad = median_mad(f[m])
+    med, mad = _median_mad_flat(f[m], overwrite=True)     # the index copy is ours to partition
     scale = max(float(mad), floor)
     if not scale > 0:
         return np.where(m, 0.0, np.nan)
@@ -105,25 +107,29 @@ def _scale_key(s: float) -> str:
 def feature_maps(decoded, normals, *, spec: FeatureSpec | None = None) -> FeatureMaps:
     """Every dense map ``spec`` names, from a decoded capture and its normal field."""
     spec = spec or FeatureSpec()
-    mask = np.asarray(normals.valid, dtype=bool) & np.isfinite(normals.slopes).all(axis=-1)
+    slopes = np.asarray(normals.slopes, dtype=np.float64)
+    mask = np.asarray(normals.valid, dtype=bool) & np.isfinite(slopes).all(axis=-1)
     xy = normals.frame.to_part(normals.position)[..., :2]
-    jac = grid_jacobian(np.where(mask[..., None], xy, np.nan))    # once for every map
-    density = px_per_mm(jac)                                    # px per mm, likewise
+    planes = jacobian_planes(xy, mask)                          # once for every map
+    density = px_per_mm(planes)                                 # px per mm, likewise
     raw, maps = {}, {}
     fam = set(spec.families)
     need_curv = fam & {"curvature", "ar", "lbp", "glcm"}
     if "inclination" in fam:
-        inc = inclination(normals.slopes, xy=xy, mask=mask, highpass_mm=spec.highpass_mm, jacobian=jac,
+        inc = inclination(slopes, xy=xy, mask=mask, highpass_mm=spec.highpass_mm, jacobian=planes,
                           density=density, deviation_only=True)
         raw["incl_dev"] = inc.deviation_magnitude
     if need_curv:
+        # What ``curvature`` derives on each call, once for every scale: its mask (the
+        # valid slopes where the footprint is finite), the slope planes and the widths.
+        cmask = mask & np.isfinite(xy).all(axis=-1)
+        p, q = np.ascontiguousarray(slopes[..., 0]), np.ascontiguousarray(slopes[..., 1])
         # Texture families read only the base scale; every scale only for "curvature".
-        planes = _inv_components(jac)                              # contiguous, once for every scale
         for s in (spec.scales_mm if "curvature" in fam else spec.scales_mm[:1]):
-            c = curvature(normals.slopes, xy=xy, mask=mask, sigma_mm=s, jacobian=planes, density=density,
-                          maps=("mean", "curvedness"))
-            raw[f"curv_s{_scale_key(s)}"] = c.mean
-            raw[f"curvedness_s{_scale_key(s)}"] = c.curvedness
+            sig_px = float(s * density) if s > 0 and np.isfinite(density) else 0.0
+            c = _smoothed_shape_operator(p, q, cmask, planes, sig_px, want=("mean", "curvedness"))
+            raw[f"curv_s{_scale_key(s)}"] = c["mean"]
+            raw[f"curvedness_s{_scale_key(s)}"] = c["curvedness"]
     base = raw.get(f"curv_s{_scale_key(spec.scales_mm[0])}") if need_curv else None
     if "ar" in fam:
         model = fit_ar(base, mask, max_order=spec.ar_order, kind=spec.ar_kind)
@@ -196,23 +202,28 @@ class _Tiles:
 
 
 def _tile_stats(z, tiles, stats):
-    ok = np.isfinite(z)
-    cnt = tiles.sum(ok.astype(np.float64))
-    vz = np.where(ok, z, 0.0)
+    # The map is put in tile order once; every statistic is elementwise on it and then a
+    # reduceat, which gives the values of reducing each quantity gathered on its own
+    # (elementwise operations commute with the permutation) at one gather instead of six.
+    zg = tiles.grouped(z)
+    ok = np.isfinite(zg)
+    starts = tiles.starts
+    cnt = np.add.reduceat(ok.astype(np.float64), starts)
+    vz = np.where(ok, zg, 0.0)
     out = {}
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean = tiles.sum(vz) / cnt
+        mean = np.add.reduceat(vz, starts) / cnt
         for s in stats:
             if s == "mean":
                 out[s] = mean
             elif s == "std":
-                out[s] = np.sqrt(np.maximum(tiles.sum(vz * vz) / cnt - mean * mean, 0.0))
+                out[s] = np.sqrt(np.maximum(np.add.reduceat(vz * vz, starts) / cnt - mean * mean, 0.0))
             elif s == "max":
-                out[s] = tiles.max(np.where(ok, z, -np.inf))
+                out[s] = np.maximum.reduceat(np.where(ok, zg, -np.inf), starts)
             elif s == "min":
-                out[s] = tiles.min(np.where(ok, z, np.inf))
+                out[s] = np.minimum.reduceat(np.where(ok, zg, np.inf), starts)
             elif s == "absmax":
-                out[s] = tiles.max(np.where(ok, np.abs(z), -np.inf))
+                out[s] = np.maximum.reduceat(np.where(ok, np.abs(zg), -np.inf), starts)
     for s in out:
         out[s] = np.where(cnt > 0, out[s], 0.0)
     return out

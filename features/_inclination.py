@@ -9,7 +9,7 @@ import numpy as np
 
 from defectkit._validation import as_float_image, combine_mask
 
-from ._utils import grid_jacobian, masked_gaussian, px_per_mm
+from ._utils import grid_jacobian, masked_gaussians, px_per_mm
 
 __all__ = ["Inclination", "inclination"]
 
@@ -68,8 +68,9 @@ def inclination(slopes, *, xy=None, mask=None, highpass_mm: float = 2.0, jacobia
             density = px_per_mm(inv)
         scale = density if np.isfinite(density) else 1.0
     sig = highpass_mm * scale
-    dp = p - masked_gaussian(p, m, sig)
-    dq = q - masked_gaussian(q, m, sig)
+    ref_p, ref_q = masked_gaussians((p, q), m, sig)      # one weight image for both
+    dp = p - ref_p
+    dq = q - ref_q
     if deviation_only:
         return Inclination(slope=None, magnitude=None, deviation=None,
                            deviation_magnitude=np.where(m, np.hypot(dp, dq), np.nan))

@@ -8,7 +8,7 @@ import numpy as np
 
 from defectkit._grid import grid_gradient, grid_jacobian, px_per_mm
 
-__all__ = ["masked_gaussian", "grid_gradient", "grid_jacobian", "px_per_mm", "tile_index", "median_mad"]
+__all__ = ["masked_gaussian", "masked_gaussians", "grid_gradient", "grid_jacobian", "px_per_mm", "tile_index", "median_mad"]
 
 #: 1.4826 MAD estimates the standard deviation of normal data.
 MAD_TO_SIGMA = 1.4826
@@ -38,8 +38,13 @@ def _median_inplace(x):
     return (x[k - 1] + x[k]) / 2.0          # np.median's mean of the two middle values
 
 
-def _median_mad_flat(a):
-    x = np.array(a, dtype=np.float64).ravel()       # one working copy, partitioned in place
+def _median_mad_flat(a, *, overwrite: bool = False):
+    """Median and 1.4826 MAD of every element of ``a``; ``overwrite`` lets a float64
+    array the caller no longer needs (a boolean-index copy) be partitioned itself."""
+    if overwrite and isinstance(a, np.ndarray) and a.dtype == np.float64 and a.ndim == 1:
+        x = a
+    else:
+        x = np.array(a, dtype=np.float64).ravel()       # one working copy, partitioned in place
     if x.size == 0 or not np.isfinite(x).all():
         med = np.median(a)
         return med, MAD_TO_SIGMA * np.median(np.abs(a - med))
@@ -63,32 +68,48 @@ def masked_gaussian(image, mask, sigma_px: float):
     result is smooth at that scale, so this costs nothing visible and saves most of the
     time of a 1 MP field.
     """
-    img = np.where(mask, image, 0.0)
+    return masked_gaussians((image,), mask, sigma_px)[0]
+
+
+def masked_gaussians(images, mask, sigma_px: float) -> list:
+    """:func:`masked_gaussian` of several fields under one mask, value for value.
+
+    The weight image's blur, its decimation and the interpolation maps depend on the
+    mask and the width only: fields smoothed together (the two slope components, a
+    field and its square) share them instead of computing each twice.
+    """
+    mask = np.asarray(mask)
+    imgs = [np.where(mask, image, 0.0) for image in images]
     if sigma_px <= 0:
-        return np.where(mask, img, np.nan)
+        return [np.where(mask, img, np.nan) for img in imgs]
     w = mask.astype(np.float64)
-    H, W = img.shape
+    H, W = mask.shape
     f = int(sigma_px // 3) if sigma_px >= 6 else 1
     if f > 1 and min(H, W) // f >= 4:
         hs, ws = H // f, W // f
         # Box means of f x f blocks (the decimation's own blur, variance (f^2 - 1) / 12 px^2).
-        sm = img[:hs * f, :ws * f].reshape(hs, f, ws, f).mean(axis=(1, 3))
-        wm = w[:hs * f, :ws * f].reshape(hs, f, ws, f).mean(axis=(1, 3))
+        box = lambda a: a[:hs * f, :ws * f].reshape(hs, f, ws, f).mean(axis=(1, 3))  # noqa: E731
         sig_c = np.sqrt(max(sigma_px ** 2 - (f * f - 1) / 12.0, 0.25)) / f
-        sc = _gaussian(sm, sig_c)
-        wc = _gaussian(wm, sig_c)
         # Coarse sample (i, j) sits at fine pixel f*i + (f-1)/2: map it back exactly.
         xs = ((np.arange(W) - (f - 1) / 2.0) / f).astype(np.float32)
         ys = ((np.arange(H) - (f - 1) / 2.0) / f).astype(np.float32)
         mx, my = np.meshgrid(xs, ys)
-        s = cv2.remap(sc, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        ww = cv2.remap(wc, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        # One fixed-point map for every remap: what cv2.remap derives from float maps
+        # on each call (the same table, so the same values).
+        m1, m2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+        up = lambda a: cv2.remap(_gaussian(box(a), sig_c), m1, m2, cv2.INTER_LINEAR,  # noqa: E731
+                                 borderMode=cv2.BORDER_REPLICATE)
     else:
-        s = _gaussian(img, sigma_px)
-        ww = _gaussian(w, sigma_px)
+        up = lambda a: _gaussian(a, sigma_px)  # noqa: E731
+    ww = up(w)
+    keep = mask & (ww > 1e-12)
+    out = []
     with np.errstate(invalid="ignore", divide="ignore"):
-        out = s / ww
-    return np.where(mask & (ww > 1e-12), out, np.nan)
+        for img in imgs:
+            s = up(img)
+            np.divide(s, ww, out=s)
+            out.append(np.where(keep, s, np.nan))
+    return out
 
 
 def tile_index(shape, tile: int):

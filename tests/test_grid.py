@@ -97,3 +97,45 @@ def test_curvature_does_not_change_under_a_rotation_of_the_part_frame(alpha, the
     core = (slice(2, -2), slice(2, -2))
     assert_allclose(c1.mean[core], c0.mean[core], rtol=1e-9, atol=1e-12)
     assert_allclose(c1.gaussian[core], c0.gaussian[core], rtol=1e-9, atol=1e-14)
+
+
+def _reference_diff(f, axis):
+    """The general (moveaxis, nested where) central difference, as it stood before the 2-D fast path."""
+    f = np.moveaxis(f, axis, -1)
+    out = np.full(f.shape, np.nan)
+    if f.shape[-1] >= 2:
+        fwd = f[..., 1:] - f[..., :-1]
+        c = 0.5 * (fwd[..., 1:] + fwd[..., :-1])
+        out[..., 1:-1] = np.where(np.isnan(c), np.where(np.isnan(fwd[..., 1:]), fwd[..., :-1], fwd[..., 1:]), c)
+        out[..., 0] = fwd[..., 0]
+        out[..., -1] = fwd[..., -1]
+    return np.moveaxis(out, -1, axis)
+
+
+@pytest.mark.parametrize("shape", [(37, 53), (1, 9), (9, 1), (2, 2), (2, 7)])
+def test_fast_gradient_and_jacobian_planes_equal_the_general_code_bit_for_bit(shape):
+    """The 2-D fast path of ``grid_gradient`` and ``jacobian_planes`` change no value:
+    holes, isolated NaN and one-pixel-wide fields included."""
+    from defectkit._grid import _abs_det, grid_gradient, jacobian_planes, pixel_area_mm2, px_per_mm
+    rng = np.random.default_rng(5)
+    xy = np.cumsum(rng.uniform(0.04, 0.06, shape + (2,)), axis=0) + rng.normal(0, 0.01, shape + (2,))
+    xy[..., 0] += np.cumsum(rng.uniform(0.04, 0.06, shape), axis=1)
+    mask = rng.random(shape) > 0.15
+    f = np.where(mask, xy[..., 0], np.nan)
+    for axis, g in zip((1, 0), grid_gradient(f)):
+        np.testing.assert_array_equal(g, _reference_diff(f, axis))
+    xu, xv = _reference_diff(f, 1), _reference_diff(f, 0)
+    y = np.where(mask, xy[..., 1], np.nan)
+    yu, yv = _reference_diff(y, 1), _reference_diff(y, 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        det = xu * yv - xv * yu
+        ref = np.stack([np.stack([yv / det, -xv / det], -1), np.stack([-yu / det, xu / det], -1)], -2)
+    masked = np.where(mask[..., None], xy, np.nan)
+    np.testing.assert_array_equal(grid_jacobian(masked), ref)
+    planes = jacobian_planes(xy, mask)
+    for k, a in enumerate(planes):
+        assert a.flags.c_contiguous
+        np.testing.assert_array_equal(a, ref[..., k // 2, k % 2])
+    np.testing.assert_array_equal(_abs_det(planes), _abs_det(ref))
+    np.testing.assert_array_equal(pixel_area_mm2(planes), pixel_area_mm2(ref))
+    assert px_per_mm(planes) == px_per_mm(ref) or np.isnan(px_per_mm(ref))

@@ -155,7 +155,9 @@ def test_internal_error_surfaces_as_internal(good_capture, tmp_path, monkeypatch
     def broken(*a, **k):
         raise RuntimeError("kernel exploded")
 
-    for name in ("curvature", "inclination"):
+    # The kernels feature_maps calls by these names: the shape operator of every scale
+    # (what ``curvature`` runs), the inclination.
+    for name in ("_smoothed_shape_operator", "inclination"):
         monkeypatch.setattr(fx, name, broken)
     v = defectkit.inspect(good_capture)
     assert (v.verdict, v.category) == ("error", "internal"), (v.verdict, v.category, v.reason)

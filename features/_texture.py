@@ -8,14 +8,13 @@ differences; co-occurrence matrices give second-order statistics).
 from __future__ import annotations
 
 import numpy as np
-from scipy.ndimage import binary_erosion
-from skimage.feature import local_binary_pattern
+import cv2
 
 from defectkit._validation import field_and_mask
 
 from ._utils import tile_index
 
-__all__ = ["lbp_histograms", "quantize", "glcm_tiles", "glcm_properties", "GLCM_PROPERTIES"]
+__all__ = ["lbp_histograms", "lbp_uniform", "quantize", "glcm_tiles", "glcm_properties", "GLCM_PROPERTIES"]
 
 GLCM_PROPERTIES = ("contrast", "dissimilarity", "homogeneity", "energy", "correlation", "ASM", "entropy")
 
@@ -39,15 +38,109 @@ def lbp_histograms(image, mask, tile: int, *, radii=(1, 2, 3), resolution: float
     hists, names = [], []
     for R in radii:
         P = 8 * R
-        codes = local_binary_pattern(fill, P, R, method="uniform").astype(np.int64)
-        # A code whose circle reaches an invalid pixel is not a texture sample.
-        ok = binary_erosion(m, iterations=R, border_value=0) & (idx >= 0)
+        codes = lbp_uniform(fill, P, R)
+        # A code whose circle reaches an invalid pixel is not a texture sample: R
+        # erosions by the 4-neighbour cross, outside the image counting as invalid
+        # (scipy's binary_erosion(m, iterations=R, border_value=0), a few times faster).
+        ok = cv2.erode(m.view(np.uint8), _CROSS, iterations=R, borderType=cv2.BORDER_CONSTANT,
+                       borderValue=0).view(bool) & (idx >= 0)
         key = idx[ok] * (P + 2) + codes[ok]
         h = np.bincount(key, minlength=nt * (P + 2)).reshape(nt, P + 2).astype(np.float64)
         s = h.sum(axis=1, keepdims=True)
         hists.append(np.divide(h, s, out=np.zeros_like(h), where=s > 0))
         names += [f"lbp_r{R}_u{c}" for c in range(P + 2)]
     return np.concatenate(hists, axis=1), names
+
+
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+
+#: Image rows per block of :func:`lbp_uniform`: its temporaries stay in cache.
+_LBP_ROWS = 16
+
+
+def lbp_uniform(image, P: int, R: int) -> np.ndarray:
+    """``skimage.feature.local_binary_pattern(image, P, R, method="uniform")`` as int64,
+    value for value, vectorised over the image.
+
+    The same arithmetic in the same order as scikit-image's per-pixel loop: neighbour
+    ``k`` at ``(r + rp_k, c + cp_k)`` with ``rp, cp`` the circle's offsets rounded to 5
+    decimals, bilinear weights ``r + rp - floor(r + rp)`` of that very row and column
+    (they differ in the last bits from row to row, and a pattern on an integer image
+    turns on such ties), zero outside the image, bit ``k`` set where ``texture - centre
+    >= 0``; the code is the number of set bits where the chain ``0 .. P-1`` changes at
+    most twice (not counting the wrap from ``P-1`` back to 0, as scikit-image), ``P + 1``
+    otherwise. A few times faster than the per-pixel loop on a 1 MP field.
+    """
+    img = np.ascontiguousarray(image, dtype=np.float64)
+    H, W = img.shape
+    ang = 2 * np.pi * np.arange(P, dtype=np.double) / P
+    rp = np.round(-float(R) * np.sin(ang), 5)
+    cp = np.round(float(R) * np.cos(ang), 5)
+    pad = int(np.ceil(np.max(np.abs(np.concatenate([rp, cp]))))) + 1
+    big = np.zeros((H + 2 * pad, W + 2 * pad))
+    big[pad:pad + H, pad:pad + W] = img
+    rows, cols = np.arange(H, dtype=np.double), np.arange(W, dtype=np.double)
+    taps, col_taps = [], {}
+    for k in range(P):
+        r, c = rows + rp[k], cols + cp[k]
+        r0, c0 = np.floor(r), np.floor(c)
+        # The neighbour's floor and ceil are the pixel's own row and column shifted by a
+        # constant: true unless ``r + rp`` rounds onto an integer (rows beyond 2^40).
+        fr, cr, fc, cc = (int(np.floor(rp[k])), int(np.ceil(rp[k])), int(np.floor(cp[k])), int(np.ceil(cp[k])))
+        if not (np.array_equal(r0, rows + fr) and np.array_equal(np.ceil(r), rows + cr)
+                and np.array_equal(c0, cols + fc) and np.array_equal(np.ceil(c), cols + cc)):
+            raise AssertionError("LBP neighbour offsets are not constant over the image")
+        # Neighbours on one column offset share their interpolation along the row.
+        j = col_taps.setdefault(float(cp[k]), (len(col_taps), fc, cc, (c - c0)[None, :]))[0]
+        taps.append((j, fr, cr, (r - r0)[:, None]))
+    col_taps = sorted(col_taps.values())
+    codes = np.empty((H, W), dtype=np.int64)
+    n = min(H, _LBP_ROWS)
+    lo, hi = min(t[1] for t in taps), max(t[2] for t in taps)       # rows reached above and below
+    rowint = [np.empty((n + hi - lo, W)) for _ in col_taps]
+    t1, t2 = np.empty((n + hi - lo, W)), np.empty((n + hi - lo, W))
+    bit, prev, diff = (np.empty((n, W), dtype=bool) for _ in range(3))
+    ones, changes = np.empty((n, W), dtype=np.uint8), np.empty((n, W), dtype=np.uint8)
+    for v0 in range(0, H, _LBP_ROWS):
+        v1 = min(H, v0 + _LBP_ROWS)
+        b = v1 - v0
+        m = b + hi - lo
+        # Along the row: (1 - dc) * left + dc * right, on the rows the taps reach.
+        rowsrc = lambda du: big[pad + v0 + lo:pad + v1 + hi, pad + du:pad + W + du]  # noqa: E731
+        horiz = []
+        for (j, fc, cc, dc), buf in zip(col_taps, rowint):
+            if fc == cc:                  # dc == 0: (1 - 0) * left + 0 * right is left itself
+                horiz.append(rowsrc(fc))
+                continue
+            h = buf[:m]
+            np.multiply(1 - dc, rowsrc(fc), out=h)
+            np.multiply(dc, rowsrc(cc), out=t2[:m])
+            np.add(h, t2[:m], out=h)
+            horiz.append(h)
+        centre = img[v0:v1]
+        o, ch, tx, tt, bb, pb, db = (a[:b] for a in (ones, changes, t1, t2, bit, prev, diff))
+        o.fill(0)
+        ch.fill(0)
+        for k, (j, fr, cr, dr) in enumerate(taps):
+            h = horiz[j]
+            top, bottom = h[fr - lo:fr - lo + b], h[cr - lo:cr - lo + b]
+            if fr == cr:                  # dr == 0: the texture is ``top`` itself
+                tex = top
+            else:
+                dr = dr[v0:v1]
+                np.multiply(1 - dr, top, out=tx)
+                np.multiply(dr, bottom, out=tt)
+                tex = np.add(tx, tt, out=tx)
+            # texture - centre >= 0 is texture >= centre for finite doubles (a difference
+            # rounds to zero only when both are equal, and never changes sign).
+            np.greater_equal(tex, centre, out=bb)
+            o += bb
+            if k:
+                np.not_equal(bb, pb, out=db)
+                ch += db
+            bb, pb = pb, bb
+        codes[v0:v1] = np.where(ch <= 2, o, P + 1)
+    return codes
 
 
 def quantize(image, mask, levels: int, *, lo: float, hi: float) -> np.ndarray:
@@ -91,14 +184,23 @@ def glcm_tiles(q, tile: int, levels: int, *, distances=(1,), angles=(0.0,), symm
             same = (trow[r0:r1] == trow[r0 + dr:r1 + dr])[:, None] & (tcol[c0:c1] == tcol[c0 + dc:c1 + dc])[None, :]
             ok = valid[r0:r1, c0:c1] & valid[r0 + dr:r1 + dr, c0 + dc:c1 + dc] & same
             key = base[r0:r1, c0:c1][ok] + qj_all[r0 + dr:r1 + dr, c0 + dc:c1 + dc][ok]
-            cnt = np.bincount(key, minlength=nt * L * L).reshape(nt, L, L).astype(np.float64)
+            cnt = np.bincount(key, minlength=nt * L * L).reshape(nt, L, L)
+            # Straight into this offset's block of ``out`` (a 64 MB array at 1 MP), no
+            # field-sized temporaries: counts are integers, so the float sums are exact
+            # and the same in either order; a tile without pairs stays zero, as before.
+            o = out[di, ai]
             if symmetric:
-                cnt = cnt + cnt.transpose(0, 2, 1)
+                np.add(cnt, cnt.transpose(0, 2, 1), out=o)
+            else:
+                o[...] = cnt
             if normed:
-                s = cnt.sum(axis=(1, 2), keepdims=True)
-                cnt = np.divide(cnt, s, out=np.zeros_like(cnt), where=s > 0)
-            out[di, ai] = cnt
+                s = o.sum(axis=(1, 2), keepdims=True)
+                np.divide(o, s, out=o, where=s > 0)
     return np.moveaxis(out, (0, 1), (3, 4))
+
+
+#: Rows (matrices) per block of the entropy's temporaries: a few hundred kB, in cache.
+_ROWS = 512
 
 
 def glcm_properties(P, props=GLCM_PROPERTIES) -> dict:
@@ -139,8 +241,14 @@ def glcm_properties(P, props=GLCM_PROPERTIES) -> dict:
                 corr = cov / (si * sj)
             out[prop] = np.where((si < 1e-15) | (sj < 1e-15), 1.0, corr).reshape(shape)
         elif prop == "entropy":
-            # natural logarithm, as scikit-image
-            out[prop] = -np.einsum("ij,ij->i", flat, np.log(np.where(flat > 0, flat, 1.0))).reshape(shape)
+            # natural logarithm, as scikit-image; by blocks of rows (each row one matrix,
+            # so the same values): the log of the whole 1 MP stack is a 64 MB temporary,
+            # and its allocation faults in fresh pages on every call.
+            ent = np.empty(len(flat))
+            for r0 in range(0, len(flat), _ROWS):
+                c = flat[r0:r0 + _ROWS]
+                ent[r0:r0 + _ROWS] = np.einsum("ij,ij->i", c, np.log(np.where(c > 0, c, 1.0)))
+            out[prop] = (-ent).reshape(shape)
         else:
             raise ValueError(f"unknown GLCM property {prop!r}")
     return {k: np.moveaxis(v, -1, 0) for k, v in out.items()}                     # (n, nd, na)

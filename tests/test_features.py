@@ -222,6 +222,28 @@ def test_lbp_invariant_to_90_degree_rotation():
     assert_allclose(h0.sum(), 2.0, rtol=0, atol=1e-12)          # two radii, each normalised
 
 
+@pytest.mark.parametrize("shape", [(48, 61), (5, 7), (1, 12), (3, 3), (37, 2)])
+def test_lbp_uniform_equals_scikit_image(shape):
+    """The vectorised LBP is scikit-image's ``uniform`` method code for code: integer
+    images with many ties (few levels), borders (zero outside), every radius."""
+    import cv2
+    from scipy.ndimage import binary_erosion
+    from skimage.feature import local_binary_pattern
+
+    from defectkit.features._texture import _CROSS, lbp_uniform
+
+    rng = np.random.default_rng(sum(shape))
+    for levels in (2, 3, 40, 32000):
+        img = rng.integers(-levels, levels, shape).astype(np.int32)
+        for R in (1, 2, 3):
+            want = local_binary_pattern(img, 8 * R, R, method="uniform").astype(np.int64)
+            np.testing.assert_array_equal(lbp_uniform(img, 8 * R, R), want)
+    m = rng.random(shape) > 0.2
+    for R in (1, 2, 3):
+        ero = cv2.erode(m.view(np.uint8), _CROSS, iterations=R, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        np.testing.assert_array_equal(ero.view(bool), binary_erosion(m, iterations=R, border_value=0))
+
+
 def test_glcm_equals_scikit_image_on_random_tiles():
     from skimage.feature import graycomatrix, graycoprops
 

@@ -10,10 +10,11 @@ pore) are regions too: evidence, not gaps.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from scipy import ndimage
 
-from ._grid import grid_jacobian, pixel_area_mm2
+from ._grid import jacobian_planes, pixel_area_mm2
 from ._integrate import integrate
 from .geometry import footprint_gradients
 
@@ -31,26 +32,46 @@ MIN_SCATTER_PX = 4
 def pixel_area_map(normals) -> np.ndarray:
     """Each valid pixel's footprint on the part, mm² (NaN where invalid)."""
     xy = normals.frame.to_part(normals.position)[..., :2]
-    return pixel_area_mm2(grid_jacobian(np.where(normals.valid[..., None], xy, np.nan)))
+    return pixel_area_mm2(jacobian_planes(xy, np.asarray(normals.valid, bool)))
 
 
-def _region_record(core, weight, area_map, normals, score, cls, tiles, xy=None):
-    vv, uu = np.nonzero(core)
-    ww = weight[vv, uu]
+def _bbox(mask):
+    """The (row, column) slices of the smallest box holding every True of ``mask``
+    (None for an empty mask), from its row and column projections: a fraction of
+    ``np.nonzero`` on a whole frame."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    v0, v1 = int(rows[0]), int(rows[-1]) + 1
+    cols = np.flatnonzero(mask[v0:v1].any(axis=0))
+    return slice(v0, v1), slice(int(cols[0]), int(cols[-1]) + 1)
+
+
+def _region_record(core, box, weight, area_map, valid, xy, score, cls, tiles):
+    """The record of one region: ``core`` the (H, W) mask, ``box`` slices holding it,
+    ``weight`` and ``area_map`` the box's weights and footprints (box-sized).
+
+    Everything is taken on the box: its pixels in row-major order are the frame's, so
+    every sum adds the same values in the same order as over the whole frame.
+    """
+    c = core[box]
+    vv, uu = np.nonzero(c)
+    vv, uu = vv + box[0].start, uu + box[1].start
+    ww = weight[c]
     if not np.sum(ww) > 0:
         ww = np.ones(vv.size)
     cu, cv = float(np.sum(uu * ww) / np.sum(ww)), float(np.sum(vv * ww) / np.sum(ww))
-    area = float(np.nansum(area_map[core])) if np.isfinite(area_map[core]).any() else float("nan")
-    if xy is None:
-        xy = normals.frame.to_part(normals.position)[..., :2]
-    ok = core & normals.valid
+    a = area_map[c]
+    area = float(np.nansum(a)) if np.isfinite(a).any() else float("nan")
+    ok = c & valid[box]
     centroid_mm = None
     if ok.any():
         w = weight[ok] if np.sum(weight[ok]) > 0 else np.ones(int(ok.sum()))
-        centroid_mm = [float(np.sum(xy[ok][:, k] * w) / np.sum(w)) for k in range(2)]
+        xyb = xy[box][ok]
+        centroid_mm = [float(np.sum(xyb[:, k] * w) / np.sum(w)) for k in range(2)]
     return {"region": core, "tiles": tiles, "centroid_px": [cu, cv], "centroid_mm": centroid_mm,
             "bbox_px": [int(uu.min()), int(vv.min()), int(uu.max()) + 1, int(vv.max()) + 1],
-            "area_px": int(core.sum()), "area_mm2": area if np.isfinite(area) else None,
+            "area_px": int(vv.size), "area_mm2": area if np.isfinite(area) else None,
             "score": float(score), "class": cls}
 
 
@@ -76,21 +97,29 @@ def defect_regions(threshold, tiles, tile_score, tile_class, fmaps, normals, are
     z = next((fmaps.maps[k] for k in fmaps.maps if k.startswith("curv_s")), None)
     if z is None:
         z = next(iter(fmaps.maps.values()))
-    az_all = np.abs(np.nan_to_num(z))
     xy = normals.frame.to_part(normals.position)[..., :2] if n else None
+    valid = np.asarray(normals.valid, bool)
+    boxes = np.asarray(tiles.boxes)
     out = []
-    for k in range(1, n + 1):
+    # Each region is worked on the pixel box of its tiles' box (tile boxes tile the
+    # frame, ragged border included), not on the whole frame: the same pixels, and
+    # every per-region pass costs its box instead of a megapixel.
+    for k, (ts, us) in enumerate(ndimage.find_objects(lab), start=1):
         in_region = np.flatnonzero(lab.ravel() == k)
-        region = np.isin(tiles.index, in_region) & normals.valid
+        t0, t1 = ts.start * nx + us.start, (ts.stop - 1) * nx + us.stop - 1
+        box = (slice(int(boxes[t0, 1]), int(boxes[t1, 3])), slice(int(boxes[t0, 0]), int(boxes[t1, 2])))
+        region = np.isin(tiles.index[box], in_region) & valid[box]
         if not region.any():
             continue
-        az = np.where(region, az_all, 0.0)
-        core = region & (az > 3.0)
-        if not core.any():
-            core = region & (az >= np.max(az) * 0.5)
+        az = np.where(region, np.abs(np.nan_to_num(z[box])), 0.0)
+        core_b = region & (az > 3.0)
+        if not core_b.any():
+            core_b = region & (az >= np.max(az) * 0.5)
         best = in_region[np.argmax(tile_score[in_region])]
-        out.append(_region_record(core, az * core, area_map, normals, tile_score[in_region].max(),
-                                  str(tile_class[best]), in_region, xy=xy))
+        core = np.zeros(valid.shape, bool)
+        core[box] = core_b
+        out.append(_region_record(core, box, az * core_b, area_map[box], valid, xy, tile_score[in_region].max(),
+                                  str(tile_class[best]), in_region))
     return out
 
 
@@ -107,22 +136,38 @@ def scatter_regions(part, normals, area_map, *, min_px: int = MIN_SCATTER_PX) ->
     # Undecoded pixels have no surface point: give them the median footprint nearby (a
     # 9 px median filter, evaluated only on each pocket's box grown by its half width:
     # the same values as filtering the whole field, at a fraction of its cost).
-    filled = np.nan_to_num(area_map, nan=np.nanmedian(area_map))
+    filled = None
     H, W = part.shape
     half = 9 // 2
     xy = normals.frame.to_part(normals.position)[..., :2]
+    valid = np.asarray(normals.valid, bool)
     out = []
     for k, sl in enumerate(ndimage.find_objects(lab), start=1):
-        core = np.zeros(part.shape, bool)
-        core[sl] = lab[sl] == k
-        if core.sum() < min_px:
+        pocket = lab[sl] == k
+        if np.count_nonzero(pocket) < min_px:
             continue
+        if filled is None:
+            filled = np.nan_to_num(area_map, nan=np.nanmedian(area_map))
         v0, v1 = max(0, sl[0].start - half), min(H, sl[0].stop + half)
         u0, u1 = max(0, sl[1].start - half), min(W, sl[1].stop + half)
-        fill = np.full(part.shape, np.nan)
-        fill[v0:v1, u0:u1] = ndimage.median_filter(filled[v0:v1, u0:u1], size=9)
-        out.append(_region_record(core, core.astype(np.float64), fill, normals, np.inf, "scatter", np.array([]), xy=xy))
+        med = ndimage.median_filter(filled[v0:v1, u0:u1], size=9)
+        fill = med[sl[0].start - v0:sl[0].stop - v0, sl[1].start - u0:sl[1].stop - u0]
+        core = np.zeros(part.shape, bool)
+        core[sl] = pocket
+        out.append(_region_record(core, sl, pocket.astype(np.float64), fill, valid, xy, np.inf, "scatter",
+                                  np.array([])))
     return out
+
+
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+
+
+def _dilate(mask, iterations: int):
+    """``scipy.ndimage.binary_dilation(mask, iterations=n)`` (the 4-neighbour cross, nothing
+    outside the window), as cv2.dilate: the same mask, without scipy's pass per iteration
+    in Python-level generality."""
+    return cv2.dilate(np.ascontiguousarray(mask).view(np.uint8), _CROSS, iterations=iterations,
+                      borderType=cv2.BORDER_CONSTANT, borderValue=0).view(bool)
 
 
 def local_depth_um(normals, region, cls: str, *, margin_px: int = 6) -> float | None:
@@ -133,13 +178,16 @@ def local_depth_um(normals, region, cls: str, *, margin_px: int = 6) -> float | 
     border, outside the region, is the nominal surface; the extreme of the difference inside
     the region is the depth.
     """
-    vv, uu = np.nonzero(region)
-    if vv.size == 0:
+    region = np.asarray(region, bool)
+    box = _bbox(region)
+    if box is None:
         return None
     H, W = region.shape
-    grow = max(margin_px, int(0.75 * max(np.ptp(vv), np.ptp(uu))))
-    v0, v1 = max(0, vv.min() - grow), min(H, vv.max() + grow + 1)
-    u0, u1 = max(0, uu.min() - grow), min(W, uu.max() + grow + 1)
+    # The region's extent (np.ptp of its rows and columns) from its box.
+    vmin, vmax, umin, umax = box[0].start, box[0].stop - 1, box[1].start, box[1].stop - 1
+    grow = max(margin_px, int(0.75 * max(vmax - vmin, umax - umin)))
+    v0, v1 = max(0, vmin - grow), min(H, vmax + grow + 1)
+    u0, u1 = max(0, umin - grow), min(W, umax + grow + 1)
     win = (slice(v0, v1), slice(u0, u1))
     valid = normals.valid[win]
     xy = normals.frame.to_part(normals.position[win])[..., :2]
@@ -150,8 +198,8 @@ def local_depth_um(normals, region, cls: str, *, margin_px: int = 6) -> float | 
     # A window with every pixel valid is a full rectangle: the DCT solves its discrete
     # Poisson problem exactly and directly; holes need the sparse least squares.
     h = integrate(gu, gv, ok, method="dct" if ok.all() else "lsq")
-    inside = ndimage.binary_dilation(region[win], iterations=2)
-    ring = ok & ~ndimage.binary_dilation(region[win], iterations=max(3, grow // 2))
+    inside = _dilate(region[win], 2)
+    ring = ok & ~_dilate(region[win], max(3, grow // 2))
     if ring.sum() < 12:
         ring = ok & ~inside
     if ring.sum() < 6:

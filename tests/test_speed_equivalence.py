@@ -155,3 +155,75 @@ def test_local_depth_dct_on_full_windows_equals_lsq():
         measure.integrate = real
     assert new > 1.0
     assert abs(new - old) <= 1e-6 * abs(old) + 1e-6, (new, old)
+
+
+def _whole_frame_defect_regions(threshold, tiles, tile_score, tile_class, fmaps, normals, area_map):
+    """measure.defect_regions as it stood before the per-box version: every pass over the frame."""
+    from scipy import ndimage
+    ny, nx = tiles.grid
+    lab, n = ndimage.label((tile_score > threshold).reshape(ny, nx), structure=np.ones((3, 3), bool))
+    z = next(fmaps.maps[k] for k in fmaps.maps if k.startswith("curv_s"))
+    az_all = np.abs(np.nan_to_num(z))
+    xy = normals.frame.to_part(normals.position)[..., :2]
+    out = []
+    for k in range(1, n + 1):
+        in_region = np.flatnonzero(lab.ravel() == k)
+        region = np.isin(tiles.index, in_region) & normals.valid
+        if not region.any():
+            continue
+        az = np.where(region, az_all, 0.0)
+        core = region & (az > 3.0)
+        if not core.any():
+            core = region & (az >= np.max(az) * 0.5)
+        weight = az * core
+        vv, uu = np.nonzero(core)
+        ww = weight[vv, uu]
+        if not np.sum(ww) > 0:
+            ww = np.ones(vv.size)
+        ok = core & normals.valid
+        w = weight[ok] if np.sum(weight[ok]) > 0 else np.ones(int(ok.sum()))
+        best = in_region[np.argmax(tile_score[in_region])]
+        out.append({"region": core, "centroid_px": [float(np.sum(uu * ww) / np.sum(ww)), float(np.sum(vv * ww) / np.sum(ww))],
+                    "centroid_mm": [float(np.sum(xy[ok][:, k] * w) / np.sum(w)) for k in range(2)],
+                    "bbox_px": [int(uu.min()), int(vv.min()), int(uu.max()) + 1, int(vv.max()) + 1],
+                    "area_px": int(core.sum()), "area_mm2": float(np.nansum(area_map[core])),
+                    "score": float(tile_score[in_region].max()), "class": str(tile_class[best]), "tiles": in_region})
+    return out
+
+
+def test_defect_regions_on_boxes_equal_whole_frame():
+    """Regions worked on their tiles' pixel box give the records of the whole-frame passes
+    exactly: border tiles (ragged), a region touching a hole, a weak region (the 0.5 max rule)."""
+    from defectkit import measure
+    from defectkit.features import FeatureSpec, feature_maps, tile_features
+    dec, nf = make_field(357, 449, 0.079, 2)
+    fm = feature_maps(dec, nf, spec=FeatureSpec())
+    tf = tile_features(fm, spec=FeatureSpec())
+    ny, nx = tf.grid
+    score = np.full(ny * nx, -np.inf)
+    g = np.arange(ny * nx).reshape(ny, nx)
+    for sel in (g[ny - 2:, nx - 3:], g[:2, :2], g[ny // 2, nx // 3 - 1:nx // 3 + 2], g[5:7, 14:16], g[10, 4]):
+        score[np.ravel(sel)] = 2.0 + np.random.default_rng(int(np.sum(sel))).random(np.size(sel))
+    cls = np.array(["dent", "bump"] * (ny * nx // 2 + 1), dtype=object)[:ny * nx]
+    fm.maps["curv_s0"][tf.index == g[10, 4]] *= 1e-3                    # no pixel above 3: the 0.5 max rule
+    area = measure.pixel_area_map(nf)
+    new = measure.defect_regions(1.0, tf, score, cls, fm, nf, area)
+    old = _whole_frame_defect_regions(1.0, tf, score, cls, fm, nf, area)
+    assert len(new) == len(old) >= 4
+    for a, b in zip(new, old):
+        np.testing.assert_array_equal(a["region"], b["region"])
+        np.testing.assert_array_equal(a["tiles"], b["tiles"])
+        for k in ("centroid_px", "centroid_mm", "bbox_px", "area_px", "area_mm2", "score", "class"):
+            assert a[k] == b[k], k
+
+
+def test_dilation_equals_scipy():
+    from scipy import ndimage
+
+    from defectkit.measure import _dilate
+    rng = np.random.default_rng(4)
+    m = rng.random((41, 29)) > 0.97
+    m[0, 5] = m[-1, -1] = True
+    for it in (1, 2, 3, 7, 30):
+        np.testing.assert_array_equal(_dilate(m, it), ndimage.binary_dilation(m, iterations=it))
+        np.testing.assert_array_equal(_dilate(m[3:30, 2:20], it), ndimage.binary_dilation(m[3:30, 2:20], iterations=it))

@@ -139,7 +139,10 @@ class OnnxModel:
         ``guard`` (n,) bool limits the out-of-range rule to those tiles (inspection leaves
         out tiles with too few pixels for their statistics to mean anything).
         """
-        out = self._run(X)[self.card.output]
+        return self._score(self._run(X), X, guard)
+
+    def _score(self, outs, X, guard):
+        out = outs[self.card.output]
         if self.card.score_rule == "negate":
             s = -np.asarray(out, dtype=np.float64).ravel()
         else:
@@ -150,7 +153,8 @@ class OnnxModel:
         """Scores and, for supervised models, the most probable defect class per tile."""
         out = self._run(X)
         if self.card.kind != "supervised":
-            return self.score(X, guard=guard), np.array(["inhomogeneous"] * len(X), dtype=object)
+            # The scores of this one run (``score`` would run the session again).
+            return self._score(out, X, guard), np.array(["inhomogeneous"] * len(X), dtype=object)
         proba = np.asarray(out[self.card.output], dtype=np.float64)
         score = self._guarded(X, 1.0 - proba[:, 0], guard)
         cls = np.array(self.card.classes, dtype=object)[1 + np.argmax(proba[:, 1:], axis=1)] \

@@ -11,6 +11,7 @@ that cannot be judged answers ``error`` — never ``pass``.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from scipy import ndimage
 
@@ -186,8 +187,13 @@ def part_core(part) -> np.ndarray:
     out (its tile is still judged, on its inner pixels); along the image border the part
     continues, and nothing is left out.
     """
-    core = ndimage.binary_erosion(part, border_value=1)
-    return core
+    # One erosion by the 4-neighbour cross, the image border counting as part: scipy's
+    # binary_erosion(part, border_value=1), as cv2.erode (the same mask, ~10x faster).
+    p = np.ascontiguousarray(part, dtype=bool).view(np.uint8)
+    return cv2.erode(p, _CROSS, borderType=cv2.BORDER_CONSTANT, borderValue=1).view(bool)
+
+
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
 def check_decoded(decoded, part) -> None:

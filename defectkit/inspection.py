@@ -131,9 +131,12 @@ def _judged_tiles(tf, part, valid, card):
     full tile's pixels.
     """
     n = tf.grid[0] * tf.grid[1]
-    idx = tf.index.ravel()
-    part_px = np.bincount(idx, weights=part.ravel(), minlength=n)
-    good_px = np.bincount(idx, weights=(part & valid).ravel(), minlength=n)
+    # One bincount of each pixel's (tile, class) with class 0 off the part, 1 on it but
+    # not decoded, 2 decoded: both per-tile counts from one pass, as exact integers.
+    part = np.asarray(part, bool)
+    key = tf.index.ravel() * 3 + part.ravel() + (part & valid).ravel()
+    c = np.bincount(key, minlength=3 * n).reshape(n, 3).astype(np.float64)
+    part_px, good_px = c[:, 1] + c[:, 2], c[:, 2]
     with np.errstate(invalid="ignore", divide="ignore"):
         share = np.where(part_px > 0, good_px / part_px, 0.0)
     return (share >= card.min_valid_fraction) & (good_px >= 0.1 * tf.spec.tile_px ** 2)
@@ -255,7 +258,9 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     # The fitted-range guard applies to tiles whose statistics rest on at least half a tile
     # of pixels: a sliver of the part's rim in a corner tile has extreme statistics of
     # nothing, not a defect.
-    full = tf.valid_fraction * np.bincount(tf.index.ravel(), minlength=len(tf.X)) >= 0.5 * spec.tile_px ** 2
+    # A tile's pixel count is its box's area (tile boxes partition the frame).
+    tile_px = (tf.boxes[:, 2] - tf.boxes[:, 0]) * (tf.boxes[:, 3] - tf.boxes[:, 1])
+    full = tf.valid_fraction * tile_px >= 0.5 * spec.tile_px ** 2
     score, cls = mdl.classify(tf.X, guard=full)
     score = np.where(_judged_tiles(tf, part, nf.valid, mdl.card), score, np.nan)
     smap = np.where(part, score[tf.index], np.nan)

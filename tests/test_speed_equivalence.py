@@ -227,3 +227,16 @@ def test_dilation_equals_scipy():
     for it in (1, 2, 3, 7, 30):
         np.testing.assert_array_equal(_dilate(m, it), ndimage.binary_dilation(m, iterations=it))
         np.testing.assert_array_equal(_dilate(m[3:30, 2:20], it), ndimage.binary_dilation(m[3:30, 2:20], iterations=it))
+
+
+def test_part_core_equals_scipy_erosion():
+    """checks.part_core (cv2.erode) is scipy's binary_erosion(part, border_value=1)."""
+    from scipy import ndimage
+
+    from defectkit.checks import part_core
+    rng = np.random.default_rng(6)
+    part = ndimage.binary_opening(rng.random((60, 45)) > 0.3)
+    part[:, :3] = True                                     # the part runs off the image
+    part[20:25, 10:30] = False                             # a hole
+    for p in (part, part[5:50, 1:40], np.ones((7, 3), bool), np.zeros((4, 4), bool)):
+        np.testing.assert_array_equal(part_core(p), ndimage.binary_erosion(p, border_value=1))

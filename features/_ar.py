@@ -50,7 +50,13 @@ def _design(field, valid, offs):
 
 
 def _gather(field, vv, uu, offs):
-    return np.stack([field[vv + dv, uu + du] for dv, du in offs], axis=1) if len(offs) else np.zeros((vv.size, 0))
+    if not len(offs):
+        return np.zeros((vv.size, 0))
+    # Flat indices: one index array per offset instead of two (the same elements).
+    flat = np.ascontiguousarray(field).ravel()
+    W = field.shape[1]
+    at = vv * W + uu
+    return np.stack([flat[at + (dv * W + du)] for dv, du in offs], axis=1)
 
 
 def _design_pixels(valid, offs):

@@ -14,7 +14,7 @@ from defectkit._validation import field_and_mask
 
 from ._utils import tile_index
 
-__all__ = ["lbp_histograms", "lbp_uniform", "quantize", "glcm_tiles", "glcm_properties", "GLCM_PROPERTIES"]
+__all__ = ["lbp_histograms", "lbp_uniform", "quantize", "glcm_tiles", "glcm_tile_properties", "glcm_properties", "GLCM_PROPERTIES"]
 
 GLCM_PROPERTIES = ("contrast", "dissimilarity", "homogeneity", "energy", "correlation", "ASM", "entropy")
 
@@ -156,6 +156,45 @@ def _offset(distance, angle):
     return int(round(np.sin(angle) * distance)), int(round(np.cos(angle) * distance))
 
 
+class _GlcmCounter:
+    """Per-tile co-occurrence counting of one quantised image, one offset at a time."""
+
+    def __init__(self, q, tile: int, levels: int):
+        q = np.asarray(q)
+        self.H, self.W = H, W = q.shape
+        _, (ny, nx), _ = tile_index(q.shape, tile)
+        self.nt = ny * nx
+        self.L = L = levels
+        self.trow = np.minimum(np.arange(H) // tile, ny - 1)
+        self.tcol = np.minimum(np.arange(W) // tile, nx - 1)
+        self.valid = q >= 0
+        # (tile, i) part of every pixel's key; the neighbour adds its own level j.
+        self.base = (self.trow[:, None] * nx + self.tcol[None, :]) * (L * L) + np.where(self.valid, q, 0) * L
+        self.qj = np.where(self.valid, q, 0)
+
+    def matrices(self, distance, angle, out, *, symmetric=True, normed=True):
+        """The (n_tiles, L, L) matrices of one offset, written into ``out``."""
+        H, W, L, nt = self.H, self.W, self.L, self.nt
+        trow, tcol, valid = self.trow, self.tcol, self.valid
+        dr, dc = _offset(distance, angle)
+        r0, r1 = max(0, -dr), H - max(0, dr)
+        c0, c1 = max(0, -dc), W - max(0, dc)
+        same = (trow[r0:r1] == trow[r0 + dr:r1 + dr])[:, None] & (tcol[c0:c1] == tcol[c0 + dc:c1 + dc])[None, :]
+        ok = valid[r0:r1, c0:c1] & valid[r0 + dr:r1 + dr, c0 + dc:c1 + dc] & same
+        key = self.base[r0:r1, c0:c1][ok] + self.qj[r0 + dr:r1 + dr, c0 + dc:c1 + dc][ok]
+        cnt = np.bincount(key, minlength=nt * L * L).reshape(nt, L, L)
+        # Counts are integers, so the float sums are exact and the same in any order; a
+        # tile without pairs stays zero.
+        if symmetric:
+            np.add(cnt, cnt.transpose(0, 2, 1), out=out)
+        else:
+            out[...] = cnt
+        if normed:
+            s = out.sum(axis=(1, 2), keepdims=True)
+            np.divide(out, s, out=out, where=s > 0)
+        return out
+
+
 def glcm_tiles(q, tile: int, levels: int, *, distances=(1,), angles=(0.0,), symmetric=True, normed=True):
     """Grey-level co-occurrence matrices of every tile, ``(n_tiles, L, L, nd, na)``.
 
@@ -164,39 +203,33 @@ def glcm_tiles(q, tile: int, levels: int, *, distances=(1,), angles=(0.0,), symm
     of one laid out ``(nd, na, n_tiles, L, L)``, each matrix contiguous, which
     :func:`glcm_properties` reads without a copy.
     """
-    q = np.asarray(q)
-    H, W = q.shape
-    _, (ny, nx), _ = tile_index(q.shape, tile)
-    nt = ny * nx
-    L = levels
-    trow = np.minimum(np.arange(H) // tile, ny - 1)
-    tcol = np.minimum(np.arange(W) // tile, nx - 1)
-    valid = q >= 0
-    # (tile, i) part of every pixel's key; the neighbour adds its own level j.
-    base = (trow[:, None] * nx + tcol[None, :]) * (L * L) + np.where(valid, q, 0) * L
-    qj_all = np.where(valid, q, 0)
-    out = np.zeros((len(distances), len(angles), nt, L, L))
+    g = _GlcmCounter(q, tile, levels)
+    out = np.zeros((len(distances), len(angles), g.nt, levels, levels))
     for di, d in enumerate(distances):
         for ai, a in enumerate(angles):
-            dr, dc = _offset(d, a)
-            r0, r1 = max(0, -dr), H - max(0, dr)
-            c0, c1 = max(0, -dc), W - max(0, dc)
-            same = (trow[r0:r1] == trow[r0 + dr:r1 + dr])[:, None] & (tcol[c0:c1] == tcol[c0 + dc:c1 + dc])[None, :]
-            ok = valid[r0:r1, c0:c1] & valid[r0 + dr:r1 + dr, c0 + dc:c1 + dc] & same
-            key = base[r0:r1, c0:c1][ok] + qj_all[r0 + dr:r1 + dr, c0 + dc:c1 + dc][ok]
-            cnt = np.bincount(key, minlength=nt * L * L).reshape(nt, L, L)
-            # Straight into this offset's block of ``out`` (a 64 MB array at 1 MP), no
-            # field-sized temporaries: counts are integers, so the float sums are exact
-            # and the same in either order; a tile without pairs stays zero, as before.
-            o = out[di, ai]
-            if symmetric:
-                np.add(cnt, cnt.transpose(0, 2, 1), out=o)
-            else:
-                o[...] = cnt
-            if normed:
-                s = o.sum(axis=(1, 2), keepdims=True)
-                np.divide(o, s, out=o, where=s > 0)
+            g.matrices(d, a, out[di, ai], symmetric=symmetric, normed=normed)
     return np.moveaxis(out, (0, 1), (3, 4))
+
+
+def glcm_tile_properties(q, tile: int, levels: int, *, distances=(1,), angles=(0.0,),
+                         props=GLCM_PROPERTIES) -> dict:
+    """``glcm_properties(glcm_tiles(q, ...))``, value for value, one offset at a time.
+
+    Each offset's symmetric, normalised matrices (8 MB at 1 MP) are reduced to their
+    properties before the next is counted: the (n_tiles, L, L, nd, na) stack (64 MB,
+    faulted in on every call) is never formed. Every property is a function of one
+    matrix (one row of the same products and sums), so the values are the same.
+    """
+    g = _GlcmCounter(q, tile, levels)
+    L, nt = levels, g.nt
+    res = {p: np.empty((nt, len(distances), len(angles))) for p in props}
+    buf = np.empty((nt, L, L))
+    for di, d in enumerate(distances):
+        for ai, a in enumerate(angles):
+            vals = _matrix_properties(g.matrices(d, a, buf).reshape(nt, L * L), L, props)
+            for p in props:
+                res[p][:, di, ai] = vals[p]
+    return res
 
 
 #: Rows (matrices) per block of the entropy's temporaries: a few hundred kB, in cache.
@@ -210,7 +243,8 @@ def glcm_properties(P, props=GLCM_PROPERTIES) -> dict:
     correlation 1, as there; a tile without pairs has all properties 0 (correlation 1).
     The properties that are linear in ``P`` are one matrix product each over the ``L x L``
     cells (the weights ``(i - j)^2``, ``|i - j|``, ``1 / (1 + (i - j)^2)``), the correlation
-    comes from the two marginals: no ``(n, L, L, nd, na)`` temporary but ``P log P``.
+    comes from the two marginals, the entropy's logarithm is taken by blocks of matrices: no
+    ``(n, L, L, nd, na)`` temporary.
     """
     n, L = P.shape[0], P.shape[1]
     rest = P.shape[3:]
@@ -218,16 +252,21 @@ def glcm_properties(P, props=GLCM_PROPERTIES) -> dict:
     # the order changes no property.
     nr = len(rest)
     lead = np.moveaxis(P, tuple(range(3, 3 + nr)) + (0,), tuple(range(nr + 1)))   # (nd, na, n, L, L)
-    flat = lead.reshape(-1, L * L)
-    i, j = np.mgrid[0:L, 0:L].astype(np.float64)
     shape = tuple(rest) + (n,)
+    out = {k: v.reshape(shape) for k, v in _matrix_properties(lead.reshape(-1, L * L), L, props).items()}
+    return {k: np.moveaxis(v, -1, 0) for k, v in out.items()}                     # (n, nd, na)
+
+
+def _matrix_properties(flat, L, props) -> dict:
+    """Haralick properties of normed GLCMs, one ``L * L`` row each -> ``{prop: (rows,)}``."""
+    i, j = np.mgrid[0:L, 0:L].astype(np.float64)
     out = {}
     linear = {"contrast": (i - j) ** 2, "dissimilarity": np.abs(i - j), "homogeneity": 1.0 / (1.0 + (i - j) ** 2)}
     for prop in props:
         if prop in linear:
-            out[prop] = (flat @ linear[prop].ravel()).reshape(shape)
+            out[prop] = flat @ linear[prop].ravel()
         elif prop in ("energy", "ASM"):
-            asm = np.einsum("ij,ij->i", flat, flat).reshape(shape)
+            asm = np.einsum("ij,ij->i", flat, flat)
             out[prop] = np.sqrt(asm) if prop == "energy" else asm
         elif prop == "correlation":
             cells = flat.reshape(-1, L, L)
@@ -239,16 +278,16 @@ def glcm_properties(P, props=GLCM_PROPERTIES) -> dict:
             cov = flat @ (i * j).ravel() - mi * mj
             with np.errstate(invalid="ignore", divide="ignore"):
                 corr = cov / (si * sj)
-            out[prop] = np.where((si < 1e-15) | (sj < 1e-15), 1.0, corr).reshape(shape)
+            out[prop] = np.where((si < 1e-15) | (sj < 1e-15), 1.0, corr)
         elif prop == "entropy":
             # natural logarithm, as scikit-image; by blocks of rows (each row one matrix,
-            # so the same values): the log of the whole 1 MP stack is a 64 MB temporary,
+            # so the same values): the log of a whole 1 MP stack is a 64 MB temporary,
             # and its allocation faults in fresh pages on every call.
             ent = np.empty(len(flat))
             for r0 in range(0, len(flat), _ROWS):
                 c = flat[r0:r0 + _ROWS]
                 ent[r0:r0 + _ROWS] = np.einsum("ij,ij->i", c, np.log(np.where(c > 0, c, 1.0)))
-            out[prop] = (-ent).reshape(shape)
+            out[prop] = -ent
         else:
             raise ValueError(f"unknown GLCM property {prop!r}")
-    return {k: np.moveaxis(v, -1, 0) for k, v in out.items()}                     # (n, nd, na)
+    return out

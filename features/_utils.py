@@ -28,14 +28,49 @@ def median_mad(a, axis=None):
 
 
 def _median_inplace(x):
-    """``np.median`` of a finite 1-D float array, partitioning ``x`` itself."""
+    """``np.median`` of a finite 1-D float array, partitioning ``x`` itself (or a part)."""
     n = x.size
     k = n // 2
     if n % 2:
-        x.partition(k)
-        return x[k]
-    x.partition((k - 1, k))
-    return (x[k - 1] + x[k]) / 2.0          # np.median's mean of the two middle values
+        return _order_stats(x, (k,))[0]
+    a, b = _order_stats(x, (k - 1, k))
+    return (a + b) / 2.0          # np.median's mean of the two middle values
+
+
+#: Least size from which :func:`_order_stats` narrows by a sample before selecting.
+_NARROW_MIN = 1 << 15
+
+
+def _order_stats(x, ks):
+    """The ``ks``-th smallest values of a finite 1-D float array (``np.partition(x, ks)[ks]``).
+
+    Large arrays are narrowed first: a sorted sample of a few thousand elements brackets
+    the wanted ranks, one pass counts the elements below the bracket and extracts those
+    inside (a few per cent), and only those are partitioned. The values are exact whatever
+    the sample: when the bracket misses a rank (an unrepresentative sample, many ties at
+    its ends), the whole array is partitioned instead. Two passes of comparisons cost a
+    fraction of introselect on a megapixel.
+    """
+    n = x.size
+    if n >= _NARROW_MIN:
+        step = n // 4096
+        sample = np.sort(x[::step])
+        m = sample.size
+        # The ranks' positions in the sample, with a margin of ~6 standard deviations of a
+        # sample quantile (sqrt(m) / 2 positions) on either side.
+        margin = 3 * int(np.sqrt(m)) + 8
+        i0 = max(0, int(min(ks) * m // n) - margin)
+        i1 = min(m - 1, int(max(ks) * m // n) + margin)
+        lo, hi = sample[i0], sample[i1]
+        below = x < lo
+        n_below = int(np.count_nonzero(below))
+        inside = x[~below & (x <= hi)]
+        if n_below <= min(ks) and max(ks) < n_below + inside.size:
+            kk = tuple(k - n_below for k in ks)
+            inside.partition(kk)
+            return [inside[k] for k in kk]
+    x.partition(tuple(ks))
+    return [x[k] for k in ks]
 
 
 def _median_mad_flat(a, *, overwrite: bool = False):

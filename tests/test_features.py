@@ -148,6 +148,21 @@ def test_robust_z_is_the_robust_scaler_of_one_column():
     assert np.isnan(robust_z(f, mask)[~mask]).all()
 
 
+def test_median_and_mad_equal_numpy_exactly():
+    """The narrowed selection behind robust_z gives np.median's values exactly: odd and
+    even sizes around the narrowing threshold, ties, sorted and reversed input, heavy tails."""
+    from defectkit.features._utils import _NARROW_MIN, MAD_TO_SIGMA, _median_mad_flat
+
+    rng = np.random.default_rng(11)
+    for n in (1, 2, 3, _NARROW_MIN - 1, _NARROW_MIN, _NARROW_MIN + 1, 200_001, 200_002):
+        for x in (rng.standard_normal(n), rng.integers(0, 3, n).astype(float), np.sort(rng.standard_normal(n)),
+                  np.sort(rng.standard_normal(n))[::-1].copy(), np.full(n, 2.5), rng.standard_cauchy(n),
+                  np.concatenate([np.zeros(n - n // 3), rng.standard_normal(n // 3)])):
+            med = np.median(x)
+            got = _median_mad_flat(x.copy(), overwrite=True)
+            assert got == (med, MAD_TO_SIGMA * np.median(np.abs(x - med))), n
+
+
 def test_inclination_highpass_separates_waviness():
     xy = part_grid(120, 160, 0.1)
     wavy = Plane(0.01, 0.0) + GaussianDent((0.0, 0.0), 0.3, 2.0)

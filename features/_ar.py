@@ -17,7 +17,7 @@ import numpy as np
 
 from defectkit._validation import field_and_mask
 
-from ._utils import masked_gaussian, masked_gaussians
+from ._utils import _median_of_copy, masked_gaussian, masked_gaussians
 
 __all__ = ["ARModel", "neighbourhood", "fit_ar", "ar_residual", "local_energy", "local_contrast"]
 
@@ -137,12 +137,12 @@ def fit_ar(field, mask=None, *, learn=None, max_order: int = 2, kind: str = "cau
             e = y - X @ a
             if not robust:
                 break
-            s = 1.4826 * np.median(np.abs(e)) + 1e-300
+            s = 1.4826 * _median_of_copy(np.abs(e)) + 1e-300
             k = 1.345 * s
             w = np.where(np.abs(e) <= k, 1.0, k / np.maximum(np.abs(e), 1e-300))
         # Huber weights bias a weighted mean square low; the MAD is consistent for
         # Gaussian driving noise and ignores the defects the weights were for.
-        var = float((1.4826 * np.median(np.abs(e))) ** 2) if robust else float(np.mean(e * e))
+        var = float((1.4826 * _median_of_copy(np.abs(e))) ** 2) if robust else float(np.mean(e * e))
         p = len(offs)
         score = n * np.log(max(var, 1e-300)) + (p * np.log(n) if criterion == "bic" else 2 * p)
         crit[order] = float(score)

@@ -122,8 +122,6 @@ def _shape_operator(p, q, m, inv, want=("mean", "curvedness")):
     Same formulas, in the same order, as the version-2 code: elementwise, so evaluating
     them row block by row block changes no value.
     """
-    pu, pv = _diff(p, 1), _diff(p, 0)
-    qu, qv = _diff(q, 1), _diff(q, 0)
     i00, i01, i10, i11 = inv
     H, W = p.shape
     res = {k: np.empty((H, W)) for k in want}
@@ -131,7 +129,14 @@ def _shape_operator(p, q, m, inv, want=("mean", "curvedness")):
     for r0 in range(0, H, rows):
         sl = slice(r0, min(H, r0 + rows))
         P, Q = p[sl], q[sl]
-        Pu, Pv, Qu, Qv = pu[sl], pv[sl], qu[sl], qv[sl]
+        # The derivatives of this block only, the row derivative from the block and one
+        # row of halo either side: the central differences and their one-sided fallbacks
+        # read the same neighbours as on the whole field (the field's first and last rows
+        # are the halo's too), so the values are the same, computed in cache.
+        Pu, Qu = _diff(P, 1), _diff(Q, 1)
+        h0, h1 = max(0, r0 - 1), min(H, sl.stop + 1)
+        Pv = _diff(p[h0:h1], 0)[r0 - h0:r0 - h0 + (sl.stop - r0)]
+        Qv = _diff(q[h0:h1], 0)[r0 - h0:r0 - h0 + (sl.stop - r0)]
         I00, I01, I10, I11 = i00[sl], i01[sl], i10[sl], i11[sl]
         # Chain rule: [f_x, f_y] = [f_u, f_v] @ inv.
         px = Pu * I00 + Pv * I10

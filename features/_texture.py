@@ -12,7 +12,7 @@ import cv2
 
 from defectkit._validation import field_and_mask
 
-from ._utils import tile_index
+from ._utils import _median_of_copy, tile_index
 
 __all__ = ["lbp_histograms", "lbp_uniform", "quantize", "glcm_tiles", "glcm_tile_properties", "glcm_properties", "GLCM_PROPERTIES"]
 
@@ -29,7 +29,7 @@ def lbp_histograms(image, mask, tile: int, *, radii=(1, 2, 3), resolution: float
     Returns ``(n_tiles, sum(P + 2))`` and the feature names.
     """
     img, m = field_and_mask(image, mask)
-    fill = np.where(m, img, np.nanmedian(img[m]) if m.any() else 0.0)
+    fill = np.where(m, img, _median_of_copy(img[m]) if m.any() else 0.0)     # img[m] is finite: np.nanmedian
     # Integer levels of ``resolution``: differences below it count as equal, so the
     # codes do not flicker on the last digits of a float field.
     fill = np.clip(np.rint(fill / resolution), -32000, 32000).astype(np.int32)

@@ -37,6 +37,13 @@ def _median_inplace(x):
     return (a + b) / 2.0          # np.median's mean of the two middle values
 
 
+def _median_of_copy(x):
+    """``np.median(x)`` of a 1-D float64 array the caller no longer needs (partitioned)."""
+    if x.size and np.isfinite(x).all():
+        return _median_inplace(x)
+    return np.median(x)
+
+
 #: Least size from which :func:`_order_stats` narrows by a sample before selecting.
 _NARROW_MIN = 1 << 15
 

@@ -181,7 +181,8 @@ class _GlcmCounter:
         c0, c1 = max(0, -dc), W - max(0, dc)
         same = (trow[r0:r1] == trow[r0 + dr:r1 + dr])[:, None] & (tcol[c0:c1] == tcol[c0 + dc:c1 + dc])[None, :]
         ok = valid[r0:r1, c0:c1] & valid[r0 + dr:r1 + dr, c0 + dc:c1 + dc] & same
-        key = self.base[r0:r1, c0:c1][ok] + self.qj[r0 + dr:r1 + dr, c0 + dc:c1 + dc][ok]
+        # Keys of every pair, then one boolean gather (not one per operand).
+        key = np.add(self.base[r0:r1, c0:c1], self.qj[r0 + dr:r1 + dr, c0 + dc:c1 + dc])[ok]
         cnt = np.bincount(key, minlength=nt * L * L).reshape(nt, L, L)
         # Counts are integers, so the float sums are exact and the same in any order; a
         # tile without pairs stays zero.

@@ -26,7 +26,7 @@ from ._utils import _median_mad_flat, px_per_mm, tile_index
 from ._ar import ar_residual, fit_ar, local_contrast, local_energy
 from ._curvature import _smoothed_shape_operator
 from ._inclination import inclination
-from ._texture import GLCM_PROPERTIES, glcm_tile_properties, lbp_histograms, quantize
+from ._texture import GLCM_PROPERTIES, glcm_properties, glcm_tiles, lbp_histograms, quantize
 
 __all__ = ["FEATURES_VERSION", "FAMILIES", "FeatureSpec", "FeatureMaps", "TileFeatures", "feature_maps",
            "tile_features", "extract", "robust_z"]
@@ -269,9 +269,12 @@ def tile_features(fmaps: FeatureMaps, *, spec: FeatureSpec | None = None) -> Til
     if "glcm" in fam:
         r = spec.glcm_range_z
         q = quantize(fmaps.maps[base_key], fmaps.mask, spec.glcm_levels, lo=-r, hi=r)
-        # glcm_properties(glcm_tiles(...)) offset by offset, without the 64 MB stack.
-        props = glcm_tile_properties(q, t, spec.glcm_levels, distances=spec.glcm_distances,
-                                     angles=tuple(np.deg2rad(spec.glcm_angles_deg)))
+        # The whole (n_tiles, L, L, nd, na) stack at once: its properties are then a few
+        # large matrix products, where one set per offset costs a BLAS call (and its
+        # threads' wake-up) per 4096 x 256 product.
+        P = glcm_tiles(q, t, spec.glcm_levels, distances=spec.glcm_distances,
+                       angles=tuple(np.deg2rad(spec.glcm_angles_deg)))
+        props = glcm_properties(P)
         for p in GLCM_PROPERTIES:
             for di, d in enumerate(spec.glcm_distances):
                 cols.append(props[p][:, di, :].mean(axis=1))   # mean over angles: rotation-robust

@@ -14,7 +14,7 @@ from defectkit._validation import field_and_mask
 
 from ._utils import _median_of_copy, tile_index
 
-__all__ = ["lbp_histograms", "lbp_uniform", "quantize", "glcm_tiles", "glcm_tile_properties", "glcm_properties", "GLCM_PROPERTIES"]
+__all__ = ["lbp_histograms", "lbp_uniform", "quantize", "glcm_tiles", "glcm_properties", "GLCM_PROPERTIES"]
 
 GLCM_PROPERTIES = ("contrast", "dissimilarity", "homogeneity", "energy", "correlation", "ASM", "entropy")
 
@@ -210,27 +210,6 @@ def glcm_tiles(q, tile: int, levels: int, *, distances=(1,), angles=(0.0,), symm
         for ai, a in enumerate(angles):
             g.matrices(d, a, out[di, ai], symmetric=symmetric, normed=normed)
     return np.moveaxis(out, (0, 1), (3, 4))
-
-
-def glcm_tile_properties(q, tile: int, levels: int, *, distances=(1,), angles=(0.0,),
-                         props=GLCM_PROPERTIES) -> dict:
-    """``glcm_properties(glcm_tiles(q, ...))``, value for value, one offset at a time.
-
-    Each offset's symmetric, normalised matrices (8 MB at 1 MP) are reduced to their
-    properties before the next is counted: the (n_tiles, L, L, nd, na) stack (64 MB,
-    faulted in on every call) is never formed. Every property is a function of one
-    matrix (one row of the same products and sums), so the values are the same.
-    """
-    g = _GlcmCounter(q, tile, levels)
-    L, nt = levels, g.nt
-    res = {p: np.empty((nt, len(distances), len(angles))) for p in props}
-    buf = np.empty((nt, L, L))
-    for di, d in enumerate(distances):
-        for ai, a in enumerate(angles):
-            vals = _matrix_properties(g.matrices(d, a, buf).reshape(nt, L * L), L, props)
-            for p in props:
-                res[p][:, di, ai] = vals[p]
-    return res
 
 
 #: Rows (matrices) per block of the entropy's temporaries: a few hundred kB, in cache.

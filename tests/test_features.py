@@ -281,22 +281,6 @@ def test_glcm_equals_scikit_image_on_random_tiles():
     assert_allclose(props["correlation"][0], 1.0, rtol=0, atol=0)   # constant tile: defined
 
 
-def test_glcm_tile_properties_equal_the_stacked_matrices_bit_for_bit():
-    """Properties offset by offset (tile_features' path) are those of the whole stack."""
-    from defectkit.features._texture import glcm_tile_properties
-
-    rng = np.random.default_rng(8)
-    q = rng.integers(0, 16, (75, 90))
-    q[rng.random(q.shape) < 0.1] = -1                              # invalid pixels
-    q[:16, :16] = -1                                               # a tile without pairs
-    d, a = (1, 2), tuple(np.deg2rad((0.0, 45.0, 90.0, 135.0)))
-    want = glcm_properties(glcm_tiles(q, 16, 16, distances=d, angles=a))
-    got = glcm_tile_properties(q, 16, 16, distances=d, angles=a)
-    assert set(got) == set(want)
-    for p in want:
-        np.testing.assert_array_equal(got[p], want[p])
-
-
 # ---------------------------------------------------------------------------- reference matching
 
 def _pattern_maps(surface, xy):

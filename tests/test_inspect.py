@@ -238,8 +238,7 @@ def test_inline_path_computes_only_the_models_families(tmp_path, good_capture, m
         raise AssertionError("the inline path computed a family the model does not name")
 
     fx = importlib.import_module("defectkit.features._extraction")    # the module, not the function
-    # (tile_features counts and reduces the GLCMs with glcm_tile_properties)
-    for name in ("fit_ar", "ar_residual", "local_energy", "lbp_histograms", "glcm_tile_properties"):
+    for name in ("fit_ar", "ar_residual", "local_energy", "lbp_histograms", "glcm_tiles", "glcm_properties"):
         monkeypatch.setattr(fx, name, forbidden)
     good = defectkit.inspect(good_capture, model=model)
     assert good.verdict == "pass", good.reason

@@ -148,6 +148,21 @@ def test_robust_z_is_the_robust_scaler_of_one_column():
     assert np.isnan(robust_z(f, mask)[~mask]).all()
 
 
+def test_median_and_mad_equal_numpy_exactly():
+    """The narrowed selection behind robust_z gives np.median's values exactly: odd and
+    even sizes around the narrowing threshold, ties, sorted and reversed input, heavy tails."""
+    from defectkit.features._utils import _NARROW_MIN, MAD_TO_SIGMA, _median_mad_flat
+
+    rng = np.random.default_rng(11)
+    for n in (1, 2, 3, _NARROW_MIN - 1, _NARROW_MIN, _NARROW_MIN + 1, 200_001, 200_002):
+        for x in (rng.standard_normal(n), rng.integers(0, 3, n).astype(float), np.sort(rng.standard_normal(n)),
+                  np.sort(rng.standard_normal(n))[::-1].copy(), np.full(n, 2.5), rng.standard_cauchy(n),
+                  np.concatenate([np.zeros(n - n // 3), rng.standard_normal(n // 3)])):
+            med = np.median(x)
+            got = _median_mad_flat(x.copy(), overwrite=True)
+            assert got == (med, MAD_TO_SIGMA * np.median(np.abs(x - med))), n
+
+
 def test_inclination_highpass_separates_waviness():
     xy = part_grid(120, 160, 0.1)
     wavy = Plane(0.01, 0.0) + GaussianDent((0.0, 0.0), 0.3, 2.0)
@@ -220,6 +235,28 @@ def test_lbp_invariant_to_90_degree_rotation():
     h1, _ = lbp_histograms(np.rot90(img), m, 64, radii=(1, 2), resolution=1e-3)
     assert_allclose(h0, h1, rtol=0, atol=1e-12)
     assert_allclose(h0.sum(), 2.0, rtol=0, atol=1e-12)          # two radii, each normalised
+
+
+@pytest.mark.parametrize("shape", [(48, 61), (5, 7), (1, 12), (3, 3), (37, 2)])
+def test_lbp_uniform_equals_scikit_image(shape):
+    """The vectorised LBP is scikit-image's ``uniform`` method code for code: integer
+    images with many ties (few levels), borders (zero outside), every radius."""
+    import cv2
+    from scipy.ndimage import binary_erosion
+    from skimage.feature import local_binary_pattern
+
+    from defectkit.features._texture import _CROSS, lbp_uniform
+
+    rng = np.random.default_rng(sum(shape))
+    for levels in (2, 3, 40, 32000):
+        img = rng.integers(-levels, levels, shape).astype(np.int32)
+        for R in (1, 2, 3):
+            want = local_binary_pattern(img, 8 * R, R, method="uniform").astype(np.int64)
+            np.testing.assert_array_equal(lbp_uniform(img, 8 * R, R), want)
+    m = rng.random(shape) > 0.2
+    for R in (1, 2, 3):
+        ero = cv2.erode(m.view(np.uint8), _CROSS, iterations=R, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        np.testing.assert_array_equal(ero.view(bool), binary_erosion(m, iterations=R, border_value=0))
 
 
 def test_glcm_equals_scikit_image_on_random_tiles():

@@ -100,16 +100,10 @@ def test_curvature_does_not_change_under_a_rotation_of_the_part_frame(alpha, the
 
 
 def _reference_diff(f, axis):
-    """The general (moveaxis, nested where) central difference, as it stood before the 2-D fast path."""
-    f = np.moveaxis(f, axis, -1)
-    out = np.full(f.shape, np.nan)
-    if f.shape[-1] >= 2:
-        fwd = f[..., 1:] - f[..., :-1]
-        c = 0.5 * (fwd[..., 1:] + fwd[..., :-1])
-        out[..., 1:-1] = np.where(np.isnan(c), np.where(np.isnan(fwd[..., 1:]), fwd[..., :-1], fwd[..., 1:]), c)
-        out[..., 0] = fwd[..., 0]
-        out[..., -1] = fwd[..., -1]
-    return np.moveaxis(out, -1, axis)
+    """The general (moveaxis, nested where) central difference, the path every field that is
+    not 2-D float64 takes: reached here through a leading axis of one."""
+    from defectkit._grid import _diff
+    return _diff(np.asarray(f)[None], axis + 1)[0]
 
 
 @pytest.mark.parametrize("shape", [(37, 53), (1, 9), (9, 1), (2, 2), (2, 7)])

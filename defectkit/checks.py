@@ -348,8 +348,12 @@ def check_screen_region(capture, decoded, part=None) -> None:
     if use.sum() < 50 or capture.prior is None:
         return
     v, u = np.nonzero(use)
+    # The spread's percentiles from a regular subsample: tracing every sight ray of a
+    # 1 MP part cost a third of a second for a check whose tolerance is a factor.
+    step = max(1, v.size // 65536)
+    v, u = v[::step], u[::step]
     pred = predicted_screen_xy(capture, np.stack([u, v], axis=-1))
-    got = decoded.screen_xy[use]
+    got = decoded.screen_xy[v, u]
     ok = np.isfinite(pred).all(axis=1)
     if ok.mean() < 0.5:
         raise CannotJudge("geometry", "sight rays reflected off the prior plane miss the stated screen plane: check "

@@ -26,13 +26,6 @@ import numpy as np
 from numba import njit
 
 _BIG = 1e29
-#: Pixels per parallel chunk: large enough that a thread's launch is a small part of it.
-_CHUNK = 1 << 13
-
-
-@njit(cache=True, inline="always")
-def _chunks(n):
-    return max(1, -(-n // _CHUNK))
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -198,24 +191,23 @@ def chain_differences(c0, v0, C, Vv, periods):
     L, P = C.shape
     D = np.empty((L, P))
     fin = np.empty(P)
-    for ch in range(_chunks(P)):
-        a = np.empty(L + 1)
-        for i in range(ch * _CHUNK, min(P, (ch + 1) * _CHUNK)):
-            x = c0[i]
-            V = np.float64(v0[i])
-            a[0] = x
-            for k in range(L):
-                p = periods[k]
-                r = _wrap_to(C[k, i] - x, p)
-                a[k + 1] = x + r
-                s = V + Vv[k, i]
-                g = V / s
-                x = x + r * g
-                V = V * (1.0 - g)
-            f = a[L]
-            for j in range(L):
-                D[j, i] = a[j] - f
-            fin[i] = f
+    a = np.empty(L + 1)
+    for i in range(P):
+        x = c0[i]
+        V = np.float64(v0[i])
+        a[0] = x
+        for k in range(L):
+            p = periods[k]
+            r = _wrap_to(C[k, i] - x, p)
+            a[k + 1] = x + r
+            s = V + Vv[k, i]
+            g = V / s
+            x = x + r * g
+            V = V * (1.0 - g)
+        f = a[L]
+        for j in range(L):
+            D[j, i] = a[j] - f
+        fin[i] = f
     return D, fin
 
 
@@ -338,104 +330,103 @@ def ml_orders(c0, v0, C, Vv, periods, bias, extra, threshold):
     Vo = np.empty(P)
     do = np.empty(P)
     dxo = np.empty(P)
-    for ch in range(_chunks(P)):
-        cc = np.empty(K)
-        vv = np.empty(K)
-        best = np.empty(K)
-        alt = np.empty(K)
-        costs = np.empty(L)
-        margins = np.empty(L)
-        for i in range(ch * _CHUNK, min(P, (ch + 1) * _CHUNK)):
-            cc[0] = c0[i] - bias[0, i]
-            vv[0] = np.float64(v0[i]) + extra[0, i]
-            for k in range(1, K):
-                if k < L:
-                    cc[k] = C[k - 1, i] - bias[k, i]
-                    vv[k] = np.float64(Vv[k - 1, i]) + extra[k, i]
-                else:
-                    cc[k] = C[k - 1, i]
-                    vv[k] = np.float64(Vv[k - 1, i])
-            # greedy chain with each level's margin to its neighbouring order
-            best[0] = cc[0]
-            x = cc[0]
-            V = vv[0]
-            cost = 0.0
+    cc = np.empty(K)
+    vv = np.empty(K)
+    best = np.empty(K)
+    alt = np.empty(K)
+    costs = np.empty(L)
+    margins = np.empty(L)
+    for i in range(P):
+        cc[0] = c0[i] - bias[0, i]
+        vv[0] = np.float64(v0[i]) + extra[0, i]
+        for k in range(1, K):
+            if k < L:
+                cc[k] = C[k - 1, i] - bias[k, i]
+                vv[k] = np.float64(Vv[k - 1, i]) + extra[k, i]
+            else:
+                cc[k] = C[k - 1, i]
+                vv[k] = np.float64(Vv[k - 1, i])
+        # greedy chain with each level's margin to its neighbouring order
+        best[0] = cc[0]
+        x = cc[0]
+        V = vv[0]
+        cost = 0.0
+        for k in range(1, K):
+            p = periods[k - 1]
+            r = _wrap_to(cc[k] - x, p)
+            best[k] = x + r
+            s = V + vv[k]
+            ck = r * r / s
+            costs[k - 1] = ck
+            margins[k - 1] = p * (p - 2.0 * abs(r)) / s
+            cost = cost + ck
+            g = V / s
+            x = x + r * g
+            V = V * (1.0 - g)
+        rest = 0.0
+        bound = math.inf
+        arg = 0
+        for k in range(K - 2, -1, -1):
+            bk = margins[k] - rest
+            if bk < bound:
+                bound = bk
+                arg = k
+            rest = rest + costs[k]
+        dchi2 = bound
+        dx = periods[arg]
+        if not (bound >= threshold):
+            # every level's other neighbouring order, the finer levels re-rounded
+            px = cc[0]
+            pV = vv[0]
+            pcost = 0.0
+            second = math.inf
+            second_x = x
             for k in range(1, K):
                 p = periods[k - 1]
-                r = _wrap_to(cc[k] - x, p)
-                best[k] = x + r
-                s = V + vv[k]
-                ck = r * r / s
-                costs[k - 1] = ck
-                margins[k - 1] = p * (p - 2.0 * abs(r)) / s
-                cost = cost + ck
-                g = V / s
-                x = x + r * g
-                V = V * (1.0 - g)
-            rest = 0.0
-            bound = math.inf
-            arg = 0
-            for k in range(K - 2, -1, -1):
-                bk = margins[k] - rest
-                if bk < bound:
-                    bound = bk
-                    arg = k
-                rest = rest + costs[k]
-            dchi2 = bound
-            dx = periods[arg]
-            if not (bound >= threshold):
-                # every level's other neighbouring order, the finer levels re-rounded
-                px = cc[0]
-                pV = vv[0]
-                pcost = 0.0
-                second = math.inf
-                second_x = x
-                for k in range(1, K):
-                    p = periods[k - 1]
-                    r = _wrap_to(cc[k] - px, p)
-                    r_alt = r - (p if r >= 0 else -p)
+                r = _wrap_to(cc[k] - px, p)
+                r_alt = r - (p if r >= 0 else -p)
+                for j in range(K):
+                    alt[j] = best[j]
+                alt[k] = px + r_alt
+                s = pV + vv[k]
+                g = pV / s
+                ax = px + r_alt * g
+                aV = pV * (1.0 - g)
+                acost = pcost + r_alt * r_alt / s
+                for kk in range(k + 1, K):
+                    q = periods[kk - 1]
+                    rr = _wrap_to(cc[kk] - ax, q)
+                    alt[kk] = ax + rr
+                    ss = aV + vv[kk]
+                    acost = acost + rr * rr / ss
+                    gg = aV / ss
+                    ax = ax + rr * gg
+                    aV = aV * (1.0 - gg)
+                better = acost < cost
+                material = abs(ax - x) > math.sqrt(_nanmax2(V, aV))
+                cand_cost = cost if better else acost
+                cand_x = x if better else ax
+                if material and cand_cost < second:
+                    second = cand_cost
+                    second_x = cand_x
+                if better:
                     for j in range(K):
-                        alt[j] = best[j]
-                    alt[k] = px + r_alt
-                    s = pV + vv[k]
-                    g = pV / s
-                    ax = px + r_alt * g
-                    aV = pV * (1.0 - g)
-                    acost = pcost + r_alt * r_alt / s
-                    for kk in range(k + 1, K):
-                        q = periods[kk - 1]
-                        rr = _wrap_to(cc[kk] - ax, q)
-                        alt[kk] = ax + rr
-                        ss = aV + vv[kk]
-                        acost = acost + rr * rr / ss
-                        gg = aV / ss
-                        ax = ax + rr * gg
-                        aV = aV * (1.0 - gg)
-                    better = acost < cost
-                    material = abs(ax - x) > math.sqrt(_nanmax2(V, aV))
-                    cand_cost = cost if better else acost
-                    cand_x = x if better else ax
-                    if material and cand_cost < second:
-                        second = cand_cost
-                        second_x = cand_x
-                    if better:
-                        for j in range(K):
-                            best[j] = alt[j]
-                        x = ax
-                        V = aV
-                        cost = acost
-                    rb = best[k] - px
-                    pcost = pcost + rb * rb / s
-                    px = px + rb * g
-                    pV = pV * (1.0 - g)
-                dchi2 = second - cost
-                dx = abs(second_x - x)
-            for k in range(K):
-                out[k, i] = best[k] + bias[k, i] if k < L else best[k]
-            xo[i] = x
-            Vo[i] = V
-            do[i] = dchi2
-            dxo[i] = dx
+                        best[j] = alt[j]
+                    x = ax
+                    V = aV
+                    cost = acost
+                rb = best[k] - px
+                pcost = pcost + rb * rb / s
+                px = px + rb * g
+                pV = pV * (1.0 - g)
+            dchi2 = second - cost
+            dx = abs(second_x - x)
+        for k in range(K):
+            out[k, i] = best[k] + bias[k, i] if k < L else best[k]
+        xo[i] = x
+        Vo[i] = V
+        do[i] = dchi2
+        dxo[i] = dx
     return out, xo, Vo, do, dxo
 
 
@@ -451,39 +442,33 @@ def variances_and_anchor(Vpred, extra, abs_raw, okf):
     vp = np.empty((K, P))
     vmin = np.empty(P)
     xa = np.empty(P)
-    nch = _chunks(P)
-    rmax_c = np.zeros((nch, K))
-    fin_c = np.ones(nch, np.bool_)
-    for ch in range(nch):
-        for i in range(ch * _CHUNK, min(P, (ch + 1) * _CHUNK)):
-            m = math.inf
-            for k in range(K):
-                v = np.float64(Vpred[k, i])
-                if not (abs(v) < math.inf):
-                    v = _BIG
-                if k < f:
-                    v = v + extra[k, i]
-                vp[k, i] = v
-                if v < m:
-                    m = v
-            vmin[i] = m
-            x = abs_raw[f, i]
-            for j in range(f - 1, -1, -1):
-                if vp[j, i] <= m and vp[f, i] > m:
-                    x = abs_raw[j, i]
-            xa[i] = x
-            if okf[i]:
-                for k in range(K):
-                    r = m / vp[k, i]
-                    if r > rmax_c[ch, k]:
-                        rmax_c[ch, k] = r
-                if not (vp[f, i] <= m):
-                    fin_c[ch] = False
     rmax = np.zeros(K)
-    for ch in range(nch):
+    fin_all = True
+    for i in range(P):
+        m = math.inf
         for k in range(K):
-            rmax[k] = max(rmax[k], rmax_c[ch, k])
-    return vp, vmin, xa, rmax, fin_c.all()
+            v = np.float64(Vpred[k, i])
+            if not (abs(v) < math.inf):
+                v = _BIG
+            if k < f:
+                v = v + extra[k, i]
+            vp[k, i] = v
+            if v < m:
+                m = v
+        vmin[i] = m
+        x = abs_raw[f, i]
+        for j in range(f - 1, -1, -1):
+            if vp[j, i] <= m and vp[f, i] > m:
+                x = abs_raw[j, i]
+        xa[i] = x
+        if okf[i]:
+            for k in range(K):
+                r = m / vp[k, i]
+                if r > rmax[k]:
+                    rmax[k] = r
+            if not (vp[f, i] <= m):
+                fin_all = False
+    return vp, vmin, xa, rmax, fin_all
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -590,31 +575,30 @@ def fuse(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz):
     xf = np.empty(P)
     den = np.empty(P)
     shares = np.empty((K, P), np.float32)
-    for ch in range(_chunks(P)):
-        for i in range(ch * _CHUNK, min(P, (ch + 1) * _CHUNK)):
-            m = vmin[i]
-            anc = f
-            for j in range(f - 1, -1, -1):
-                if vp[j, i] <= m and vp[f, i] > m:
-                    anc = j
-            xa = abs_raw[anc, i]
-            ba = bias[anc, i] if anc < f else 0.0
-            num = 0.0
-            dn = 0.0
-            for j in range(K):
-                vb = vp[j, i]
-                bj = bias[j, i] if j < f else 0.0
-                dev = abs_raw[j, i] - xa - (bj - ba)
-                is_a = anc == j
-                keep = is_a or (dev * dev <= zz * (vb + m))
-                w = 0.0
-                if keep and vb < _BIG:
-                    vj = vb + b_loc2[j, i] if (has_loc[j] and not is_a) else vb
-                    w = 1.0 / vj
-                if w > 0:
-                    num += abs_raw[j, i] * w
-                dn += w
-                shares[j, i] = w
-            xf[i] = num / dn
-            den[i] = dn
+    for i in range(P):
+        m = vmin[i]
+        anc = f
+        for j in range(f - 1, -1, -1):
+            if vp[j, i] <= m and vp[f, i] > m:
+                anc = j
+        xa = abs_raw[anc, i]
+        ba = bias[anc, i] if anc < f else 0.0
+        num = 0.0
+        dn = 0.0
+        for j in range(K):
+            vb = vp[j, i]
+            bj = bias[j, i] if j < f else 0.0
+            dev = abs_raw[j, i] - xa - (bj - ba)
+            is_a = anc == j
+            keep = is_a or (dev * dev <= zz * (vb + m))
+            w = 0.0
+            if keep and vb < _BIG:
+                vj = vb + b_loc2[j, i] if (has_loc[j] and not is_a) else vb
+                w = 1.0 / vj
+            if w > 0:
+                num += abs_raw[j, i] * w
+            dn += w
+            shares[j, i] = w
+        xf[i] = num / dn
+        den[i] = dn
     return xf, den, shares

@@ -161,19 +161,15 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True):
     vp, v_min, x_a, rmax, finest_everywhere = kern.variances_and_anchor(Vpred, extra, abs_raw, okf)
     del Vpred, extra
     all_valid = bool(okf.all())
-    b_loc2 = np.zeros((K, 1))
+    b_loc2 = np.zeros((K, P))
     has_loc = np.zeros(K, dtype=bool)
     for j in range(K):
         # Local offsets only for the periods that can pull the coordinate: weight above
         # 0.1 % of the most precise period's somewhere.
         if rmax[j] <= 1e-3 or (j == f and finest_everywhere):
             continue
-        if b_loc2.shape[1] != P:
-            b_loc2 = np.zeros((K, P))
         b_loc2[j] = kern.local_offset_power(abs_raw[j], x_a, vp[j], v_min, okf, H, W, all_valid)
         has_loc[j] = True
-    if b_loc2.shape[1] != P:
-        b_loc2 = np.zeros((K, P))
     xf, den, shares = kern.fuse(abs_raw, vp, v_min, bias, b_loc2, has_loc, zz)
     m = use & np.isfinite(xf)
     msub = np.flatnonzero(m)[::16]

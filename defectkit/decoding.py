@@ -522,12 +522,8 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
     # the GIL), each judging its statistics on the pixels flagged so far or by its own
     # checks, and their flags are applied in axis order as before.
     prepared = {}
-    threads = len(plans) == 2 and P >= (1 << 16) and AXIS_THREADS > 1
-    if threads:
-        with ThreadPoolExecutor(max_workers=2) as pool:
-            levels = dict(zip(plans, pool.map(lambda a: _period_levels(a, plans[a], fits, s2_32, (H, W)), plans)))
-    else:
-        levels = {a: _period_levels(a, plans[a], fits, s2_32, (H, W)) for a in plans}
+    threads = len(plans) == 2 and P >= (1 << 16)
+    levels = dict(zip(plans, _map(lambda a: _period_levels(a, plans[a], fits, s2_32, (H, W)), plans, threads)))
     for axis, plan in plans.items():
         j = {"x": 0, "y": 1}[axis]
         kind, desc = routes[axis]
@@ -552,11 +548,7 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
             use &= ~mask
         work[axis] = dict(axis=axis, plan=plans[axis], kind=kind, per=per, use=use, flat=flat, uniform=uniform,
                           sigma=sigma, capture=capture, opts=opts, shape=(H, W), size=screen_size[axis])
-    if threads:
-        with ThreadPoolExecutor(max_workers=2) as pool:
-            done = dict(zip(work, pool.map(lambda w: _decode_axis(**w), work.values())))
-    else:
-        done = {axis: _decode_axis(**w) for axis, w in work.items()}
+    done = dict(zip(work, _map(lambda w: _decode_axis(**w), work.values(), threads)))
     for axis, (kind, per, flags) in prepared.items():
         j = {"x": 0, "y": 1}[axis]
         x, s, axis_flags, extra_info = done[axis]
@@ -599,6 +591,15 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         info=info,
         absolute=absolute,
     )
+
+
+def _map(fn, items, parallel):
+    """``[fn(i) for i in items]``, in :data:`AXIS_THREADS` threads where ``parallel`` and
+    more than one is allowed (the kernels are nogil and numpy releases the GIL)."""
+    if parallel and AXIS_THREADS > 1:
+        with ThreadPoolExecutor(max_workers=AXIS_THREADS) as pool:
+            return list(pool.map(fn, items))
+    return [fn(i) for i in items]
 
 
 def _period_levels(axis, plan, fits, s2_32, shape):
@@ -759,13 +760,9 @@ def _fit_field(flat, plans, fit_kwargs, precision):
                               v.phase, v.var_unit, v.rss, v.dof_px, v.saturated)
 
     starts = range(0, P, _BLOCK)
-    if linear and AXIS_THREADS > 1 and len(starts) > 1:
-        # Blocks write disjoint slices of the preallocated fits: two threads share them.
-        with ThreadPoolExecutor(max_workers=AXIS_THREADS) as pool:
-            list(pool.map(block, starts))
-    else:
-        for start in starts:
-            block(start)
+    # Linear fits write disjoint slices of the preallocated arrays: the threads share them
+    # (a response-model fit allocates its arrays from the first block, so it runs alone).
+    _map(block, starts, linear and len(starts) > 1)
     return fits, frame_sum
 
 

@@ -49,7 +49,7 @@ import numpy as np
 from _common import timed  # noqa: E402  (benchmarks/ is the script's folder)
 
 import defectkit
-from defectkit.capture import Capture, GrayPattern
+from defectkit.capture import Capture
 from defectkit.patterns import phase_sequence
 from defectkit.sensor import Sensor
 from defectkit.synth.analytic import capture_from_screen_xy, default_camera, default_screen
@@ -124,19 +124,9 @@ def single_frequency_baseline(tb, xy, p):
     return base
 
 
-def blanked_bit_case(n):
-    p = 16.0
-    seq = phase_sequence([p], steps=4, gray_stripe=p, gray_bits=7)
+def blanked_bit_case(C, n):
     h, w = n, int(1.25 * n)
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    xy = np.stack([20 + u * (900.0 / w), 30 + v * (700.0 / h)], -1)
-    sensor = Sensor(bit_depth=8, full_well_dn=220.0, black_dn=5.0, e_per_dn=None, read_noise_dn=1.0)
-    cap = capture_from_screen_xy(xy, seq, camera=default_camera(w, h), screen=default_screen(), sensor=sensor, rng=7)
-    frames = cap.frames.copy()
-    for i, e in enumerate(seq):
-        if isinstance(e, GrayPattern) and e.axis == "x" and e.bit == 4:
-            frames[i, h // 5:4 * h // 5, w // 6:5 * w // 6] = 115
-    return Capture(frames=frames, meta=cap.meta), xy, p
+    return C.blanked_gray_bit_case(h, w, 4, (slice(h // 5, 4 * h // 5), slice(w // 6, 5 * w // 6)))
 
 
 def run_cases(C, n, baseline):
@@ -155,7 +145,7 @@ def run_cases(C, n, baseline):
             except Exception as exc:     # the old decoder may refuse what the new one reads
                 old = f"error: {type(exc).__name__}"
         rows.append((name, s, old, dec.info.get("response_warning"), t))
-    cap, xy, p = blanked_bit_case(n)
+    cap, xy, p = blanked_bit_case(C, n)
     dec = defectkit.decode(cap)
     err = np.abs(dec.screen_xy - xy)
     wrong = int(np.sum(dec.valid & np.any(err > p / 2, axis=-1)))

@@ -17,7 +17,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 import defectkit
-from defectkit.capture import Capture, PhasePattern, UniformPattern
+from defectkit.capture import Capture, GrayPattern, PhasePattern, UniformPattern
 from defectkit.patterns import displayed_value, phase_sequence
 from defectkit.sensor import Sensor
 from defectkit.synth.analytic import capture_from_screen_xy, default_camera, default_screen
@@ -299,22 +299,28 @@ def test_single_frequency_offset_from_the_prior():
 
 # ----------------------------------------------------------------------------- Gray code
 
-@pytest.mark.parametrize("bit", [1, 4])
-def test_blanked_gray_bit_is_never_valid_and_wrong(bit):
-    """One Gray bit (and its inverse) blanked to mid-grey over a block: no pixel valid and wrong."""
+def blanked_gray_bit_case(h, w, bit, block):
+    """Gray + one 16 px period whose x bit ``bit`` (and its inverse) is mid-grey over
+    ``block`` (row, column slices): (capture, true screen xy, period). The benchmark uses it too."""
     p = 16.0
     seq = phase_sequence([p], steps=4, gray_stripe=p, gray_bits=7)
-    h, w = 64, 80
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
     xy = np.stack([20 + u * (900.0 / w), 30 + v * (700.0 / h)], -1)
     sensor = Sensor(bit_depth=8, full_well_dn=220.0, black_dn=5.0, e_per_dn=None, read_noise_dn=1.0)
     cap = capture_from_screen_xy(xy, seq, camera=default_camera(w, h), screen=default_screen(), sensor=sensor, rng=7)
     frames = cap.frames.copy()
-    from defectkit.capture import GrayPattern
     for i, e in enumerate(seq):
         if isinstance(e, GrayPattern) and e.axis == "x" and e.bit == bit:
-            frames[i, 12:52, 12:68] = 115
-    dec = defectkit.decode(Capture(frames=frames, meta=cap.meta))
+            frames[(i, *block)] = 115
+    return Capture(frames=frames, meta=cap.meta), xy, p
+
+
+@pytest.mark.parametrize("bit", [1, 4])
+def test_blanked_gray_bit_is_never_valid_and_wrong(bit):
+    """One Gray bit (and its inverse) blanked to mid-grey over a block: no pixel valid and wrong."""
+    h, w = 64, 80
+    cap, xy, p = blanked_gray_bit_case(h, w, bit, (slice(12, 52), slice(12, 68)))
+    dec = defectkit.decode(cap)
     err = np.abs(dec.screen_xy - xy)
     assert not np.any(dec.valid & np.any(err > p / 2, axis=-1))
     outside = np.ones((h, w), bool)

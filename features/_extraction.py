@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from typing import Literal
+from typing import Literal, Optional
 
 import numpy as np
 from pydantic import Field
@@ -22,7 +22,8 @@ from defectkit._validation import StrictModel
 
 from defectkit._grid import jacobian_planes
 
-from ._utils import _median_mad_flat, px_per_mm, tile_index
+from ._utils import _median_mad_flat, px_per_mm
+from ._canonical import GridMap, camera_density, grid_map, tile_layout, to_camera, to_grid
 from ._ar import ar_residual, fit_ar, local_contrast, local_energy
 from ._curvature import _smoothed_shape_operator
 from ._inclination import inclination
@@ -34,19 +35,28 @@ __all__ = ["FEATURES_VERSION", "FAMILIES", "FeatureSpec", "FeatureMaps", "TileFe
 #: Bumped whenever a feature's definition changes; models record it and refuse others.
 #: 2: curvature through the true inverse footprint Jacobian (1 used its transpose), the
 #: AR fit's subsample seeded, normals refined on 0.5 mm blocks, ragged border tiles.
-FEATURES_VERSION = 2
+#: 3: every map on the canonical grid of ``grid_mm`` per pixel (``features._canonical``),
+#: so tiles, LBP radii, GLCM distances and the AR window are lengths on the part; with
+#: ``grid_mm=None`` the maps are version 2's, value for value.
+FEATURES_VERSION = 3
 FAMILIES = ("inclination", "curvature", "ar", "lbp", "glcm", "reflectance")
 
 
 class FeatureSpec(StrictModel):
     """Which features, with which parameters (recorded in every model card).
 
-    Scales are part-frame mm; ``tile_px`` is the tile edge in camera pixels. The defaults
-    are the one default spec: training and teach-in use it unless told otherwise, and the
-    shipped model (``models/default``) records exactly these values.
+    Scales are part-frame mm. The maps are computed on the canonical grid of ``grid_mm``
+    per pixel (``features._canonical``): ``tile_px``, ``energy_sigma_px``, ``lbp_radii``
+    and ``glcm_distances`` count pixels of that grid, so each is a length on the part
+    (the default tile is 16 x 0.3 = 4.8 mm) whatever the camera's footprint.
+    ``grid_mm=None`` computes on the camera's own pixels (version 2's features, which
+    serve only the scale a model was trained at). The defaults are the one default spec:
+    training and teach-in use it unless told otherwise, and the shipped model
+    (``models/default``) records exactly these values.
     """
 
-    version: Literal[2] = FEATURES_VERSION
+    version: Literal[3] = FEATURES_VERSION
+    grid_mm: Optional[float] = Field(0.3, gt=0.0, le=10.0)
     tile_px: int = Field(16, ge=4, le=1024)
     families: tuple[Literal["inclination", "curvature", "ar", "lbp", "glcm", "reflectance"], ...] = FAMILIES
     scales_mm: tuple[float, ...] = (0.0, 0.5, 1.2)
@@ -103,6 +113,12 @@ class FeatureMaps:
     maps: dict
     raw: dict
     mask: np.ndarray
+    grid: GridMap | None = None
+
+    def on_camera(self, key: str, *, raw: bool = False) -> np.ndarray:
+        """Map ``key`` (a z-score, or its physical value with ``raw``) on the camera pixels."""
+        a = (self.raw if raw else self.maps)[key]
+        return a if self.grid is None else to_camera(self.grid, a)
 
 
 def _scale_key(s: float) -> str:
@@ -110,11 +126,40 @@ def _scale_key(s: float) -> str:
 
 
 def feature_maps(decoded, normals, *, spec: FeatureSpec | None = None) -> FeatureMaps:
-    """Every dense map ``spec`` names, from a decoded capture and its normal field."""
+    """Every dense map ``spec`` names, from a decoded capture and its normal field.
+
+    The maps lie on the spec's canonical grid (``FeatureMaps.grid``; ``on_camera`` brings
+    one back to the camera pixels); with ``grid_mm=None`` on the camera pixels.
+    """
     spec = spec or FeatureSpec()
     slopes = np.asarray(normals.slopes, dtype=np.float64)
     mask = np.asarray(normals.valid, dtype=bool) & np.isfinite(slopes).all(axis=-1)
     xy = normals.frame.to_part(normals.position)[..., :2]
+    fam = set(spec.families)
+    refl = mod = None
+    if "reflectance" in fam:
+        refl = np.asarray(decoded.reflectance, dtype=np.float64)
+        # fmin: the weaker axis where both decoded, the one that did otherwise, NaN (without
+        # an all-NaN warning) where neither did.
+        mod = np.fmin.reduce(np.asarray(decoded.modulation, dtype=np.float64), axis=-1)
+    gm = None
+    if spec.grid_mm is not None:
+        gm = grid_map(mask.shape, camera_density(xy, mask & np.isfinite(xy).all(axis=-1)), spec.grid_mm)
+        if not gm.identity:
+            ok = mask & np.isfinite(xy).all(axis=-1)
+            (p, q, x, y), mask = to_grid(gm, (slopes[..., 0], slopes[..., 1], xy[..., 0], xy[..., 1]), ok)
+            slopes, xy = np.stack([p, q], -1), np.stack([x, y], -1)
+            if refl is not None:
+                (refl,), _ = to_grid(gm, (refl,), ok & np.isfinite(refl))
+                refl[~mask] = np.nan
+                (mod,), _ = to_grid(gm, (mod,), ok & np.isfinite(mod))
+                mod[~mask] = np.nan
+    raw, maps = _maps(slopes, mask, xy, refl, mod, spec)
+    return FeatureMaps(maps=maps, raw=raw, mask=mask, grid=gm)
+
+
+def _maps(slopes, mask, xy, refl, mod, spec):
+    """The maps of one field (camera or canonical grid): what ``feature_maps`` computes."""
     planes = jacobian_planes(xy, mask)                          # once for every map
     density = px_per_mm(planes)                                 # px per mm, likewise
     raw, maps = {}, {}
@@ -142,16 +187,13 @@ def feature_maps(decoded, normals, *, spec: FeatureSpec | None = None) -> Featur
         raw["ar_energy"] = local_energy(res, spec.energy_sigma_px)
         raw["contrast"] = local_contrast(base, mask, spec.energy_sigma_px)
     if "reflectance" in fam:
-        raw["reflectance"] = np.where(mask, decoded.reflectance, np.nan)
-        # fmin: the weaker axis where both decoded, the one that did otherwise, NaN (without
-        # an all-NaN warning) where neither did.
-        mod = np.fmin.reduce(np.asarray(decoded.modulation, dtype=np.float64), axis=-1)
+        raw["reflectance"] = np.where(mask, refl, np.nan)
         raw["modulation"] = np.where(mask, mod, np.nan)
     fc, fi, fr = spec.floor_curvature_per_mm, spec.floor_inclination_rad, spec.floor_reflectance
     floors = {"incl_dev": fi, "ar_energy": fc * fc, "contrast": fc, "reflectance": fr, "modulation": fr}
     for k, v in raw.items():
         maps[k] = robust_z(v, mask, floor=floors.get(k, fc))
-    return FeatureMaps(maps=maps, raw=raw, mask=mask)
+    return raw, maps
 
 
 @dataclasses.dataclass(frozen=True)
@@ -164,13 +206,16 @@ class TileFeatures:
         Finite everywhere: a tile without valid pixels gets zeros and ``valid_fraction`` 0.
     names : tuple of str
     boxes : (n_tiles, 4) int array
-        ``(u0, v0, u1, v1)`` pixel bounds of each tile.
+        ``(u0, v0, u1, v1)`` camera pixel bounds of each tile.
     grid : (ny, nx)
     valid_fraction : (n_tiles,) array
+        Share of each tile's feature-grid pixels that are valid.
     spec : FeatureSpec
     index : (H, W) int array
-        The tile of every pixel (``features._utils.tile_index``: the ragged border joins
-        the last row and column, so every pixel lies in one tile).
+        The tile of every camera pixel (``features._canonical.tile_layout``: the ragged
+        border joins the last row and column, so every pixel lies in one tile).
+    tile_area_px : float
+        A full tile's area in camera pixels (``tile_px`` squared on the camera grid).
     """
 
     X: np.ndarray
@@ -180,13 +225,15 @@ class TileFeatures:
     valid_fraction: np.ndarray
     spec: FeatureSpec
     index: np.ndarray | None = None
+    tile_area_px: float = float("nan")
 
 
 class _Tiles:
-    """Pixels grouped by tile (``tile_index``), for per-tile reductions in one pass each."""
+    """Pixels grouped by tile (a tile index of the feature grid), for per-tile reductions
+    in one pass each."""
 
-    def __init__(self, shape, tile):
-        self.index, self.grid, self.boxes = tile_index(shape, tile)
+    def __init__(self, index, grid):
+        self.index, self.grid = index, grid
         flat = self.index.ravel()
         self.n = self.grid[0] * self.grid[1]
         self.order = np.argsort(flat, kind="stable")
@@ -240,9 +287,13 @@ def tile_features(fmaps: FeatureMaps, *, spec: FeatureSpec | None = None) -> Til
     t = spec.tile_px
     H, W = fmaps.mask.shape
     if H < t or W < t:
-        raise InputError("spec", "tile_px", f"tiles of {t} px do not fit a {W} x {H} field")
-    tiles = _Tiles((H, W), t)
-    grid, boxes = tiles.grid, tiles.boxes
+        where = "" if fmaps.grid is None or fmaps.grid.identity else \
+            f" (the {spec.grid_mm:g} mm feature grid of a field of {fmaps.grid.footprint_mm:.3g} mm per pixel)"
+        raise InputError("spec", "tile_px", f"tiles of {t} px do not fit a {W} x {H} field{where}")
+    gm = fmaps.grid if fmaps.grid is not None else grid_map((H, W), float("nan"), None)
+    gidx, cidx, grid, boxes = tile_layout(gm, t)
+    tiles = _Tiles(gidx, grid)
+    tile_area = float(t * t * gm.scale[0] * gm.scale[1])
     cols, names = [], []
 
     def add(key, stats):
@@ -286,7 +337,7 @@ def tile_features(fmaps: FeatureMaps, *, spec: FeatureSpec | None = None) -> Til
     X = np.nan_to_num(X, nan=0.0, posinf=0.0, neginf=0.0)
     vf = tiles.sum(fmaps.mask.astype(np.float64)) / tiles.counts
     return TileFeatures(X=X, names=tuple(names), boxes=boxes, grid=grid, valid_fraction=vf, spec=spec,
-                        index=tiles.index)
+                        index=cidx, tile_area_px=tile_area)
 
 
 def extract(decoded, normals, *, spec: FeatureSpec | None = None) -> TileFeatures:

@@ -375,7 +375,10 @@ def test_extract_families_and_masked_field(dented_capture):
     empty = tf.valid_fraction == 0
     assert empty.any() and np.all(tf.X[empty][:, [i for i, n in enumerate(tf.names) if n.startswith("curv")]] == 0)
     fm = feature_maps(dec, nf2, spec=spec)
-    assert np.isnan(fm.maps["curv_s0"][:, :90]).all()
+    # On the feature grid and brought back to the camera: nothing left of the masked band.
+    assert np.isnan(fm.on_camera("curv_s0")[:, :95]).all() and np.isfinite(fm.on_camera("curv_s0")[:, 110:]).mean() > 0.9
+    cam = feature_maps(dec, nf2, spec=spec.model_copy(update={"grid_mm": None}))
+    assert np.isnan(cam.maps["curv_s0"][:, :101]).all() and cam.grid is None
 
 
 @parametrize_with_checks([RobustZScaler(), FamilySelector(), ReferenceDistance(), ReferenceDistance(metric="rbf", trim=0.0)])

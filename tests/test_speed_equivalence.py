@@ -1,4 +1,6 @@
-"""The feature speed-ups keep every feature of FEATURES_VERSION 2 (the shipped model's).
+"""The feature speed-ups keep every feature of FEATURES_VERSION 2, which version 3 computes
+unchanged on the camera pixels (``FeatureSpec(grid_mm=None)``; version 3's default resamples
+onto its canonical grid first, ``tests/test_feature_grid.py``).
 
 ``tests/data/features_v2_reference.npz`` holds the tile feature matrices and samples of
 every dense map (z-score and raw) computed by the version-2 code as it stood at main
@@ -65,7 +67,7 @@ def make_field(H, W, px_mm, seed):
 
 def compute(H, W, px_mm, seed):
     from defectkit.features import FeatureSpec, feature_maps, tile_features
-    spec = FeatureSpec()
+    spec = FeatureSpec(grid_mm=None)             # on the camera pixels: version 2's maps
     dec, nf = make_field(H, W, px_mm, seed)
     fm = feature_maps(dec, nf, spec=spec)
     tf = tile_features(fm, spec=spec)
@@ -197,8 +199,9 @@ def test_defect_regions_on_boxes_equal_whole_frame():
     from defectkit import measure
     from defectkit.features import FeatureSpec, feature_maps, tile_features
     dec, nf = make_field(357, 449, 0.079, 2)
-    fm = feature_maps(dec, nf, spec=FeatureSpec())
-    tf = tile_features(fm, spec=FeatureSpec())
+    spec = FeatureSpec(grid_mm=None)             # camera-pixel maps: the tile index is the camera's
+    fm = feature_maps(dec, nf, spec=spec)
+    tf = tile_features(fm, spec=spec)
     ny, nx = tf.grid
     score = np.full(ny * nx, -np.inf)
     g = np.arange(ny * nx).reshape(ny, nx)

@@ -186,7 +186,10 @@ def test_holes_and_steep_slopes():
 def test_constant_and_tiny_tiles():
     """A 48 x 32 field (a flat mirror): decodes to the truth, normals within 0.01 deg
     (measured largest 0.0035 deg), positions within 1e-4 mm (measured 3.4e-5), and tiles
-    of 16 px cover it; a 64 px tile does not fit and says so."""
+    of 16 px cover it; a tile larger than the field does not fit and says so.
+
+    At 0.83 mm per camera pixel the 0.3 mm feature grid upsamples the field to 134 x 90
+    grid pixels (8 x 5 tiles of 16), each tile a block of ~5.7 x 5.7 camera pixels."""
     cap = render(_scene(camera={"width": 48, "height": 32})).capture
     dec, nf, tf = _chain(cap)
     _decodes_to_truth(dec, cap, min_valid=0.99, atol_px=0.7)   # measured largest 0.23 px
@@ -194,9 +197,11 @@ def test_constant_and_tiny_tiles():
     cosang = np.clip(np.sum(nf.normal * cap.truth.normal, -1)[nf.valid], -1, 1)
     assert_allclose(np.degrees(np.arccos(cosang)), 0.0, rtol=0, atol=0.01)
     assert_allclose(nf.position[nf.valid], cap.truth.position[nf.valid], rtol=0, atol=1e-4)
-    assert tf is not None and tf.X.shape[0] == (32 // 16) * (48 // 16)
+    assert tf is not None and tf.grid == (5, 8) and tf.X.shape[0] == 40
+    assert np.array_equal(np.unique(tf.index), np.arange(40)) and tf.index.shape == (32, 48)
+    assert extract(dec, nf, spec=FeatureSpec(tile_px=16, grid_mm=None)).X.shape[0] == (32 // 16) * (48 // 16)
     with pytest.raises(defectkit.InputError, match="tile_px"):
-        extract(dec, nf, spec=FeatureSpec(tile_px=64))
+        extract(dec, nf, spec=FeatureSpec(tile_px=128))
 
 
 def test_float32_against_float64():

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Annotated, Literal, Optional
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator, model_validator
 from defectkit._errors import InputError
 from defectkit._progress import progress as _progress
 from defectkit._validation import StrictModel, load_document
@@ -48,12 +48,37 @@ class DefectChoice(StrictModel):
 
 
 class Distribution(StrictModel):
-    """What a dataset draws from; every range is ``[low, high]`` uniform."""
+    """What a dataset draws from; every range is ``[low, high]`` uniform, except
+    ``pixel_mm``, log-uniform.
+
+    The camera's field is ``pixel_mm x width`` when ``pixel_mm`` (the pixel footprint on
+    the part, mm) is given, ``field_mm`` otherwise. The default draws footprints over
+    0.1-0.6 mm (a factor 6, stations from paint lines to whole panels), so the model
+    sees its canonical feature grid (``FeatureSpec.grid_mm``) both downsampled and
+    upsampled.
+    """
 
     format: Literal["defectkit.distribution/1"] = "defectkit.distribution/1"
     width: Annotated[int, Field(ge=16, le=4096)] = 128
     height: Annotated[int, Field(ge=16, le=4096)] = 96
     field_mm: Range = (30.0, 45.0)
+    pixel_mm: Optional[Range] = (0.1, 0.6)
+
+    @field_validator("pixel_mm")
+    @classmethod
+    def _positive_footprints(cls, v):
+        if v is not None and not (0 < v[0] <= v[1]):
+            raise ValueError("must be 0 < low <= high (mm per pixel)")
+        return v
+
+    @model_validator(mode="after")
+    def _one_scale(self):
+        # A file that states field_mm without pixel_mm means it: the default footprint
+        # range gives way. Where both are stated, pixel_mm wins (a written-out default).
+        given = self.model_fields_set
+        if "field_mm" in given and "pixel_mm" not in given:
+            object.__setattr__(self, "pixel_mm", None)
+        return self
     good_fraction: Annotated[float, Field(ge=0, le=1)] = 0.4
     max_defects: Annotated[int, Field(ge=1, le=10)] = 2
     defects: tuple[DefectChoice, ...] = (
@@ -106,7 +131,11 @@ def _u(rng, r):
 def sample_scene(dist: Distribution, seed: int, index: int) -> Scene:
     """Scene ``index`` of the dataset with master ``seed`` (independent of every other item)."""
     rng = np.random.default_rng([int(seed), int(index)])
-    field = _u(rng, dist.field_mm)
+    if dist.pixel_mm is None:
+        field = _u(rng, dist.field_mm)
+    else:
+        lo, hi = dist.pixel_mm
+        field = float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) * dist.width
     size = (field * 1.4, field * 1.4 * dist.height / dist.width)
     shape = dist.shapes[int(rng.integers(len(dist.shapes)))]
     part = {"shape": shape, "size_mm": size, "tilt_deg": 10.0}

@@ -25,6 +25,7 @@ import numpy as np
 import onnxruntime as ort
 import pydantic
 
+from defectkit.checks import accepted_pixel_mm
 from defectkit._errors import InputError
 from defectkit._validation import StrictModel, field_path, load_document
 from defectkit.features import FEATURES_VERSION, FeatureSpec
@@ -56,6 +57,10 @@ class ModelCard(StrictModel):
     # Range of the training (or teach-in) captures' pixel footprints on the part, mm:
     # tiles and filter widths are in pixels, so a model judges only near this scale.
     pixel_mm: Optional[tuple[float, float]] = None
+    # The footprints inspection judges with it (defectkit.checks.accepted_pixel_mm of the
+    # fitted range and the feature grid), written out so the card states it; the check
+    # itself recomputes it from the two.
+    accepts_pixel_mm: Optional[tuple[float, float]] = None
     # Per feature, the least and largest value among the tiles the model was fitted on.
     # An RBF model says nothing trustworthy far outside them (its kernels all vanish and
     # a gross defect may score as good): such tiles score +inf (see OnnxModel.score).
@@ -280,6 +285,7 @@ def export_model(estimator, out_dir, *, kind, spec, feature_names, threshold, th
                      feature_spec_sha256=spec.fingerprint(), features_version=spec.version,
                      feature_names=tuple(feature_names), threshold=float(threshold), threshold_rule=threshold_rule,
                      pixel_mm=None if pixel_mm is None else (float(pixel_mm[0]), float(pixel_mm[1])),
+                     accepts_pixel_mm=None if pixel_mm is None else accepted_pixel_mm(pixel_mm, spec.grid_mm),
                      feature_range=_feature_range(fitted_tiles),
                      training_manifest_sha256=manifest_sha256, metrics=metrics or {}, packages=_package_versions(),
                      created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),

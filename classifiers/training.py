@@ -41,22 +41,28 @@ __all__ = ["capture_tiles", "dataset_tiles", "train", "teach", "evaluate", "tile
 
 
 def tile_labels(truth, tf, *, min_pixels: int = 3, min_fraction: float = 0.02):
-    """Per tile: label (-1 ignore, 0 good, k >= 1 the defect index) and the defect type."""
-    t = tf.spec.tile_px
+    """Per tile: label (-1 ignore, 0 good, k >= 1 the defect index) and the defect type.
+
+    Counts are of camera pixels (the truth mask's), per tile of ``tf.index``; a tile is a
+    defect's when at least ``min_pixels`` and ``min_fraction`` of a full tile's camera
+    pixels are that defect's, and is ignored when it touches a defective tile otherwise.
+    """
     ny, nx = tf.grid
-    m = truth.defect_mask[:ny * t, :nx * t]
-    blocks = m.reshape(ny, t, nx, t).transpose(0, 2, 1, 3).reshape(ny * nx, t * t)
+    n_t = ny * nx
+    m = np.asarray(truth.defect_mask)
     n_def = len(truth.defects)
-    counts = np.stack([(blocks == k).sum(axis=1) for k in range(1, n_def + 1)], axis=1) if n_def else \
-        np.zeros((ny * nx, 0), int)
-    any_def = (blocks > 0).any(axis=1).reshape(ny, nx)
+    # One bincount of (tile, defect id) pairs: every tile's count of every defect's pixels.
+    pair = np.bincount(tf.index.ravel() * (n_def + 1) + np.clip(m.ravel(), 0, n_def),
+                       minlength=n_t * (n_def + 1)).reshape(n_t, n_def + 1)
+    counts = pair[:, 1:]
+    any_def = (counts.sum(axis=1) > 0).reshape(ny, nx)
     near = binary_dilation(any_def, structure=np.ones((3, 3), bool)).ravel()
     label = np.where(near, -1, 0)
     types = np.array(["good"] * (ny * nx), dtype=object)
     if n_def:
         best = counts.argmax(axis=1)
         bc = counts.max(axis=1)
-        strong = bc >= max(min_pixels, min_fraction * t * t)
+        strong = bc >= max(min_pixels, min_fraction * tf.tile_area_px)
         label = np.where(strong, best + 1, label)
         for i in np.flatnonzero(strong):
             types[i] = truth.defects[best[i]]["type"]
@@ -119,6 +125,29 @@ def dataset_tiles(dataset, spec, *, progress=None):
     return {"X": np.concatenate(Xs), "types": np.concatenate(types), "capture": np.concatenate(cap_ids),
             "valid": np.concatenate(vf), "names": names, "rows": rows, "sha256": sha,
             "pixel_mm": (float(np.nanmin(footprints)), float(np.nanmax(footprints)))}
+
+
+def defect_size_mm(d) -> float:
+    """A defect's size as the card and the evaluation state it (mm): a scratch's length, a
+    sag's length, else its radius or sigma."""
+    if d["type"] == "scratch":
+        return float(np.hypot(d["end_mm"][0] - d["start_mm"][0], d["end_mm"][1] - d["start_mm"][1]))
+    return float(d.get("radius_mm", d.get("length_mm", 0.0)))
+
+
+def trained_defects(rows) -> dict:
+    """Per defect type of a dataset's manifest: how many, and their size (mm) and depth
+    (µm) ranges, the range a model trained on them was taught (recorded in its card)."""
+    out = {}
+    for r in rows:
+        for d in (r.get("scene") or {}).get("defects", ()):
+            e = out.setdefault(d["type"], {"n": 0, "size_mm": [np.inf, -np.inf], "depth_um": [np.inf, -np.inf]})
+            size, depth = defect_size_mm(d), float(d.get("depth_um", d.get("height_um", 0.0)))
+            e["n"] += 1
+            e["size_mm"] = [min(e["size_mm"][0], size), max(e["size_mm"][1], size)]
+            e["depth_um"] = [min(e["depth_um"][0], depth), max(e["depth_um"][1], depth)]
+    return {k: {"n": v["n"], "size_mm": [round(x, 4) for x in v["size_mm"]],
+                "depth_um": [round(x, 4) for x in v["depth_um"]]} for k, v in sorted(out.items())}
 
 
 def _split(ids, frac=0.25, seed=0):
@@ -240,6 +269,7 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
                                           if k and (yh == k).any()}
     metrics["n_support_vectors"] = int(model[-1].calibrated_classifiers_[0].estimator.n_support_.sum())
     metrics["train_seconds"] = round(time.perf_counter() - t0, 1)
+    metrics["trained_defects"] = trained_defects(data["rows"])
     return export_model(model, out, kind="supervised", spec=spec, feature_names=data["names"], threshold=thr,
                         threshold_rule=(f"the {1 - false_call_rate:.3f} quantile (upper) of the largest tile score "
                                         f"1 - P(good) of each of {len(held_good)} held-back good captures: a "
@@ -324,20 +354,14 @@ def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:
         s = np.where(tf.valid_fraction >= model.card.min_valid_fraction, s, -np.inf)
         img_scores.append(float(np.max(s)))
         img_truth.append(0 if r["good"] else 1)
-        t = spec.tile_px
-        ny, nx = tf.grid
-        smap = np.repeat(np.repeat(s.reshape(ny, nx), t, 0), t, 1)
-        m = cap.truth.defect_mask[:ny * t, :nx * t]
+        smap = s[tf.index]
+        m = cap.truth.defect_mask
         valid = np.isfinite(smap)
         pix_s.append(smap[valid][::7])
         pix_t.append((m[valid] > 0)[::7])
         for k, dd in enumerate(cap.truth.defects, start=1):
             hit = bool(np.any(smap[m == k] > model.card.threshold)) if (m == k).any() else False
-            # The defect's size: radius or sigma; a scratch's length, a sag's length.
-            if dd["type"] == "scratch":
-                size = float(np.hypot(dd["end_mm"][0] - dd["start_mm"][0], dd["end_mm"][1] - dd["start_mm"][1]))
-            else:
-                size = dd.get("radius_mm", dd.get("length_mm", 0.0))
+            size = defect_size_mm(dd)
             depth = dd.get("depth_um", dd.get("height_um", 0.0))
             per_type.setdefault(dd["type"], []).append((hit, size, depth))
     img_scores = np.array(img_scores)

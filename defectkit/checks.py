@@ -18,7 +18,7 @@ from scipy import ndimage
 from ._errors import CannotJudge, InputError
 from .geometry import camera_to_screen, intersect_plane, part_frame, project_points, sight_rays
 
-__all__ = ["SCALE_MARGIN", "MAX_PRIOR_DEVIATION_DEG", "MAX_FIELD_OF_VIEW_DEG", "MAX_SPREAD_FACTOR",
+__all__ = ["SCALE_MARGIN", "MAX_GRID_DOWNSAMPLE", "accepted_pixel_mm", "MAX_PRIOR_DEVIATION_DEG", "MAX_FIELD_OF_VIEW_DEG", "MAX_SPREAD_FACTOR",
            "check_camera", "prior_footprint_mm", "check_scale", "check_frames", "part_mask", "part_core", "check_decoded",
            "check_normals", "motion_px", "frame_health", "decoded_health", "predicted_screen_xy",
            "check_screen_region"]
@@ -27,6 +27,12 @@ __all__ = ["SCALE_MARGIN", "MAX_PRIOR_DEVIATION_DEG", "MAX_FIELD_OF_VIEW_DEG", "
 #: was fitted on: tiles and filter widths are counted in pixels, so a model at another
 #: scale sees other features; 1.5 spans the scale spread of one station's parts.
 SCALE_MARGIN = 1.5
+
+#: How many camera pixels per feature-grid pixel (linear) a canonical-grid model accepts
+#: below its training range: a finer camera is area-averaged onto the same grid, which
+#: only lowers the noise the model sees. 6.5 covers the finest station the four-scale
+#: test checks (0.05 mm against the 0.3 mm grid, a factor 6: tests/test_feature_grid.py).
+MAX_GRID_DOWNSAMPLE = 6.5
 
 #: Largest median angle between the measured normals and the prior's normal that a
 #: consistent setup gives: parts are near their prior (capture-format.md), so a larger
@@ -96,16 +102,31 @@ def prior_footprint_mm(capture) -> float:
     return fp
 
 
+def accepted_pixel_mm(pixel_mm, grid_mm=None):
+    """The pixel footprints (mm) a model fitted over ``pixel_mm`` judges: ``(lo, hi)``.
+
+    ``SCALE_MARGIN`` either side of the fitted range; a model on a canonical feature grid
+    of ``grid_mm`` also judges finer cameras, down to ``grid_mm / MAX_GRID_DOWNSAMPLE``.
+    """
+    lo, hi = (float(x) for x in pixel_mm)
+    lo = lo / SCALE_MARGIN
+    if grid_mm is not None:
+        lo = min(lo, float(grid_mm) / MAX_GRID_DOWNSAMPLE)
+    return lo, hi * SCALE_MARGIN
+
+
 def check_scale(card, footprint_mm: float) -> None:
-    """Refuse a capture whose pixel footprint lies outside the model's fitted range."""
+    """Refuse a capture whose pixel footprint lies outside the range the model judges
+    (:func:`accepted_pixel_mm` of the card's fitted range and feature grid)."""
     if card.pixel_mm is None:
         return
     lo, hi = card.pixel_mm
-    if lo / SCALE_MARGIN <= footprint_mm <= hi * SCALE_MARGIN:
+    alo, ahi = accepted_pixel_mm(card.pixel_mm, card.feature_spec.get("grid_mm"))
+    if alo <= footprint_mm <= ahi:
         return
-    raise CannotJudge("model", f"model '{card.name}' was fitted at {lo:.3g}-{hi:.3g} mm per pixel; this capture's "
-                               f"pixel footprint is {footprint_mm:.3g} mm (outside x{SCALE_MARGIN:g}): train or "
-                               "teach a model at this scale")
+    raise CannotJudge("model", f"model '{card.name}' was fitted at {lo:.3g}-{hi:.3g} mm per pixel and judges "
+                               f"{alo:.3g}-{ahi:.3g} mm; this capture's pixel footprint is {footprint_mm:.3g} mm: "
+                               "train or teach a model at this scale")
 
 
 def motion_px(capture) -> float:

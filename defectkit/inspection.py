@@ -123,12 +123,16 @@ def _read_part_mask(part_mask):
 
 
 def _judged_tiles(tf, part, valid, card):
-    """Tiles with enough decoded pixels of the part to be judged.
+    """Tiles with enough decoded pixels of the part to be judged, and the part's slivers.
 
     A tile is judged when its decoded share of the part's pixels in it reaches the card's
     ``min_valid_fraction`` (a tile on the part's edge is judged on its part pixels; the
     background beside it does not count against it) and it holds at least a tenth of a
-    full tile's pixels.
+    full tile's pixels. A sliver is a tile that decodes as well but holds fewer part
+    pixels than that (the part's rim crossing a tile's corner): its own statistics are
+    those of almost nothing, so it takes its neighbours' verdict (:func:`_slivers_join`).
+
+    Returns (judged, sliver), two (n_tiles,) bool arrays.
     """
     n = tf.grid[0] * tf.grid[1]
     # One bincount of each pixel's (tile, class) with class 0 off the part, 1 on it but
@@ -139,7 +143,39 @@ def _judged_tiles(tf, part, valid, card):
     part_px, good_px = c[:, 1] + c[:, 2], c[:, 2]
     with np.errstate(invalid="ignore", divide="ignore"):
         share = np.where(part_px > 0, good_px / part_px, 0.0)
-    return (share >= card.min_valid_fraction) & (good_px >= 0.1 * tf.spec.tile_px ** 2)
+    decodes = (share >= card.min_valid_fraction) & (good_px > 0)
+    enough = good_px >= 0.1 * tf.tile_area_px
+    return decodes & enough, decodes & ~enough
+
+
+def _slivers_join(score, cls, sliver, grid):
+    """Each sliver tile takes the largest score (and its class) among its judged 8-neighbours,
+    as the frame's ragged border joins the last tiles; NaN where no neighbour is judged.
+
+    A part's rim crosses tiles wherever it lies, so some tile always holds a sliver of
+    it; leaving those unjudged would make a part "not inspectable" by where the camera's
+    tile lattice happens to fall.
+    """
+    if not sliver.any():
+        return score, cls
+    ny, nx = grid
+    s = np.where(np.isnan(score), -np.inf, score).reshape(ny, nx)
+    pad = np.pad(s, 1, constant_values=-np.inf)
+    idx = np.pad(np.arange(ny * nx).reshape(ny, nx), 1, constant_values=-1)
+    best, arg = np.full((ny, nx), -np.inf), np.full((ny, nx), -1)
+    for dv in (0, 1, 2):
+        for du in (0, 1, 2):
+            if dv == du == 1:
+                continue
+            nb = pad[dv:dv + ny, du:du + nx]
+            take = nb > best
+            best, arg = np.where(take, nb, best), np.where(take, idx[dv:dv + ny, du:du + nx], arg)
+    best, arg = best.ravel(), arg.ravel()
+    join = sliver & (best > -np.inf)             # a judged neighbour, +inf (out of range) included
+    score, cls = score.copy(), cls.copy()
+    score[join] = best[join]
+    cls[join] = cls[arg[join]]
+    return score, cls
 
 
 def inspect(capture, *, model=None, zones=None, part_mask=None, deadline_ms: float | None = None) -> Verdict:
@@ -258,11 +294,12 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     # The fitted-range guard applies to tiles whose statistics rest on at least half a tile
     # of pixels: a sliver of the part's rim in a corner tile has extreme statistics of
     # nothing, not a defect.
-    # A tile's pixel count is its box's area (tile boxes partition the frame).
+    # A tile's camera pixel count is its box's area (tile boxes partition the frame).
     tile_px = (tf.boxes[:, 2] - tf.boxes[:, 0]) * (tf.boxes[:, 3] - tf.boxes[:, 1])
-    full = tf.valid_fraction * tile_px >= 0.5 * spec.tile_px ** 2
+    full = tf.valid_fraction * tile_px >= 0.5 * tf.tile_area_px
     score, cls = mdl.classify(tf.X, guard=full)
-    score = np.where(_judged_tiles(tf, part, nf.valid, mdl.card), score, np.nan)
+    judged_t, sliver_t = _judged_tiles(tf, part, nf.valid, mdl.card)
+    score, cls = _slivers_join(np.where(judged_t, score, np.nan), np.asarray(cls), sliver_t & ~judged_t, tf.grid)
     smap = np.where(part, score[tf.index], np.nan)
     run["score_map"] = smap
     judged = ~np.isnan(smap)            # +inf: a tile beyond the model's fitted range, judged a defect
@@ -277,7 +314,7 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     # and each is measured from its height profile (measure.measure_regions).
     regions = measure.measure_regions(regions, nf, area)
     curv_key = next((k for k in fm.raw if k.startswith("curv_s")), None)
-    curv = fm.raw.get(curv_key)
+    curv = None if curv_key is None else fm.on_camera(curv_key, raw=True)
     in_zone = [zlab == zi for zi in range(len(zlist))]       # once: defects and zones both use them
     defects = []
     for i, r in enumerate(regions, start=1):

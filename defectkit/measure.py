@@ -110,9 +110,8 @@ def defect_regions(threshold, tiles, tile_score, tile_class, fmaps, normals, are
     ny, nx = tiles.grid
     above = (tile_score > threshold).reshape(ny, nx)
     lab, n = ndimage.label(above, structure=np.ones((3, 3), bool))
-    z = next((fmaps.maps[k] for k in fmaps.maps if k.startswith("curv_s")), None)
-    if z is None:
-        z = next(iter(fmaps.maps.values()))
+    key = next((k for k in fmaps.maps if k.startswith("curv_s")), next(iter(fmaps.maps)))
+    z = fmaps.on_camera(key) if n else None        # the feature grid's map on the camera pixels
     xy = normals.frame.to_part(normals.position)[..., :2] if n else None
     valid = np.asarray(normals.valid, bool)
     boxes = np.asarray(tiles.boxes)
@@ -469,6 +468,13 @@ def _near(mask, grow):
 #: Most defects one region of tiles is split into.
 MAX_SPLIT = 8
 
+#: A further defect split off a region must stand this many times above the texture's
+#: robust spread: its seed is the largest piece of core left anywhere in the region, so it
+#: is the best of many texture extremes, where the first defect's SNR test
+#: (:data:`MIN_PROFILE_SNR`) is one test at one place. A 4.5 sigma orange-peel blob 3.6 mm
+#: off a scratch's line passed the first (tests/test_measure_accuracy.py, 30 degrees).
+MIN_SPLIT_SNR = 8.0
+
 
 def _split_region(r, normals, area_map, grow):
     """``(core, profile)`` for each defect in one region: the first from the whole core
@@ -488,7 +494,7 @@ def _split_region(r, normals, area_map, grow):
             break
         left &= ~seed
         q = defect_profile(normals, seed, r["class"], area_map)
-        if q is not None and q["measured"]:
+        if q is not None and q["measured"] and abs(q["depth_um"]) > MIN_SPLIT_SNR * q["noise_um"]:
             found.append(q)
             left &= ~_near(q["mask"], grow)
     if len(found) == 1:

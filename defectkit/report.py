@@ -166,7 +166,7 @@ def _pictures(verdict, ex):
     if fm is not None:
         key = next((k for k in fm.raw if k.startswith("curv_s")), None)
         if key:
-            c = fm.raw[key] * 1e3   # 1/mm -> 1/m
+            c = fm.on_camera(key, raw=True) * 1e3   # 1/mm -> 1/m, on the camera pixels
             good = np.isfinite(c) & (part if part is not None else True)
             for d in defects:
                 u0, v0, u1, v1 = d["bbox_px"]

@@ -47,3 +47,18 @@ def make_capture():
         return cap, (xy if xy.ndim == 3 else xy.mean(axis=0))
 
     return _make
+
+
+@pytest.fixture(scope="session")
+def tile_column_edges():
+    """A function: the camera columns where the default model's tiles begin on a capture
+    (its 0.3 mm feature grid carried to the camera), for tests whose truth is tile-aligned."""
+    import defectkit
+    from defectkit.features._canonical import tile_layout
+
+    def edges(capture, tile_px: int = 16):
+        fm = defectkit.inspect(capture).extras["features"]
+        _, _, _, boxes = tile_layout(fm.grid, tile_px)
+        return np.unique(boxes[:, 0])
+
+    return edges

@@ -111,21 +111,25 @@ def _meta(cap, **update):
     return cap.meta.model_copy(update=update)
 
 
-def test_corrupted_captures_never_pass(good_capture, tmp_path):
+def test_corrupted_captures_never_pass(good_capture, tmp_path, tile_column_edges):
     """Each corruption gives ``error`` for its own reason, by category: a verdict that is
     ``error`` for another reason (an internal crash, say) does not count."""
     cap = good_capture
     whole = np.ones(cap.shape, bool)
-    # Half dark at the camera's black level (a real sensor's dark is its offset, not 0 DN),
-    # with the whole frame given as the part: 48 of 128 columns can be judged.
-    half_dark = np.where(np.arange(128)[None, None] < 80, 4, cap.frames).astype(np.uint8)
+    # Half dark at the camera's black level (a real sensor's dark is its offset, not 0 DN)
+    # left of the tile edge nearest column 80, with the whole frame given as the part:
+    # the 128 - e columns right of it can be judged.
+    cols = tile_column_edges(cap)
+    e = int(cols[np.argmin(np.abs(cols - 80))])
+    half_dark = np.where(np.arange(128)[None, None] < e, 4, cap.frames).astype(np.uint8)
     bad = {  # name: (capture, part mask, category, words of the reason)
         "black": (defectkit.Capture(frames=np.zeros_like(cap.frames), meta=cap.meta), None, "decode", "decodes"),
         "saturated": (defectkit.Capture(frames=np.full_like(cap.frames, 255), meta=cap.meta), None, "health",
                       "over-exposed"),
         "shuffled": (defectkit.Capture(frames=cap.frames[np.random.default_rng(0).permutation(len(cap.frames))],
                                        meta=cap.meta), None, "health", "motion"),
-        "half dark": (defectkit.Capture(frames=half_dark, meta=cap.meta), whole, "coverage", "judged 37.5 %"),
+        "half dark": (defectkit.Capture(frames=half_dark, meta=cap.meta), whole, "coverage",
+                      f"judged {100 * (128 - e) / 128:.1f} %"),
         "no prior": (defectkit.Capture(frames=cap.frames, meta=_meta(cap, prior=None)), None, "input", "prior"),
     }
     for name, (c, mask, category, words) in bad.items():
@@ -133,7 +137,7 @@ def test_corrupted_captures_never_pass(good_capture, tmp_path):
         assert (v.verdict, v.category) == ("error", category), (name, v.verdict, v.category, v.reason)
         assert words in v.reason, (name, v.reason)
     v = defectkit.inspect(bad["half dark"][0], part_mask=whole)
-    assert v.judged_fraction == pytest.approx(48 / 128, abs=0.01)      # the truth: 48 lit columns of 128
+    assert v.judged_fraction == pytest.approx((128 - e) / 128, abs=0.01)   # the truth: the lit columns
     # Motion: the y-axis half of the sequence shifted by 1 and 3 px. Motion shows only where
     # the image has structure, here the part's edges inside the field.
     edged = rendered(seed=5, part={"shape": "sphere", "radius_mm": 2000.0, "size_mm": [30.0, 22.0]})
@@ -248,20 +252,26 @@ def test_inline_path_computes_only_the_models_families(tmp_path, good_capture, m
 
 
 def test_model_refuses_a_foreign_scale(tmp_path):
-    """A model fitted at ~0.28 mm per pixel cannot judge a capture at 0.07 mm per pixel:
-    the verdict is error, naming both scales, never a pass."""
+    """A model fitted at ~0.28 mm per pixel on the 0.3 mm feature grid judges finer cameras
+    down to 0.3 / 6.5 mm (averaged onto its grid) and coarser ones up to 1.5 x its range;
+    beyond, the verdict is error, naming the scales, never a pass."""
     from defectkit.classifiers import load
     from defectkit.classifiers.training import teach
 
-    paths = [defectkit.write_capture(tmp_path / f"good{i}", rendered(seed=40 + i)) for i in range(2)]
+    # Six good parts: with two, the cross-fitted threshold is the larger of two worst tiles,
+    # which a third good part exceeds about one time in three (measured: seeds 50-52 all
+    # above it with 2, two of three pass with 4, all with 6).
+    paths = [defectkit.write_capture(tmp_path / f"good{i}", rendered(seed=40 + i)) for i in range(6)]
     model = load(teach(paths, tmp_path / "model"))
     lo, hi = model.card.pixel_mm
     np.testing.assert_allclose([lo, hi], 36.0 / 128, rtol=0.03, atol=0)
-    fine = rendered([{"type": "dent", "center_mm": [1.0, 0.5], "radius_mm": 1.0, "depth_um": 6.0}], seed=3,
-                    camera={"width": 128, "height": 96, "field_mm": 9.0})
-    v = defectkit.inspect(fine, model=model)
-    assert (v.verdict, v.category) == ("error", "model"), (v.verdict, v.category, v.reason)
-    assert "mm per pixel" in v.reason and "0.07" in v.reason, v.reason
+    np.testing.assert_allclose(model.card.accepts_pixel_mm, [0.3 / 6.5, 1.5 * hi], rtol=1e-9, atol=0)
+    for field, shown in ((3.8, "0.0299 mm"), (64.0, "0.5")):     # 0.030 and 0.50 mm per pixel
+        far = rendered([{"type": "dent", "center_mm": [0.5, 0.3], "radius_mm": 0.5, "depth_um": 6.0}], seed=3,
+                       camera={"width": 128, "height": 96, "field_mm": field})
+        v = defectkit.inspect(far, model=model)
+        assert (v.verdict, v.category) == ("error", "model"), (v.verdict, v.category, v.reason)
+        assert "mm per pixel" in v.reason and shown in v.reason, v.reason
     assert defectkit.inspect(rendered(seed=50), model=model).verdict == "pass"
 
 

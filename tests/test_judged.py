@@ -72,28 +72,35 @@ def test_ragged_borders_are_judged():
 
 
 @pytest.fixture(scope="module")
-def half_dark():
-    """Columns 0-79 at the black level (tile-aligned), the whole frame given as the part."""
+def half_dark(tile_column_edges):
+    """The columns left of the tile edge nearest column 80 at the black level (tile-aligned:
+    the edge of the default model's 4.8 mm tiles on this camera), the whole frame given as
+    the part. Returns the capture, the part and that edge."""
     cap = rendered()
-    frames = np.where(np.arange(128)[None, None] < 80, 4, cap.frames).astype(np.uint8)
-    return defectkit.Capture(frames=frames, meta=cap.meta), np.ones(cap.shape, bool)
+    cols = tile_column_edges(cap)
+    e = int(cols[np.argmin(np.abs(cols - 80))])
+    frames = np.where(np.arange(128)[None, None] < e, 4, cap.frames).astype(np.uint8)
+    return defectkit.Capture(frames=frames, meta=cap.meta), np.ones(cap.shape, bool), e
 
 
 @pytest.mark.parametrize("need, verdict", [(1.0, "error"), (0.8, "pass")])
 def test_zone_judged_too_thinly_is_a_coverage_error(half_dark, need, verdict):
-    """A zone over columns 72-127: 48 of its 56 columns can be judged (truth 85.7 %). With
+    """A zone over the 8 columns left of the lit edge and every column right of it: all
+    but those 8 can be judged (truth (128 - e) / (136 - e), 84 % here). With
     min_judged_fraction 1.0 it cannot pass (error, category coverage, naming the zone and
     the share); with 0.8 it passes. The dark default zone asks for nothing."""
-    cap, whole = half_dark
+    cap, whole, e = half_dark
+    lit_cols, zone_cols = 128 - e, 136 - e
     zones = ZonesFile.model_validate({
-        "zones": [{"name": "lit", "class": "A", "polygon_px": [[71.5, -0.5], [127.5, -0.5], [127.5, 95.5], [71.5, 95.5]],
+        "zones": [{"name": "lit", "class": "A",
+                   "polygon_px": [[e - 8.5, -0.5], [127.5, -0.5], [127.5, 95.5], [e - 8.5, 95.5]],
                    "min_judged_fraction": need}],
         "default": {"name": "dark", "class": "C", "min_judged_fraction": 0.0}})
     v = defectkit.inspect(cap, zones=zones, part_mask=whole)
     assert v.verdict == verdict, (v.verdict, v.category, v.reason)
     if verdict == "error":
-        assert v.category == "coverage" and "zone lit judged 85.7 %" in v.reason, v.reason
+        assert v.category == "coverage" and f"zone lit judged {100 * lit_cols / zone_cols:.1f} %" in v.reason, v.reason
     else:
         lit = next(z for z in v.zones if z["name"] == "lit")
-        assert lit["judged_fraction"] == pytest.approx(48 / 56, abs=0.005)
-    assert v.judged_fraction == pytest.approx(48 / 128, abs=0.005)
+        assert lit["judged_fraction"] == pytest.approx(lit_cols / zone_cols, abs=0.005)
+    assert v.judged_fraction == pytest.approx(lit_cols / 128, abs=0.005)

@@ -54,9 +54,11 @@ def main(argv=None):
               f"{lat['median'] / (t_read * 1e3):.0f} |")
         print("\nRecall per defect type: " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(res["recall_per_type"].items()))
               + f" (threshold {res['threshold']:.3f}, set in training for a 2 % part-level false-call rate).\n")
-        print("The model is trained at its distribution's scale (128 x 96 px over 30-45 mm, 0.23-0.35 mm per "
-              "pixel, 16 px tiles): features are measured in pixels, so another camera scale needs its own "
-              "training or a teach-in (`defectkit teach`). Rebuild: see `models/README.md`.\n")
+        print(f"The model is trained over its distribution's footprints (128 x 96 px at {card.pixel_mm[0]:.3g}-"
+              f"{card.pixel_mm[1]:.3g} mm per pixel) on the canonical feature grid of {card.feature_spec['grid_mm']:g} "
+              f"mm per pixel (16-pixel tiles of {16 * card.feature_spec['grid_mm']:g} mm); it judges "
+              f"{card.accepts_pixel_mm[0]:.3g}-{card.accepts_pixel_mm[1]:.3g} mm per pixel "
+              "(`bench_scales.py`: one model at four scales). Rebuild: see `models/README.md`.\n")
         if args.plots is not None and (tmp / "out" / "roc_pr.png").exists():
             args.plots.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(tmp / "out" / "roc_pr.png", args.plots / "model-roc.png")

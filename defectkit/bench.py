@@ -48,6 +48,8 @@ BENCHMARKS = {
     "bench_classify.py": Benchmark("Classifiers: ROC AUC against latency over feature families and model size",
                                    (), ("--captures", "12", "--field", "256"), True),
     "bench_model.py": Benchmark("The shipped model on an independent synthetic set", (), ("--n", "10"), True),
+    "bench_scales.py": Benchmark("Four station scales, one model, beside a whitened matched filter",
+                                 (), ("--n", "6")),
     "bench_inspect.py": Benchmark("Inline inspection: latency per stage", (), ("--size", "256", "--repeat", "1"), True),
     "bench_throughput.py": Benchmark("Throughput over many captures: processes and a Dask cluster", (),
                                      ("--n", "12")),

@@ -167,6 +167,21 @@ def _threshold_for(scores, is_good, caps, good_caps, false_call_rate):
     return float(np.quantile(np.array(per_part), 1 - false_call_rate, method="higher"))
 
 
+def _out_of_fold_good_scores(model, X, y, caps, n_splits=4):
+    """``1 - P(good)`` of every tile, each from a copy of ``model`` fitted without its
+    capture (``GroupKFold`` over captures); None where a fold cannot be fitted (a class
+    too rare to calibrate in it)."""
+    oof = np.full(len(y), np.nan)
+    for tr, te in GroupKFold(n_splits=n_splits).split(X, y, groups=caps):
+        try:
+            m = clone(model).fit(X[tr], y[tr])
+        except ValueError:
+            return None
+        good_col = int(np.flatnonzero(m.classes_ == 0)[0])
+        oof[te] = 1.0 - m.predict_proba(X[te])[:, good_col]
+    return oof
+
+
 #: Least number of tiles of each class (good, and each defect type present) in the training
 #: share of the captures: the probability calibration cross-validates in three folds.
 MIN_TILES_PER_CLASS = 3
@@ -256,7 +271,22 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
     yh = y[held]
     good_rows = {r["id"] for r in data["rows"] if r["good"]}
     held_good = [c for c in np.unique(caps[held]) if c in good_rows]
-    thr = _threshold_for(score, yh == 0, caps[held], held_good, false_call_rate)
+    # The threshold from every good capture, each scored out of fold: a part-level rate of
+    # 2 % needs at least 49 good parts (1 / (N + 1)), which the held-back quarter alone
+    # rarely holds (24 of the default 240 captures: the 0.98 quantile was their maximum,
+    # and new good parts exceeded it 12-24 % of the time).
+    all_good = [c for c in np.unique(caps) if c in good_rows]
+    oof = _out_of_fold_good_scores(model, X, y, caps, n_splits=min(4, len(np.unique(caps))))
+    if oof is not None:
+        thr = _threshold_for(oof, y == 0, caps, all_good, false_call_rate)
+        thr_rule = (f"the {1 - false_call_rate:.3f} quantile (upper) of the largest out-of-fold tile score "
+                    f"1 - P(good) of each of {len(all_good)} good captures (4-fold, grouped by capture): a "
+                    f"part-level false-call rate of {false_call_rate}")
+    else:
+        thr = _threshold_for(score, yh == 0, caps[held], held_good, false_call_rate)
+        thr_rule = (f"the {1 - false_call_rate:.3f} quantile (upper) of the largest tile score "
+                    f"1 - P(good) of each of {len(held_good)} held-back good captures: a "
+                    f"part-level false-call rate of {false_call_rate}")
     metrics = {"held_back_tiles": int(held.sum()), "train_tiles": int((~held).sum()),
                "held_back_captures": int(len(np.unique(caps[held]))),
                "cv_balanced_accuracy": float(grid.best_score_), "C": best["svc__C"], "gamma": str(best["svc__gamma"])}
@@ -270,10 +300,11 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
     metrics["n_support_vectors"] = int(model[-1].calibrated_classifiers_[0].estimator.n_support_.sum())
     metrics["train_seconds"] = round(time.perf_counter() - t0, 1)
     metrics["trained_defects"] = trained_defects(data["rows"])
+    n_thr = len(all_good) if oof is not None else len(held_good)
+    metrics["threshold_good_captures"] = n_thr
+    metrics["resolvable_false_call_rate"] = 1.0 / (n_thr + 1)
     return export_model(model, out, kind="supervised", spec=spec, feature_names=data["names"], threshold=thr,
-                        threshold_rule=(f"the {1 - false_call_rate:.3f} quantile (upper) of the largest tile score "
-                                        f"1 - P(good) of each of {len(held_good)} held-back good captures: a "
-                                        f"part-level false-call rate of {false_call_rate}"),
+                        threshold_rule=thr_rule,
                         name=name, classes=classes, metrics=metrics, manifest_sha256=data["sha256"],
                         command=command, overwrite=overwrite, pixel_mm=data["pixel_mm"],
                         # The supervised RBF model's probabilities extrapolate to its priors far

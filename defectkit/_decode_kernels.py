@@ -140,6 +140,33 @@ def linear_fit_block(coef, theta, hi, lo, clip_lo, clip_hi, minv, equal_steps, d
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
+def fit_block(frames, start, stop, group, weights, n_groups, clip_lo, clip_hi, minvs, equal_steps, dofs,
+              phase, offset, amplitude, var_unit, dof_px, saturated, rss, frame_sum, refit):
+    """Projection and linear fit of every period over pixels ``start:stop`` in one call.
+
+    :func:`project_block` then, per period ``g``, the phase ``arctan2`` (float32, the
+    same ``atan2f`` numpy's float32 ``arctan2`` calls) and :func:`linear_fit_block`,
+    written into row ``g`` of the (G, P) fit arrays; ``frame_sum`` (P,) gets the sum of
+    all frames and ``refit`` (G, n) marks the pixels to refit. Returns their count per
+    period (G,).
+    """
+    n = stop - start
+    coef, hi, lo, total = project_block(frames, start, stop, group, weights, n_groups)
+    for i in range(n):
+        frame_sum[start + i] = total[i]
+    theta = np.empty(n, np.float32)
+    counts = np.zeros(n_groups, np.int64)
+    for g in range(n_groups):
+        cg = coef[g]
+        for i in range(n):
+            theta[i] = math.atan2(cg[2, i], cg[1, i])
+        counts[g] = linear_fit_block(cg, theta, hi[g], lo[g], clip_lo, clip_hi, minvs[g], equal_steps[g], dofs[g],
+                                     start, phase[g], offset[g], amplitude[g], var_unit[g], dof_px[g],
+                                     saturated[g], rss[g], refit[g])
+    return counts
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
 def period_power(amplitude, s2, c_noise):
     """Noise-corrected fringe power ``B^2 - c sigma^2`` (P,) float32 and the count of pixels
     where it is below 100 x the noise power (low modulation)."""

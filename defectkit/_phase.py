@@ -40,6 +40,14 @@ class _PhaseFit:
         return cls(**{k: np.empty(size, dtype=dtypes.get(k, np.float32)) for k in cls._ARRAYS}, dof=dof)
 
     @classmethod
+    def allocate_stacked(cls, size: int, dofs) -> tuple[dict, list]:
+        """The arrays of ``len(dofs)`` fits stacked, (G, size) each (one compiled call fills
+        all rows), and the fits whose arrays are their rows."""
+        dtypes = {"phase": np.float64, "dof_px": np.int16, "saturated": bool}
+        stacked = {k: np.empty((len(dofs), size), dtype=dtypes.get(k, np.float32)) for k in cls._ARRAYS}
+        return stacked, [cls(**{k: a[g] for k, a in stacked.items()}, dof=d) for g, d in enumerate(dofs)]
+
+    @classmethod
     def empty_like(cls, f: "_PhaseFit", size: int) -> "_PhaseFit":
         out = cls.allocate(size, f.dof)
         if f.linear is not None:

@@ -728,36 +728,42 @@ def _fit_field(flat, plans, fit_kwargs, precision):
     for axis, p, idx, sh in phases:
         minv = _projector(sh)[1]
         consts.append((minv, bool(minv[1, 2] == 0.0 and minv[1, 1] == minv[2, 2]), _design(sh)))
-        if linear:
-            fits[(axis, p)] = _PhaseFit.allocate(P, len(sh) - 3)
     lo_arg = np.nan if clip_lo is None else float(clip_lo)
     hi_arg = np.nan if clip_hi is None else float(clip_hi)
+    if linear:
+        G = len(phases)
+        stacked, rows = _PhaseFit.allocate_stacked(P, [len(sh) - 3 for _, _, _, sh in phases])
+        for (axis, p, _, _), f in zip(phases, rows):
+            fits[(axis, p)] = f
+        minvs = np.stack([c[0] for c in consts])
+        equal = np.array([c[1] for c in consts])
+        dofs = np.array([len(sh) - 3 for _, _, _, sh in phases], dtype=np.int64)
 
     def block(start):
         stop = min(P, start + _BLOCK)
         sl = slice(start, stop)
+        if linear:
+            # One compiled call: projection, phase and statistics of every period.
+            refit = np.empty((G, stop - start), dtype=bool)
+            nref = kern.fit_block(flat, start, stop, group, weights, G, lo_arg, hi_arg, minvs, equal, dofs,
+                                  stacked["phase"], stacked["offset"], stacked["amplitude"], stacked["var_unit"],
+                                  stacked["dof_px"], stacked["saturated"], stacked["rss"], frame_sum, refit)
+            for g, (axis, p, idx, sh) in enumerate(phases):
+                if nref[g]:
+                    v = fits[(axis, p)].view(sl)
+                    refit_clipped(flat[idx, sl], np.flatnonzero(refit[g]), consts[g][2], clip_lo, clip_hi, v.offset,
+                                  v.amplitude, v.phase, v.var_unit, v.rss, v.dof_px, v.saturated)
+            return
+        # Gauss-Newton on the response model needs the samples anyway
         coef, hi, lo, total = kern.project_block(flat, start, stop, group, weights, len(phases))
         frame_sum[sl] = total
-        refit = np.empty(stop - start, dtype=bool)
         for g, (axis, p, idx, sh) in enumerate(phases):
-            if not linear:      # Gauss-Newton on the response model needs the samples anyway
-                f = fit_from_projection(coef[g], nan_rss[:stop - start], hi[g] if (lo_limit or hi_limit) else None,
-                                        lo[g] if lo_limit else None, lambda idx=idx, sl=sl: flat[idx, sl], sh,
-                                        **finish)
-                if (axis, p) not in fits:
-                    fits[(axis, p)] = _PhaseFit.empty_like(f, P)
-                fits[(axis, p)].store(sl, f)
-                continue
-            out = fits[(axis, p)]
-            minv, equal, D = consts[g]
-            theta = np.arctan2(coef[g, 2], coef[g, 1])
-            nref = kern.linear_fit_block(coef[g], theta, hi[g], lo[g], lo_arg, hi_arg, minv, equal, len(sh) - 3,
-                                         start, out.phase, out.offset, out.amplitude, out.var_unit, out.dof_px,
-                                         out.saturated, out.rss, refit)
-            if nref:
-                v = out.view(sl)
-                refit_clipped(flat[idx, sl], np.flatnonzero(refit), D, clip_lo, clip_hi, v.offset, v.amplitude,
-                              v.phase, v.var_unit, v.rss, v.dof_px, v.saturated)
+            f = fit_from_projection(coef[g], nan_rss[:stop - start], hi[g] if (lo_limit or hi_limit) else None,
+                                    lo[g] if lo_limit else None, lambda idx=idx, sl=sl: flat[idx, sl], sh,
+                                    **finish)
+            if (axis, p) not in fits:
+                fits[(axis, p)] = _PhaseFit.empty_like(f, P)
+            fits[(axis, p)].store(sl, f)
 
     starts = range(0, P, _BLOCK)
     # Linear fits write disjoint slices of the preallocated arrays: the threads share them

@@ -167,11 +167,9 @@ def fit_block(frames, start, stop, group, weights, n_groups, clip_lo, clip_hi, m
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def period_power(amplitude, s2, c_noise):
-    """Noise-corrected fringe power ``B^2 - c sigma^2`` (P,) float32 and the count of pixels
-    where it is below 100 x the noise power (low modulation)."""
+def period_power_into(amplitude, s2, c_noise, out):
+    """``period_power`` into the outputs ``out`` the caller allocated."""
     P = amplitude.shape[0]
-    out = np.empty(P, np.float32)
     low = 0
     for i in range(P):
         a = amplitude[i]
@@ -180,19 +178,22 @@ def period_power(amplitude, s2, c_noise):
         out[i] = b
         if b < np.float32(100.0) * n2:
             low += 1
+    return low
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def period_power(amplitude, s2, c_noise):
+    """Noise-corrected fringe power ``B^2 - c sigma^2`` (P,) float32 and the count of pixels
+    where it is below 100 x the noise power (low modulation)."""
+    out = np.empty(amplitude.shape[0], np.float32)
+    low = period_power_into(amplitude, s2, c_noise, out)
     return out, low
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def period_variance(amplitude, var_unit, phase, s2, B2e, c_noise, c_var, scale, uninformative):
-    """A period's wrapped coordinate (P,) px and its predicted variance (P,) px^2 float32.
-
-    ``var_unit * sigma^2 * (period / 2 pi)^2 * B^2 / B^2_e``, and ``uninformative`` where the
-    amplitude is not detected at 3 sigma (``B^2_e < 3.5`` x its noise power).
-    """
+def period_variance_into(amplitude, var_unit, phase, s2, B2e, c_noise, c_var, scale, uninformative, c, v):
+    """``period_variance`` into the outputs ``c, v`` the caller allocated."""
     P = amplitude.shape[0]
-    c = np.empty(P)
-    v = np.empty(P, np.float32)
     for i in range(P):
         a = amplitude[i]
         B2 = a * a
@@ -203,21 +204,25 @@ def period_variance(amplitude, var_unit, phase, s2, B2e, c_noise, c_var, scale, 
         else:
             v[i] = uninformative
         c[i] = phase[i] * scale
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def period_variance(amplitude, var_unit, phase, s2, B2e, c_noise, c_var, scale, uninformative):
+    """A period's wrapped coordinate (P,) px and its predicted variance (P,) px^2 float32.
+
+    ``var_unit * sigma^2 * (period / 2 pi)^2 * B^2 / B^2_e``, and ``uninformative`` where the
+    amplitude is not detected at 3 sigma (``B^2_e < 3.5`` x its noise power).
+    """
+    c = np.empty(amplitude.shape[0])
+    v = np.empty(amplitude.shape[0], np.float32)
+    period_variance_into(amplitude, var_unit, phase, s2, B2e, c_noise, c_var, scale, uninformative, c, v)
     return c, v
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def chain_differences(c0, v0, C, Vv, periods):
-    """Pass 1: greedy rounding with the predicted variances, level by level.
-
-    ``c0, v0`` (P,) reference and its variance; ``C, Vv`` (L, P) the finer levels'
-    wrapped coordinates and variances, coarsest first; ``periods`` (L,). Returns ``D``
-    (L, P): each coarser level's coordinate minus the finest's (level 0 is the reference),
-    and the finest's coordinate (P,).
-    """
+def chain_differences_into(c0, v0, C, Vv, periods, D, fin):
+    """``chain_differences`` into the outputs ``D, fin`` the caller allocated."""
     L, P = C.shape
-    D = np.empty((L, P))
-    fin = np.empty(P)
     a = np.empty(L + 1)
     for i in range(P):
         x = c0[i]
@@ -235,6 +240,20 @@ def chain_differences(c0, v0, C, Vv, periods):
         for j in range(L):
             D[j, i] = a[j] - f
         fin[i] = f
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def chain_differences(c0, v0, C, Vv, periods):
+    """Pass 1: greedy rounding with the predicted variances, level by level.
+
+    ``c0, v0`` (P,) reference and its variance; ``C, Vv`` (L, P) the finer levels'
+    wrapped coordinates and variances, coarsest first; ``periods`` (L,). Returns ``D``
+    (L, P): each coarser level's coordinate minus the finest's (level 0 is the reference),
+    and the finest's coordinate (P,).
+    """
+    D = np.empty(C.shape)
+    fin = np.empty(C.shape[1])
+    chain_differences_into(c0, v0, C, Vv, periods, D, fin)
     return D, fin
 
 
@@ -309,10 +328,9 @@ def tile_mean(a, b, ok, H, W, t, min_count):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def upsample(m, H, W, t):
-    """Bilinear interpolation of a tile map (nty, ntx) to (H * W,), tile centres as nodes."""
+def upsample_into(m, H, W, t, out):
+    """``upsample`` into the outputs ``out`` the caller allocated."""
     nty, ntx = m.shape
-    out = np.empty(H * W)
     c0 = np.empty(W, np.int64)
     c1 = np.empty(W, np.int64)
     fc = np.empty(W)
@@ -334,36 +352,30 @@ def upsample(m, H, W, t):
             a = m[r0, c0[c]] * (1 - fr) + m[r1, c0[c]] * fr
             b = m[r0, c1[c]] * (1 - fr) + m[r1, c1[c]] * fr
             out[base + c] = a * (1 - fc[c]) + b * fc[c]
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def upsample(m, H, W, t):
+    """Bilinear interpolation of a tile map (nty, ntx) to (H * W,), tile centres as nodes."""
+    out = np.empty(H * W)
+    upsample_into(m, H, W, t, out)
     return out
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def ml_orders(c0, v0, C, Vv, periods, bias, extra, threshold):
-    """Pass 2: joint maximum-likelihood fringe orders of one axis.
-
-    Level 0 is the reference ``c0, v0``; ``C, Vv`` (L, P) the finer levels. ``bias`` and
-    ``extra`` (L, P) hold the measured offset to the finest level and the excess variance
-    of levels 0..L-1 (the finest has neither): they are taken out of the coordinate and
-    added to the variance before rounding, and the offset is put back into each level's
-    unwrapped coordinate.
-
-    Returns ``abs_raw`` (L + 1, P), each level's coordinate with its order, and ``x, V,
-    dchi2, dx`` (P,) as :func:`defectkit._unwrap.ml_orders` describes.
-    """
+def _ml_orders_at(idx, c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, Vo, do, dxo):
+    """:func:`ml_orders`'s whole computation (the alternatives included) at the pixels
+    ``idx``, written into its outputs."""
     L, P = C.shape
     K = L + 1
-    out = np.empty((K, P))
-    xo = np.empty(P)
-    Vo = np.empty(P)
-    do = np.empty(P)
-    dxo = np.empty(P)
     cc = np.empty(K)
     vv = np.empty(K)
     best = np.empty(K)
     alt = np.empty(K)
     costs = np.empty(L)
     margins = np.empty(L)
-    for i in range(P):
+    for q in range(idx.shape[0]):
+        i = idx[q]
         cc[0] = c0[i] - bias[0, i]
         vv[0] = np.float64(v0[i]) + extra[0, i]
         for k in range(1, K):
@@ -454,21 +466,97 @@ def ml_orders(c0, v0, C, Vv, periods, bias, extra, threshold):
         Vo[i] = V
         do[i] = dchi2
         dxo[i] = dx
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def ml_orders_into(c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, Vo, do, dxo):
+    """``ml_orders`` into the outputs ``out, xo, Vo, do, dxo`` the caller allocated."""
+    L, P = C.shape
+    K = L + 1
+    cc = np.empty(K)
+    vv = np.empty(K)
+    best = np.empty(K)
+    costs = np.empty(L)
+    margins = np.empty(L)
+    pending = np.empty(P, np.int64)
+    n_pending = 0
+    # The greedy chain and its margins everywhere; the pixels whose margin is below the
+    # threshold (a few, as a rule) are done again with the alternatives afterwards, which
+    # keeps this loop small.
+    for i in range(P):
+        cc[0] = c0[i] - bias[0, i]
+        vv[0] = np.float64(v0[i]) + extra[0, i]
+        for k in range(1, K):
+            if k < L:
+                cc[k] = C[k - 1, i] - bias[k, i]
+                vv[k] = np.float64(Vv[k - 1, i]) + extra[k, i]
+            else:
+                cc[k] = C[k - 1, i]
+                vv[k] = np.float64(Vv[k - 1, i])
+        best[0] = cc[0]
+        x = cc[0]
+        V = vv[0]
+        for k in range(1, K):
+            p = periods[k - 1]
+            r = _wrap_to(cc[k] - x, p)
+            best[k] = x + r
+            s = V + vv[k]
+            costs[k - 1] = r * r / s
+            margins[k - 1] = p * (p - 2.0 * abs(r)) / s
+            g = V / s
+            x = x + r * g
+            V = V * (1.0 - g)
+        rest = 0.0
+        bound = math.inf
+        arg = 0
+        for k in range(K - 2, -1, -1):
+            bk = margins[k] - rest
+            if bk < bound:
+                bound = bk
+                arg = k
+            rest = rest + costs[k]
+        if not (bound >= threshold):
+            pending[n_pending] = i
+            n_pending += 1
+            continue
+        for k in range(K):
+            out[k, i] = best[k] + bias[k, i] if k < L else best[k]
+        xo[i] = x
+        Vo[i] = V
+        do[i] = bound
+        dxo[i] = periods[arg]
+    if n_pending:
+        _ml_orders_at(pending[:n_pending], c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, Vo, do, dxo)
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def ml_orders(c0, v0, C, Vv, periods, bias, extra, threshold):
+    """Pass 2: joint maximum-likelihood fringe orders of one axis.
+
+    Level 0 is the reference ``c0, v0``; ``C, Vv`` (L, P) the finer levels. ``bias`` and
+    ``extra`` (L, P) hold the measured offset to the finest level and the excess variance
+    of levels 0..L-1 (the finest has neither): they are taken out of the coordinate and
+    added to the variance before rounding, and the offset is put back into each level's
+    unwrapped coordinate.
+
+    Returns ``abs_raw`` (L + 1, P), each level's coordinate with its order, and ``x, V,
+    dchi2, dx`` (P,) as :func:`defectkit._unwrap.ml_orders` describes.
+    """
+    L, P = C.shape
+    out = np.empty((L + 1, P))
+    xo = np.empty(P)
+    Vo = np.empty(P)
+    do = np.empty(P)
+    dxo = np.empty(P)
+    ml_orders_into(c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, Vo, do, dxo)
     return out, xo, Vo, do, dxo
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def variances_and_anchor(Vpred, extra, abs_raw, okf):
-    """Fusion's variances per level (non-finite -> _BIG, plus the excess of the coarser
-    ones), their minimum and the anchor's coordinate (the most precise level, the finest
-    where tied). Returns ``vp`` (K, P), ``v_min`` (P,), ``x_anchor`` (P,) and, per level,
-    the largest ``v_min / vp`` over ``okf`` and whether the finest is the anchor on all of
-    ``okf``."""
+def variances_and_anchor_into(Vpred, extra, abs_raw, okf, vp, vmin, xa):
+    """``variances_and_anchor`` into the outputs ``vp, vmin, xa`` the caller allocated."""
     K, P = Vpred.shape
     f = K - 1
-    vp = np.empty((K, P))
-    vmin = np.empty(P)
-    xa = np.empty(P)
     rmax = np.zeros(K)
     fin_all = True
     for i in range(P):
@@ -495,6 +583,21 @@ def variances_and_anchor(Vpred, extra, abs_raw, okf):
                     rmax[k] = r
             if not (vp[f, i] <= m):
                 fin_all = False
+    return rmax, fin_all
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def variances_and_anchor(Vpred, extra, abs_raw, okf):
+    """Fusion's variances per level (non-finite -> _BIG, plus the excess of the coarser
+    ones), their minimum and the anchor's coordinate (the most precise level, the finest
+    where tied). Returns ``vp`` (K, P), ``v_min`` (P,), ``x_anchor`` (P,) and, per level,
+    the largest ``v_min / vp`` over ``okf`` and whether the finest is the anchor on all of
+    ``okf``."""
+    K, P = Vpred.shape
+    vp = np.empty((K, P))
+    vmin = np.empty(P)
+    xa = np.empty(P)
+    rmax, fin_all = variances_and_anchor_into(Vpred, extra, abs_raw, okf, vp, vmin, xa)
     return vp, vmin, xa, rmax, fin_all
 
 
@@ -538,32 +641,98 @@ def _column_sums(a, h):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def local_offset_power(abs_j, xa, vp_j, vmin, okf, H, W, all_valid):
-    """Squared local offset of a level to the anchor, less twice its standard error.
+def _sums_along_row(d, h, out):
+    """:func:`_row_sums` of one row ``d`` (W,) into ``out`` (W,)."""
+    W = d.shape[0]
+    s = 0.0
+    for c in range(min(h, W)):
+        s += d[c]
+    for c in range(W):
+        if c + h < W:
+            s += d[c + h]
+        if c - h - 1 >= 0:
+            s -= d[c - h - 1]
+        out[c] = s
 
-    The mean of ``abs_j - xa`` over the ``okf`` pixels of a 5 x 5 box and of 1 x 15 and
-    15 x 1 lines around each pixel, squared, less 4 x its predicted variance; the largest
-    of the three, and 0 where no window holds 3 pixels. ``all_valid``: every pixel is in
-    ``okf`` (the counts are then the windows' overlap with the field). Returns (P,).
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def local_offset_power_into(abs_j, xa, vp_j, vmin, okf, H, W, all_valid, b2):
+    """:func:`local_offset_power` into ``b2`` (P,), one row at a time.
+
+    The window sums are those of :func:`_row_sums` and :func:`_column_sums`, the column
+    sums' running totals updated in the same order, from a ring of the last 16 rows of the
+    differences and their row sums: no whole-field temporaries.
     """
-    d = np.zeros((H, W))
-    m = np.zeros((H, W) if not all_valid else (1, 1))
-    for r in range(H):
-        for c in range(W):
-            i = r * W + c
-            if okf[i]:
-                d[r, c] = abs_j[i] - xa[i]
+    R = 16          # rows r - 8 .. r + 7 of the 15-row column window
+    d = np.zeros((R, W))
+    m = np.zeros((R, W))
+    rs2 = np.zeros((R, W))      # row sums over 5 px (the box's first stage)
+    rs7 = np.zeros((R, W))      # row sums over 15 px (the horizontal line)
+    rm2 = np.zeros((R, W))
+    rm7 = np.zeros((R, W))
+    acc_box = np.zeros(W)
+    acc_v = np.zeros(W)
+    acc_nbox = np.zeros(W)
+    acc_nv = np.zeros(W)
+    done = 0                    # input rows formed so far
+    for r in range(-1, H):
+        # the rows the column windows need: up to r + 7 (up to 6 before the first output row)
+        need = min(r + 7, H - 1)
+        while done <= need:
+            k = done % R
+            base = done * W
+            for c in range(W):
+                i = base + c
+                if okf[i]:
+                    d[k, c] = abs_j[i] - xa[i]
+                    m[k, c] = 1.0 if not all_valid else 0.0
+                else:
+                    d[k, c] = 0.0
+                    m[k, c] = 0.0
+            _sums_along_row(d[k], 2, rs2[k])
+            _sums_along_row(d[k], 7, rs7[k])
+            if not all_valid:
+                _sums_along_row(m[k], 2, rm2[k])
+                _sums_along_row(m[k], 7, rm7[k])
+            done += 1
+        if r < 0:
+            # the running column totals start with the window's first rows
+            for q in range(min(2, H)):
+                for c in range(W):
+                    acc_box[c] += rs2[q % R, c]
+                    if not all_valid:
+                        acc_nbox[c] += rm2[q % R, c]
+            for q in range(min(7, H)):
+                for c in range(W):
+                    acc_v[c] += d[q % R, c]
+                    if not all_valid:
+                        acc_nv[c] += m[q % R, c]
+            continue
+        if r + 2 < H:
+            k = (r + 2) % R
+            for c in range(W):
+                acc_box[c] += rs2[k, c]
                 if not all_valid:
-                    m[r, c] = 1.0
-    box = _column_sums(_row_sums(d, 2), 2)
-    line_h = _row_sums(d, 7)
-    line_v = _column_sums(d, 7)
-    if not all_valid:
-        n_box = _column_sums(_row_sums(m, 2), 2)
-        n_h = _row_sums(m, 7)
-        n_v = _column_sums(m, 7)
-    b2 = np.zeros(H * W)
-    for r in range(H):
+                    acc_nbox[c] += rm2[k, c]
+        if r - 3 >= 0:
+            k = (r - 3) % R
+            for c in range(W):
+                acc_box[c] -= rs2[k, c]
+                if not all_valid:
+                    acc_nbox[c] -= rm2[k, c]
+        if r + 7 < H:
+            k = (r + 7) % R
+            for c in range(W):
+                acc_v[c] += d[k, c]
+                if not all_valid:
+                    acc_nv[c] += m[k, c]
+        if r - 8 >= 0:
+            k = (r - 8) % R
+            for c in range(W):
+                acc_v[c] -= d[k, c]
+                if not all_valid:
+                    acc_nv[c] -= m[k, c]
+        kr = r % R
         ry = min(r + 2, H - 1) - max(r - 2, 0) + 1
         ry7 = min(r + 7, H - 1) - max(r - 7, 0) + 1
         for c in range(W):
@@ -574,34 +743,39 @@ def local_offset_power(abs_j, xa, vp_j, vmin, okf, H, W, all_valid):
                 cx7 = min(c + 7, W - 1) - max(c - 7, 0) + 1
                 nb, nh, nv = np.float64(ry * cx), np.float64(cx7), np.float64(ry7)
             else:
-                nb, nh, nv = n_box[r, c], n_h[r, c], n_v[r, c]
+                nb, nh, nv = acc_nbox[c], rm7[kr, c], acc_nv[c]
             best = 0.0
             if nb >= 3:
-                loc = box[r, c] / nb
+                loc = acc_box[c] / nb
                 best = max(best, loc * loc - pv / nb)
             if nh >= 3:
-                loc = line_h[r, c] / nh
+                loc = rs7[kr, c] / nh
                 best = max(best, loc * loc - pv / nh)
             if nv >= 3:
-                loc = line_v[r, c] / nv
+                loc = acc_v[c] / nv
                 best = max(best, loc * loc - pv / nv)
             b2[i] = best
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def local_offset_power(abs_j, xa, vp_j, vmin, okf, H, W, all_valid):
+    """Squared local offset of a level to the anchor, less twice its standard error.
+
+    The mean of ``abs_j - xa`` over the ``okf`` pixels of a 5 x 5 box and of 1 x 15 and
+    15 x 1 lines around each pixel, squared, less 4 x its predicted variance; the largest
+    of the three, and 0 where no window holds 3 pixels. ``all_valid``: every pixel is in
+    ``okf`` (the counts are then the windows' overlap with the field). Returns (P,).
+    """
+    b2 = np.zeros(H * W)
+    local_offset_power_into(abs_j, xa, vp_j, vmin, okf, H, W, all_valid, b2)
     return b2
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def fuse(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz):
-    """Empirical-weight fusion around each pixel's anchor; see :mod:`defectkit._unwrap`.
-
-    ``abs_raw, vp`` (K, P); ``bias`` (K - 1, P) (the finest has none); ``b_loc2`` (K, P)
-    local offset powers, used for the levels where ``has_loc``. Returns the fused
-    coordinate, the sum of weights (P,) and each level's weight (K, P) float32.
-    """
+def fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, xf, den, shares):
+    """``fuse`` into the outputs ``xf, den, shares`` the caller allocated."""
     K, P = abs_raw.shape
     f = K - 1
-    xf = np.empty(P)
-    den = np.empty(P)
-    shares = np.empty((K, P), np.float32)
     for i in range(P):
         m = vmin[i]
         anc = f
@@ -628,4 +802,19 @@ def fuse(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz):
             shares[j, i] = w
         xf[i] = num / dn
         den[i] = dn
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def fuse(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz):
+    """Empirical-weight fusion around each pixel's anchor; see :mod:`defectkit._unwrap`.
+
+    ``abs_raw, vp`` (K, P); ``bias`` (K - 1, P) (the finest has none); ``b_loc2`` (K, P)
+    local offset powers, used for the levels where ``has_loc``. Returns the fused
+    coordinate, the sum of weights (P,) and each level's weight (K, P) float32.
+    """
+    K, P = abs_raw.shape
+    xf = np.empty(P)
+    den = np.empty(P)
+    shares = np.empty((K, P), np.float32)
+    fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, xf, den, shares)
     return xf, den, shares

@@ -113,7 +113,11 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True):
     use = np.ascontiguousarray(use, dtype=bool)
     # Pass 1: greedy rounding with the predicted variances gives every period's coordinate;
     # each coarser period's difference to the finest, per tile: its offset and excess spread.
-    D, fin = kern.chain_differences(c0, Vpred[0], C, Vpred[1:], per)
+    # Whole-field outputs are numpy's (large ones on transparent huge pages where the system
+    # offers them): the kernels' own allocations fault in every 4 kB page, which at 1 MP
+    # cost as much system time as their arithmetic.
+    D, fin = np.empty((f, P)), np.empty(P)
+    kern.chain_differences_into(c0, Vpred[0], C, Vpred[1:], per, D, fin)
     ok = use & np.isfinite(fin)
     bias = np.zeros((f, P))
     extra = np.zeros((f, P))
@@ -127,8 +131,8 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True):
         with np.errstate(invalid="ignore"):
             ex_t = np.nan_to_num(np.where(sig * sig > 1.3 * pmed, sig * sig - pmed, 0.0), nan=0.0)
         b_t = np.nan_to_num(med, nan=0.0)
-        bias[j] = kern.upsample(b_t, H, W, t)
-        extra[j] = kern.upsample(ex_t, H, W, t)
+        kern.upsample_into(b_t, H, W, t, bias[j])
+        kern.upsample_into(ex_t, H, W, t, extra[j])
         if n:
             info[f"{_level_name(periods, j)} - {periods[f]:g}"] = {
                 "offset_px": round(g_med, 4),
@@ -140,7 +144,8 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True):
     del D
     # Pass 2: bias-corrected coordinates, empirical variances, joint maximum likelihood.
     zz = z_order * z_order
-    abs_raw, x, V, dchi2, dx = kern.ml_orders(c0, Vpred[0], C, Vpred[1:], per, bias, extra, zz)
+    abs_raw, x, V, dchi2, dx = np.empty((K, P)), np.empty(P), np.empty(P), np.empty(P), np.empty(P)
+    kern.ml_orders_into(c0, Vpred[0], C, Vpred[1:], per, bias, extra, zz, abs_raw, x, V, dchi2, dx)
     del C       # memory: at 5 MP every (levels, P) float64 array is 80 MB per level
     uncertain = dchi2 < zz
     resolved, contradicted = _neighbour_evidence(x, V, dx, uncertain, use, shape, z_order, dchi2=dchi2)
@@ -158,7 +163,8 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True):
     # small against one pixel's noise, takes the period's weight away there. A period that
     # disagrees with the anchor beyond z sigma at a pixel is left out there.
     okf = use & ~uncertain & np.isfinite(abs_raw[f])
-    vp, v_min, x_a, rmax, finest_everywhere = kern.variances_and_anchor(Vpred, extra, abs_raw, okf)
+    vp, v_min, x_a = np.empty((K, P)), np.empty(P), np.empty(P)
+    rmax, finest_everywhere = kern.variances_and_anchor_into(Vpred, extra, abs_raw, okf, vp, v_min, x_a)
     del Vpred, extra
     all_valid = bool(okf.all())
     b_loc2 = np.zeros((K, P))
@@ -168,9 +174,10 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True):
         # 0.1 % of the most precise period's somewhere.
         if rmax[j] <= 1e-3 or (j == f and finest_everywhere):
             continue
-        b_loc2[j] = kern.local_offset_power(abs_raw[j], x_a, vp[j], v_min, okf, H, W, all_valid)
+        kern.local_offset_power_into(abs_raw[j], x_a, vp[j], v_min, okf, H, W, all_valid, b_loc2[j])
         has_loc[j] = True
-    xf, den, shares = kern.fuse(abs_raw, vp, v_min, bias, b_loc2, has_loc, zz)
+    xf, den, shares = np.empty(P), np.empty(P), np.empty((K, P), np.float32)
+    kern.fuse_into(abs_raw, vp, v_min, bias, b_loc2, has_loc, zz, xf, den, shares)
     m = use & np.isfinite(xf)
     msub = np.flatnonzero(m)[::16]
     for j in range(f):

@@ -617,14 +617,16 @@ def _period_levels(axis, plan, fits, s2_32, shape):
         f = fits[(axis, p)]
         minv = _projector(sh)[1]
         c_noise = np.float32(minv[1, 1] + minv[2, 2])
-        B2u, n_low = kern.period_power(f.amplitude, s2_32, c_noise)
+        B2u = np.empty(P, np.float32)       # numpy's: see _unwrap.unwrap_temporal
+        n_low = kern.period_power_into(f.amplitude, s2_32, c_noise, B2u)
         # The 3 x 3 mean matters only at low modulation, where one pixel's B^2 is noisy.
         B2e = _local_power(B2u, (H, W)) if n_low > 0.001 * P else B2u
         # A period whose amplitude is not detected at 3 sigma (B^2 against its chi-square
         # with two degrees of freedom under no fringe) has a uniform phase: it carries no
         # information (an all but infinite variance); it does not gate the pixel.
-        c, v = kern.period_variance(f.amplitude, f.var_unit, f.phase, s2_32, B2e, c_noise,
-                                    np.float32((p / _TWO_PI) ** 2), p / _TWO_PI, np.float32(_UNINFORMATIVE))
+        c, v = np.empty(P), np.empty(P, np.float32)
+        kern.period_variance_into(f.amplitude, f.var_unit, f.phase, s2_32, B2e, c_noise,
+                                  np.float32((p / _TWO_PI) ** 2), p / _TWO_PI, np.float32(_UNINFORMATIVE), c, v)
         per.append((p, c, v))
     return per
 

@@ -167,6 +167,52 @@ def fit_block(frames, start, stop, group, weights, n_groups, clip_lo, clip_hi, m
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
+def add_offset_level(level, offset, black):
+    """``level += np.nan_to_num(offset - black)`` in one pass (the difference in the offset's
+    own precision, as numpy forms it with a Python float)."""
+    b = offset.dtype.type(black)
+    big = np.finfo(offset.dtype).max
+    for i in range(level.shape[0]):
+        v = offset[i] - b
+        if v != v:
+            v = 0.0
+        elif v == np.inf:
+            v = big
+        elif v == -np.inf:
+            v = -big
+        level[i] += v
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def signal_flags(offsets, saturated, black, sigma, min_snr, reason, saturated_code, no_signal_code):
+    """Reasons 3 (saturated in any period) and 1 (no signal) in one pass, where ``reason``
+    is still 0: the smallest black-corrected offset over the periods (NaN where any is
+    NaN, as ``np.minimum``) below ``min_snr * sigma``. ``offsets, saturated``: tuples of
+    the periods' (P,) arrays."""
+    n = len(offsets)
+    for i in range(reason.shape[0]):
+        if reason[i] != 0:
+            continue
+        sat = False
+        for k in range(n):
+            if saturated[k][i]:
+                sat = True
+        if sat:
+            reason[i] = saturated_code
+            continue
+        lv = math.inf
+        for k in range(n):
+            off = offsets[k]
+            v = np.float64(off[i] - off.dtype.type(black))
+            if v != v or lv != lv:
+                lv = math.nan
+            elif v < lv:
+                lv = v
+        if not (lv >= min_snr * sigma[i]):
+            reason[i] = no_signal_code
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
 def period_power_into(amplitude, s2, c_noise, out):
     """``period_power`` into the outputs ``out`` the caller allocated."""
     P = amplitude.shape[0]

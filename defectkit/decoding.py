@@ -483,7 +483,7 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
     if given is not None:
         sigma = given.astype(np.float64)
     else:
-        level = _level(fits, black, P)
+        level = _level(fits, black, P, compiled=bool(fits))
         if noise_source.startswith("radiometry"):
             shot = np.maximum(level, 0.0) / rad.e_per_dn if rad.e_per_dn else 0.0
             sigma = np.sqrt(rad.read_noise_dn ** 2 + shot + q2) * noise_factor
@@ -501,14 +501,14 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
     def flag(mask, code):
         reason[mask & (reason == 0)] = code
 
-    signal_level = np.full(P, np.inf)
-    for f in fits.values():
-        signal_level = np.minimum(signal_level, f.offset - black)
-    if not fits:
-        signal_level = mean - black
-    for f in fits.values():
-        flag(f.saturated, SATURATED)
-    flag(~(signal_level >= opts.min_signal_snr * sigma), NO_SIGNAL)
+    if fits:
+        # Saturated in any period (3), else the least offset below min_signal_snr sigma (1).
+        from . import _decode_kernels as kern
+
+        kern.signal_flags(tuple(f.offset for f in fits.values()), tuple(f.saturated for f in fits.values()), black,
+                          sigma, float(opts.min_signal_snr), reason, SATURATED, NO_SIGNAL)
+    else:
+        flag(~(mean - black >= opts.min_signal_snr * sigma), NO_SIGNAL)
 
     s2_32 = (sigma * sigma).astype(np.float32)
     screen_xy = np.full((P, 2), np.nan)
@@ -790,11 +790,20 @@ def _local_power(B2u, shape):
     return np.where(~ok, np.nan, np.where(B2u < 0.1 * loc, B2u, loc)).astype(np.float32)
 
 
-def _level(fits, black, size):
-    """Mean black-corrected fringe offset over all periods, DN: the level noise depends on."""
+def _level(fits, black, size, compiled=False):
+    """Mean black-corrected fringe offset over all periods, DN: the level noise depends on.
+
+    ``compiled``: accumulate in one compiled pass per period (the whole field), else numpy.
+    """
     level = np.zeros(size)
+    if compiled:
+        from . import _decode_kernels as kern
+
     for f in fits.values():
-        level += np.nan_to_num(f.offset - black)
+        if compiled:
+            kern.add_offset_level(level, f.offset, black)
+        else:
+            level += np.nan_to_num(f.offset - black)
     return level / max(len(fits), 1)
 
 

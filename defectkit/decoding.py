@@ -643,8 +643,7 @@ def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, o
     def flag(mask, code):
         flags.append((mask, code))
 
-    x = np.full(P, np.nan)
-    s = np.full(P, np.nan)
+    x = s = None        # every route below sets both; an axis with neither stays NaN
     uinfo = {}
     if kind in ("gray", "ambiguous") and plan.gray is not None:
         code = _gray_decode(plan.gray, flat, uniform, sigma)
@@ -683,6 +682,8 @@ def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, o
         x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
                                            tile=opts.tile, fuse=opts.fuse)
         flag(unc, ORDER)
+    if x is None:
+        x, s = np.full(P, np.nan), np.full(P, np.nan)
     if uinfo:
         info["periods_compared"] = uinfo
     flag(~np.isfinite(x) | ~np.isfinite(s), LOW_MODULATION)

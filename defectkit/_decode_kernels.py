@@ -13,6 +13,12 @@ pixel with the temporaries in registers. They compute exactly what the module te
 :mod:`defectkit._unwrap` describes; ``tests/test_unwrap_kernels.py`` holds the vectorised
 numpy formulation they replaced and compares the two.
 
+Kernels with whole-field outputs come in two forms: ``name_into(..., outputs)`` writes
+into arrays the caller allocates with numpy (the decoder's use: numpy puts large arrays on
+transparent huge pages where the system offers them, while numba's own allocations fault
+in every 4 kB page, at 1 MP as much system time as the arithmetic), and ``name(...)``
+allocates them and calls it (the tests' and the reference's form).
+
 Compiled on first use and cached on disk (``cache=True``), so a station pays the compile
 once per installation, not once per process. Nothing here is imported until a capture is
 decoded: a refused capture never loads numba.

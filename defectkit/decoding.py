@@ -483,7 +483,7 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
     if given is not None:
         sigma = given.astype(np.float64)
     else:
-        level = _level(fits, black, P)
+        level = _level(fits, black, P, compiled=bool(fits))
         if noise_source.startswith("radiometry"):
             shot = np.maximum(level, 0.0) / rad.e_per_dn if rad.e_per_dn else 0.0
             sigma = np.sqrt(rad.read_noise_dn ** 2 + shot + q2) * noise_factor
@@ -501,14 +501,14 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
     def flag(mask, code):
         reason[mask & (reason == 0)] = code
 
-    signal_level = np.full(P, np.inf)
-    for f in fits.values():
-        signal_level = np.minimum(signal_level, f.offset - black)
-    if not fits:
-        signal_level = mean - black
-    for f in fits.values():
-        flag(f.saturated, SATURATED)
-    flag(~(signal_level >= opts.min_signal_snr * sigma), NO_SIGNAL)
+    if fits:
+        # Saturated in any period (3), else the least offset below min_signal_snr sigma (1).
+        from . import _decode_kernels as kern
+
+        kern.signal_flags(tuple(f.offset for f in fits.values()), tuple(f.saturated for f in fits.values()), black,
+                          sigma, float(opts.min_signal_snr), reason, SATURATED, NO_SIGNAL)
+    else:
+        flag(~(mean - black >= opts.min_signal_snr * sigma), NO_SIGNAL)
 
     s2_32 = (sigma * sigma).astype(np.float32)
     screen_xy = np.full((P, 2), np.nan)
@@ -617,14 +617,16 @@ def _period_levels(axis, plan, fits, s2_32, shape):
         f = fits[(axis, p)]
         minv = _projector(sh)[1]
         c_noise = np.float32(minv[1, 1] + minv[2, 2])
-        B2u, n_low = kern.period_power(f.amplitude, s2_32, c_noise)
+        B2u = np.empty(P, np.float32)       # numpy's: see _unwrap.unwrap_temporal
+        n_low = kern.period_power_into(f.amplitude, s2_32, c_noise, B2u)
         # The 3 x 3 mean matters only at low modulation, where one pixel's B^2 is noisy.
         B2e = _local_power(B2u, (H, W)) if n_low > 0.001 * P else B2u
         # A period whose amplitude is not detected at 3 sigma (B^2 against its chi-square
         # with two degrees of freedom under no fringe) has a uniform phase: it carries no
         # information (an all but infinite variance); it does not gate the pixel.
-        c, v = kern.period_variance(f.amplitude, f.var_unit, f.phase, s2_32, B2e, c_noise,
-                                    np.float32((p / _TWO_PI) ** 2), p / _TWO_PI, np.float32(_UNINFORMATIVE))
+        c, v = np.empty(P), np.empty(P, np.float32)
+        kern.period_variance_into(f.amplitude, f.var_unit, f.phase, s2_32, B2e, c_noise,
+                                  np.float32((p / _TWO_PI) ** 2), p / _TWO_PI, np.float32(_UNINFORMATIVE), c, v)
         per.append((p, c, v))
     return per
 
@@ -641,8 +643,7 @@ def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, o
     def flag(mask, code):
         flags.append((mask, code))
 
-    x = np.full(P, np.nan)
-    s = np.full(P, np.nan)
+    x = s = None        # every route below sets both; an axis with neither stays NaN
     uinfo = {}
     if kind in ("gray", "ambiguous") and plan.gray is not None:
         code = _gray_decode(plan.gray, flat, uniform, sigma)
@@ -681,6 +682,8 @@ def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, o
         x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
                                            tile=opts.tile, fuse=opts.fuse)
         flag(unc, ORDER)
+    if x is None:
+        x, s = np.full(P, np.nan), np.full(P, np.nan)
     if uinfo:
         info["periods_compared"] = uinfo
     flag(~np.isfinite(x) | ~np.isfinite(s), LOW_MODULATION)
@@ -728,36 +731,42 @@ def _fit_field(flat, plans, fit_kwargs, precision):
     for axis, p, idx, sh in phases:
         minv = _projector(sh)[1]
         consts.append((minv, bool(minv[1, 2] == 0.0 and minv[1, 1] == minv[2, 2]), _design(sh)))
-        if linear:
-            fits[(axis, p)] = _PhaseFit.allocate(P, len(sh) - 3)
     lo_arg = np.nan if clip_lo is None else float(clip_lo)
     hi_arg = np.nan if clip_hi is None else float(clip_hi)
+    if linear:
+        G = len(phases)
+        stacked, rows = _PhaseFit.allocate_stacked(P, [len(sh) - 3 for _, _, _, sh in phases])
+        for (axis, p, _, _), f in zip(phases, rows):
+            fits[(axis, p)] = f
+        minvs = np.stack([c[0] for c in consts])
+        equal = np.array([c[1] for c in consts])
+        dofs = np.array([len(sh) - 3 for _, _, _, sh in phases], dtype=np.int64)
 
     def block(start):
         stop = min(P, start + _BLOCK)
         sl = slice(start, stop)
+        if linear:
+            # One compiled call: projection, phase and statistics of every period.
+            refit = np.empty((G, stop - start), dtype=bool)
+            nref = kern.fit_block(flat, start, stop, group, weights, G, lo_arg, hi_arg, minvs, equal, dofs,
+                                  stacked["phase"], stacked["offset"], stacked["amplitude"], stacked["var_unit"],
+                                  stacked["dof_px"], stacked["saturated"], stacked["rss"], frame_sum, refit)
+            for g, (axis, p, idx, sh) in enumerate(phases):
+                if nref[g]:
+                    v = fits[(axis, p)].view(sl)
+                    refit_clipped(flat[idx, sl], np.flatnonzero(refit[g]), consts[g][2], clip_lo, clip_hi, v.offset,
+                                  v.amplitude, v.phase, v.var_unit, v.rss, v.dof_px, v.saturated)
+            return
+        # Gauss-Newton on the response model needs the samples anyway
         coef, hi, lo, total = kern.project_block(flat, start, stop, group, weights, len(phases))
         frame_sum[sl] = total
-        refit = np.empty(stop - start, dtype=bool)
         for g, (axis, p, idx, sh) in enumerate(phases):
-            if not linear:      # Gauss-Newton on the response model needs the samples anyway
-                f = fit_from_projection(coef[g], nan_rss[:stop - start], hi[g] if (lo_limit or hi_limit) else None,
-                                        lo[g] if lo_limit else None, lambda idx=idx, sl=sl: flat[idx, sl], sh,
-                                        **finish)
-                if (axis, p) not in fits:
-                    fits[(axis, p)] = _PhaseFit.empty_like(f, P)
-                fits[(axis, p)].store(sl, f)
-                continue
-            out = fits[(axis, p)]
-            minv, equal, D = consts[g]
-            theta = np.arctan2(coef[g, 2], coef[g, 1])
-            nref = kern.linear_fit_block(coef[g], theta, hi[g], lo[g], lo_arg, hi_arg, minv, equal, len(sh) - 3,
-                                         start, out.phase, out.offset, out.amplitude, out.var_unit, out.dof_px,
-                                         out.saturated, out.rss, refit)
-            if nref:
-                v = out.view(sl)
-                refit_clipped(flat[idx, sl], np.flatnonzero(refit), D, clip_lo, clip_hi, v.offset, v.amplitude,
-                              v.phase, v.var_unit, v.rss, v.dof_px, v.saturated)
+            f = fit_from_projection(coef[g], nan_rss[:stop - start], hi[g] if (lo_limit or hi_limit) else None,
+                                    lo[g] if lo_limit else None, lambda idx=idx, sl=sl: flat[idx, sl], sh,
+                                    **finish)
+            if (axis, p) not in fits:
+                fits[(axis, p)] = _PhaseFit.empty_like(f, P)
+            fits[(axis, p)].store(sl, f)
 
     starts = range(0, P, _BLOCK)
     # Linear fits write disjoint slices of the preallocated arrays: the threads share them
@@ -782,11 +791,20 @@ def _local_power(B2u, shape):
     return np.where(~ok, np.nan, np.where(B2u < 0.1 * loc, B2u, loc)).astype(np.float32)
 
 
-def _level(fits, black, size):
-    """Mean black-corrected fringe offset over all periods, DN: the level noise depends on."""
+def _level(fits, black, size, compiled=False):
+    """Mean black-corrected fringe offset over all periods, DN: the level noise depends on.
+
+    ``compiled``: accumulate in one compiled pass per period (the whole field), else numpy.
+    """
     level = np.zeros(size)
+    if compiled:
+        from . import _decode_kernels as kern
+
     for f in fits.values():
-        level += np.nan_to_num(f.offset - black)
+        if compiled:
+            kern.add_offset_level(level, f.offset, black)
+        else:
+            level += np.nan_to_num(f.offset - black)
     return level / max(len(fits), 1)
 
 

@@ -31,7 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy import ndimage
 from scipy.fft import dctn, idctn
-from scipy.sparse.linalg import LinearOperator, cg
+
 
 from ._errors import InputError
 from ._fem import solve_fem, solve_pinned
@@ -154,10 +154,43 @@ def _solve_dct(gx, gy, mask, spacing, tol=1e-10, maxiter=500):
         z[outside] = r[outside]
         return z.ravel()
 
-    A = LinearOperator((H * W, H * W), matvec=matvec, dtype=np.float64)
-    M = LinearOperator((H * W, H * W), matvec=prec, dtype=np.float64)
-    z, info = cg(A, rhs.ravel(), rtol=tol, maxiter=maxiter, M=M)
+    z, info = _pcg(matvec, prec, rhs.ravel(), tol, maxiter)
     return z.reshape(H, W), info
+
+
+def _dot(a, b) -> float:
+    # einsum's own loop, not BLAS: a threaded BLAS dot of a 16k-vector (a coarse
+    # refinement grid) costs milliseconds of thread wake-ups on a busy two-core station,
+    # more than the DCT preconditioner.
+    return float(np.einsum("i,i->", a, b))
+
+
+def _pcg(matvec, psolve, b, rtol, maxiter):
+    """Preconditioned conjugate gradients from zero, stopping at ``|r| < rtol |b|``:
+    ``scipy.sparse.linalg.cg``'s iteration step for step (its ``info``: 0 converged, else
+    ``maxiter``), with :func:`_dot` for the inner products."""
+    atol = rtol * np.sqrt(_dot(b, b))
+    x = np.zeros_like(b)
+    if atol == 0:
+        return x, 0
+    r = b.copy()
+    rho_prev, p = None, None
+    for _ in range(maxiter):
+        if np.sqrt(_dot(r, r)) < atol:
+            return x, 0
+        z = psolve(r)
+        rho = _dot(r, z)
+        if p is None:
+            p = z.copy()
+        else:
+            p *= rho / rho_prev
+            p += z
+        q = matvec(p)
+        alpha = rho / _dot(p, q)
+        x += alpha * p
+        r -= alpha * q
+        rho_prev = rho
+    return x, maxiter
 
 
 class _EdgeSystem:

@@ -15,6 +15,9 @@ problem, eq. 5 and 9).
 from __future__ import annotations
 
 import dataclasses
+import functools
+import os
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -48,6 +51,13 @@ __all__ = [
 #: The refinement blocks of inline inspection and of training (``coarse_block_mm`` of
 #: :func:`normals_from_decoded`), mm on the part.
 INLINE_BLOCK_MM = 0.5
+
+#: The block refinement in compiled passes (:func:`_refine_on_blocks`); False runs the
+#: numpy loop of :func:`normals_from_decoded` instead (the reference the tests compare).
+_COMPILED_BLOCKS = True
+
+#: Threads of the block refinement's compiled passes (they release the GIL).
+NORMAL_THREADS = max(1, min(2, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
 
 
 # ----------------------------------------------------------------------------- camera
@@ -368,21 +378,30 @@ def normals_from_decoded(capture: Capture, decoded, *, refine: bool = True, tol_
     """
     cam, scr = capture.camera, capture.screen
     frame = part_frame(capture.prior, cam)
-    rays = sight_rays(cam)
     valid = np.asarray(decoded.valid, dtype=bool)
     if not valid.any():
         raise InputError(capture.path or "capture", "decode", "no valid pixel: nothing to compute normals on")
-    screen_pts = screen_to_camera(scr, decoded.screen_xy)
     n_hat = frame.normal
+    # DCT Poisson: exact on a full field, preconditioned CG on masked ones (fast when the
+    # mask is most of the field); sparse LSQ is the fallback when CG does not converge.
+    method = "dct" if method == "auto" else method
+    if coarse_block_mm is None:
+        factor = 1
+    else:
+        # The block size from every 8th pixel's point on the prior (what _block_factor reads).
+        v8, u8 = np.mgrid[0:cam.height:8, 0:cam.width:8].astype(np.float64)
+        pts8 = intersect_plane(sight_rays(cam, np.stack([u8, v8], -1)), frame.origin, n_hat)
+        factor = _block_factor(pts8, valid[::8, ::8] & np.isfinite(pts8).all(axis=-1), coarse_block_mm,
+                               subsampled=True)
+    if refine and factor > 1 and max_iter >= 1 and _COMPILED_BLOCKS:
+        return _refine_on_blocks(capture, decoded, frame, valid, factor, method, tol_mm, max_iter)
+    rays = sight_rays(cam)
+    screen_pts = screen_to_camera(scr, decoded.screen_xy)
     pts = intersect_plane(rays, frame.origin, n_hat)
     valid = valid & np.isfinite(pts).all(axis=-1)
     origin_uv = project_points(cam, frame.origin)
     d_dot_n = rays @ n_hat
     p_dot_n = float(np.dot(frame.origin, n_hat))
-    # DCT Poisson: exact on a full field, preconditioned CG on masked ones (fast when the
-    # mask is most of the field); sparse LSQ is the fallback when CG does not converge.
-    method = "dct" if method == "auto" else method
-    factor = 1 if coarse_block_mm is None else _block_factor(pts, valid, coarse_block_mm)
 
     height = np.where(valid, 0.0, np.nan)
     change = np.inf
@@ -419,10 +438,135 @@ def normals_from_decoded(capture: Capture, decoded, *, refine: bool = True, tol_
                        iterations=it, final_change_mm=change, block_px=factor)
 
 
-def _block_factor(pts, valid, block_mm) -> int:
+def _row_chunks(n, parts):
+    """``parts`` contiguous ``(start, stop)`` ranges covering ``0:n``."""
+    edges = np.linspace(0, n, parts + 1).round().astype(int)
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+
+def _run_chunks(fn, chunks):
+    """``[fn(a, b) for a, b in chunks]``, in :data:`NORMAL_THREADS` threads (the kernels
+    release the GIL)."""
+    if NORMAL_THREADS > 1 and len(chunks) > 1:
+        with ThreadPoolExecutor(max_workers=NORMAL_THREADS) as pool:
+            return list(pool.map(lambda c: fn(*c), chunks))
+    return [fn(*c) for c in chunks]
+
+
+def _refine_on_blocks(capture, decoded, frame, valid, factor, method, tol_mm, max_iter) -> NormalField:
+    """:func:`normals_from_decoded`'s refinement on blocks of ``factor`` px, with the
+    per-pixel chain in compiled passes (:mod:`defectkit._normal_kernels`).
+
+    The same iteration as the numpy loop there, step for step: surface points on the
+    current heights, normals, slopes, footprint gradients summed per block
+    (:func:`_integrate_coarse`'s block means), heights on the blocks, interpolated back
+    bilinearly; only the full-size temporaries are gone.
+    """
+    from . import _normal_kernels as nk
+
+    cam, scr = capture.camera, capture.screen
+    H, W = valid.shape
+    f = factor
+    K = np.ascontiguousarray(cam.K_array, dtype=np.float64)
+    use_rays = bool(np.any(cam.dist_array != 0))
+    rays = np.ascontiguousarray(sight_rays(cam)) if use_rays else np.zeros((1, 1, 3))
+    sxy = np.ascontiguousarray(decoded.screen_xy, dtype=np.float64)
+    pitch = np.array(scr.pitch_mm, dtype=np.float64)
+    SR, St = np.ascontiguousarray(scr.R_array, dtype=np.float64), np.asarray(scr.t_array, dtype=np.float64)
+    R, o = np.ascontiguousarray(frame.R), np.asarray(frame.origin, dtype=np.float64)
+    nh = np.ascontiguousarray(frame.normal)
+    p_dot_n = float(np.dot(frame.origin, nh))
+    origin_uv = project_points(cam, frame.origin)
+    rows = _row_chunks(H, 2 * NORMAL_THREADS)
+    hc, wc = -(-H // f), -(-W // f)
+    brows = _row_chunks(hc, 2 * NORMAL_THREADS)
+    xp, yp = np.empty((H, W)), np.empty((H, W))
+    sl = np.empty((H, W, 2))
+    ok = np.empty((H, W), dtype=bool)
+    su, sv, cnt = np.empty((hc, wc)), np.empty((hc, wc)), np.empty((hc, wc))
+    dummy3, dummy2, dummy1 = np.empty((1, 1, 3)), np.empty((1, 1, 2)), np.empty((1, 1))
+    height = np.where(valid, 0.0, np.nan)
+    valid_in = np.ascontiguousarray(valid)
+    change, it, first = np.inf, 0, True
+    for it in range(1, max_iter + 1):
+        _run_chunks(lambda a, b: nk.surface_rows(a, b, K, rays, use_rays, sxy, pitch, SR, St, R, o, nh, p_dot_n,
+                                                 height, first, valid_in, xp, yp, sl, ok, dummy3, dummy3,
+                                                 dummy2, dummy1, False), rows)
+        first = False
+        _run_chunks(lambda a, b: nk.block_gradient_rows(a, b, f, xp, yp, sl, ok, su, sv, cnt), brows)
+        hraw = _coarse_heights(su, sv, cnt, f, (H, W), method)
+        if hraw is None:       # no block holds a valid gradient: the full-resolution solve
+            gu, gv = footprint_gradients(sl, np.stack([xp, yp], -1), ok)
+            hraw = integrate(gu, gv, ok, method=method, spacing=(1.0, 1.0))
+        h0 = _height_at_window(hraw, origin_uv, ok)
+        new_h = np.empty((H, W))
+        worst = _run_chunks(lambda a, b: nk.offset_change_rows(a, b, hraw, h0, ok, height, new_h), rows)
+        worst = max(worst)
+        change = float(worst) if worst >= 0 else float("nan")
+        height, valid_in = new_h, ok.copy()
+        if change < tol_mm:
+            break
+    normal, pos = np.empty((H, W, 3)), np.empty((H, W, 3))
+    slopes, zpart = np.empty((H, W, 2)), np.empty((H, W))
+    _run_chunks(lambda a, b: nk.surface_rows(a, b, K, rays, use_rays, sxy, pitch, SR, St, R, o, nh, p_dot_n,
+                                             height, False, valid_in, xp, yp, sl, ok, normal, pos, slopes, zpart,
+                                             True), rows)
+    return NormalField(normal=normal, position=pos, valid=valid_in, slopes=slopes, height=zpart, frame=frame,
+                       iterations=it, final_change_mm=change, block_px=f)
+
+
+def _coarse_heights(su, sv, cnt, f, shape, method):
+    """:func:`_integrate_coarse` from the per-block gradient sums and counts, unmasked
+    (the caller masks); None where no block holds a valid gradient."""
+    H, W = shape
+    hc, wc = su.shape
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cu = su / cnt * f
+        cv = sv / cnt * f
+    cm = (cnt > 0) & np.isfinite(cu) & np.isfinite(cv)
+    if not cm.any():
+        return None
+    hcoarse = integrate(np.where(cm, cu, np.nan), np.where(cm, cv, np.nan), cm,
+                        method="dct" if method == "fc" else method, spacing=(1.0, 1.0))
+    if not cm.all():
+        _, (iy, ix) = ndimage.distance_transform_edt(~cm, return_indices=True)
+        jy, jx = np.mgrid[0:hc, 0:wc]
+        hcoarse = hcoarse[iy, ix] + cu[iy, ix] * (jx - ix) + cv[iy, ix] * (jy - iy)
+    hp = np.pad(hcoarse, 1, mode="reflect", reflect_type="odd")
+    mx, my = _block_maps(H, W, f)
+    return cv2.remap(hp, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+@functools.lru_cache(maxsize=4)
+def _block_maps(H, W, f):
+    """The fine pixels' positions in the padded block grid (cv2.remap maps), read-only."""
+    xs = ((np.arange(W) - (f - 1) / 2.0) / f + 1).astype(np.float32)
+    ys = ((np.arange(H) - (f - 1) / 2.0) / f + 1).astype(np.float32)
+    mx, my = np.meshgrid(xs, ys)
+    mx.flags.writeable = my.flags.writeable = False
+    return mx, my
+
+
+def _height_at_window(h, uv, mask) -> float:
+    """:func:`_height_at` of ``where(mask, h, nan)`` from the 2 x 2 pixels the bilinear
+    sample reads, without the full-size masked copy."""
+    H, W = mask.shape
+    if np.all(np.isfinite(uv)) and 0 <= uv[0] <= W - 1 and 0 <= uv[1] <= H - 1:
+        u0 = int(np.clip(np.floor(uv[0]), 0, max(W - 2, 0)))
+        v0 = int(np.clip(np.floor(uv[1]), 0, max(H - 2, 0)))
+        win = np.where(mask[v0:v0 + 2, u0:u0 + 2], h[v0:v0 + 2, u0:u0 + 2], np.nan)
+        val = bilinear(win, uv[0] - u0, uv[1] - v0)
+        if np.isfinite(val):
+            return float(val)
+    return float(np.nanmean(np.where(mask, h, np.nan)))
+
+
+def _block_factor(pts, valid, block_mm, subsampled=False) -> int:
     """Pixels per refinement block: ``block_mm`` over the median pixel footprint on the
-    prior (sampled every 8th pixel: the footprint varies smoothly)."""
-    area = _footprint_areas(np.where(valid[..., None], pts, np.nan)[::8, ::8])
+    prior (sampled every 8th pixel: the footprint varies smoothly; ``subsampled``: the
+    points and mask given are already every 8th pixel's)."""
+    sub = np.where(valid[..., None], pts, np.nan)
+    area = _footprint_areas(sub if subsampled else sub[::8, ::8])
     ok = np.isfinite(area) & (area > 0)
     if not ok.any():
         return 1

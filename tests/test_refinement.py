@@ -74,3 +74,22 @@ def test_a_small_field_is_refined_at_full_resolution(curved):
     same = normals_from_decoded(cap, dec, coarse_block_mm=0.2)      # under two pixels: no blocks
     assert same.block_px == 1
     assert_allclose(same.normal[full.valid], full.normal[full.valid], rtol=0, atol=1e-15)
+
+
+def test_compiled_block_refinement_is_the_numpy_loop(curved, monkeypatch):
+    """The compiled passes (defectkit._normal_kernels) compute the numpy loop's iteration:
+    the same iterations, validity and, to rounding, the same normals, points and slopes."""
+    import defectkit.geometry as geometry
+
+    cap, dec, _, coarse = curved
+    monkeypatch.setattr(geometry, "_COMPILED_BLOCKS", False)
+    ref = normals_from_decoded(cap, dec, coarse_block_mm=0.5)
+    assert ref.block_px == coarse.block_px >= 3
+    assert ref.iterations == coarse.iterations
+    assert_allclose(coarse.final_change_mm, ref.final_change_mm, rtol=1e-6, atol=1e-12)
+    assert np.array_equal(coarse.valid, ref.valid)
+    v = ref.valid
+    for name, atol in (("normal", 1e-12), ("position", 1e-9), ("slopes", 1e-12), ("height", 1e-9)):
+        a, b = getattr(coarse, name), getattr(ref, name)
+        assert np.isnan(a[~v]).all() and np.isfinite(a[v]).all()
+        assert_allclose(a[v], b[v], rtol=1e-12, atol=atol, err_msg=name)

@@ -1,0 +1,202 @@
+"""Compiled per-pixel passes of the coarse normal refinement (numba).
+
+:func:`defectkit.geometry.normals_from_decoded` with ``coarse_block_mm`` (inline inspection,
+training) iterates: surface points on the current heights -> normals by the law of
+reflection -> part-frame slopes -> height gradients along the pixel grid through each
+pixel's footprint -> block means -> heights on the coarse grid -> back to every pixel.
+Written as whole-field numpy expressions every step of that chain made a float64 pass (or
+three, for the vectors) over the 1 MP field, some 60 passes per iteration. These kernels
+run the per-pixel chain once per pixel with its temporaries in registers:
+
+- :func:`surface_rows`: from a height (or the prior plane), the surface point, the unit
+  normal ``(r̂ - ŝ) / |r̂ - ŝ|`` and the part-frame point and slopes, exactly the
+  expressions of :func:`~defectkit.geometry.intersect_plane`,
+  :func:`~defectkit.geometry.reflection_normals`, :meth:`PartFrame.to_part` and
+  :func:`~defectkit.geometry.slopes_from_normals`;
+- :func:`block_gradient_rows`: :func:`~defectkit.geometry.footprint_gradients` (the
+  central differences of :func:`defectkit._grid.grid_gradient`, one-sided at the border and
+  beside NaN) summed per refinement block, without the full-size gradient fields.
+
+The arithmetic is the numpy code's, operation for operation; sums are accumulated in
+another order, so results agree to rounding (``tests/test_refinement.py`` compares them
+with the numpy formulation). Compiled on first use and cached on disk; nothing here is
+imported until normals are computed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_NAN = np.nan
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def surface_rows(r0, r1, K, rays, use_rays, sxy, pitch, SR, St, R, o, nh, p_dot_n, h, first, valid_in,
+                 xp, yp, sl, ok, normal_out, pos_out, slopes_out, height_out, store):
+    """Rows ``r0:r1`` of the surface on heights ``h`` (or on the prior plane, ``first``).
+
+    ``K`` (3, 3) intrinsics; ``rays`` (H, W, 3) sight rays, read only where ``use_rays``
+    (lens distortion), else formed from ``K`` as :func:`~defectkit.geometry.sight_rays`
+    does; ``sxy`` (H, W, 2) decoded screen px, placed in the camera frame with the screen's
+    ``pitch``, ``SR``, ``St``; ``R``, ``o`` the part frame, ``nh`` its normal, ``p_dot_n``
+    ``o . nh``.
+
+    Without ``store``: ``ok`` = ``valid_in`` with finite slopes, and where ``ok`` the
+    part-frame ``xp``, ``yp`` and slopes ``sl`` (H, W, 2), NaN elsewhere in ``xp``, ``yp``.
+    With ``store``: the outputs of :class:`~defectkit.geometry.NormalField` where
+    ``valid_in`` (normal, position, slopes, part-frame height), NaN elsewhere.
+    """
+    W = sxy.shape[1]
+    k00, k01, k02, k11, k12 = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    for i in range(r0, r1):
+        v = float(i)
+        ry0 = (v - k12) / k11
+        skew = k02 + k01 * (v - k12) / k11
+        for j in range(W):
+            if use_rays:
+                rx, ry, rz = rays[i, j, 0], rays[i, j, 1], rays[i, j, 2]
+            else:
+                rx = (float(j) - skew) / k00
+                ry = ry0
+                rz = 1.0
+            vin = valid_in[i, j]
+            if not vin:
+                if store:
+                    for c in range(3):
+                        normal_out[i, j, c] = _NAN
+                        pos_out[i, j, c] = _NAN
+                    slopes_out[i, j, 0] = _NAN
+                    slopes_out[i, j, 1] = _NAN
+                    height_out[i, j] = _NAN
+                else:
+                    ok[i, j] = False
+                    xp[i, j] = _NAN
+                    yp[i, j] = _NAN
+                continue
+            dn = rx * nh[0] + ry * nh[1] + rz * nh[2]
+            if first:
+                lam = p_dot_n / dn
+                if not lam > 0:
+                    lam = _NAN
+            else:
+                lam = (h[i, j] + p_dot_n) / dn
+            px, py, pz = rx * lam, ry * lam, rz * lam
+            # The screen point in the camera frame (geometry.screen_to_camera).
+            a = sxy[i, j, 0] * pitch[0]
+            b = sxy[i, j, 1] * pitch[1]
+            lx = a * SR[0, 0] + b * SR[0, 1] + St[0]
+            ly = a * SR[1, 0] + b * SR[1, 1] + St[1]
+            lz = a * SR[2, 0] + b * SR[2, 1] + St[2]
+            # n = unit(unit(l - x) - unit(x)) (geometry.reflection_normals).
+            # One division per norm (a reciprocal, then products): equal to the quotients
+            # to an ulp, at a third of the cost of nine divisions.
+            vx, vy, vz = lx - px, ly - py, lz - pz
+            iv = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
+            ip = 1.0 / math.sqrt(px * px + py * py + pz * pz)
+            mx, my, mz = vx * iv - px * ip, vy * iv - py * ip, vz * iv - pz * ip
+            im = 1.0 / math.sqrt(mx * mx + my * my + mz * mz)
+            nx, ny, nz = mx * im, my * im, mz * im
+            # Part frame: (p - o) @ R and n @ R; slopes -n_x / n_z, -n_y / n_z.
+            qx, qy, qz = px - o[0], py - o[1], pz - o[2]
+            ax = nx * R[0, 0] + ny * R[1, 0] + nz * R[2, 0]
+            ay = nx * R[0, 1] + ny * R[1, 1] + nz * R[2, 1]
+            az = nx * R[0, 2] + ny * R[1, 2] + nz * R[2, 2]
+            iz = -1.0 / az
+            s0 = ax * iz
+            s1 = ay * iz
+            if store:
+                normal_out[i, j, 0], normal_out[i, j, 1], normal_out[i, j, 2] = nx, ny, nz
+                pos_out[i, j, 0], pos_out[i, j, 1], pos_out[i, j, 2] = px, py, pz
+                slopes_out[i, j, 0], slopes_out[i, j, 1] = s0, s1
+                height_out[i, j] = qx * R[0, 2] + qy * R[1, 2] + qz * R[2, 2]
+                continue
+            good = math.isfinite(s0) and math.isfinite(s1)
+            if first:
+                good = good and math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)
+            ok[i, j] = good
+            if good:
+                xp[i, j] = qx * R[0, 0] + qy * R[1, 0] + qz * R[2, 0]
+                yp[i, j] = qx * R[0, 1] + qy * R[1, 1] + qz * R[2, 1]
+                sl[i, j, 0] = s0
+                sl[i, j, 1] = s1
+            else:
+                xp[i, j] = _NAN
+                yp[i, j] = _NAN
+
+
+@njit(cache=True, error_model="numpy", nogil=True, inline="always")
+def _d(f, i, j, axis, n):
+    """:func:`defectkit._grid._diff` at one pixel: the central difference, the forward or
+    backward one where it is NaN (forward first), one-sided on the border."""
+    if n < 2:
+        return _NAN
+    if axis == 1:
+        if j == 0:
+            return f[i, 1] - f[i, 0]
+        if j == n - 1:
+            return f[i, n - 1] - f[i, n - 2]
+        a = f[i, j + 1] - f[i, j]
+        b = f[i, j] - f[i, j - 1]
+    else:
+        if i == 0:
+            return f[1, j] - f[0, j]
+        if i == n - 1:
+            return f[n - 1, j] - f[n - 2, j]
+        a = f[i + 1, j] - f[i, j]
+        b = f[i, j] - f[i - 1, j]
+    c = a + b
+    c *= 0.5
+    if math.isnan(c):
+        return b if math.isnan(a) else a
+    return c
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def block_gradient_rows(b0, b1, f, xp, yp, sl, ok, su, sv, cnt):
+    """Block rows ``b0:b1``: per block of ``f`` x ``f`` px, the sums over its ``ok`` pixels
+    of the height gradients along columns and rows (``su``, ``sv``) and their count.
+
+    ``gu = h_x x_u + h_y y_u``, ``gv = h_x x_v + h_y y_v`` with the slopes ``sl`` and the
+    part coordinates' grid derivatives (:func:`~defectkit.geometry.footprint_gradients`).
+    """
+    H, W = ok.shape
+    for bi in range(b0, b1):
+        for bj in range(su.shape[1]):
+            su[bi, bj] = 0.0
+            sv[bi, bj] = 0.0
+            cnt[bi, bj] = 0.0
+        for i in range(bi * f, min((bi + 1) * f, H)):
+            for j in range(W):
+                if not ok[i, j]:
+                    continue
+                xu = _d(xp, i, j, 1, W)
+                yu = _d(yp, i, j, 1, W)
+                xv = _d(xp, i, j, 0, H)
+                yv = _d(yp, i, j, 0, H)
+                s0, s1 = sl[i, j, 0], sl[i, j, 1]
+                bj = j // f
+                su[bi, bj] += s0 * xu + s1 * yu
+                sv[bi, bj] += s0 * xv + s1 * yv
+                cnt[bi, bj] += 1.0
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def offset_change_rows(r0, r1, hraw, h0, ok, hprev, hout):
+    """Rows ``r0:r1``: ``hout = hraw - h0`` where ``ok`` (NaN elsewhere); returns the
+    largest ``|hout - hprev|`` over ``ok`` (NaN-ignoring, as ``nanmax``; -1 if none)."""
+    W = ok.shape[1]
+    worst = -1.0
+    for i in range(r0, r1):
+        for j in range(W):
+            if ok[i, j]:
+                v = hraw[i, j] - h0
+                hout[i, j] = v
+                d = abs(v - hprev[i, j])
+                if d > worst:
+                    worst = d
+            else:
+                hout[i, j] = _NAN
+    return worst

@@ -13,10 +13,9 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from ._errors import CannotJudge, InputError
-from .geometry import camera_to_screen, intersect_plane, part_frame, project_points, sight_rays
+from .geometry import intersect_plane, part_frame, project_points, sight_rays
 
 __all__ = ["SCALE_MARGIN", "MAX_PRIOR_DEVIATION_DEG", "MAX_FIELD_OF_VIEW_DEG", "MAX_SPREAD_FACTOR",
            "check_camera", "prior_footprint_mm", "check_scale", "check_frames", "part_mask", "part_core", "check_decoded",
@@ -176,7 +175,18 @@ def part_mask(decoded, given=None, *, source: str = "part_mask", kind: str = "op
         if m.shape != decoded.valid.shape:
             raise InputError(source, "", f"a {m.shape[::-1]} mask for a {decoded.valid.shape[::-1]} camera")
         return m.astype(bool), kind
-    return ndimage.binary_fill_holes(np.asarray(decoded.valid, bool)), "automatic"
+    return _fill_holes(np.asarray(decoded.valid, bool)), "automatic"
+
+
+def _fill_holes(mask) -> np.ndarray:
+    """``scipy.ndimage.binary_fill_holes(mask)`` (its 4-connected background), as one
+    cv2 flood fill of the background from a one-pixel frame around the image (a few
+    times faster at 1 MP): every background pixel the frame does not reach is a hole."""
+    H, W = mask.shape
+    img = np.zeros((H + 2, W + 2), np.uint8)
+    img[1:-1, 1:-1] = mask
+    cv2.floodFill(img, None, (0, 0), 2, flags=4)
+    return img[1:-1, 1:-1] != 2
 
 
 def part_core(part) -> np.ndarray:
@@ -197,23 +207,38 @@ _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
 def check_decoded(decoded, part) -> None:
-    """Signal, focus and period agreement over the part's pixels."""
+    """Signal, focus and period agreement over the part's pixels.
+
+    The shares from one count of the part's reason codes; the focus check's median B/A
+    against its limit from a count of the values below it (a median under the limit needs
+    more than half of them below), the median itself only where that count can put it
+    under the limit. The decisions are those of the medians.
+    """
+    from ._check_kernels import count_below, reason_counts
+
     if decoded.info.get("axes") is None:
         raise CannotJudge("decode", "nothing decoded")
+    part = np.ascontiguousarray(part, dtype=bool)
     if not part.any():
         raise CannotJudge("decode", "no pixel of the part decodes")
-    reason = decoded.reason[part]
-    if np.mean(reason == 1) > 0.8:
+    n, _, counts = reason_counts(np.ascontiguousarray(decoded.reason), np.ascontiguousarray(decoded.valid, bool),
+                                 part)
+    if counts[1] / n > 0.8:
         raise CannotJudge("decode", "under-exposed: most pixels of the part have no signal")
-    lit = reason != 1
-    mod = decoded.modulation[part]
-    if np.isfinite(mod).any() and lit.any():
-        med = np.nanmedian(np.where(lit[:, None], mod, np.nan))
-        if np.isfinite(med) and med < 0.05:
-            raise CannotJudge("decode", f"out of focus or diffuse: fine fringes lost over the part (B/A {med:.3f})")
-    if lit.any() and np.mean(reason[lit] == 4) > 0.25:
-        raise CannotJudge("decode", f"fringe orders disagree between periods on {100 * np.mean(reason[lit] == 4):.0f} "
-                                    "% of the part")
+    n_lit = n - int(counts[1])
+    mod = np.ascontiguousarray(decoded.modulation)
+    if n_lit:
+        lit = part & (decoded.reason != 1)
+        below, n_val = count_below(mod, lit, 0.05)
+        # Under half of the values below 0.05: the median is at least 0.05.
+        if n_val and below >= n_val // 2 and np.isfinite(mod[part]).any():
+            sel = decoded.reason[part] != 1
+            med = np.nanmedian(np.where(sel[:, None], mod[part], np.nan))
+            if np.isfinite(med) and med < 0.05:
+                raise CannotJudge("decode", f"out of focus or diffuse: fine fringes lost over the part (B/A {med:.3f})")
+        if counts[4] / n_lit > 0.25:
+            raise CannotJudge("decode", f"fringe orders disagree between periods on {100 * (counts[4] / n_lit):.0f} "
+                                        "% of the part")
 
 
 def check_normals(normals, *, max_deviation_deg: float = MAX_PRIOR_DEVIATION_DEG) -> None:
@@ -221,16 +246,25 @@ def check_normals(normals, *, max_deviation_deg: float = MAX_PRIOR_DEVIATION_DEG
 
     A screen pitch in the wrong unit, a wrong screen pose or prior tilts every measured
     normal far from the prior's; a refinement whose height change does not settle has no
-    surface consistent with the data.
+    surface consistent with the data. The median angle is decided from a count of the
+    normals' cosines below the limit's (with a margin of 1e-12 against rounding); the
+    median itself is taken only where that count can put it beyond the limit.
     """
-    n = normals.normal[normals.valid]
-    if n.size == 0:
+    from ._check_kernels import cos_to_axis
+
+    valid = np.ascontiguousarray(normals.valid, dtype=bool)
+    axis = np.ascontiguousarray(normals.frame.normal, dtype=np.float64)
+    n_ok, below, has_nan = cos_to_axis(np.ascontiguousarray(normals.normal), valid, axis,
+                                       float(np.cos(np.radians(max_deviation_deg))) + 1e-12)
+    if n_ok == 0:
         raise CannotJudge("geometry", "no valid normal")
-    cosang = np.clip(n @ normals.frame.normal, -1.0, 1.0)
-    dev = float(np.degrees(np.arccos(np.median(cosang))))
-    if dev > max_deviation_deg:
-        raise CannotJudge("geometry", f"measured normals deviate {dev:.0f}° (median) from the prior's normal: check "
-                                      "the screen pose, pitch and prior")
+    if not has_nan and below >= n_ok // 2:
+        n = normals.normal[valid]
+        cosang = np.clip(n @ normals.frame.normal, -1.0, 1.0)
+        dev = float(np.degrees(np.arccos(np.median(cosang))))
+        if dev > max_deviation_deg:
+            raise CannotJudge("geometry", f"measured normals deviate {dev:.0f}° (median) from the prior's normal: "
+                                          "check the screen pose, pitch and prior")
     if not np.isfinite(normals.final_change_mm) or normals.final_change_mm > 1e-2:
         raise CannotJudge("geometry", f"the normal refinement did not converge (last height change "
                                       f"{normals.final_change_mm:.3g} mm): check the screen pose, pitch and prior")
@@ -250,9 +284,24 @@ def _finest_groups(capture):
 
 
 def _median(a) -> float | None:
-    a = np.asarray(a, np.float64)
+    """``np.median`` of the finite values in float64, rounded to 4 decimals (None if none).
+
+    Selected in the values' own dtype: converting float32 to float64 is exact and keeps
+    the order, so the middle values (and the mean of the two, in float64) are the same,
+    without a float64 copy of the field.
+    """
+    a = np.asarray(a).ravel()
     a = a[np.isfinite(a)]
-    return round(float(np.median(a)), 4) if a.size else None
+    n = a.size
+    if not n:
+        return None
+    k = (n - 1) // 2
+    if n % 2:
+        m = float(np.partition(a, k)[k])
+    else:
+        p = np.partition(a, [k, k + 1])
+        m = (float(p[k]) + float(p[k + 1])) / 2.0
+    return round(m, 4)
 
 
 def frame_health(capture, part) -> dict:
@@ -269,22 +318,31 @@ def frame_health(capture, part) -> dict:
     rad = capture.meta.camera.radiometry
     black = float(rad.black_dn) if rad is not None else 0.0
     part = np.asarray(part, bool)
-    samples = capture.frames[:, part]
+    frames = capture.frames
+    flat_part = part.ravel()
+    n_part = int(np.count_nonzero(flat_part))
     mod = []
     for axis, group in _finest_groups(capture).items():
         if group is None or len(group) < 3:
             mod.append(None)
             continue
         idx, shifts = zip(*group)
+        # Only the finest period's frames, gathered frame by frame over the part: the
+        # same samples as indexing the whole stack by the part, at a sixth of the copying.
+        samples = np.empty((len(idx), n_part), dtype=frames.dtype)
+        for r, i in enumerate(idx):
+            samples[r] = frames[i].ravel()[flat_part]
         try:
-            fit = fit_phase(samples[list(idx)], np.array(shifts), clip_hi=capture.saturation_dn, need_rss=False)
+            fit = fit_phase(samples, np.array(shifts), clip_hi=capture.saturation_dn, need_rss=False)
         except ValueError:      # shifts the decoder refuses too: it says why
             mod.append(None)
             continue
         with np.errstate(invalid="ignore", divide="ignore"):
             ba = fit.amplitude / (fit.offset - black)
         mod.append(_median(np.where(fit.offset - black > 0, ba, np.nan)))
-    clipped = float(np.mean(samples.max(axis=0) >= capture.saturation_dn)) if samples.size else 0.0
+    # Each part pixel's brightest sample over every frame: the stack's maximum image, read
+    # at the part.
+    clipped = float(np.mean(frames.max(axis=0)[part] >= capture.saturation_dn)) if n_part and len(frames) else 0.0
     return {"source": "frames", "part_px": int(part.sum()), "modulation_median": mod,
             "over_exposed": round(clipped, 5)}
 
@@ -292,33 +350,51 @@ def frame_health(capture, part) -> dict:
 def decoded_health(decoded, part) -> dict:
     """Health figures over the part's pixels from the decode: B/A per axis (median of the
     decode's ``modulation`` over the part's lit pixels), the decoded share, and the share
-    of each reason code (interfaces.md) among the part's pixels."""
-    part = np.asarray(part, bool)
-    reason = decoded.reason[part]
-    lit = reason != 1
-    mod = decoded.modulation[part][lit]
-    counts = np.bincount(reason, minlength=8)
-    return {"source": "decode", "part_px": int(part.sum()),
-            "modulation_median": [_median(mod[:, 0]), _median(mod[:, 1])],
-            "decoded": round(float(np.mean(decoded.valid[part])), 5) if part.any() else None,
-            "reasons": {int(k): round(float(c / max(part.sum(), 1)), 5) for k, c in enumerate(counts) if c and k}}
+    of each reason code (interfaces.md) among the part's pixels.
+
+    One pass counts the reason codes; the medians are exact (:mod:`defectkit._check_kernels`),
+    without copies of the part's pixels.
+    """
+    from ._check_kernels import masked_median, reason_counts
+
+    part = np.ascontiguousarray(part, dtype=bool)
+    n, nv, counts = reason_counts(np.ascontiguousarray(decoded.reason), np.ascontiguousarray(decoded.valid, bool),
+                                  part)
+    lit = part & (decoded.reason != 1)
+    mod = np.ascontiguousarray(decoded.modulation)
+
+    def med(c):
+        m = masked_median(mod, c, lit, True)
+        return round(float(m), 4) if np.isfinite(m) else None
+
+    return {"source": "decode", "part_px": int(n),
+            "modulation_median": [med(0), med(1)],
+            "decoded": round(float(nv / n), 5) if n else None,
+            "reasons": {int(k): round(float(c / max(n, 1)), 5) for k, c in enumerate(counts) if c and k}}
 
 
 def predicted_screen_xy(capture, pixels) -> np.ndarray:
     """Screen px (N, 2) each camera pixel (N, 2) would see by reflection off the prior
     plane, through the stated screen pose and pitch (NaN where the ray misses)."""
+    # The products with 3-vectors and the 3 x 3 screen rotation as einsum, not BLAS
+    # (camera_to_screen's matmul): a threaded BLAS call on a (65k, 3) array cost tens of
+    # ms of thread wake-ups on a busy two-core station; the values agree to rounding.
     frame = part_frame(capture.prior, capture.camera)
     d = sight_rays(capture.camera, np.asarray(pixels, np.float64))
-    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    X = intersect_plane(d, frame.origin, frame.normal)
+    d = d / np.sqrt(np.einsum("ij,ij->i", d, d))[:, None]
     n = frame.normal
-    r = d - 2 * (d @ n)[:, None] * n
+    dn = np.einsum("ij,j->i", d, n)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        lam = np.dot(frame.origin, n) / dn
+    X = d * np.where(lam > 0, lam, np.nan)[:, None]
+    r = d - 2 * dn[:, None] * n
     scr = capture.screen
     sn = scr.R_array[:, 2]
     with np.errstate(invalid="ignore", divide="ignore"):
-        s = ((scr.t_array - X) @ sn) / (r @ sn)
+        s = np.einsum("ij,j->i", scr.t_array - X, sn) / np.einsum("ij,j->i", r, sn)
     s = np.where(s > 0, s, np.nan)
-    return camera_to_screen(scr, X + s[:, None] * r)
+    local = np.einsum("ij,jk->ik", X + s[:, None] * r - scr.t_array, scr.R_array)
+    return np.stack([local[:, 0] / scr.pitch_mm[0], local[:, 1] / scr.pitch_mm[1]], axis=-1)
 
 
 def check_screen_region(capture, decoded, part=None) -> None:
@@ -335,10 +411,13 @@ def check_screen_region(capture, decoded, part=None) -> None:
       lie within :data:`MAX_SPREAD_FACTOR` of the spread predicted by reflecting each
       pixel's sight ray off the prior plane onto the stated screen.
     """
-    reason = decoded.reason if part is None else np.where(part, decoded.reason, 1)
-    lit = (reason != 1) & (reason != 2)
-    n_lit = int(lit.sum())
-    off = int((lit & (reason == 5)).sum())
+    from ._check_kernels import reason_counts
+
+    scope = np.ones(decoded.reason.shape, bool) if part is None else np.ascontiguousarray(part, dtype=bool)
+    n_px, _, counts = reason_counts(np.ascontiguousarray(decoded.reason), np.ascontiguousarray(decoded.valid, bool),
+                                    scope)
+    n_lit = int(n_px - counts[1] - counts[2])
+    off = int(counts[5])
     if n_lit and off > max(10, MAX_OFF_SCREEN_SHARE * n_lit):
         SW, SH = capture.screen.size_px
         raise CannotJudge("geometry", f"{100 * off / n_lit:.0f} % of the {'part' if part is not None else 'field'}'s "

@@ -1,0 +1,164 @@
+"""Compiled single passes of the decode and geometry checks (numba).
+
+The checks after decoding read a handful of statistics over the part's pixels: counts of
+reason codes, medians of the fringe modulation, the median angle of the normals to the
+prior's. As numpy expressions each was a boolean-indexed float64 copy of the part
+(8-16 MB at 1 MP) and a full sort-partition of it. Here:
+
+- :func:`masked_median`: the exact median (``np.median`` of the finite values, the mean of
+  the two middle ones for an even count) of one channel of an ``(H, W, C)`` field over a
+  mask, by a histogram of the values, then a sort of the one or two bins holding the
+  middle ranks (three reads of the field, no copy of it);
+- :func:`reason_counts`: the part's pixel count, its decoded count and its reason codes'
+  counts in one pass;
+- :func:`count_below`: how many masked values of one channel are below a limit, and how
+  many are not NaN, so a median-against-threshold decision needs no median (only a tie at
+  the two middle ranks needs the exact one).
+
+Compiled on first use and cached on disk.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_BINS = 1 << 16
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def masked_median(a, c, mask, finite_only):
+    """Median of ``a[..., c][mask]`` over its finite values (``finite_only``) or its
+    non-NaN ones; NaN when none. Equal to ``np.median`` of those values."""
+    H, W = mask.shape
+    n = 0
+    lo, hi = math.inf, -math.inf
+    for i in range(H):
+        for j in range(W):
+            if mask[i, j]:
+                x = a[i, j, c]
+                if (math.isfinite(x) if finite_only else not math.isnan(x)):
+                    n += 1
+                    if x < lo:
+                        lo = x
+                    if x > hi:
+                        hi = x
+    if n == 0:
+        return math.nan
+    k1 = (n - 1) // 2
+    k2 = n // 2
+    if lo == hi:
+        return lo
+    hist = np.zeros(_BINS, dtype=np.int64)
+    finite_range = math.isfinite(lo) and math.isfinite(hi)
+    scale = (_BINS - 1) / (hi - lo) if finite_range else 0.0
+    for i in range(H):
+        for j in range(W):
+            if mask[i, j]:
+                x = a[i, j, c]
+                if (math.isfinite(x) if finite_only else not math.isnan(x)):
+                    hist[_bin(x, lo, hi, scale, finite_range)] += 1
+    # The bins of ranks k1 and k2 and the count below the first.
+    acc = 0
+    b1 = -1
+    b2 = -1
+    below = 0
+    for b in range(_BINS):
+        nxt = acc + hist[b]
+        if b1 < 0 and nxt > k1:
+            b1 = b
+            below = acc
+        if nxt > k2:
+            b2 = b
+            break
+        acc = nxt
+    m = 0
+    for b in range(b1, b2 + 1):
+        m += hist[b]
+    buf = np.empty(m)
+    t = 0
+    for i in range(H):
+        for j in range(W):
+            if mask[i, j]:
+                x = a[i, j, c]
+                if (math.isfinite(x) if finite_only else not math.isnan(x)):
+                    b = _bin(x, lo, hi, scale, finite_range)
+                    if b1 <= b <= b2:
+                        buf[t] = x
+                        t += 1
+    buf.sort()
+    x1 = buf[k1 - below]
+    if k1 == k2:
+        return x1
+    x2 = buf[k2 - below]
+    return (x1 + x2) / 2.0
+
+
+@njit(cache=True, error_model="numpy", nogil=True, inline="always")
+def _bin(x, lo, hi, scale, finite_range):
+    if not finite_range:
+        # Infinite values (non-NaN medians only): -inf first bin, +inf last, the rest between.
+        if x == -math.inf:
+            return 0
+        if x == math.inf:
+            return _BINS - 1
+        return _BINS // 2
+    b = int((x - lo) * scale)
+    return min(max(b, 0), _BINS - 1)
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def reason_counts(reason, valid, part):
+    """``(part pixels, decoded part pixels, counts of each reason code 0..255 over the
+    part)``."""
+    H, W = part.shape
+    counts = np.zeros(256, dtype=np.int64)
+    n = 0
+    nv = 0
+    for i in range(H):
+        for j in range(W):
+            if part[i, j]:
+                n += 1
+                nv += valid[i, j]
+                counts[reason[i, j]] += 1
+    return n, nv, counts
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def count_below(a, mask, limit):
+    """Over ``mask`` and every channel of ``a`` (H, W, C): (values below ``limit``,
+    values that are not NaN)."""
+    H, W, C = a.shape
+    below = 0
+    n = 0
+    for i in range(H):
+        for j in range(W):
+            if mask[i, j]:
+                for c in range(C):
+                    x = a[i, j, c]
+                    if not math.isnan(x):
+                        n += 1
+                        below += x < limit
+    return below, n
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def cos_to_axis(normal, valid, axis, limit):
+    """Over the ``valid`` normals: (count, count of ``clip(n . axis, -1, 1) < limit``,
+    whether any is NaN)."""
+    H, W = valid.shape
+    n = 0
+    below = 0
+    nan = False
+    for i in range(H):
+        for j in range(W):
+            if valid[i, j]:
+                c = normal[i, j, 0] * axis[0] + normal[i, j, 1] * axis[1] + normal[i, j, 2] * axis[2]
+                if math.isnan(c):
+                    nan = True
+                c = min(max(c, -1.0), 1.0)
+                n += 1
+                below += c < limit
+    return n, below, nan

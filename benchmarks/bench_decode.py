@@ -7,6 +7,27 @@ periods, both axes) with 8-bit EMVA noise. Reported, all from one run:
 - their ratio (the goal is decode <= 4 x floor);
 - OpenCV's 3-step PSP (``cv2.structured_light``, spatial unwrapping) on the same image
   size, its time and its RMS phase error at the finest period, beside ours;
+- OpenCV's PSP on its own frames (``SinusoidalPattern.generate``, as its sample
+  ``capsinpattern.cpp`` and Python test call it: ``Params`` with the pattern size, the
+  number of periods, ``methodId = PSP``, then ``computePhaseMap`` on the three images),
+  ``computePhaseMap`` timed alone, beside a plain numpy ``arctan2`` 3-step phase of the
+  same frames, and OpenCV's phase on our frames without noise, over the whole image and
+  64 px inside its border.
+
+What OpenCV's phase error is made of (measured here, OpenCV's source
+``sinusoidalpattern.cpp`` says why): ``generate`` draws ``127.5 + 127.5 sin(2 pi j / P + k s)``
+(k = 0, 1, 2, s = 2 pi / 3) while ``computePhaseMap`` returns the phase of a cosine model,
+``atan2((1 - cos s)(I3 - I2), sin s (2 I1 - I2 - I3))``, so on its own frames its phase
+origin is -pi/2, a quarter period (-8.000 px at P = 32), and the shift sign is the same
+(+k s) in both. The 8-bit quantisation of its frames costs nothing: before the 3-step
+formula each frame is band-passed in the Fourier domain (42 x 42 bins kept around each
+fringe peak, the DC removed), which drops the quantisation's harmonics (0.002 px RMS, a
+plain arctan2 of the same frames 0.011 px). That filter is also the ~0.21 px: the DFT
+treats the frames as periodic, and where they are not (our mirror's phase differs between
+the top and bottom rows; OpenCV's own frames when the width is not a whole number of
+periods) the band-pass rings at the border: about 2.4 px in the first and last rows,
+fading over some 30 rows, 0.03 px RMS 64 px inside the border, 0.21 px over the whole
+image, with noise-free frames (as much as with the 8-bit noise of the first comparison).
 - the decoder's RMS error against the truth and against its own predicted sigma;
 - a sweep at half the size over phase steps, sensor noise and the number of periods:
   time and RMS error against the analytic noise floor sigma_I sqrt(2/N) / B (sigma_I
@@ -63,11 +84,69 @@ def opencv_psp(xy, period, sensor, rng):
     truth = 2 * np.pi * xy[..., 0] / period
     best = None
     for sign in (1.0, -1.0):
-        d = wrap(sign * wrapped.astype(np.float64) - truth)
-        d = wrap(d - np.angle(np.mean(np.exp(1j * d))))
-        rms = float(np.sqrt(np.mean(d ** 2)))
+        rms = _phase_rms(sign * wrapped, truth, period)[1]
         best = rms if best is None else min(best, rms)
-    return t, best * period / (2 * np.pi)
+    return t, best
+
+
+def _phase_rms(phase, truth, period, border=0):
+    """(constant phase offset, px; RMS error after removing it, px) of a wrapped phase
+    against the truth, over the image less ``border`` px on every side."""
+    d = wrap(np.asarray(phase, np.float64) - truth)
+    off = float(np.angle(np.mean(np.exp(1j * d))))
+    d = wrap(d - off)
+    if border:
+        d = d[border:-border, border:-border]
+    px = period / (2 * np.pi)
+    return off * px, float(np.sqrt(np.mean(d ** 2))) * px
+
+
+def opencv_own_frames(n, period, xy, sensor, repeat):
+    """OpenCV's PSP on the frames its ``SinusoidalPattern.generate`` draws (n x n, vertical
+    fringes of ``period`` px, 8-bit), the way its sample and test call it; and on our
+    mirror's frames without noise.
+
+    Returns a dict: ``t_cv`` (``computePhaseMap`` alone), ``off_cv``, ``rms_cv`` (px, on its
+    own frames, against ``2 pi j / period``), ``t_np``, ``off_np``, ``rms_np`` (a numpy
+    3-step ``arctan2`` of the same frames, float32 from the uint8 frames, in the
+    sine model ``generate`` draws), ``rms_mirror``, ``rms_mirror_inner`` (OpenCV on our
+    noise-free mirror frames, whole image and 64 px inside its border).
+    """
+    import cv2
+
+    params = cv2.structured_light.SinusoidalPattern.Params()
+    params.width, params.height = n, n
+    params.nbrOfPeriods = n // int(period)
+    params.setMarkers = False
+    params.horizontal = False
+    params.methodId = cv2.structured_light.PSP
+    sp = cv2.structured_light.SinusoidalPattern_create(params)
+    ok, pats = sp.generate()
+    assert ok and len(pats) == 3
+    pats = [np.ascontiguousarray(p) for p in pats]
+    P = n // params.nbrOfPeriods
+    truth = np.broadcast_to(2 * np.pi * np.arange(n) / P, (n, n))
+    t_cv, (wrapped, _) = timed(lambda: sp.computePhaseMap(pats), repeat)
+    off_cv, rms_cv = _phase_rms(wrapped, truth, P)
+    s = float(params.shiftValue)
+    c1, s1, c2, s2 = np.cos(s), np.sin(s), np.cos(2 * s), np.sin(2 * s)
+
+    def numpy_phase():
+        # I_k = A + B sin(phi + k s): sum I_k cos(k s) = 1.5 B sin(phi), sum I_k sin(k s) = 1.5 B cos(phi)
+        i0, i1, i2 = (p.astype(np.float32) for p in pats)
+        return np.arctan2(i0 + c1 * i1 + c2 * i2, s1 * i1 + s2 * i2)
+
+    t_np, ph = timed(numpy_phase, repeat)
+    off_np, rms_np = _phase_rms(ph, truth, P)
+    shifts = np.array([0.0, 2 * np.pi / 3, 4 * np.pi / 3])
+    seq = phase_sequence([period], shifts=shifts, axes=("x",), uniform=False)
+    clean = capture_from_screen_xy(xy, seq, camera=default_camera(n, n), screen=default_screen((1920, 1080)),
+                                   sensor=sensor, noise=False)
+    mirror, _ = sp.computePhaseMap([np.ascontiguousarray(f) for f in clean.frames])
+    mtruth = 2 * np.pi * xy[..., 0] / period
+    return {"period": P, "t_cv": t_cv, "off_cv": off_cv, "rms_cv": rms_cv, "t_np": t_np, "off_np": off_np,
+            "rms_np": rms_np, "rms_mirror": _phase_rms(mirror, mtruth, period)[1],
+            "rms_mirror_inner": _phase_rms(mirror, mtruth, period, border=64)[1]}
 
 
 def mirror_xy(n):
@@ -157,8 +236,9 @@ def main(argv=None):
 
     try:
         t_cv, rms_cv = opencv_psp(xy, periods[-1], sensor, rng=2)
+        own = opencv_own_frames(n, periods[-1], xy, sensor, args.repeat)
     except cv2.error:        # OpenCV's PSP refuses small images (its ROI assertion below ~256 px)
-        t_cv, rms_cv = float("nan"), float("nan")
+        t_cv, rms_cv, own = float("nan"), float("nan"), None
 
     # Our decoder on the same three frames OpenCV gets (3-step, one period).
     shifts3 = np.array([0.0, 2 * np.pi / 3, 4 * np.pi / 3])
@@ -184,6 +264,15 @@ def main(argv=None):
     print(f"| OpenCV PSP 3-step (x only, phase map + spatial unwrap) | {t_cv:.3f} | {t_cv / t_floor:.1f} | "
           f"{rms_cv:.4f} / - (wrapped phase, period {periods[-1]:g} px) |")
     print(f"| defectkit `fit_phase` on the same 3 frames | {t_fit3:.3f} | {t_fit3 / t_floor:.1f} | {rms3:.4f} / - |")
+    if own is not None:
+        P = own["period"]
+        print(f"| OpenCV `computePhaseMap` alone (PSP) on its own `generate()` frames ({P} px period, 8-bit, "
+              f"noise-free) | {own['t_cv']:.3f} | {own['t_cv'] / t_floor:.1f} | {own['rms_cv']:.4f} / - "
+              f"(after its constant phase origin, {own['off_cv']:+.3f} px) |")
+        print(f"| numpy 3-step `arctan2` (float32) on the same OpenCV frames | {own['t_np']:.3f} | "
+              f"{own['t_np'] / t_floor:.1f} | {own['rms_np']:.4f} / - (origin {own['off_np']:+.3f} px) |")
+        print(f"| OpenCV `computePhaseMap` on our mirror's frames without noise: whole image / 64 px inside "
+              f"the border | | | {own['rms_mirror']:.4f} / {own['rms_mirror_inner']:.4f} (x only) |")
     print()
     floor = analytic_floor(xy, periods, 8, sensor)
     print(f"valid: {100 * dec.valid.mean():.2f} %; noise model: {dec.info['noise']}; analytic noise floor "
@@ -199,6 +288,17 @@ def main(argv=None):
               "OpenCV unwraps spatially, so its coordinates are relative, ours absolute.\n")
     else:
         print(f"- OpenCV's PSP refused this image size ({n} px); run at 256 px or more for the comparison.\n")
+    if own is not None:
+        print(f"- OpenCV's phase on its own frames: its origin is {own['off_cv']:+.3f} px "
+              f"({own['off_cv'] / own['period']:+.3f} period): `generate` draws sines, `computePhaseMap` returns "
+              "the phase of a cosine model (the shift sign, +k 2pi/3, agrees). After that constant it is within "
+              f"{own['rms_cv']:.4f} px RMS: its Fourier band-pass before the 3-step formula removes the 8-bit "
+              f"quantisation that leaves a plain arctan2 of the same frames at {own['rms_np']:.4f} px "
+              f"({own['t_cv'] / own['t_np']:.0f}x the arctan2's time). The same band-pass is OpenCV's error on "
+              f"frames that are not periodic over the image: on our mirror without noise {own['rms_mirror']:.3f} px "
+              f"RMS over the image but {own['rms_mirror_inner']:.3f} px 64 px inside its border (the DFT's "
+              f"wrap-around rings ~2 px into the first and last rows), against {rms_cv:.3f} px with the noise of "
+              "the table's row: the border, not the noise, makes its error.\n")
 
     m = max(n // 2, 64)
     rows = sweep(m, args.repeat)

@@ -93,3 +93,24 @@ def test_compiled_block_refinement_is_the_numpy_loop(curved, monkeypatch):
         a, b = getattr(coarse, name), getattr(ref, name)
         assert np.isnan(a[~v]).all() and np.isfinite(a[v]).all()
         assert_allclose(a[v], b[v], rtol=1e-12, atol=atol, err_msg=name)
+
+
+def test_compiled_block_refinement_with_lens_distortion(curved, monkeypatch):
+    """With distortion the compiled passes read the undistorted sight rays (cv2) instead of
+    forming them from K: the same field as the numpy loop, which reads the same rays."""
+    import defectkit.geometry as geometry
+
+    cap, dec, _, _ = curved
+    cam = cap.meta.camera.model_copy(update={"dist": [-0.05, 0.01, 0.0005, -0.0005, 0.0]})
+    dcap = type(cap)(frames=cap.frames, meta=cap.meta.model_copy(update={"camera": cam}), truth=cap.truth,
+                     path=None)
+    fast = normals_from_decoded(dcap, dec, coarse_block_mm=0.5)
+    monkeypatch.setattr(geometry, "_COMPILED_BLOCKS", False)
+    ref = normals_from_decoded(dcap, dec, coarse_block_mm=0.5)
+    assert fast.iterations == ref.iterations and np.array_equal(fast.valid, ref.valid)
+    v = ref.valid
+    # The distortion moves the normals (by ~3e-6 rad) far beyond the tolerance: the rays are read.
+    undistorted = normals_from_decoded(cap, dec, coarse_block_mm=0.5)
+    assert np.max(_angle(undistorted.normal[v & undistorted.valid], fast.normal[v & undistorted.valid])) > 1e-6
+    assert_allclose(fast.normal[v], ref.normal[v], rtol=1e-12, atol=1e-12)
+    assert_allclose(fast.position[v], ref.position[v], rtol=1e-12, atol=1e-9)

@@ -7,6 +7,11 @@ otherwise with a teach-in model fitted in the run on three good captures of the 
 station (what a station at another scale does). The floor is one pass reading the stack
 into float32 and summing it, measured in the same run.
 
+The table ends with two refusals of the same capture for its scale (the model's card moved
+to 4-5x the capture's pixel footprint): the whole ``inspect`` call without a part mask
+(read checks, the capture's SHA-256, the scale check) and with the part given (the part's
+health is first measured from the finest period's frames, which the verdict reports).
+
 A second table times the same capture with its radiometry stripped and 12 dark 24 px
 blocks that do not decode (issue 17's harder case), against its own float32 floor.
 
@@ -62,6 +67,9 @@ def main(argv=None):
     print(f"| floor with a float32 copy of the stack | {floor_copy * 1e3:.1f} | {floor_copy / floor:.1f} |")
     for k, v in best.timing_ms.items():
         print(f"| {k} | {v:.1f} | {v / 1e3 / floor:.1f} |")
+    refusals = _refusal_rows(cap, model, best.extras.get("part"), max(args.repeat, 5))
+    for label, t in refusals:
+        print(f"| {label} | {t * 1e3:.1f} | {t / floor:.1f} |")
     stages = [k for k in best.timing_ms if k != "total"]
     top = sorted(stages, key=lambda k: -best.timing_ms[k])[:2]
     print(f"\nAt {n} x {n} the two costliest stages are {top[0]} ({best.timing_ms[top[0]] / 1e3:.2f} s) and "
@@ -77,6 +85,30 @@ def main(argv=None):
     ax.set_xlabel("time per stage / float32 convert-and-sum of the stack (same run)")
     ax.set_title(f"inline inspection, {n} x {n}, 48 frames", fontsize=9)
     save(fig, args.plots, "inline-stages.png", "inline latency per stage")
+
+
+def _refusal_rows(cap, model, part, repeat):
+    """Whole ``inspect`` calls (min of ``repeat``) of the capture refused for its scale: the
+    run's model with its card's ``pixel_mm`` moved to 4-5x this capture's footprint, so
+    ``checks.check_scale`` refuses before anything is decoded; without a part mask, and
+    with the decoded part given as ``part_mask`` (the part's health is then measured from
+    the frames before the refusal, so the verdict reports it)."""
+    import dataclasses
+
+    from defectkit.checks import prior_footprint_mm
+
+    fp = prior_footprint_mm(cap)
+    far = dataclasses.replace(model, card=model.card.model_copy(update={"pixel_mm": (4 * fp, 5 * fp)}))
+    rows = []
+    cases = [("refused capture (scale), no part mask: `inspect` whole call", {})]
+    if part is not None:
+        cases.append(("refused capture (scale), part mask given (frame health first)", {"part_mask": part}))
+    for label, kw in cases:
+        defectkit.inspect(cap, model=far, **kw)
+        t, v = timed(lambda: defectkit.inspect(cap, model=far, **kw), repeat)
+        assert v.verdict == "error" and v.category == "model", v.reason
+        rows.append((label, t))
+    return rows
 
 
 def _without_radiometry_with_holes(cap, n_blocks: int = 12, block: int = 24, seed: int = 7):

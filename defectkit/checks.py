@@ -11,6 +11,8 @@ that cannot be judged answers ``error`` — never ``pass``.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import cv2
 import numpy as np
 
@@ -122,7 +124,8 @@ def motion_px(capture) -> float:
             groups.setdefault((e.axis, e.period_px), []).append(i)
     if len(groups) < 2:
         return 0.0
-    means = [capture.frames[idx].mean(axis=0, dtype=np.float32).astype(np.float64) for idx in groups.values()]
+    means = [_frames_of(capture.frames, idx).mean(axis=0, dtype=np.float32).astype(np.float64)
+             for idx in groups.values()]
     ref = means[0]
     if min(ref.shape) < 8:
         return 0.0
@@ -144,6 +147,14 @@ def motion_px(capture) -> float:
         if np.all(np.isfinite(d)) and np.any(np.abs(d) > 5 * se):
             worst = max(worst, float(np.hypot(*d)))
     return worst
+
+
+def _frames_of(frames, idx):
+    """``frames[idx]``: a view where the indices are consecutive (a phase group usually
+    is), so its mean reads the stack without copying it (the same values)."""
+    if len(idx) and all(b == a + 1 for a, b in zip(idx, idx[1:])):
+        return frames[idx[0]:idx[-1] + 1]
+    return frames[idx]
 
 
 def check_frames(capture, part=None) -> None:
@@ -321,11 +332,10 @@ def frame_health(capture, part) -> dict:
     frames = capture.frames
     flat_part = part.ravel()
     n_part = int(np.count_nonzero(flat_part))
-    mod = []
-    for axis, group in _finest_groups(capture).items():
+
+    def axis_median(group):
         if group is None or len(group) < 3:
-            mod.append(None)
-            continue
+            return None
         idx, shifts = zip(*group)
         # Only the finest period's frames, gathered frame by frame over the part: the
         # same samples as indexing the whole stack by the part, at a sixth of the copying.
@@ -335,11 +345,15 @@ def frame_health(capture, part) -> dict:
         try:
             fit = fit_phase(samples, np.array(shifts), clip_hi=capture.saturation_dn, need_rss=False)
         except ValueError:      # shifts the decoder refuses too: it says why
-            mod.append(None)
-            continue
+            return None
         with np.errstate(invalid="ignore", divide="ignore"):
             ba = fit.amplitude / (fit.offset - black)
-        mod.append(_median(np.where(fit.offset - black > 0, ba, np.nan)))
+        return _median(np.where(fit.offset - black > 0, ba, np.nan))
+
+    # The two axes in two threads (numpy releases the GIL in the fits' array passes).
+    groups = list(_finest_groups(capture).values())
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        mod = list(pool.map(axis_median, groups))
     # Each part pixel's brightest sample over every frame: the stack's maximum image, read
     # at the part.
     clipped = float(np.mean(frames.max(axis=0)[part] >= capture.saturation_dn)) if n_part and len(frames) else 0.0

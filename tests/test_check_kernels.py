@@ -233,3 +233,12 @@ def test_frame_health_is_the_whole_stack_formulation():
     assert clipped > 0
     assert got == {"source": "frames", "part_px": int(part.sum()), "modulation_median": want,
                    "over_exposed": round(clipped, 5)}
+
+
+def test_frames_of_is_fancy_indexing():
+    f = np.arange(7 * 3 * 2, dtype=np.uint8).reshape(7, 3, 2)
+    for idx in ([2, 3, 4], [0, 2, 3], [5], [1, 2, 3, 4, 5, 6]):
+        got = checks._frames_of(f, idx)
+        assert np.array_equal(got, f[idx])
+        assert np.array_equal(got.mean(axis=0, dtype=np.float32), f[idx].mean(axis=0, dtype=np.float32))
+    assert np.shares_memory(checks._frames_of(f, [2, 3, 4]), f)

@@ -67,7 +67,7 @@ def main(argv=None):
     print(f"| floor with a float32 copy of the stack | {floor_copy * 1e3:.1f} | {floor_copy / floor:.1f} |")
     for k, v in best.timing_ms.items():
         print(f"| {k} | {v:.1f} | {v / 1e3 / floor:.1f} |")
-    refusals = _refusal_rows(cap, model, best.extras.get("part"), max(args.repeat, 5))
+    refusals = _refusal_rows(cap, model, best.extras.get("part"), max(args.repeat, 10))
     for label, t in refusals:
         print(f"| {label} | {t * 1e3:.1f} | {t / floor:.1f} |")
     stages = [k for k in best.timing_ms if k != "total"]

@@ -114,3 +114,33 @@ def test_compiled_block_refinement_with_lens_distortion(curved, monkeypatch):
     assert np.max(_angle(undistorted.normal[v & undistorted.valid], fast.normal[v & undistorted.valid])) > 1e-6
     assert_allclose(fast.normal[v], ref.normal[v], rtol=1e-12, atol=1e-12)
     assert_allclose(fast.position[v], ref.position[v], rtol=1e-12, atol=1e-9)
+
+
+def test_compiled_block_refinement_on_a_field_blocks_do_not_tile(curved, monkeypatch):
+    """A field whose sides are not whole blocks (a 131 x 127 px window of the fixture, 3 px
+    blocks, the principal point moved with it): the last block row and column are
+    partial and on the part, in the compiled passes as in the numpy loop."""
+    import defectkit.geometry as geometry
+    from defectkit.decoding import Decoded
+
+    cap, dec, _, _ = curved
+    v0, u0, H, W = 30, 32, 131, 127
+    K = np.array(cap.meta.camera.K, dtype=np.float64)
+    K[0, 2] -= u0
+    K[1, 2] -= v0
+    cam = cap.meta.camera.model_copy(update={"size": (W, H), "K": K.tolist()})
+    ccap = type(cap)(frames=np.ascontiguousarray(cap.frames[:, v0:v0 + H, u0:u0 + W]),
+                     meta=cap.meta.model_copy(update={"camera": cam}), truth=None, path=None)
+    win = (slice(v0, v0 + H), slice(u0, u0 + W))
+    fields = {k: (np.ascontiguousarray(v[win]) if isinstance(v, np.ndarray) and v.shape[:2] == dec.valid.shape
+                  else v) for k, v in dec.__dict__.items()}
+    cdec = Decoded(**fields)
+    fast = normals_from_decoded(ccap, cdec, coarse_block_mm=0.5)
+    monkeypatch.setattr(geometry, "_COMPILED_BLOCKS", False)
+    ref = normals_from_decoded(ccap, cdec, coarse_block_mm=0.5)
+    assert fast.block_px == ref.block_px == 3 and H % 3 and W % 3
+    assert fast.iterations == ref.iterations and np.array_equal(fast.valid, ref.valid)
+    v = ref.valid
+    assert v[-1].any() and v[:, -1].any()
+    assert_allclose(fast.normal[v], ref.normal[v], rtol=1e-12, atol=1e-12)
+    assert_allclose(fast.height[v], ref.height[v], rtol=1e-12, atol=1e-9)

@@ -74,3 +74,73 @@ def test_a_small_field_is_refined_at_full_resolution(curved):
     same = normals_from_decoded(cap, dec, coarse_block_mm=0.2)      # under two pixels: no blocks
     assert same.block_px == 1
     assert_allclose(same.normal[full.valid], full.normal[full.valid], rtol=0, atol=1e-15)
+
+
+def test_compiled_block_refinement_is_the_numpy_loop(curved, monkeypatch):
+    """The compiled passes (defectkit._normal_kernels) compute the numpy loop's iteration:
+    the same iterations, validity and, to rounding, the same normals, points and slopes."""
+    import defectkit.geometry as geometry
+
+    cap, dec, _, coarse = curved
+    monkeypatch.setattr(geometry, "_COMPILED_BLOCKS", False)
+    ref = normals_from_decoded(cap, dec, coarse_block_mm=0.5)
+    assert ref.block_px == coarse.block_px >= 3
+    assert ref.iterations == coarse.iterations
+    assert_allclose(coarse.final_change_mm, ref.final_change_mm, rtol=1e-6, atol=1e-12)
+    assert np.array_equal(coarse.valid, ref.valid)
+    v = ref.valid
+    for name, atol in (("normal", 1e-12), ("position", 1e-9), ("slopes", 1e-12), ("height", 1e-9)):
+        a, b = getattr(coarse, name), getattr(ref, name)
+        assert np.isnan(a[~v]).all() and np.isfinite(a[v]).all()
+        assert_allclose(a[v], b[v], rtol=1e-12, atol=atol, err_msg=name)
+
+
+def test_compiled_block_refinement_with_lens_distortion(curved, monkeypatch):
+    """With distortion the compiled passes read the undistorted sight rays (cv2) instead of
+    forming them from K: the same field as the numpy loop, which reads the same rays."""
+    import defectkit.geometry as geometry
+
+    cap, dec, _, _ = curved
+    cam = cap.meta.camera.model_copy(update={"dist": [-0.05, 0.01, 0.0005, -0.0005, 0.0]})
+    dcap = type(cap)(frames=cap.frames, meta=cap.meta.model_copy(update={"camera": cam}), truth=cap.truth,
+                     path=None)
+    fast = normals_from_decoded(dcap, dec, coarse_block_mm=0.5)
+    monkeypatch.setattr(geometry, "_COMPILED_BLOCKS", False)
+    ref = normals_from_decoded(dcap, dec, coarse_block_mm=0.5)
+    assert fast.iterations == ref.iterations and np.array_equal(fast.valid, ref.valid)
+    v = ref.valid
+    # The distortion moves the normals (by ~3e-6 rad) far beyond the tolerance: the rays are read.
+    undistorted = normals_from_decoded(cap, dec, coarse_block_mm=0.5)
+    assert np.max(_angle(undistorted.normal[v & undistorted.valid], fast.normal[v & undistorted.valid])) > 1e-6
+    assert_allclose(fast.normal[v], ref.normal[v], rtol=1e-12, atol=1e-12)
+    assert_allclose(fast.position[v], ref.position[v], rtol=1e-12, atol=1e-9)
+
+
+def test_compiled_block_refinement_on_a_field_blocks_do_not_tile(curved, monkeypatch):
+    """A field whose sides are not whole blocks (a 131 x 127 px window of the fixture, 3 px
+    blocks, the principal point moved with it): the last block row and column are
+    partial and on the part, in the compiled passes as in the numpy loop."""
+    import defectkit.geometry as geometry
+    from defectkit.decoding import Decoded
+
+    cap, dec, _, _ = curved
+    v0, u0, H, W = 30, 32, 131, 127
+    K = np.array(cap.meta.camera.K, dtype=np.float64)
+    K[0, 2] -= u0
+    K[1, 2] -= v0
+    cam = cap.meta.camera.model_copy(update={"size": (W, H), "K": K.tolist()})
+    ccap = type(cap)(frames=np.ascontiguousarray(cap.frames[:, v0:v0 + H, u0:u0 + W]),
+                     meta=cap.meta.model_copy(update={"camera": cam}), truth=None, path=None)
+    win = (slice(v0, v0 + H), slice(u0, u0 + W))
+    fields = {k: (np.ascontiguousarray(v[win]) if isinstance(v, np.ndarray) and v.shape[:2] == dec.valid.shape
+                  else v) for k, v in dec.__dict__.items()}
+    cdec = Decoded(**fields)
+    fast = normals_from_decoded(ccap, cdec, coarse_block_mm=0.5)
+    monkeypatch.setattr(geometry, "_COMPILED_BLOCKS", False)
+    ref = normals_from_decoded(ccap, cdec, coarse_block_mm=0.5)
+    assert fast.block_px == ref.block_px == 3 and H % 3 and W % 3
+    assert fast.iterations == ref.iterations and np.array_equal(fast.valid, ref.valid)
+    v = ref.valid
+    assert v[-1].any() and v[:, -1].any()
+    assert_allclose(fast.normal[v], ref.normal[v], rtol=1e-12, atol=1e-12)
+    assert_allclose(fast.height[v], ref.height[v], rtol=1e-12, atol=1e-9)

@@ -99,7 +99,8 @@ class _Clock:
 
 def capture_sha256(capture) -> str:
     h = hashlib.sha256(capture.meta.model_dump_json().encode())
-    h.update(np.ascontiguousarray(capture.frames).tobytes())
+    # The buffer itself, not a tobytes() copy of the stack: the same bytes, half the time.
+    h.update(memoryview(np.ascontiguousarray(capture.frames)).cast("B"))
     if capture.part_mask is not None:
         h.update(np.packbits(capture.part_mask).tobytes())
     return h.hexdigest()

@@ -5,7 +5,9 @@
 tracer renders the 0.05 mm station's 600 x 450 px in seconds, where Mitsuba's paint would
 take minutes), seed 3 (the model was trained on seed 1). Every part is rendered four
 times with the same scene except the camera: its field stays 30 mm wide and its pixel
-count follows the footprint, so the four stations see one surface. Each capture is scored
+count follows the footprint, so the four stations see one surface (one ray per pixel at
+every station: the 0.05 mm one's 600 x 450 px would take 25 s a capture supersampled).
+Each capture is scored
 as ``defectkit.classifiers.evaluate`` scores it (decode, normals, tile features on the
 canonical grid, the ONNX model); the image score is the largest tile score.
 
@@ -20,7 +22,7 @@ false-call rate on good parts and the recall on defective ones at the card's thr
 0.1 mm station's (bootstrap interval). The 0.1-0.6 mm training range covers 0.1-0.4;
 0.05 lies below it, where the grid downsamples by 6 (``checks.MAX_GRID_DOWNSAMPLE``).
 
-Run: ``python benchmarks/bench_scales.py [--n 60]``.
+Run: ``python benchmarks/bench_scales.py [--n 40]``.
 """
 
 from __future__ import annotations
@@ -52,7 +54,7 @@ def _auc(y, s):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=60)
+    ap.add_argument("--n", type=int, default=40)
     ap.add_argument("--seed", type=int, default=3)
     args = ap.parse_args(argv)
     import dataclasses
@@ -78,7 +80,7 @@ def main(argv=None):
         for s in SCALES:
             w = int(round(FIELD_MM / s))
             dist = base.model_copy(update={"pixel_mm": (s, s), "width": w, "height": int(round(0.75 * w)),
-                                           "materials": (MaterialChoice(type="mirror"),)})
+                                           "materials": (MaterialChoice(type="mirror"),), "supersample": 1})
             scene = sample_scene(dist, args.seed, i)
             t1 = time.perf_counter()
             cap = render(scene).capture

@@ -89,7 +89,7 @@ def main(argv=None):
 
 def _refusal_rows(cap, model, part, repeat):
     """Whole ``inspect`` calls (min of ``repeat``) of the capture refused for its scale: the
-    run's model with its card's ``pixel_mm`` moved to 4-5x this capture's footprint, so
+    run's model with its card's ``pixel_mm`` moved to a fifth to a quarter of this capture's footprint, so
     ``checks.check_scale`` refuses before anything is decoded; without a part mask, and
     with the decoded part given as ``part_mask`` (the part's health is then measured from
     the frames before the refusal, so the verdict reports it)."""
@@ -98,7 +98,9 @@ def _refusal_rows(cap, model, part, repeat):
     from defectkit.checks import prior_footprint_mm
 
     fp = prior_footprint_mm(cap)
-    far = dataclasses.replace(model, card=model.card.model_copy(update={"pixel_mm": (4 * fp, 5 * fp)}))
+    # Fitted at a fifth to a quarter of this footprint: the capture is too coarse for it
+    # (a finer one a canonical-grid model would judge, averaged onto its grid).
+    far = dataclasses.replace(model, card=model.card.model_copy(update={"pixel_mm": (fp / 5, fp / 4)}))
     rows = []
     cases = [("refused capture (scale), no part mask: `inspect` whole call", {})]
     if part is not None:

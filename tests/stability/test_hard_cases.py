@@ -315,7 +315,13 @@ def test_4k_field_integrates_and_featurises():
     resid = z + (x ** 2 + y ** 2) / 6000.0
     depth = np.median(resid[(rad > 3.0) & (rad < 3.5)]) - np.median(resid[rad < 0.05])
     assert_allclose(depth, 3e-3, rtol=0.05, atol=1e-5)
+    # On the 0.3 mm feature grid (the default: 7.5 camera pixels per grid pixel, a grid of
+    # 288 x 512) and on the camera's own 8.3 MP.
     spec = FeatureSpec(tile_px=32, families=("inclination", "curvature"))
+    tf = tile_features(feature_maps(dec, nf, spec=spec), spec=spec)
+    assert tf.grid == (288 // 32, 512 // 32) and tf.index.shape == (h, w)
+    assert np.isfinite(tf.X[tf.valid_fraction > 0]).all()
+    spec = spec.model_copy(update={"grid_mm": None})
     tf = tile_features(feature_maps(dec, nf, spec=spec), spec=spec)
     assert tf.X.shape[0] == (h // 32) * (w // 32)
     assert np.isfinite(tf.X[tf.valid_fraction > 0]).all()

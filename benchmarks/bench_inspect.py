@@ -163,14 +163,15 @@ def _model_for(cap, base):
     import shutil
     import tempfile
 
-    from defectkit.checks import SCALE_MARGIN, prior_footprint_mm
+    from defectkit.checks import accepted_pixel_mm, prior_footprint_mm
     from defectkit.classifiers import default_model_dir, load
     from defectkit.classifiers.training import teach
 
     shipped = load(default_model_dir())
     fp = prior_footprint_mm(cap)
-    lo, hi = shipped.card.pixel_mm or (fp, fp)
-    if lo / SCALE_MARGIN <= fp <= hi * SCALE_MARGIN:
+    lo, hi = accepted_pixel_mm(shipped.card.pixel_mm, shipped.card.feature_spec.get("grid_mm")) \
+        if shipped.card.pixel_mm else (fp, fp)
+    if lo <= fp <= hi:          # the range inspection judges (checks.check_scale)
         return shipped, f"shipped model ({fp:.3f} mm per pixel)"
     tmp = Path(tempfile.mkdtemp())
     try:

@@ -92,7 +92,7 @@ def main(argv=None):
             fm = feature_maps(dec, dataclasses.replace(nf, valid=nf.valid & part_core(part)), spec=model.spec)
             tf = tile_features(fm, spec=model.spec)
             sc = np.where(tf.valid_fraction >= card.min_valid_fraction, model.score(tf.X), -np.inf)
-            scores[s].append(float(np.max(sc)))
+            scores[s].append(min(float(np.max(sc)), 2.0))      # +inf (beyond the fitted range) ranks first
             z = matched_filter_z(fm.raw["curv_s0"], fm.mask, grid_mm=model.spec.grid_mm)
             baseline[s].append(float(np.nanmax(z)) if np.isfinite(z).any() else 0.0)
         truth.append(int(bool(scene.defects)))

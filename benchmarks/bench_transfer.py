@@ -71,7 +71,9 @@ def _scores(folder, model):
         fm = feature_maps(dec, dataclasses.replace(nf, valid=nf.valid & part_core(part)), spec=model.spec)
         tf = tile_features(fm, spec=model.spec)
         s = np.where(tf.valid_fraction >= model.card.min_valid_fraction, model.score(tf.X), -np.inf)
-        ms.append(float(np.max(s)))
+        # +inf: a tile beyond the model's fitted range, judged a defect; ranks above every
+        # probability (roc_auc_score takes finite scores only).
+        ms.append(min(float(np.max(s)), 2.0))
         z = matched_filter_z(fm.raw["curv_s0"], fm.mask, grid_mm=model.spec.grid_mm)
         bs.append(float(np.nanmax(z)) if np.isfinite(z).any() else 0.0)
         y.append(0 if r["good"] else 1)

@@ -28,7 +28,8 @@ from _common import add_plot_option, figure, pareto, save, timed  # noqa: E402  
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 FAMILY_SETS = (("inclination",), ("curvature",), ("inclination", "curvature"), ("lbp", "glcm"),
-               ("inclination", "curvature", "ar"), ("inclination", "curvature", "ar", "lbp", "glcm", "reflectance"))
+               ("inclination", "curvature", "ar"), ("matched",), ("inclination", "curvature", "ar", "matched"),
+               ("inclination", "curvature", "ar", "lbp", "glcm", "reflectance", "matched"))
 
 
 def svm(n_features):
@@ -124,9 +125,9 @@ def main(argv=None):
           "model size does.")
     full_on_front = any(len(rows[i]["fams"]) == len(FAMILY_SETS[-1]) for i in front)
     if not full_on_front:
-        print("- No model with all six families is on the front for this set (mirrors with dents, bumps and "
+        print("- No model with all seven families is on the front for this set (mirrors with dents, bumps and "
               "scratches): more features cost latency here and, with a fixed kernel width, some accuracy too. "
-              "The shipped model keeps all six because its distribution also has rough and painted parts; "
+              "The shipped model keeps all seven because its distribution also has rough and painted parts; "
               "`bench_needs.py` measures what a reduced spec saves.")
     sp = [s[2] / s[3] for s in speed]
     span = f"{min(sp):.1f}x" if f"{min(sp):.1f}" == f"{max(sp):.1f}" else f"{min(sp):.1f}-{max(sp):.1f}x"
@@ -138,7 +139,7 @@ def main(argv=None):
     for r, (t, e) in zip(rows, lat):
         ax.scatter(t * 1e3, r["auc"], color=f"C{labels[r['fams']]}", s=12 + 40 * r["tiles"] / max(x["tiles"] for x in rows))
     for fs, i in labels.items():
-        ax.scatter([], [], color=f"C{i}", label=" + ".join(fs) if len(fs) < 6 else "all six families")
+        ax.scatter([], [], color=f"C{i}", label=" + ".join(fs) if len(fs) < len(FAMILY_SETS[-1]) else "all seven families")
     f = sorted(front, key=lambda i: lat[i][0])
     ax.step([lat[i][0] * 1e3 for i in f], [rows[i]["auc"] for i in f], "k--", lw=0.8, where="post", label="Pareto front")
     ax.set_xscale("log")

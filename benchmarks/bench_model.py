@@ -6,7 +6,7 @@ are rendered (mirrors traced exactly, rough conductors and paints by Mitsuba), t
 pixel-level ROC AUC, false alarms on good parts, recall per defect type, and latency per
 capture beside the cost of reading the capture from disk (same run).
 
-Run: ``python benchmarks/bench_model.py [--n 60] [--plots DIR]``.
+Run: ``python benchmarks/bench_model.py [--n 200] [--plots DIR]``.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import defectkit
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=60)
+    ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--seed", type=int, default=2)
     add_plot_option(ap)
     args = ap.parse_args(argv)
@@ -45,15 +45,26 @@ def main(argv=None):
         print(f"# bench_model: shipped model `{card.name}` on {args.n} new captures (seed {args.seed}, "
               f"rendered in {t_gen:.0f} s)\n")
         lat = res["latency_ms_per_capture"]
-        print("| image ROC AUC | pixel ROC AUC | pixel AP | false-alarm rate (good parts) | image recall "
-              "| latency per capture, median / p95 (ms) | latency / read |")
-        print("|---|---|---|---|---|---|---|")
         f = lambda k: f"{res[k]:.3f}" if res.get(k) is not None else "-"  # noqa: E731
-        print(f"| {f('image_roc_auc')} | {f('pixel_roc_auc')} | {f('pixel_average_precision')} | "
-              f"{f('false_alarm_rate')} | {f('image_recall')} | {lat['median']:.0f} / {lat['p95']:.0f} | "
+        ci = lambda k: "[{:.3f}, {:.3f}]".format(*res[k]) if res.get(k) else ""  # noqa: E731
+        print("| image ROC AUC [95 % CI] | whitened matched filter: image ROC AUC [95 % CI] | pixel ROC AUC "
+              "| pixel AP | false calls on good parts (n) [95 % CI] | recall on defective parts (n) [95 % CI] "
+              "| latency per capture, median / p95 (ms) | latency / read |")
+        print("|---|---|---|---|---|---|---|---|")
+        print(f"| {f('image_roc_auc')} {ci('image_roc_auc_ci')} | {f('matched_filter_image_roc_auc')} "
+              f"{ci('matched_filter_image_roc_auc_ci')} | {f('pixel_roc_auc')} | {f('pixel_average_precision')} | "
+              f"{f('false_alarm_rate')} ({res['n_good']}) {ci('false_alarm_rate_ci')} | {f('image_recall')} "
+              f"({res['n_defective']}) {ci('image_recall_ci')} | {lat['median']:.0f} / {lat['p95']:.0f} | "
               f"{lat['median'] / (t_read * 1e3):.0f} |")
+        print("\nFalse calls per material: " + ", ".join(
+            f"{m} {v['false_alarms']} of {v['n_good']}" for m, v in res["false_alarms_per_material"].items()
+            if v["n_good"]) + ".")
         print("\nRecall per defect type: " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(res["recall_per_type"].items()))
-              + f" (threshold {res['threshold']:.3f}, set in training for a 2 % part-level false-call rate).\n")
+              + f" (threshold {res['threshold']:.3f}, set in training for a 2 % part-level false-call rate). "
+              "The matched filter is the textbook baseline (`features.matched_filter_z`, whitened by the part's own "
+              "curvature spectrum), which the shipped model also reads as its `matched` feature family; rates carry "
+              "Clopper-Pearson intervals, AUCs bootstrap intervals over the parts. The set is the training "
+              "distribution's (another seed): read it beside the transfer table below.\n")
         print(f"The model is trained over its distribution's footprints (128 x 96 px at {card.pixel_mm[0]:.3g}-"
               f"{card.pixel_mm[1]:.3g} mm per pixel) on the canonical feature grid of {card.feature_spec['grid_mm']:g} "
               f"mm per pixel (16-pixel tiles of {16 * card.feature_spec['grid_mm']:g} mm); it judges "

@@ -98,7 +98,7 @@ SHIPPED = "FeatureSpec() (the shipped model's)"
 
 def features(n):
     from defectkit.classifiers import default_model_dir, load
-    from defectkit.features import FeatureSpec, feature_maps, tile_features
+    from defectkit.features import FAMILIES, FeatureSpec, feature_maps, tile_features
     from defectkit.geometry import normals_from_decoded
 
     cap = render(_scene(n, sensor={"bit_depth": 8, "full_well_dn": 200.0, "read_noise_dn": 1.0})).capture
@@ -120,7 +120,7 @@ def features(n):
         print(f"| {name} | {', '.join(spec.families)} | {tf.X.shape[1]} | {best * 1e3:.1f} |")
         times[name] = best
     print(f"\nThe inline path computes only the families the model's spec names: the shipped model names "
-          f"{len(model_spec.families)} of 6; a model trained on curvature alone would cost "
+          f"{len(model_spec.families)} of {len(FAMILIES)}; a model trained on curvature alone would cost "
           f"{times[SHIPPED] / times['curvature only']:.1f}x less per field.\n")
 
 

@@ -32,24 +32,11 @@ import time
 
 import numpy as np
 
+from defectkit.classifiers.metrics import clopper_pearson
+from defectkit.classifiers.metrics import roc_auc as _auc
+
 SCALES = (0.05, 0.1, 0.2, 0.4)
 FIELD_MM = 30.0
-
-
-def clopper_pearson(k: int, n: int, alpha: float = 0.05):
-    from scipy.stats import beta
-
-    if n == 0:
-        return float("nan"), float("nan")
-    lo = 0.0 if k == 0 else float(beta.ppf(alpha / 2, k, n - k + 1))
-    hi = 1.0 if k == n else float(beta.ppf(1 - alpha / 2, k + 1, n - k))
-    return lo, hi
-
-
-def _auc(y, s):
-    from sklearn.metrics import roc_auc_score
-
-    return float(roc_auc_score(y, s)) if len(np.unique(y)) == 2 else float("nan")
 
 
 def main(argv=None):
@@ -57,14 +44,9 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=40)
     ap.add_argument("--seed", type=int, default=3)
     args = ap.parse_args(argv)
-    import dataclasses
-
-    from defectkit import decode
-    from defectkit.checks import part_core, part_mask
     from defectkit.classifiers import default_model_dir, load
-    from defectkit.features import feature_maps, tile_features
-    from defectkit.features import matched_filter_z
-    from defectkit.geometry import INLINE_BLOCK_MM, normals_from_decoded
+    from defectkit.classifiers.training import capture_maps, matched_image_score
+    from defectkit.features import tile_features
     from defectkit.synth import render
     from defectkit.synth.dataset import MaterialChoice, default_distribution, sample_scene
 
@@ -85,16 +67,11 @@ def main(argv=None):
             t1 = time.perf_counter()
             cap = render(scene).capture
             t_render[s] += time.perf_counter() - t1
-            # What classifiers.training.capture_tiles does, keeping the maps for the baseline.
-            dec = decode(cap)
-            nf = normals_from_decoded(cap, dec, coarse_block_mm=INLINE_BLOCK_MM)
-            part, _ = part_mask(dec, cap.part_mask)
-            fm = feature_maps(dec, dataclasses.replace(nf, valid=nf.valid & part_core(part)), spec=model.spec)
+            fm, _, _ = capture_maps(cap, model.spec)
             tf = tile_features(fm, spec=model.spec)
             sc = np.where(tf.valid_fraction >= card.min_valid_fraction, model.score(tf.X), -np.inf)
             scores[s].append(min(float(np.max(sc)), 2.0))      # +inf (beyond the fitted range) ranks first
-            z = matched_filter_z(fm.raw["curv_s0"], fm.mask, grid_mm=model.spec.grid_mm)
-            baseline[s].append(float(np.nanmax(z)) if np.isfinite(z).any() else 0.0)
+            baseline[s].append(matched_image_score(fm, model.spec))
         truth.append(int(bool(scene.defects)))
     y = np.array(truth)
     S = {s: np.array(v) for s, v in scores.items()}

@@ -27,7 +27,6 @@ Run: ``python benchmarks/bench_transfer.py [--train 120] [--test 60]``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import shutil
 import tempfile
 import time
@@ -35,7 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bench_scales import clopper_pearson  # noqa: E402  (benchmarks/ is the script's folder)
+from defectkit.classifiers.metrics import clopper_pearson
+from defectkit.classifiers.metrics import roc_auc as _auc
 
 ROWS = {
     "scale band": ({"pixel_mm": (0.1, 0.3)}, {"pixel_mm": (0.4, 0.6)}),
@@ -46,36 +46,25 @@ ROWS = {
 }
 
 
-def _auc(y, s):
-    from sklearn.metrics import roc_auc_score
-
-    return float(roc_auc_score(y, s)) if len(np.unique(y)) == 2 else float("nan")
-
-
 def _scores(folder, model):
     """Image scores (model, matched filter) and truths of every capture of a dataset."""
     import json
 
-    from defectkit import decode, read_capture
-    from defectkit.checks import part_core, part_mask
-    from defectkit.features import feature_maps, matched_filter_z, tile_features
-    from defectkit.geometry import INLINE_BLOCK_MM, normals_from_decoded
+    from defectkit import read_capture
+    from defectkit.classifiers.training import capture_maps, matched_image_score
+    from defectkit.features import tile_features
 
     rows = [json.loads(x) for x in (Path(folder) / "manifest.jsonl").read_text().splitlines() if x.strip()]
     ms, bs, y = [], [], []
     for r in sorted(rows, key=lambda r: r["id"]):
         cap = read_capture(Path(folder) / r["path"])
-        dec = decode(cap)
-        nf = normals_from_decoded(cap, dec, coarse_block_mm=INLINE_BLOCK_MM)
-        part, _ = part_mask(dec, cap.part_mask)
-        fm = feature_maps(dec, dataclasses.replace(nf, valid=nf.valid & part_core(part)), spec=model.spec)
+        fm, _, _ = capture_maps(cap, model.spec)
         tf = tile_features(fm, spec=model.spec)
         s = np.where(tf.valid_fraction >= model.card.min_valid_fraction, model.score(tf.X), -np.inf)
         # +inf: a tile beyond the model's fitted range, judged a defect; ranks above every
         # probability (roc_auc_score takes finite scores only).
         ms.append(min(float(np.max(s)), 2.0))
-        z = matched_filter_z(fm.raw["curv_s0"], fm.mask, grid_mm=model.spec.grid_mm)
-        bs.append(float(np.nanmax(z)) if np.isfinite(z).any() else 0.0)
+        bs.append(matched_image_score(fm, model.spec))
         y.append(0 if r["good"] else 1)
     return np.array(ms), np.array(bs), np.array(y)
 

@@ -29,6 +29,7 @@ from defectkit.checks import accepted_pixel_mm
 from defectkit._errors import InputError
 from defectkit._validation import StrictModel, field_path, load_document
 from defectkit.features import FEATURES_VERSION, FeatureSpec
+from defectkit.features._extraction import spec_fingerprint
 from defectkit.models import MODELS_DIR
 
 __all__ = ["ModelCard", "OnnxModel", "load", "export_model", "sha256_file", "MODEL_FORMAT"]
@@ -195,7 +196,7 @@ def load(model_dir) -> OnnxModel:
         e = exc.errors()[0]
         raise InputError(str(card_path), "feature_spec." + field_path(e["loc"]),
                          f"not understood by the installed features: {e['msg']}") from None
-    if spec.fingerprint() != card.feature_spec_sha256:
+    if spec_fingerprint(card.feature_spec) != card.feature_spec_sha256:
         raise InputError(str(card_path), "feature_spec_sha256", "does not match the feature spec it records")
     onnx_path = d / card.onnx_file
     if not onnx_path.is_file():

@@ -28,15 +28,16 @@ from sklearn.svm import SVC, OneClassSVM
 from defectkit._errors import InputError
 from defectkit._progress import progress as _progress
 from defectkit.decoding import decode
-from defectkit.features import FeatureSpec, RobustZScaler, extract
+from defectkit.features import FeatureSpec, RobustZScaler, feature_maps, matched_filter_z, tile_features
 from defectkit.checks import part_core, part_mask, prior_footprint_mm
 from defectkit.geometry import INLINE_BLOCK_MM, normals_from_decoded
 from defectkit.io import read_capture
 
 from .homogeneity import OneClassHomogeneity
+from .metrics import bootstrap_auc, clopper_pearson
 from .model import export_model, load
 
-__all__ = ["capture_tiles", "dataset_tiles", "train", "teach", "evaluate", "tile_labels"]
+__all__ = ["capture_maps", "capture_tiles", "matched_image_score", "dataset_tiles", "train", "teach", "evaluate", "tile_labels"]
 
 
 
@@ -70,18 +71,39 @@ def tile_labels(truth, tf, *, min_pixels: int = 3, min_fraction: float = 0.02):
     return label, types
 
 
-def capture_tiles(capture, spec):
-    """Decode, normals and tile features of one capture: ``(TileFeatures, decoded, normals)``.
+def capture_maps(capture, spec):
+    """Decode, normals and feature maps of one capture: ``(FeatureMaps, decoded, normals)``.
 
     Normals are refined as inline inspection refines them (``INLINE_BLOCK_MM``) and the
-    features leave out the part's rim as inspection does (``checks.part_core`` of the
+    maps leave out the part's rim as inspection does (``checks.part_core`` of the
     automatic part mask), so a model sees at training time the features it will score.
     """
     dec = decode(capture)
     nf = normals_from_decoded(capture, dec, coarse_block_mm=INLINE_BLOCK_MM)
     part, _ = part_mask(dec, capture.part_mask)
     core = dataclasses.replace(nf, valid=nf.valid & part_core(part))
-    return extract(dec, core, spec=spec), dec, nf
+    return feature_maps(dec, core, spec=spec), dec, nf
+
+
+def capture_tiles(capture, spec):
+    """Decode, normals and tile features of one capture: ``(TileFeatures, decoded, normals)``
+    (``capture_maps``, then ``features.tile_features``)."""
+    fm, dec, nf = capture_maps(capture, spec)
+    return tile_features(fm, spec=spec), dec, nf
+
+
+def matched_image_score(fmaps, spec) -> float:
+    """The textbook baseline's image score: the largest whitened matched-filter z-score on
+    the part (``features.matched_filter_z`` on the base curvature; the ``matched`` map
+    itself where the spec computes it). NaN on camera-pixel maps (``grid_mm=None``), whose
+    pixel size the maps do not carry; 0 where the filter reads nothing."""
+    z = fmaps.raw.get("matched")
+    if z is None:
+        if spec.grid_mm is None:
+            return float("nan")
+        z = matched_filter_z(fmaps.raw[f"curv_s{spec.scales_mm[0]:g}"], fmaps.mask, grid_mm=spec.grid_mm,
+                             sigmas_mm=spec.matched_sigmas_mm)
+    return float(np.nanmax(z)) if np.isfinite(z).any() else 0.0
 
 
 def _manifest(dataset):
@@ -373,15 +395,18 @@ def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:
     model = load(model_dir)
     spec = model.spec
     d, rows, sha = _manifest(dataset)
-    img_scores, img_truth, pix_s, pix_t, lat = [], [], [], [], []
+    img_scores, img_truth, pix_s, pix_t, lat, base_scores, materials = [], [], [], [], [], [], []
     per_type = {}
     for r in _progress(rows, desc="evaluate", unit="capture", enable=progress):
         cap = read_capture(d / r["path"])
         t0 = time.perf_counter()
-        tf, _, _ = capture_tiles(cap, spec)
+        fm, _, _ = capture_maps(cap, spec)
+        tf = tile_features(fm, spec=spec)
         model.check_names(tf.names)
         s = model.score(tf.X)
         lat.append(time.perf_counter() - t0)
+        base_scores.append(matched_image_score(fm, spec))
+        materials.append(str(r.get("material", "?")))
         s = np.where(tf.valid_fraction >= model.card.min_valid_fraction, s, -np.inf)
         img_scores.append(float(np.max(s)))
         img_truth.append(0 if r["good"] else 1)
@@ -403,13 +428,27 @@ def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:
            "captures": len(rows), "threshold": model.card.threshold}
     if len(np.unique(img_truth[finite])) == 2:
         res["image_roc_auc"] = float(roc_auc_score(img_truth[finite], img_scores[finite]))
+        a, lo, hi = bootstrap_auc(img_truth, img_scores)
+        res["image_roc_auc_ci"] = [lo, hi]
+        b = np.array(base_scores)
+        if np.isfinite(b).all():
+            a, lo, hi = bootstrap_auc(img_truth, b)
+            res["matched_filter_image_roc_auc"], res["matched_filter_image_roc_auc_ci"] = a, [lo, hi]
     if len(np.unique(pt)) == 2:
         fin = np.isfinite(ps)
         res["pixel_roc_auc"] = float(roc_auc_score(pt[fin], ps[fin]))
         res["pixel_average_precision"] = float(average_precision_score(pt[fin], ps[fin]))
     good = img_truth == 0
-    res["false_alarm_rate"] = float(np.mean(img_scores[good] > model.card.threshold)) if good.any() else None
-    res["image_recall"] = float(np.mean(img_scores[~good] > model.card.threshold)) if (~good).any() else None
+    called = img_scores > model.card.threshold
+    res["n_good"], res["n_defective"] = int(good.sum()), int((~good).sum())
+    res["false_alarm_rate"] = float(np.mean(called[good])) if good.any() else None
+    res["false_alarm_rate_ci"] = list(clopper_pearson(int(called[good].sum()), int(good.sum())))
+    res["image_recall"] = float(np.mean(called[~good])) if (~good).any() else None
+    res["image_recall_ci"] = list(clopper_pearson(int(called[~good].sum()), int((~good).sum())))
+    mats = np.array(materials)
+    res["false_alarms_per_material"] = {
+        m: {"false_alarms": int(called[good & (mats == m)].sum()), "n_good": int((good & (mats == m)).sum())}
+        for m in sorted(set(materials))}
     res["recall_per_type"] = {k: float(np.mean([h for h, _, _ in v])) for k, v in per_type.items()}
     bins, sbins = {}, {}
     for k, v in per_type.items():

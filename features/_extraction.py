@@ -27,6 +27,7 @@ from ._canonical import GridMap, camera_density, grid_map, tile_layout, to_camer
 from ._ar import ar_residual, fit_ar, local_contrast, local_energy
 from ._curvature import _smoothed_shape_operator
 from ._inclination import inclination
+from ._matched import DEFAULT_SIGMAS_MM, matched_filter_z
 from ._texture import GLCM_PROPERTIES, glcm_properties, glcm_tiles, lbp_histograms, quantize
 
 __all__ = ["FEATURES_VERSION", "FAMILIES", "FeatureSpec", "FeatureMaps", "TileFeatures", "feature_maps",
@@ -39,7 +40,7 @@ __all__ = ["FEATURES_VERSION", "FAMILIES", "FeatureSpec", "FeatureMaps", "TileFe
 #: so tiles, LBP radii, GLCM distances and the AR window are lengths on the part; with
 #: ``grid_mm=None`` the maps are version 2's, value for value.
 FEATURES_VERSION = 3
-FAMILIES = ("inclination", "curvature", "ar", "lbp", "glcm", "reflectance")
+FAMILIES = ("inclination", "curvature", "ar", "lbp", "glcm", "reflectance", "matched")
 
 
 class FeatureSpec(StrictModel):
@@ -50,7 +51,10 @@ class FeatureSpec(StrictModel):
     and ``glcm_distances`` count pixels of that grid, so each is a length on the part
     (the default tile is 16 x 0.3 = 4.8 mm) whatever the camera's footprint.
     ``grid_mm=None`` computes on the camera's own pixels (version 2's features, which
-    serve only the scale a model was trained at). The defaults are the one default spec:
+    serve only the scale a model was trained at). The ``matched`` family is the whitened
+    matched filter of bowl-shaped defects on the base curvature (``features._matched``),
+    with templates of ``matched_sigmas_mm``: the physical detector beside the learned
+    statistics, given to the model as two tile features (max and mean of its z-score). The defaults are the one default spec:
     training and teach-in use it unless told otherwise, and the shipped model
     (``models/default``) records exactly these values.
     """
@@ -58,7 +62,7 @@ class FeatureSpec(StrictModel):
     version: Literal[3] = FEATURES_VERSION
     grid_mm: Optional[float] = Field(0.3, gt=0.0, le=10.0)
     tile_px: int = Field(16, ge=4, le=1024)
-    families: tuple[Literal["inclination", "curvature", "ar", "lbp", "glcm", "reflectance"], ...] = FAMILIES
+    families: tuple[Literal["inclination", "curvature", "ar", "lbp", "glcm", "reflectance", "matched"], ...] = FAMILIES
     scales_mm: tuple[float, ...] = (0.0, 0.5, 1.2)
     highpass_mm: float = Field(1.5, gt=0)
     ar_order: int = Field(1, ge=1, le=3)
@@ -69,6 +73,7 @@ class FeatureSpec(StrictModel):
     glcm_distances: tuple[int, ...] = (1, 2)
     glcm_angles_deg: tuple[float, ...] = (0.0, 45.0, 90.0, 135.0)
     glcm_range_z: float = Field(4.0, gt=0)
+    matched_sigmas_mm: tuple[float, ...] = DEFAULT_SIGMAS_MM
     # Least scale of each robust z-score: a texture-free surface must not turn the
     # measurement's last digits into huge scores. Physical resolutions, not tuning.
     floor_curvature_per_mm: float = Field(2e-5, gt=0)
@@ -77,7 +82,14 @@ class FeatureSpec(StrictModel):
 
     def fingerprint(self) -> str:
         """sha256 of the canonical JSON of the spec (what a model card pins)."""
-        return hashlib.sha256(json.dumps(self.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()
+        return spec_fingerprint(self.model_dump(mode="json"))
+
+
+def spec_fingerprint(recorded: dict) -> str:
+    """sha256 of a spec as recorded (its JSON dump): a card's spec is checked as written, so
+    a field added later with a default that keeps the old features (``matched_sigmas_mm``,
+    used only by a family the card does not name) leaves older cards loadable."""
+    return hashlib.sha256(json.dumps(recorded, sort_keys=True).encode()).hexdigest()
 
 
 def robust_z(field, mask=None, *, floor: float = 0.0) -> np.ndarray:
@@ -106,7 +118,8 @@ class FeatureMaps:
     """Dense per-pixel maps (robust z-scores against the field), NaN outside the mask.
 
     ``maps`` keys: ``incl_dev`` (relative inclination), ``curv_s{scale}`` (mean curvature),
-    ``curvedness_s{scale}``, ``ar_energy``, ``contrast``, ``reflectance``, ``modulation``;
+    ``curvedness_s{scale}``, ``ar_energy``, ``contrast``, ``reflectance``, ``modulation``,
+    ``matched`` (the whitened matched filter's z-score, the same in ``maps`` and ``raw``);
     ``raw`` holds the same maps in physical units (rad, 1/mm, fraction).
     """
 
@@ -164,7 +177,7 @@ def _maps(slopes, mask, xy, refl, mod, spec):
     density = px_per_mm(planes)                                 # px per mm, likewise
     raw, maps = {}, {}
     fam = set(spec.families)
-    need_curv = fam & {"curvature", "ar", "lbp", "glcm"}
+    need_curv = fam & {"curvature", "ar", "lbp", "glcm", "matched"}
     if "inclination" in fam:
         inc = inclination(slopes, xy=xy, mask=mask, highpass_mm=spec.highpass_mm, jacobian=planes,
                           density=density, deviation_only=True)
@@ -193,6 +206,15 @@ def _maps(slopes, mask, xy, refl, mod, spec):
     floors = {"incl_dev": fi, "ar_energy": fc * fc, "contrast": fc, "reflectance": fr, "modulation": fr}
     for k, v in raw.items():
         maps[k] = robust_z(v, mask, floor=floors.get(k, fc))
+    if "matched" in fam:
+        # Already a z-score against the part's own output (median and MAD), so it is not
+        # standardised again. The templates are in mm: the field's pixel size is read from
+        # its own density (the canonical grid's, or the camera's with grid_mm=None).
+        if np.isfinite(density) and density > 0:
+            z = matched_filter_z(base, mask, grid_mm=1.0 / float(density), sigmas_mm=spec.matched_sigmas_mm)
+        else:
+            z = np.full(mask.shape, np.nan)
+        raw["matched"] = maps["matched"] = z
     return raw, maps
 
 
@@ -333,6 +355,8 @@ def tile_features(fmaps: FeatureMaps, *, spec: FeatureSpec | None = None) -> Til
     if "reflectance" in fam:
         add("reflectance", ("mean", "min"))
         add("modulation", ("mean", "min"))
+    if "matched" in fam:
+        add("matched", ("max", "mean"))
     X = np.stack(cols, axis=1) if cols else np.zeros((grid[0] * grid[1], 0))
     X = np.nan_to_num(X, nan=0.0, posinf=0.0, neginf=0.0)
     vf = tiles.sum(fmaps.mask.astype(np.float64)) / tiles.counts

@@ -365,6 +365,55 @@ def test_extract_finds_the_dent_tile(dented_capture):
     assert u0 - 8 <= u <= u1 + 8 and v0 - 8 <= v <= v1 + 8
 
 
+def test_matched_family_marks_the_dent_tile_and_leaves_the_others_unchanged(dented_capture):
+    from defectkit.geometry import project_points
+
+    cap, dec, nf = dented_capture
+    spec = FeatureSpec()
+    tf = extract(dec, nf, spec=spec)
+    without = extract(dec, nf, spec=spec.model_copy(update={"families": spec.families[:-1]}))
+    assert spec.families[-1] == "matched" and tf.names[-2:] == ("matched_max", "matched_mean")
+    assert tf.names[:-2] == without.names
+    assert_allclose(tf.X[:, :-2], without.X, rtol=0, atol=0)
+    # The 3 µm dent (sigma 0.8 mm) under the whitened filter: its tile holds the part's
+    # largest z, far above the good surface's (a robust z: |N(0,1)| tops out near 4 on
+    # a few thousand grid pixels).
+    u, v = project_points(cap.camera, nf.frame.to_camera(np.array([5.0, 3.0, 0.0])))
+    mx = tf.X[:, tf.names.index("matched_max")]
+    k = int(np.argmax(mx))
+    u0, v0, u1, v1 = tf.boxes[k]
+    assert u0 - 8 <= u <= u1 + 8 and v0 - 8 <= v <= v1 + 8
+    # Tiles clear of the dent (centres over two tile widths away) read the good surface: a
+    # texture-free sphere whose z-scale is the sensor noise's, so the dent's far tail
+    # still reads tens there; the dent's own tile reads over twenty times more.
+    c = 0.5 * (tf.boxes[:, :2] + tf.boxes[:, 2:])
+    far = (np.hypot(*(c - c[k]).T) > 2.0 * (u1 - u0)) & (tf.valid_fraction > 0.5)
+    assert far.sum() >= 10
+    assert mx[k] > 100.0 and mx[k] > 20.0 * np.max(mx[far]) and np.median(mx[far]) < 5.0
+
+
+def test_a_card_recorded_before_a_new_spec_field_still_loads(tmp_path):
+    import json
+    import shutil
+
+    from defectkit.classifiers import default_model_dir, load
+    from defectkit.features._extraction import spec_fingerprint
+
+    d = tmp_path / "m"
+    shutil.copytree(default_model_dir(), d)
+    card = json.loads((d / "model.json").read_text())
+    card["feature_spec"].pop("matched_sigmas_mm", None)          # as version 3's first cards wrote it
+    card["feature_spec"]["families"] = [f for f in card["feature_spec"]["families"] if f != "matched"]
+    card["feature_spec_sha256"] = spec_fingerprint(card["feature_spec"])
+    (d / "model.json").write_text(json.dumps(card))
+    m = load(d)
+    assert "matched" not in m.spec.families and m.spec.matched_sigmas_mm == FeatureSpec().matched_sigmas_mm
+    card["feature_spec"]["tile_px"] = 8                           # the spec edited, its hash not
+    (d / "model.json").write_text(json.dumps(card))
+    with pytest.raises(defectkit.InputError, match="feature_spec_sha256"):
+        load(d)
+
+
 def test_extract_families_and_masked_field(dented_capture):
     cap, dec, nf = dented_capture
     spec = FeatureSpec(tile_px=32, families=("curvature", "glcm"))

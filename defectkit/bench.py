@@ -48,6 +48,8 @@ BENCHMARKS = {
     "bench_classify.py": Benchmark("Classifiers: ROC AUC against latency over feature families and model size",
                                    (), ("--captures", "12", "--field", "256"), True),
     "bench_model.py": Benchmark("The shipped model on an independent synthetic set", (), ("--n", "10"), True),
+    "bench_faint.py": Benchmark("Faint defects, reported apart: the shipped model beside the whitened matched filter",
+                                (), ("--n", "8", "--calib", "6")),
     "bench_scales.py": Benchmark("Four station scales, one model, beside a whitened matched filter",
                                  (), ("--n", "4")),
     "bench_transfer.py": Benchmark("Judged across worlds: one factor held out of training per row",

@@ -31,6 +31,8 @@ import numpy as np
 
 from defectkit._grid import jacobian_planes, px_per_mm
 
+from ._utils import tile_index
+
 __all__ = ["GridMap", "camera_density", "grid_map", "to_grid", "to_camera", "tile_layout"]
 
 
@@ -157,8 +159,6 @@ def tile_layout(gm: GridMap, tile: int):
     grid : (ny, nx)
     camera_boxes : (ny * nx, 4) int, ``(u0, v0, u1, v1)`` camera pixel bounds.
     """
-    from ._utils import tile_index
-
     gidx, grid, gboxes = tile_index(gm.grid_shape, tile)
     if gm.identity:
         return gidx, gidx, grid, gboxes

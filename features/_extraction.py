@@ -157,9 +157,9 @@ def feature_maps(decoded, normals, *, spec: FeatureSpec | None = None) -> Featur
         mod = np.fmin.reduce(np.asarray(decoded.modulation, dtype=np.float64), axis=-1)
     gm = None
     if spec.grid_mm is not None:
-        gm = grid_map(mask.shape, camera_density(xy, mask & np.isfinite(xy).all(axis=-1)), spec.grid_mm)
+        ok = mask & np.isfinite(xy).all(axis=-1)
+        gm = grid_map(mask.shape, camera_density(xy, ok), spec.grid_mm)
         if not gm.identity:
-            ok = mask & np.isfinite(xy).all(axis=-1)
             (p, q, x, y), mask = to_grid(gm, (slopes[..., 0], slopes[..., 1], xy[..., 0], xy[..., 1]), ok)
             slopes, xy = np.stack([p, q], -1), np.stack([x, y], -1)
             if refl is not None:

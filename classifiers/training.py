@@ -14,6 +14,7 @@ import hashlib
 import json
 import math
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -172,6 +173,11 @@ def trained_defects(rows) -> dict:
                 "depth_um": [round(x, 4) for x in v["depth_um"]]} for k, v in sorted(out.items())}
 
 
+def _rate(k: int, n: int) -> dict:
+    lo, hi = clopper_pearson(k, n)
+    return {"rate": k / n if n else None, "k": int(k), "n": int(n), "ci95": [lo, hi]}
+
+
 def _split(ids, frac=0.25, seed=0):
     u = np.unique(ids)
     rng = np.random.default_rng(seed)
@@ -283,7 +289,12 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
     grid = GridSearchCV(make_pipeline(StandardScaler(), SVC(kernel="rbf", class_weight="balanced")),
                         {"svc__C": [1.0, 10.0], "svc__gamma": ["scale", 0.3 / X.shape[1]]},
                         cv=GroupKFold(n_splits=min(3, n_groups)), scoring="balanced_accuracy", n_jobs=1)
-    grid.fit(Xtr, ytr, groups=gtr)
+    with warnings.catch_warnings():
+        # A fold whose captures lack a rare class still scores the classes it holds
+        # (balanced accuracy over them); scikit-learn warns that a prediction names the
+        # absent class, which is the miss being scored, not a fault.
+        warnings.filterwarnings("ignore", message="y_pred contains classes not in y_true", category=UserWarning)
+        grid.fit(Xtr, ytr, groups=gtr)
     best = grid.best_params_
     svc = SVC(kernel="rbf", class_weight="balanced", C=best["svc__C"], gamma=best["svc__gamma"])
     model = make_pipeline(StandardScaler(), CalibratedClassifierCV(svc, ensemble=False, cv=3))
@@ -319,6 +330,17 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
     metrics["recall_per_type"] = {c: float(np.mean(pred[yh == k] > 0)) for k, c in enumerate(classes) if k and (yh == k).any()}
     metrics["class_accuracy_per_type"] = {c: float(np.mean(pred[yh == k] == k)) for k, c in enumerate(classes)
                                           if k and (yh == k).any()}
+    # The same rates with their counts and exact 95 % intervals (issue 15: n and a
+    # Clopper-Pearson interval beside every rate); tiles of one capture are not
+    # independent, so read the tile intervals as lower bounds of the uncertainty.
+    metrics["rates_with_intervals"] = {
+        "tile_false_call": _rate(int(np.sum(pred[yh == 0] > 0)), int(np.sum(yh == 0))),
+        **{f"tile_recall_{c}": _rate(int(np.sum(pred[yh == k] > 0)), int(np.sum(yh == k)))
+           for k, c in enumerate(classes) if k and (yh == k).any()},
+    }
+    if oof is not None:
+        worst = np.array([np.max(oof[(caps == c) & (y == 0)]) for c in all_good if np.any((caps == c) & (y == 0))])
+        metrics["rates_with_intervals"]["part_false_call_out_of_fold"] = _rate(int(np.sum(worst > thr)), len(worst))
     metrics["n_support_vectors"] = int(model[-1].calibrated_classifiers_[0].estimator.n_support_.sum())
     metrics["train_seconds"] = round(time.perf_counter() - t0, 1)
     metrics["trained_defects"] = trained_defects(data["rows"])

@@ -85,6 +85,18 @@ def test_training_separates_dents_and_scratches(trained):
     res = training.evaluate(test, model_dir, tmp / "eval", progress=False)
     assert res["image_roc_auc"] > 0.85
     assert (tmp / "eval" / "roc_pr.png").stat().st_size > 1000
+    # Every rate with its n and exact interval: in the card and in the evaluation.
+    from defectkit.classifiers.metrics import clopper_pearson
+
+    rates = card["metrics"]["rates_with_intervals"]
+    assert {"tile_false_call", "tile_recall_dent", "tile_recall_scratch"} <= set(rates)
+    for r in rates.values():
+        assert r["n"] > 0 and r["rate"] == pytest.approx(r["k"] / r["n"], rel=1e-12, abs=0)
+        assert r["ci95"] == pytest.approx(list(clopper_pearson(r["k"], r["n"])), rel=1e-12, abs=1e-15)
+    assert res["n_good"] + res["n_defective"] == 16
+    lo, hi = res["false_alarm_rate_ci"]
+    assert lo <= res["false_alarm_rate"] <= hi and hi > 0
+    assert set(res["false_alarms_per_material"]) == {"mirror"}
     print("per-class recall:", card["metrics"]["recall_per_type"], card["metrics"]["class_accuracy_per_type"])
     acc = card["metrics"]["class_accuracy_per_type"]
     assert min(acc.values()) > 0.5          # dents and scratches are told apart

@@ -24,6 +24,7 @@ from typing import Literal, Optional
 import numpy as np
 import onnxruntime as ort
 import pydantic
+from pydantic import Field
 
 from defectkit.checks import accepted_pixel_mm
 from defectkit._errors import InputError
@@ -66,6 +67,12 @@ class ModelCard(StrictModel):
     # An RBF model says nothing trustworthy far outside them (its kernels all vanish and
     # a gross defect may score as good): such tiles score +inf (see OnnxModel.score).
     feature_range: Optional[tuple[tuple[float, ...], tuple[float, ...]]] = None
+    # The whitened matched filter beside the SVM (issue 15 item 4): where set, a tile is
+    # also called when its ``matched_max`` feature (the filter's largest z-score on the
+    # tile) exceeds this z, the two detectors sharing the card's false-call budget
+    # (``matched_threshold_rule`` says how). None: the SVM's score alone.
+    matched_threshold: Optional[float] = Field(None, gt=0)
+    matched_threshold_rule: str = ""
     training_manifest_sha256: Optional[str] = None
     metrics: dict = {}
     packages: dict = {}
@@ -133,7 +140,18 @@ class OnnxModel:
         by_name = {o.name: v for o, v in zip(self.session.get_outputs(), outs)}
         return by_name
 
+    def _with_matched(self, X, s):
+        """The SVM's score, raised where the matched filter calls the tile: its z mapped
+        linearly so that ``matched_threshold`` lands on ``threshold`` (a tile is called when
+        either detector calls it, and the scores stay one ordered scale)."""
+        zt = self.card.matched_threshold
+        if zt is None:
+            return s
+        z = np.asarray(X, dtype=np.float64)[:, self.card.feature_names.index("matched_max")]
+        return np.maximum(s, self.card.threshold * z / zt)
+
     def _guarded(self, X, s, guard):
+        s = self._with_matched(X, s)
         far = self.out_of_range(X)
         if guard is not None:
             far &= np.asarray(guard, dtype=bool)
@@ -198,6 +216,9 @@ def load(model_dir) -> OnnxModel:
                          f"not understood by the installed features: {e['msg']}") from None
     if spec_fingerprint(card.feature_spec) != card.feature_spec_sha256:
         raise InputError(str(card_path), "feature_spec_sha256", "does not match the feature spec it records")
+    if card.matched_threshold is not None and "matched_max" not in card.feature_names:
+        raise InputError(str(card_path), "matched_threshold",
+                         "is set, but the model has no 'matched_max' feature (the spec's 'matched' family) to apply it to")
     onnx_path = d / card.onnx_file
     if not onnx_path.is_file():
         raise InputError(str(onnx_path), "", "missing (named by model.json onnx_file)")
@@ -249,7 +270,7 @@ def _register_converters() -> None:
 
 def export_model(estimator, out_dir, *, kind, spec, feature_names, threshold, threshold_rule, name="model",
                  classes=(), metrics=None, manifest_sha256=None, command="", overwrite=False,
-                 pixel_mm=None, fitted_tiles=None) -> Path:
+                 pixel_mm=None, fitted_tiles=None, matched_threshold=None, matched_threshold_rule="") -> Path:
     """Convert a fitted scikit-learn pipeline to ONNX and write the model directory.
 
     ``kind='supervised'``: a classifier with ``predict_proba`` whose first class is
@@ -258,7 +279,8 @@ def export_model(estimator, out_dir, *, kind, spec, feature_names, threshold, th
     ``pixel_mm``: (least, largest) pixel footprint on the part among the captures it was
     fitted on, mm; inspection refuses captures far outside it. ``fitted_tiles``: the
     (n, features) matrix the model was fitted on; its range per feature goes into the card,
-    and tiles far outside it score +inf.
+    and tiles far outside it score +inf. ``matched_threshold``: the matched filter's z at
+    which a tile is called besides the model's own score (``ModelCard.matched_threshold``).
     """
     from skl2onnx import to_onnx     # optional: exporting is offline (the 'train' extra)
 
@@ -288,6 +310,8 @@ def export_model(estimator, out_dir, *, kind, spec, feature_names, threshold, th
                      pixel_mm=None if pixel_mm is None else (float(pixel_mm[0]), float(pixel_mm[1])),
                      accepts_pixel_mm=None if pixel_mm is None else accepted_pixel_mm(pixel_mm, spec.grid_mm),
                      feature_range=_feature_range(fitted_tiles),
+                     matched_threshold=None if matched_threshold is None else float(matched_threshold),
+                     matched_threshold_rule=matched_threshold_rule,
                      training_manifest_sha256=manifest_sha256, metrics=metrics or {}, packages=_package_versions(),
                      created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                      command=command)

@@ -267,13 +267,20 @@ def _expected_types(dataset) -> list:
 
 
 def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int = 0, name: str = "model",
-          progress=None, overwrite: bool = False, command: str = "") -> Path:
+          progress=None, overwrite: bool = False, command: str = "", matched_filter: bool = True) -> Path:
     """Train the supervised RBF-SVM (good vs each defect type) and export it as ONNX.
 
     Hyper-parameters (C, gamma) by grouped cross-validation over captures; probabilities
     calibrated with ``CalibratedClassifierCV(SVC(), ensemble=False)``; the threshold on
     ``1 - P(good)`` gives a part-level false-call rate ``false_call_rate`` on held-back good
     captures (each part judged by its worst tile).
+
+    ``matched_filter`` (with the spec's ``matched`` family): the whitened matched filter
+    stands beside the SVM as a second detector. Its threshold on ``matched_max`` (the
+    card's ``matched_threshold``) and the SVM's each take half the part-level budget, and
+    a tile is called when either calls it (``OnnxModel.score``). The filter reads faint
+    bowls in coloured texture that the SVM, fitted on the training world's texture, misses
+    on other texture spectra (``bench_transfer.py``, ``bench_faint.py``).
     """
     spec = spec or FeatureSpec()
     t0 = time.perf_counter()
@@ -309,17 +316,39 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
     # rarely holds (24 of the default 240 captures: the 0.98 quantile was their maximum,
     # and new good parts exceeded it 12-24 % of the time).
     all_good = [c for c in np.unique(caps) if c in good_rows]
+    # With the matched filter beside the SVM, each detector gets half the part-level
+    # budget, so that a part called by either stays within it.
+    zt, zt_rule = None, ""
+    rate = false_call_rate
+    if matched_filter and "matched_max" in data["names"]:
+        z = X[:, data["names"].index("matched_max")]
+        rate = false_call_rate / 2
+        zt = _threshold_for(z, y == 0, caps, all_good, rate)
+        if zt > 0:
+            zt_rule = (f"the {1 - rate:.3f} quantile (upper) of the largest matched_max of each of {len(all_good)} "
+                       f"good captures (the filter learns nothing, so none is held out): half the part-level "
+                       f"false-call budget of {false_call_rate}")
+        else:
+            zt, rate = None, false_call_rate
+    share = f"half of {false_call_rate}, the other half the matched filter's" if zt is not None \
+        else f"{false_call_rate}"
     oof = _out_of_fold_good_scores(model, X, y, caps, n_splits=min(4, len(np.unique(caps))))
     if oof is not None:
-        thr = _threshold_for(oof, y == 0, caps, all_good, false_call_rate)
-        thr_rule = (f"the {1 - false_call_rate:.3f} quantile (upper) of the largest out-of-fold tile score "
+        thr = _threshold_for(oof, y == 0, caps, all_good, rate)
+        thr_rule = (f"the {1 - rate:.3f} quantile (upper) of the largest out-of-fold tile score "
                     f"1 - P(good) of each of {len(all_good)} good captures (4-fold, grouped by capture): a "
-                    f"part-level false-call rate of {false_call_rate}")
+                    f"part-level false-call rate of {share}")
     else:
-        thr = _threshold_for(score, yh == 0, caps[held], held_good, false_call_rate)
-        thr_rule = (f"the {1 - false_call_rate:.3f} quantile (upper) of the largest tile score "
+        thr = _threshold_for(score, yh == 0, caps[held], held_good, rate)
+        thr_rule = (f"the {1 - rate:.3f} quantile (upper) of the largest tile score "
                     f"1 - P(good) of each of {len(held_good)} held-back good captures: a "
-                    f"part-level false-call rate of {false_call_rate}")
+                    f"part-level false-call rate of {share}")
+    if zt is not None:
+        # The card's score (OnnxModel._with_matched): either detector calls the tile.
+        zcol = data["names"].index("matched_max")
+        score = np.maximum(score, thr * X[held, zcol] / zt)
+        if oof is not None:
+            oof = np.maximum(oof, thr * X[:, zcol] / zt)
     metrics = {"held_back_tiles": int(held.sum()), "train_tiles": int((~held).sum()),
                "held_back_captures": int(len(np.unique(caps[held]))),
                "cv_balanced_accuracy": float(grid.best_score_), "C": best["svc__C"], "gamma": str(best["svc__gamma"])}
@@ -355,7 +384,7 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
                         # from every fitted tile: the card keeps the range (train and held-back
                         # tiles) beyond which a tile scores +inf. A one-class model needs no
                         # such guard: its decision falls on its own far from the good tiles.
-                        fitted_tiles=X)
+                        fitted_tiles=X, matched_threshold=zt, matched_threshold_rule=zt_rule)
 
 
 def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str = "teach-in",

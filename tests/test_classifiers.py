@@ -102,6 +102,34 @@ def test_training_separates_dents_and_scratches(trained):
     assert min(acc.values()) > 0.5          # dents and scratches are told apart
 
 
+def _svm_alone(model_dir):
+    """The model with the matched filter's rule taken off its card: the SVM's score alone."""
+    m = load(model_dir)
+    object.__setattr__(m, "card", m.card.model_copy(update={"matched_threshold": None}))
+    return m
+
+
+@pytest.mark.slow
+def test_the_matched_filter_stands_beside_the_svm(trained):
+    from defectkit.classifiers import load
+
+    ds, model_dir, tmp = trained
+    m = load(model_dir)
+    zt, thr = m.card.matched_threshold, m.card.threshold
+    assert zt is not None and zt > 0 and "half" in m.card.matched_threshold_rule and "half" in m.card.threshold_rule
+    rng = np.random.default_rng(0)
+    lo, hi = (np.asarray(r) for r in m.card.feature_range)
+    X = lo + (hi - lo) * rng.uniform(0.2, 0.8, size=(64, len(lo)))
+    col = m.card.feature_names.index("matched_max")
+    X[:32, col] = zt * rng.uniform(0.1, 0.9, 32)                 # below the filter's threshold
+    X[32:, col] = zt * rng.uniform(1.1, 3.0, 32)                 # above it
+    s, s0 = m.score(X), _svm_alone(model_dir).score(X)
+    assert_allclose(s, np.maximum(s0, thr * X[:, col] / zt), rtol=1e-12, atol=1e-12)
+    assert np.all(s[32:] > thr)                                   # the filter calls them whatever the SVM says
+    assert_allclose(s[:32][s0[:32] > thr * X[:32, col] / zt], s0[:32][s0[:32] > thr * X[:32, col] / zt],
+                    rtol=0, atol=0)
+
+
 @pytest.mark.slow
 def test_onnx_agrees_with_scikit_learn(trained):
     from defectkit.classifiers import training
@@ -111,7 +139,7 @@ def test_onnx_agrees_with_scikit_learn(trained):
     model = load(model_dir)
     data = training.dataset_tiles(ds, FeatureSpec.model_validate(model.card.feature_spec), progress=False)
     X = data["X"]
-    s_onnx = model.score(X)
+    s_onnx = _svm_alone(model_dir).score(X)          # the ONNX graph's own score, without the filter's rule
     # Rebuild the scikit-learn side: the same training run, deterministic.
     m2 = training.train(ds, tmp / "model2", progress=False)
     assert json.loads((m2 / "model.json").read_text())["onnx_sha256"] == model.card.onnx_sha256

@@ -336,6 +336,10 @@ def _median(a) -> float | None:
     return round(m, 4)
 
 
+#: Most part pixels :func:`frame_health` measures (a regular lattice of the part).
+HEALTH_SAMPLES = 1 << 15
+
+
 def frame_health(capture, part) -> dict:
     """Health figures over the part's pixels from the frames alone, before decoding.
 
@@ -343,14 +347,21 @@ def frame_health(capture, part) -> dict:
     period's fringe amplitude over its black-corrected offset (B/A), fitted per pixel as
     the decoder does (linear response), so a check that refuses before decoding (the
     model's scale) still reports the part's health. ``over_exposed``: the part's share of
-    pixels that clip in some frame. ``part_px``: the pixels counted.
+    pixels that clip in some frame. ``part_px``: the part's pixels; ``sampled_px``: those
+    the figures were measured on, every part pixel of a lattice thinned to at most
+    :data:`HEALTH_SAMPLES` of them (a median and a share of 32 768 samples are the whole
+    part's to well under the 0.01 the checks read; at 1 MP the lattice is every 6th
+    pixel of every 6th row, a thirty-sixth of the fit).
     """
     from .decoding import fit_phase
 
     rad = capture.meta.camera.radiometry
     black = float(rad.black_dn) if rad is not None else 0.0
     part = np.asarray(part, bool)
-    frames = capture.frames
+    n_all = int(np.count_nonzero(part))
+    step = max(1, int(np.ceil(np.sqrt(n_all / HEALTH_SAMPLES))))
+    part = part[::step, ::step]
+    frames = capture.frames[:, ::step, ::step] if step > 1 else capture.frames
     flat_part = part.ravel()
     n_part = int(np.count_nonzero(flat_part))
 
@@ -378,7 +389,7 @@ def frame_health(capture, part) -> dict:
     # Each part pixel's brightest sample over every frame: the stack's maximum image, read
     # at the part.
     clipped = float(np.mean(frames.max(axis=0)[part] >= capture.saturation_dn)) if n_part and len(frames) else 0.0
-    return {"source": "frames", "part_px": int(part.sum()), "modulation_median": mod,
+    return {"source": "frames", "part_px": n_all, "sampled_px": n_part, "modulation_median": mod,
             "over_exposed": round(clipped, 5)}
 
 

@@ -23,12 +23,13 @@ import time
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from . import checks, measure
 from ._errors import CannotJudge, DefectkitError, InputError
 from ._version import __version__
 from .classifiers import default_model_dir, load
-from .decoding import decode
+from .decoding import NO_SIGNAL, decode
 from .features import feature_maps, tile_features
 from .geometry import INLINE_BLOCK_MM, normals_from_decoded
 from .io import read_capture
@@ -196,8 +197,12 @@ def inspect(capture, *, model=None, zones=None, part_mask=None, deadline_ms: flo
         with its interior holes filled. ``provenance.part_mask`` says which: ``option``,
         ``capture`` or ``automatic``. Health (``provenance.health``), coverage and
         ``judged_fraction`` count the part's pixels only; where the part is known before
-        decoding, its health is measured from the frames first, so a refusal before the
-        decode (the model's scale) still reports it, and the decode's figures replace it.
+        decoding and a check refuses before the decode (the model's scale, exposure,
+        motion), its health is measured from the frames (``checks.frame_health``), so
+        the refusal still reports it; otherwise the decode's figures are reported.
+        Part pixels without any signal (dust, a dead area) are unjudged, not defects:
+        ``judged_fraction`` and each zone's share leave them out, and
+        ``provenance.unjudged`` counts them.
     deadline_ms : float, optional
         Give ``error: timeout`` rather than a late answer.
 
@@ -262,12 +267,19 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     zlab, zlist = rasterize_zones(zf, capture, source=zsrc)
     footprint = checks.prior_footprint_mm(capture)
     prov["pixel_footprint_mm"] = round(footprint, 6)
-    if given_mask is not None and np.shape(given_mask) == capture.shape:
+    known = np.asarray(given_mask, bool) if given_mask is not None and np.shape(given_mask) == capture.shape \
+        else None
+    try:
+        checks.check_scale(mdl.card, footprint)
+        checks.check_frames(capture, known)
+    except CannotJudge:
         # The part is known before decoding: its health is reported even when a check
-        # below refuses (the model's scale) before the decode would measure it.
-        prov["health"] = checks.frame_health(capture, np.asarray(given_mask, bool))
-    checks.check_scale(mdl.card, footprint)
-    checks.check_frames(capture, None if "health" not in prov else np.asarray(given_mask, bool))
+        # here refuses (the model's scale, exposure, motion) before the decode would
+        # measure it. Only then: a capture that goes on gets the decode's figures, and
+        # the scale check needs none, so a refusal costs no fit of the stack.
+        if known is not None:
+            prov["health"] = checks.frame_health(capture, known)
+        raise
     clock.lap("checks")
 
     dec = decode(capture)
@@ -301,10 +313,17 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     score, cls = mdl.classify(tf.X, guard=full)
     judged_t, sliver_t = _judged_tiles(tf, part, nf.valid, mdl.card)
     score, cls = _slivers_join(np.where(judged_t, score, np.nan), np.asarray(cls), sliver_t & ~judged_t, tf.grid)
-    smap = np.where(part, score[tf.index], np.nan)
+    # Where no light comes back at all (dust on the optics, a dead area of the sensor, a
+    # shadow) the capture holds nothing of the surface: unjudged, not a defect, and it
+    # counts against the part's judged share (zone rules: coverage). Pixels that return
+    # light without a fringe (scattered by a scratch, a pore) are evidence, and stay
+    # judged as the pockets measure.scatter_regions reports.
+    dark = part & (dec.reason == NO_SIGNAL)
+    smap = np.where(part & ~dark, score[tf.index], np.nan)
     run["score_map"] = smap
     judged = ~np.isnan(smap)            # +inf: a tile beyond the model's fitted range, judged a defect
     judged_fraction = run["judged_fraction"] = float(judged.sum() / part.sum())
+    prov["unjudged"] = _unjudged(part, judged, dark)
     clock.lap("classify")
 
     area = measure.pixel_area_map(nf)
@@ -370,8 +389,22 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     verdict = "fail" if rejected else "pass"
     reason = "; ".join(f"defect {d['id']} ({d['class']}) in zone {d['zone']}: {d['why']}" for d in rejected) \
         if rejected else (f"{len(defects)} defect(s), all tolerated by their zones" if defects else "no defect found")
+    if not rejected and prov["unjudged"]["share"] > 0:
+        u = prov["unjudged"]
+        reason += (f"; {100 * u['share']:.2f} % of the part unjudged ({u['no_signal_areas']} area(s) without signal, "
+                   f"{100 * u['no_signal_share']:.2f} %)")
     return Verdict(verdict, reason, top, threshold, defects, zones_out, clock.total(), run["model"], prov,
                    run["path"], smap, extras, None, judged_fraction)
+
+
+def _unjudged(part, judged, dark) -> dict:
+    """What of the part went unjudged, for ``provenance.unjudged``: its share of the part,
+    and the share and number of connected areas without signal (``dark``) inside it."""
+    n_part = max(int(part.sum()), 1)
+    n_dark = int(dark.sum())
+    areas = int(ndimage.label(dark, structure=np.ones((3, 3), bool))[1]) if n_dark else 0
+    return {"share": round(float(1.0 - judged.sum() / n_part), 6), "no_signal_share": round(n_dark / n_part, 6),
+            "no_signal_areas": areas}
 
 
 def _extent_fields(r) -> dict:

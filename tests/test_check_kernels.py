@@ -231,8 +231,34 @@ def test_frame_health_is_the_whole_stack_formulation():
         want.append(round(float(np.median(ba[np.isfinite(ba)])), 4))
     clipped = float(np.mean(samples.max(axis=0) >= cap.saturation_dn))
     assert clipped > 0
-    assert got == {"source": "frames", "part_px": int(part.sum()), "modulation_median": want,
-                   "over_exposed": round(clipped, 5)}
+    assert got == {"source": "frames", "part_px": int(part.sum()), "sampled_px": int(part.sum()),
+                   "modulation_median": want, "over_exposed": round(clipped, 5)}
+
+
+def test_frame_health_of_a_large_part_from_its_lattice(monkeypatch):
+    """Over more than HEALTH_SAMPLES part pixels frame_health measures a regular lattice
+    of them: with the cap lowered to 256 of a 2524 px part (every 4th pixel of every 4th
+    row, 154 px) B/A reads 0.9776 and 0.9774 for the whole part's 0.9791 (both axes), the
+    clipped share 1.95 % for 1.59 % (a 10 x 4 block clipped)."""
+    from defectkit.synth import Scene, render
+
+    cap = render(Scene.model_validate({
+        "camera": {"width": 64, "height": 48, "field_mm": 20.0},
+        "part": {"shape": "sphere", "radius_mm": 300.0, "size_mm": [30.0, 30.0]},
+        "screen": {"size_px": [2560, 1440], "pitch_mm": [0.2, 0.2]},
+        "sequence": {"periods_px": [4096, 64], "steps": 4, "uniform": False}, "seed": 3})).capture
+    frames = cap.frames.copy()
+    frames[:, 10:14, 20:30] = cap.saturation_dn
+    cap = type(cap)(frames=frames, meta=cap.meta, truth=cap.truth, path=None)
+    yy, xx = np.mgrid[0:48, 0:64]
+    part = (yy - 24) ** 2 + (xx - 30) ** 2 < 30 ** 2
+    whole = checks.frame_health(cap, part)
+    monkeypatch.setattr(checks, "HEALTH_SAMPLES", 256)
+    thin = checks.frame_health(cap, part)
+    assert whole["sampled_px"] == whole["part_px"] == thin["part_px"] == int(part.sum())
+    assert thin["sampled_px"] == int(part[::4, ::4].sum())
+    np.testing.assert_allclose(thin["modulation_median"], whole["modulation_median"], rtol=0, atol=0.003)
+    assert thin["over_exposed"] == pytest.approx(whole["over_exposed"], abs=0.01)
 
 
 def test_frames_of_is_fancy_indexing():

@@ -1,5 +1,6 @@
-"""The whole part is judged: ``judged_fraction`` over the part only, undecodable pockets
-inside it judged as evidence, ragged tile borders judged, too thin a zone an error."""
+"""The whole part is judged: ``judged_fraction`` over the part only, pockets without any
+signal inside it unjudged (never a defect, never silently passed), ragged tile borders
+judged, too thin a zone an error."""
 
 from __future__ import annotations
 
@@ -31,27 +32,45 @@ def pocketed():
 
 
 @pytest.mark.parametrize("given", [False, True])
-def test_part_in_the_middle_is_judged_whole_and_its_pocket_fails_it(pocketed, given):
+def test_black_pocket_is_unjudged_area_not_a_defect(pocketed, given):
     """The part covers the middle 30 % of the frame, background around it; a black pocket
-    (26 px, no signal) lies inside it. Truth: the part is where rays hit it; every part
-    pixel is judged (the pocket as evidence), so judged_fraction is 1 over the part, not
-    0.30 over the frame; the pocket is a defect at its true place and size and the part
-    fails. Measured (seeds 7, 8): judged 1.0, the automatic part mask equal to the truth,
-    one scatter defect of 2.09 mm² (truth 2.01) at (70.5, 44.0) px."""
+    (26 px, albedo 0: no light comes back, as from dust or a dead area) lies inside it.
+    Truth: the part is where rays hit it; the pocket holds nothing of the surface, so it
+    is neither a defect nor judged: judged_fraction is 1 - 26 / part over the part (not
+    0.30 over the frame), provenance.unjudged counts one area without signal, the reason
+    says so, and the part passes (class A needs 98 %). Measured (seeds 7, 8): 3722 part
+    px, judged 0.99301, the automatic part mask equal to the truth."""
     cap = pocketed
     truth_part = np.isfinite(cap.truth.position[..., 0])
     assert 0.25 < truth_part.mean() < 0.35
     v = defectkit.inspect(cap, part_mask=truth_part if given else None)
-    assert v.verdict == "fail", (v.verdict, v.category, v.reason)
-    assert v.judged_fraction == pytest.approx(1.0, abs=0.005)
+    assert v.verdict == "pass", (v.verdict, v.category, v.reason)
+    assert v.defects == []
     part = v.extras["part"]
     assert (part ^ truth_part).sum() <= 0.005 * truth_part.sum()
     frame = part_frame(cap.prior, cap.camera)
     true_uv = project_points(cap.camera, frame.to_camera(np.array([*POCKET["center_mm"], 0.0])))
-    hits = [d for d in v.defects if np.hypot(d["centroid_px"][0] - true_uv[0], d["centroid_px"][1] - true_uv[1]) < 2.0]
-    assert len(hits) == 1 and hits[0]["severity"] == "reject", (true_uv, v.defects)
-    assert hits[0]["area_mm2"] == pytest.approx(np.pi * POCKET["radius_mm"] ** 2, rel=0.15)
-    assert np.isfinite(v.score_map[truth_part]).all() and np.isnan(v.score_map[~truth_part]).all()
+    dark = np.isnan(v.score_map) & truth_part
+    assert 20 <= dark.sum() <= 32
+    vv, uu = np.nonzero(dark)
+    np.testing.assert_allclose([uu.mean(), vv.mean()], true_uv, rtol=0, atol=1.0)
+    assert v.judged_fraction == pytest.approx(1 - dark.sum() / part.sum(), rel=0, abs=1e-9)
+    assert v.judged_fraction == pytest.approx(0.993, abs=0.002)
+    u = v.provenance["unjudged"]
+    assert u["no_signal_areas"] == 1 and u["share"] == pytest.approx(1 - v.judged_fraction, abs=1e-6)
+    assert "unjudged (1 area(s) without signal" in v.reason, v.reason
+    assert np.isfinite(v.score_map[truth_part & ~dark]).all() and np.isnan(v.score_map[~truth_part]).all()
+
+
+def test_black_pocket_below_a_zones_coverage_is_an_error(pocketed):
+    """The same pocket where the zone asks for 99.9 % of its part: the 0.7 % it leaves
+    unjudged cannot pass (error, category coverage, the zone and its share named)."""
+    truth_part = np.isfinite(pocketed.truth.position[..., 0])
+    zones = ZonesFile.model_validate({"zones": [], "default": {"name": "all", "class": "A",
+                                                              "min_judged_fraction": 0.999}})
+    v = defectkit.inspect(pocketed, zones=zones, part_mask=truth_part)
+    assert (v.verdict, v.category) == ("error", "coverage"), v.reason
+    assert "zone all judged 99.3 % of its part (needs 99.9 %)" in v.reason, v.reason
 
 
 def test_same_part_without_pocket_passes_judged_whole():

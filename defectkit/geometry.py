@@ -516,8 +516,16 @@ def _refine_on_blocks(capture, decoded, frame, valid, factor, method, tol_mm, ma
 
 
 def _coarse_heights(su, sv, cnt, f, shape, method):
-    """:func:`_integrate_coarse` from the per-block gradient sums and counts, unmasked
-    (the caller masks); None where no block holds a valid gradient."""
+    """Heights on blocks of ``f`` px from the per-block gradient sums and counts, brought
+    back to the fine ``shape`` bilinearly, unmasked (the caller masks); None where no
+    block holds a valid gradient.
+
+    The one coarse solve of both refinement paths (:func:`_refine_on_blocks`'s compiled
+    sums and :func:`_integrate_coarse`'s numpy ones): block means of the gradients times
+    ``f`` (a spacing of ``f`` px) are integrated; blocks without a valid pixel continue
+    the plane of their nearest valid block; block centre ``i`` sits at fine pixel
+    ``f * i + (f - 1) / 2``.
+    """
     H, W = shape
     hc, wc = su.shape
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -529,9 +537,13 @@ def _coarse_heights(su, sv, cnt, f, shape, method):
     hcoarse = integrate(np.where(cm, cu, np.nan), np.where(cm, cv, np.nan), cm,
                         method="dct" if method == "fc" else method, spacing=(1.0, 1.0))
     if not cm.all():
+        # Cells without a valid pixel continue their nearest valid cell's plane (its height
+        # and mean gradient): the fine pixels beside them interpolate toward it.
         _, (iy, ix) = ndimage.distance_transform_edt(~cm, return_indices=True)
         jy, jx = np.mgrid[0:hc, 0:wc]
         hcoarse = hcoarse[iy, ix] + cu[iy, ix] * (jx - ix) + cv[iy, ix] * (jy - iy)
+    # One cell of linear extrapolation on every side: the outer half-blocks lie beyond the
+    # outermost block centres, and a flat continuation there would cost slope x f / 2.
     hp = np.pad(hcoarse, 1, mode="reflect", reflect_type="odd")
     mx, my = _block_maps(H, W, f)
     return cv2.remap(hp, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
@@ -577,10 +589,9 @@ def _block_factor(pts, valid, block_mm, subsampled=False) -> int:
 def _integrate_coarse(gu, gv, mask, factor, method):
     """Heights from per-pixel gradients on a grid ``factor`` times coarser, back at full size.
 
-    Block means of the gradients (over each block's valid pixels) are integrated with a
-    spacing of ``factor`` px; blocks without a valid pixel continue the plane of their
-    nearest valid block; the block-centre heights are interpolated bilinearly, block centre
-    ``i`` sitting at fine pixel ``factor * i + (factor - 1) / 2``.
+    The numpy path's block sums of the gradients (over each block's valid pixels) and
+    counts, solved by :func:`_coarse_heights` as the compiled path's are; the
+    full-resolution solve where no block holds a valid gradient. NaN outside ``mask``.
     """
     H, W = mask.shape
     f = factor
@@ -590,29 +601,10 @@ def _integrate_coarse(gu, gv, mask, factor, method):
     def blocks(a):
         return np.pad(a, pad).reshape(hc, f, wc, f).sum(axis=(1, 3))
 
-    w = mask.astype(np.float64)
-    cnt = blocks(w)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        cu = blocks(np.where(mask, gu, 0.0)) / cnt * f
-        cv = blocks(np.where(mask, gv, 0.0)) / cnt * f
-    cm = (cnt > 0) & np.isfinite(cu) & np.isfinite(cv)
-    if not cm.any():
+    h = _coarse_heights(blocks(np.where(mask, gu, 0.0)), blocks(np.where(mask, gv, 0.0)),
+                        blocks(mask.astype(np.float64)), f, (H, W), method)
+    if h is None:
         return integrate(gu, gv, mask, method=method, spacing=(1.0, 1.0))
-    hcoarse = integrate(np.where(cm, cu, np.nan), np.where(cm, cv, np.nan), cm,
-                        method="dct" if method == "fc" else method, spacing=(1.0, 1.0))
-    if not cm.all():
-        # Cells without a valid pixel continue their nearest valid cell's plane (its height
-        # and mean gradient): the fine pixels beside them interpolate toward it.
-        _, (iy, ix) = ndimage.distance_transform_edt(~cm, return_indices=True)
-        jy, jx = np.mgrid[0:hc, 0:wc]
-        hcoarse = hcoarse[iy, ix] + cu[iy, ix] * (jx - ix) + cv[iy, ix] * (jy - iy)
-    # One cell of linear extrapolation on every side: the outer half-blocks lie beyond the
-    # outermost block centres, and a flat continuation there would cost slope x f / 2.
-    hp = np.pad(hcoarse, 1, mode="reflect", reflect_type="odd")
-    xs = ((np.arange(W) - (f - 1) / 2.0) / f + 1).astype(np.float32)
-    ys = ((np.arange(H) - (f - 1) / 2.0) / f + 1).astype(np.float32)
-    mx, my = np.meshgrid(xs, ys)
-    h = cv2.remap(hp, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return np.where(mask, h.astype(np.float64), np.nan)
 
 

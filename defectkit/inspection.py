@@ -124,6 +124,41 @@ def _read_part_mask(part_mask):
     return m > 0, str(part_mask)
 
 
+def _without_hole_rims(fm, spec, nf):
+    """The feature maps with the smoothed curvature (scales above 0) dropped (NaN) within
+    its kernel's reach of an interior hole of the features' mask (``whole_support``).
+
+    Beside an undecodable pocket the smoothing averages one side's texture and the map
+    reads curvature the surface lacks (at the 1.2 mm scale, 0.9-2.1 robust z became
+    5.0-7.1 at the rims of 1.4 mm pockets and lifted good tiles from 0.04 to 0.37 over a
+    0.358 threshold, issue 17); the tiles there are judged on what was measured, the
+    unsmoothed maps and the other families. Returns ``fm`` itself where the mask has no
+    interior hole.
+    """
+    from .features._curvature import whole_support
+
+    scales = [s for s in spec.scales_mm if s > 0] if "curvature" in spec.families else []
+    if not scales:
+        return fm
+    mask = fm.mask
+    if fm.grid is not None and fm.grid.grid_mm is not None:
+        density = 1.0 / fm.grid.grid_mm             # the canonical grid's pixels are grid_mm on the part
+    else:
+        from .features._canonical import camera_density
+
+        density = camera_density(nf.frame.to_part(nf.position)[..., :2], mask)
+    maps, raw = dict(fm.maps), dict(fm.raw)
+    for sc in scales:
+        keep = whole_support(mask, sc * density)
+        if keep.all():
+            return fm                                # no interior hole: nothing at any scale
+        for key in (f"curv_s{sc:g}", f"curvedness_s{sc:g}"):
+            for d in (maps, raw):
+                if key in d:
+                    d[key] = np.where(keep, d[key], np.nan)
+    return dataclasses.replace(fm, maps=maps, raw=raw)
+
+
 def _judged_tiles(tf, part, valid, card):
     """Tiles with enough decoded pixels of the part to be judged, and the part's slivers.
 
@@ -299,7 +334,8 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     clock.lap("geometry_checks")
 
     spec = mdl.spec
-    fm = feature_maps(dec, dataclasses.replace(nf, valid=nf.valid & checks.part_core(part)), spec=spec)
+    fm = _without_hole_rims(feature_maps(dec, dataclasses.replace(nf, valid=nf.valid & checks.part_core(part)),
+                                         spec=spec), spec, nf)
     tf = tile_features(fm, spec=spec)
     mdl.check_names(tf.names)
     clock.lap("features")
@@ -326,15 +362,20 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     prov["unjudged"] = _unjudged(part, judged, dark)
     clock.lap("classify")
 
-    area = measure.pixel_area_map(nf)
     tile_score = np.nan_to_num(score, nan=-np.inf)
-    regions = measure.defect_regions(threshold, tf, tile_score, cls, fm, nf, area)
-    regions += measure.scatter_regions(part & judged, nf, area)
-    # One physical defect, one record: regions whose measured extents touch are joined,
-    # and each is measured from its height profile (measure.measure_regions).
-    regions = measure.measure_regions(regions, nf, area)
+    # Footprints only where something is to be measured: a good part (no tile above the
+    # threshold, no pocket) costs the measure stage nothing.
+    area = None
+    if np.any(tile_score > threshold) or (part & judged & ~nf.valid).any():
+        area = measure.pixel_area_map(nf)
+        regions = measure.defect_regions(threshold, tf, tile_score, cls, fm, nf, area)
+        regions += measure.scatter_regions(part & judged, nf, area)
+        # One physical defect, one record: regions whose measured extents touch are
+        # joined, and each is measured from its height profile (measure.measure_regions).
+        regions = measure.measure_regions(regions, nf, area)
+    else:
+        regions = []
     curv_key = next((k for k in fm.raw if k.startswith("curv_s")), None)
-    curv = None if curv_key is None else fm.on_camera(curv_key, raw=True)
     in_zone = [zlab == zi for zi in range(len(zlist))]       # once: defects and zones both use them
     defects = []
     for i, r in enumerate(regions, start=1):
@@ -342,7 +383,8 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
         zi = int(zlab[min(int(round(cv)), zlab.shape[0] - 1), min(int(round(cu)), zlab.shape[1] - 1)])
         prof = r["profile"]
         depth = None if prof is None else prof["depth_um"]
-        contrast = measure.curvature_contrast(curv, r["region"], in_zone[zi] & nf.valid & ~r["region"])
+        contrast = None if curv_key is None else measure.region_curvature_contrast(fm, curv_key, r["region"],
+                                                                                   in_zone[zi])
         defects.append({"id": i, "class": r["class"], "score": r["score"],
                         "centroid_px": [round(cu, 2), round(cv, 2)],
                         "centroid_mm": None if r["centroid_mm"] is None else [round(x, 4) for x in r["centroid_mm"]],

@@ -31,11 +31,12 @@ from scipy import ndimage
 
 from ._grid import jacobian_planes, pixel_area_mm2
 from ._integrate import integrate
+from .features._canonical import to_camera_window
 from .geometry import footprint_gradients
 
 __all__ = ["pixel_area_map", "defect_regions", "scatter_regions", "measure_regions", "defect_profile",
-           "local_depth_um", "curvature_contrast", "DARK_CLASSES", "MIN_SCATTER_PX", "PROFILE_FRACTION",
-           "MARGIN_MM", "MERGE_GAP_MM"]
+           "local_depth_um", "curvature_contrast", "region_curvature_contrast", "DARK_CLASSES", "MIN_SCATTER_PX",
+           "PROFILE_FRACTION", "MARGIN_MM", "MERGE_GAP_MM"]
 
 #: Classes whose depth is the deepest point (dents and what scatters like them).
 DARK_CLASSES = frozenset({"dent", "crater", "pore", "scratch", "scatter"})
@@ -63,9 +64,26 @@ def _bbox(mask):
     return slice(v0, v1), slice(int(cols[0]), int(cols[-1]) + 1)
 
 
+def _box_xy(normals, box):
+    """Part-frame x, y (mm) of the pixels of ``box`` only: a pointwise transform, the
+    whole frame's values on the box."""
+    return normals.frame.to_part(normals.position[box])[..., :2]
+
+
+def _nonzero(mask):
+    """``np.nonzero`` of an (H, W) mask, read on its :func:`_bbox` only: a region is a few
+    thousand pixels of a megapixel frame."""
+    box = _bbox(mask)
+    if box is None:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    vv, uu = np.nonzero(mask[box])
+    return vv + box[0].start, uu + box[1].start
+
+
 def _region_record(core, box, weight, area_map, valid, xy, score, cls, tiles):
     """The record of one region: ``core`` the (H, W) mask, ``box`` slices holding it,
-    ``weight`` and ``area_map`` the box's weights and footprints (box-sized).
+    ``weight``, ``area_map`` and ``xy`` the box's weights, footprints and part-frame
+    x, y (box-sized: :func:`_box_xy`).
 
     Everything is taken on the box: its pixels in row-major order are the frame's, so
     every sum adds the same values in the same order as over the whole frame.
@@ -83,7 +101,7 @@ def _region_record(core, box, weight, area_map, valid, xy, score, cls, tiles):
     centroid_mm = None
     if ok.any():
         w = weight[ok] if np.sum(weight[ok]) > 0 else np.ones(int(ok.sum()))
-        xyb = xy[box][ok]
+        xyb = xy[ok]
         centroid_mm = [float(np.sum(xyb[:, k] * w) / np.sum(w)) for k in range(2)]
     return {"region": core, "tiles": tiles, "centroid_px": [cu, cv], "centroid_mm": centroid_mm,
             "bbox_px": [int(uu.min()), int(vv.min()), int(uu.max()) + 1, int(vv.max()) + 1],
@@ -111,14 +129,13 @@ def defect_regions(threshold, tiles, tile_score, tile_class, fmaps, normals, are
     above = (tile_score > threshold).reshape(ny, nx)
     lab, n = ndimage.label(above, structure=np.ones((3, 3), bool))
     key = next((k for k in fmaps.maps if k.startswith("curv_s")), next(iter(fmaps.maps)))
-    z = fmaps.on_camera(key) if n else None        # the feature grid's map on the camera pixels
-    xy = normals.frame.to_part(normals.position)[..., :2] if n else None
     valid = np.asarray(normals.valid, bool)
     boxes = np.asarray(tiles.boxes)
     out = []
     # Each region is worked on the pixel box of its tiles' box (tile boxes tile the
     # frame, ragged border included), not on the whole frame: the same pixels, and
-    # every per-region pass costs its box instead of a megapixel.
+    # every per-region pass costs its box instead of a megapixel; the feature grid's map
+    # and the part-frame positions are brought to that box alone.
     for k, (ts, us) in enumerate(ndimage.find_objects(lab), start=1):
         in_region = np.flatnonzero(lab.ravel() == k)
         t0, t1 = ts.start * nx + us.start, (ts.stop - 1) * nx + us.stop - 1
@@ -126,15 +143,16 @@ def defect_regions(threshold, tiles, tile_score, tile_class, fmaps, normals, are
         region = np.isin(tiles.index[box], in_region) & valid[box]
         if not region.any():
             continue
-        az = np.where(region, np.abs(np.nan_to_num(z[box])), 0.0)
+        zb = fmaps.maps[key][box] if fmaps.grid is None else to_camera_window(fmaps.grid, fmaps.maps[key], box)
+        az = np.where(region, np.abs(np.nan_to_num(zb)), 0.0)
         core_b = region & (az > 3.0)
         if not core_b.any():
             core_b = region & (az >= np.max(az) * 0.5)
         best = in_region[np.argmax(tile_score[in_region])]
         core = np.zeros(valid.shape, bool)
         core[box] = core_b
-        out.append(_region_record(core, box, az * core_b, area_map[box], valid, xy, tile_score[in_region].max(),
-                                  str(tile_class[best]), in_region))
+        out.append(_region_record(core, box, az * core_b, area_map[box], valid, _box_xy(normals, box),
+                                  tile_score[in_region].max(), str(tile_class[best]), in_region))
     return out
 
 
@@ -154,7 +172,6 @@ def scatter_regions(part, normals, area_map, *, min_px: int = MIN_SCATTER_PX) ->
     filled = None
     H, W = part.shape
     half = 9 // 2
-    xy = normals.frame.to_part(normals.position)[..., :2]
     valid = np.asarray(normals.valid, bool)
     out = []
     for k, sl in enumerate(ndimage.find_objects(lab), start=1):
@@ -169,8 +186,8 @@ def scatter_regions(part, normals, area_map, *, min_px: int = MIN_SCATTER_PX) ->
         fill = med[sl[0].start - v0:sl[0].stop - v0, sl[1].start - u0:sl[1].stop - u0]
         core = np.zeros(part.shape, bool)
         core[sl] = pocket
-        out.append(_region_record(core, sl, pocket.astype(np.float64), fill, valid, xy, np.inf, "scatter",
-                                  np.array([])))
+        out.append(_region_record(core, sl, pocket.astype(np.float64), fill, valid, _box_xy(normals, sl), np.inf,
+                                  "scatter", np.array([])))
     return out
 
 
@@ -212,7 +229,7 @@ SCRATCH_ASPECT = 5.0
 
 
 def _window(shape, mask, grow):
-    vv, uu = np.nonzero(mask)
+    vv, uu = _nonzero(mask)
     H, W = shape
     v0, v1 = max(0, vv.min() - grow), min(H, vv.max() + grow + 1)
     u0, u1 = max(0, uu.min() - grow), min(W, uu.max() + grow + 1)
@@ -222,7 +239,7 @@ def _window(shape, mask, grow):
 def _half_width_px(mask) -> float:
     """Half the narrow extent of a mask, px: ``2 sqrt`` of its least principal variance
     (a disc's radius, about half a strip's width)."""
-    vv, uu = np.nonzero(mask)
+    vv, uu = _nonzero(mask)
     if vv.size < 3:
         return 0.5
     c = np.cov(np.stack([uu, vv]).astype(np.float64))
@@ -421,7 +438,7 @@ def local_depth_um(normals, region, cls: str, *, margin_px: int = 6) -> float | 
 
 
 def _grown_box(mask, grow, shape):
-    vv, uu = np.nonzero(mask)
+    vv, uu = _nonzero(mask)
     return (max(0, vv.min() - grow), min(shape[0], vv.max() + grow + 1),
             max(0, uu.min() - grow), min(shape[1], uu.max() + grow + 1))
 
@@ -436,11 +453,13 @@ def _region_axes_mm(region, pitch):
     return L, min(Wd, vv.size * pitch ** 2 / L)
 
 
-def _extent_measures(mask, normals, area_map) -> dict:
-    """Area (mm²), length and width (mm) and centre (px, mm) of an extent's pixels."""
-    fa = np.where(np.isfinite(area_map), area_map, np.nanmedian(area_map))
-    vv, uu = np.nonzero(mask)
-    area = float(np.sum(fa[vv, uu]))
+def _extent_measures(mask, normals, area_map, median_mm2) -> dict:
+    """Area (mm²), length and width (mm) and centre (px, mm) of an extent's pixels;
+    undecodable ones take ``median_mm2``, the field's median footprint."""
+    vv, uu = _nonzero(mask)
+    fa = area_map[vv, uu]
+    fa = np.where(np.isfinite(fa), fa, median_mm2)
+    area = float(np.sum(fa))
     xy = normals.frame.to_part(normals.position[vv, uu])[..., :2]
     fin = np.isfinite(xy).all(-1)
     out = {"area_mm2": area, "centroid_px": [float(uu.mean()), float(vv.mean())], "centroid_mm": None,
@@ -449,7 +468,7 @@ def _extent_measures(mask, normals, area_map) -> dict:
         out["centroid_mm"] = [float(np.mean(xy[fin, k])) for k in range(2)]
     if fin.sum() >= 3:
         L, Wd = _axes_mm(xy[fin], np.ones(int(fin.sum())))
-        p = float(np.sqrt(np.nanmedian(fa)))
+        p = float(np.sqrt(median_mm2))
         out["length_mm"] = L + p
         out["width_mm"] = min(Wd + p, area / (L + p))
     return out
@@ -487,9 +506,12 @@ def _split_region(r, normals, area_map, grow):
     found = [prof]
     left = core & ~_near(prof["mask"], grow)
     while left.any() and len(found) < MAX_SPLIT:
-        lab, n = ndimage.label(left, structure=np.ones((3, 3), bool))
+        # Labelled on the box of what is left: the same pieces, in the same order.
+        box = _bbox(left)
+        lab, n = ndimage.label(left[box], structure=np.ones((3, 3), bool))
         sizes = np.bincount(lab.ravel())[1:]
-        seed = lab == 1 + int(np.argmax(sizes))
+        seed = np.zeros(left.shape, bool)
+        seed[box] = lab == 1 + int(np.argmax(sizes))
         if seed.sum() < MIN_SCATTER_PX:
             break
         left &= ~seed
@@ -543,7 +565,8 @@ def measure_regions(regions, normals, area_map, *, gap_mm: float = MERGE_GAP_MM)
     if not regions:
         return []
     shape = regions[0]["region"].shape
-    pitch = float(np.sqrt(np.nanmedian(area_map))) if np.isfinite(area_map).any() else 1.0
+    med_mm2 = float(np.nanmedian(area_map)) if np.isfinite(area_map).any() else 1.0
+    pitch = float(np.sqrt(med_mm2))
     grow = max(1, int(np.ceil(gap_mm / pitch)))
     # One region of tiles may hold several defects (tiles of two dents a few mm apart
     # touch): what of its curvature core lies away from the first defect's extent seeds
@@ -580,7 +603,6 @@ def measure_regions(regions, normals, area_map, *, gap_mm: float = MERGE_GAP_MM)
     groups = {}
     for i in range(len(regions)):
         groups.setdefault(find(i), []).append(i)
-    xy = normals.frame.to_part(normals.position)[..., :2]
     out = []
     for members in sorted(groups.values(), key=lambda g: g[0]):
         if len(members) == 1:
@@ -593,8 +615,8 @@ def measure_regions(regions, normals, area_map, *, gap_mm: float = MERGE_GAP_MM)
                 core |= regions[i]["region"]
             tiles = np.unique(np.concatenate([np.asarray(regions[i]["tiles"], dtype=np.int64) for i in members]))
             box = _bbox(core)
-            rec = _region_record(core, box, core[box].astype(np.float64), area_map[box], normals.valid, xy,
-                                 regions[best]["score"], regions[best]["class"], tiles)
+            rec = _region_record(core, box, core[box].astype(np.float64), area_map[box], normals.valid,
+                                 _box_xy(normals, box), regions[best]["score"], regions[best]["class"], tiles)
             if regions[best]["class"] == "scatter":
                 # Pockets alone: their own footprint, as scatter_regions measures them.
                 rec["area_mm2"] = float(sum(regions[i]["area_mm2"] or 0.0 for i in members))
@@ -608,14 +630,14 @@ def measure_regions(regions, normals, area_map, *, gap_mm: float = MERGE_GAP_MM)
                                                else False) | (regions[i]["region"] & ~normals.valid)
                                               for i in members])
                 deepest = max(meas, key=lambda q: abs(q["depth_um"]))
-                prof = dict(deepest, mask=union, **_extent_measures(union, normals, area_map))
+                prof = dict(deepest, mask=union, **_extent_measures(union, normals, area_map, med_mm2))
             else:
                 prof = next((profs[i] for i in members if profs[i] is not None), None)
         rec["members"] = len(members)
         rec["profile"] = prof
         if prof is not None and prof["measured"]:
             m = prof["mask"] | rec["region"]
-            vv, uu = np.nonzero(m)
+            vv, uu = _nonzero(m)
             rec.update(area_mm2=prof["area_mm2"], centroid_px=prof["centroid_px"],
                        centroid_mm=prof["centroid_mm"] if prof["centroid_mm"] is not None else rec["centroid_mm"],
                        bbox_px=[int(uu.min()), int(vv.min()), int(uu.max()) + 1, int(vv.max()) + 1],
@@ -637,10 +659,52 @@ def measure_regions(regions, normals, area_map, *, gap_mm: float = MERGE_GAP_MM)
     return out
 
 
+def region_curvature_contrast(fmaps, key, region, zone) -> float | None:
+    """:func:`curvature_contrast` of one region, read where the curvature was computed.
+
+    The peak is read on the region's box alone (the feature grid's map brought to those
+    camera pixels, :func:`features._canonical.to_camera_window`); the good texture's RMS
+    on the feature grid's own pixels whose centres fall in ``zone`` ((H, W) bool, the
+    region's zone) and off the region: the measured samples, not their interpolation to
+    a finer camera, and never a megapixel per defect.
+
+    Parameters
+    ----------
+    fmaps : FeatureMaps
+    key : str
+        The raw curvature map (``curv_s...``).
+    region, zone : (H, W) bool arrays
+        The region's and its zone's camera pixels.
+    """
+    raw = fmaps.raw[key]
+    box = _bbox(region)
+    if box is None:
+        return None
+    gm = fmaps.grid
+    if gm is None or gm.identity:
+        return curvature_contrast(raw, region, zone & ~region)
+    peak_map = to_camera_window(gm, raw, box)
+    # Each grid pixel's centre on the camera (cv2.resize's convention), nearest pixel.
+    H, W = gm.camera_shape
+    Hg, Wg = raw.shape
+    rv = np.clip(np.rint((np.arange(Hg) + 0.5) * (H / Hg) - 0.5).astype(np.int64), 0, H - 1)
+    cu = np.clip(np.rint((np.arange(Wg) + 0.5) * (W / Wg) - 0.5).astype(np.int64), 0, W - 1)
+    good = zone[rv][:, cu] & ~region[rv][:, cu]
+    return _contrast(peak_map[region[box]], raw[good])
+
+
+def _contrast(in_region, good):
+    """Peak |value| of ``in_region`` over the RMS (standard deviation) of ``good``, both
+    1-D samples (NaN ignored); None where either has no finite sample or the RMS is 0."""
+    if not np.isfinite(in_region).any() or not np.isfinite(good).any():
+        return None
+    good_rms = float(np.nanstd(good))
+    peak = float(np.nanmax(np.abs(in_region)))
+    return peak / good_rms if good_rms > 0 else None
+
+
 def curvature_contrast(raw_curvature, region, good) -> float | None:
     """Peak |mean curvature| in the region over the RMS of the zone's good texture."""
     if raw_curvature is None or not good.any() or not np.isfinite(raw_curvature[region]).any():
         return None
-    good_rms = float(np.nanstd(raw_curvature[good]))
-    peak = float(np.nanmax(np.abs(raw_curvature[region])))
-    return peak / good_rms if good_rms > 0 else None
+    return _contrast(raw_curvature[region], raw_curvature[good])

@@ -31,7 +31,7 @@ import numpy as np
 
 from defectkit._grid import jacobian_planes, px_per_mm
 
-__all__ = ["GridMap", "camera_density", "grid_map", "to_grid", "to_camera", "tile_layout"]
+__all__ = ["GridMap", "camera_density", "grid_map", "to_grid", "to_camera", "to_camera_window", "tile_layout"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,6 +140,49 @@ def to_camera(gm: GridMap, a) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         np.divide(s, w, out=s)
     s[w < 0.5] = np.nan
+    return s
+
+
+def to_camera_window(gm: GridMap, a, box) -> np.ndarray:
+    """:func:`to_camera` of ``a`` on the camera pixels of ``box`` only (a (rows, columns)
+    pair of slices): what a defect's measurement reads, at the cost of its window
+    instead of the whole frame.
+
+    The same bilinear weights as ``cv2.resize``'s (source coordinate ``(d + 0.5) *
+    scale - 0.5``, clamped at the border), under the same finite mask and half-weight
+    rule, from the grid pixels the window's samples read.
+    """
+    a = np.asarray(a, np.float64)
+    if gm.identity:
+        return a[box]
+    H, W = gm.camera_shape
+    Hg, Wg = a.shape
+    rows = np.arange(*box[0].indices(H))
+    cols = np.arange(*box[1].indices(W))
+
+    def taps(d, n_src, n_dst):
+        x = (d + 0.5) * (n_src / n_dst) - 0.5
+        i0 = np.floor(x).astype(np.int64)
+        t = x - i0
+        lo, hi = np.clip(i0, 0, n_src - 1), np.clip(i0 + 1, 0, n_src - 1)
+        t = np.where(i0 < 0, 0.0, np.where(i0 >= n_src - 1, 0.0, t))
+        return lo, hi, t
+
+    r0, r1, tr = taps(rows, Hg, H)
+    c0, c1, tc = taps(cols, Wg, W)
+    ok = np.isfinite(a)
+    v = np.where(ok, a, 0.0)
+    w = ok.astype(np.float64)
+
+    def interp(f):
+        top = f[r0][:, c0] * (1 - tc) + f[r0][:, c1] * tc
+        bot = f[r1][:, c0] * (1 - tc) + f[r1][:, c1] * tc
+        return top * (1 - tr)[:, None] + bot * tr[:, None]
+
+    ww, s = interp(w), interp(v)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = s / ww
+    s[ww < 0.5] = np.nan
     return s
 
 

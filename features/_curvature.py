@@ -23,7 +23,7 @@ from defectkit._grid import _diff2 as _diff
 
 from ._utils import grid_jacobian, masked_gaussians, px_per_mm
 
-__all__ = ["Curvature", "curvature", "curvature_scales"]
+__all__ = ["Curvature", "curvature", "curvature_scales", "whole_support", "MIN_HOLE_SUPPORT"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,7 +101,7 @@ def _smoothed_shape_operator(p, q, m, inv, sig_px, want):
     (``feature_maps`` finds those once for all its scales): the slopes smoothed under one
     shared weight image, then :func:`_shape_operator`."""
     p, q = masked_gaussians((p, q), m, sig_px)
-    return _shape_operator(p, q, m & _whole_support(m, sig_px), inv, want=want)
+    return _shape_operator(p, q, m, inv, want=want)
 
 
 #: Least share of a pixel's smoothing weight that must fall on valid pixels, counted
@@ -109,25 +109,39 @@ def _smoothed_shape_operator(p, q, m, inv, sig_px, want):
 MIN_HOLE_SUPPORT = 0.9
 
 
-def _whole_support(m, sig_px):
-    """Where the smoothing at ``sig_px`` rests on (nearly) its whole kernel: False within
-    about a kernel's width of an interior hole of the mask (an undecodable pocket), True
-    elsewhere, the field's outline included.
+def whole_support(m, sig_px):
+    """Where a smoothing of ``sig_px`` px rests on (nearly) its whole kernel: False within
+    about a kernel's width of an interior hole of the mask ``m`` (an undecodable pocket),
+    True elsewhere, the field's outline included.
 
-    The normalised convolution beside a hole averages the texture of one side only: its
-    value changes over a pixel or two at the rim, and the derivative of that change is
-    curvature the surface does not have (5 robust z at the rim of a 1.4 mm pocket at
-    1.2 mm, issue 17), where the whole kernel would have averaged the texture away. The
-    outline (the frame's edge, the part's rim) is left as it was: a model is fitted with
-    it, and it is not evidence of anything inside the part.
+    The normalised convolution beside a hole averages one side's texture only: its value
+    changes over a pixel or two at the rim, and the derivative of that change is
+    curvature the surface does not have (at 1.2 mm, 5 robust z at the rim of a 1.4 mm
+    pocket, issue 17), where the whole kernel averages the texture away. The outline (the
+    frame's edge, the part's rim) is left alone: models are fitted with it, and it bounds
+    the part rather than lying inside it. :func:`curvature` itself is unchanged (its
+    values are pinned by ``FEATURES_VERSION``); the inline inspection drops these pixels
+    from the smoothed curvature maps before taking tile statistics.
+
+    Parameters
+    ----------
+    m : (H, W) bool array
+        The valid mask the slopes were smoothed under.
+    sig_px : float
+        The smoothing's width, px of that field.
+
+    Returns
+    -------
+    (H, W) bool array
     """
+    m = np.asarray(m, bool)
     if sig_px <= 0:
         return np.ones(m.shape, bool)
     filled = ndimage.binary_fill_holes(m)
     if not (filled & ~m).any():
         return np.ones(m.shape, bool)
     w_m, w_f = masked_gaussians((m.astype(np.float64), filled.astype(np.float64)), filled, sig_px)
-    with np.errstate(invalid="ignore", divide="ignore"):
+    with np.errstate(invalid="ignore"):
         return ~filled | (w_m >= MIN_HOLE_SUPPORT * w_f)
 
 

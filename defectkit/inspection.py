@@ -363,11 +363,10 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     clock.lap("classify")
 
     tile_score = np.nan_to_num(score, nan=-np.inf)
-    # Footprints only where something is to be measured: a good part (no tile above the
-    # threshold, no pocket) costs the measure stage nothing.
-    area = None
+    # Footprints on demand, per window (measure.Footprints): a good part costs the measure
+    # stage nothing, a defect its own window.
+    area = measure.Footprints(nf)
     if np.any(tile_score > threshold) or (part & judged & ~nf.valid).any():
-        area = measure.pixel_area_map(nf)
         regions = measure.defect_regions(threshold, tf, tile_score, cls, fm, nf, area)
         regions += measure.scatter_regions(part & judged, nf, area)
         # One physical defect, one record: regions whose measured extents touch are
@@ -407,7 +406,7 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
         rules = z.rules
         crowd = False
         if rules.max_defects_per_100cm2 is not None and ds:
-            zmm2 = float(np.nansum(area[in_zone[zi] & nf.valid]))
+            zmm2 = float(np.nansum(area.whole()[in_zone[zi] & nf.valid]))
             crowd = len(ds) / max(zmm2 / 1e4, 1e-12) > rules.max_defects_per_100cm2
         for d in ds:
             sev, why = judge_defect(d, rules)

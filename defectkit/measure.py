@@ -34,7 +34,7 @@ from ._integrate import integrate
 from .features._canonical import to_camera_window
 from .geometry import footprint_gradients
 
-__all__ = ["pixel_area_map", "defect_regions", "scatter_regions", "measure_regions", "defect_profile",
+__all__ = ["pixel_area_map", "Footprints", "defect_regions", "scatter_regions", "measure_regions", "defect_profile",
            "local_depth_um", "curvature_contrast", "region_curvature_contrast", "DARK_CLASSES", "MIN_SCATTER_PX",
            "PROFILE_FRACTION", "MARGIN_MM", "MERGE_GAP_MM"]
 
@@ -50,6 +50,73 @@ def pixel_area_map(normals) -> np.ndarray:
     """Each valid pixel's footprint on the part, mm² (NaN where invalid)."""
     xy = normals.frame.to_part(normals.position)[..., :2]
     return pixel_area_mm2(jacobian_planes(xy, np.asarray(normals.valid, bool)))
+
+
+class Footprints:
+    """Each pixel's footprint on the part (mm², NaN where invalid), :func:`pixel_area_map`'s
+    values computed on demand for the windows a measurement reads.
+
+    Indexing with a box (a pair of slices), a bool mask of the frame or a pair of pixel
+    index arrays gives the same values as indexing the whole map: a footprint is a
+    3-point difference of the pixels' part-frame positions, so a window grown by one
+    pixel holds every neighbour its pixels read. A capture with one defect then costs
+    that defect's window, not a megapixel; :meth:`whole` is the whole map (zone rules).
+    """
+
+    def __init__(self, normals):
+        self.normals = normals
+        self.shape = tuple(np.shape(normals.valid))
+        self._whole = None
+
+    def whole(self) -> np.ndarray:
+        if self._whole is None:
+            self._whole = pixel_area_map(self.normals)
+        return self._whole
+
+    def window(self, box) -> np.ndarray:
+        """The footprints of the pixels of ``box`` (a (rows, columns) pair of slices)."""
+        if self._whole is not None:
+            return self._whole[box]
+        H, W = self.shape
+        v0, v1, _ = box[0].indices(H)
+        u0, u1, _ = box[1].indices(W)
+        g0, g1, h0, h1 = max(0, v0 - 1), min(H, v1 + 1), max(0, u0 - 1), min(W, u1 + 1)
+        grown = (slice(g0, g1), slice(h0, h1))
+        xy = self.normals.frame.to_part(self.normals.position[grown])[..., :2]
+        a = pixel_area_mm2(jacobian_planes(xy, np.asarray(self.normals.valid[grown], bool)))
+        return a[v0 - g0:v1 - g0, u0 - h0:u1 - h0]
+
+    def median(self) -> float | None:
+        """The field's median footprint, mm², from a lattice of about 128 pixels along the
+        shorter side (the footprint varies smoothly; as ``features._canonical.camera_density``)."""
+        if self._whole is not None:
+            return float(np.nanmedian(self._whole)) if np.isfinite(self._whole).any() else None
+        H, W = self.shape
+        step = max(1, min(H, W) // 128)
+        sub = (slice(None, None, step), slice(None, None, step))
+        xy = self.normals.frame.to_part(self.normals.position[sub])[..., :2]
+        a = pixel_area_mm2(jacobian_planes(xy, np.asarray(self.normals.valid[sub], bool))) / (step * step)
+        return float(np.nanmedian(a)) if np.isfinite(a).any() else None
+
+    def __getitem__(self, key):
+        if isinstance(key, np.ndarray) and key.dtype == bool:
+            box = _bbox(key)
+            return np.zeros(0) if box is None else self.window(box)[key[box]]
+        if isinstance(key, tuple) and all(isinstance(k, slice) for k in key):
+            return self.window(key)
+        vv, uu = (np.asarray(k) for k in key)
+        if vv.size == 0:
+            return np.zeros(0)
+        v0, u0 = int(vv.min()), int(uu.min())
+        return self.window((slice(v0, int(vv.max()) + 1), slice(u0, int(uu.max()) + 1)))[vv - v0, uu - u0]
+
+
+def _median_footprint(area_map) -> float | None:
+    """The median footprint (mm²) of a :class:`Footprints` or an (H, W) map; None where
+    nothing is finite."""
+    if isinstance(area_map, Footprints):
+        return area_map.median()
+    return float(np.nanmedian(area_map)) if np.isfinite(area_map).any() else None
 
 
 def _bbox(mask):
@@ -122,8 +189,8 @@ def defect_regions(threshold, tiles, tile_score, tile_class, fmaps, normals, are
         Score (``-inf`` where a tile was not judged) and class of each tile.
     fmaps : FeatureMaps
     normals : NormalField
-    area_map : (H, W) array
-        :func:`pixel_area_map`, mm².
+    area_map : (H, W) array or Footprints
+        :func:`pixel_area_map`, mm², or its on-demand windows (:class:`Footprints`).
     """
     ny, nx = tiles.grid
     above = (tile_score > threshold).reshape(ny, nx)
@@ -169,7 +236,7 @@ def scatter_regions(part, normals, area_map, *, min_px: int = MIN_SCATTER_PX) ->
     # Undecoded pixels have no surface point: give them the median footprint nearby (a
     # 9 px median filter, evaluated only on each pocket's box grown by its half width:
     # the same values as filtering the whole field, at a fraction of its cost).
-    filled = None
+    fill_mm2 = None
     H, W = part.shape
     half = 9 // 2
     valid = np.asarray(normals.valid, bool)
@@ -178,11 +245,12 @@ def scatter_regions(part, normals, area_map, *, min_px: int = MIN_SCATTER_PX) ->
         pocket = lab[sl] == k
         if np.count_nonzero(pocket) < min_px:
             continue
-        if filled is None:
-            filled = np.nan_to_num(area_map, nan=np.nanmedian(area_map))
+        if fill_mm2 is None:
+            fill_mm2 = _median_footprint(area_map)
+            fill_mm2 = np.nan if fill_mm2 is None else fill_mm2
         v0, v1 = max(0, sl[0].start - half), min(H, sl[0].stop + half)
         u0, u1 = max(0, sl[1].start - half), min(W, sl[1].stop + half)
-        med = ndimage.median_filter(filled[v0:v1, u0:u1], size=9)
+        med = ndimage.median_filter(np.nan_to_num(area_map[v0:v1, u0:u1], nan=fill_mm2), size=9)
         fill = med[sl[0].start - v0:sl[0].stop - v0, sl[1].start - u0:sl[1].stop - u0]
         core = np.zeros(part.shape, bool)
         core[sl] = pocket
@@ -280,8 +348,9 @@ def defect_profile(normals, region, cls: str = "", area_map=None, *, fraction: f
         The pixels that seeded the defect (its curvature core, or an undecodable pocket).
     cls : str
         Its class; used only to choose the sign where pit and peak are equally strong.
-    area_map : (H, W) array, optional
-        :func:`pixel_area_map`, mm²; computed from the window's surface points when None.
+    area_map : (H, W) array or Footprints, optional
+        :func:`pixel_area_map`, mm² (or :class:`Footprints`); computed from the window's
+        surface points when None.
     fraction : float
         The extent's height level, a share of the peak (0.1: the customer's 10 % contour).
     margin_mm, margin_px : float, int
@@ -547,8 +616,8 @@ def measure_regions(regions, normals, area_map, *, gap_mm: float = MERGE_GAP_MM)
     regions : list of dict
         :func:`defect_regions` and :func:`scatter_regions` records.
     normals : NormalField
-    area_map : (H, W) array
-        :func:`pixel_area_map`, mm².
+    area_map : (H, W) array or Footprints
+        :func:`pixel_area_map`, mm², or its on-demand windows (:class:`Footprints`).
     gap_mm : float
         Largest gap (mm on the part) between the extents of regions of one defect.
 
@@ -565,7 +634,8 @@ def measure_regions(regions, normals, area_map, *, gap_mm: float = MERGE_GAP_MM)
     if not regions:
         return []
     shape = regions[0]["region"].shape
-    med_mm2 = float(np.nanmedian(area_map)) if np.isfinite(area_map).any() else 1.0
+    med_mm2 = _median_footprint(area_map)
+    med_mm2 = 1.0 if med_mm2 is None else med_mm2
     pitch = float(np.sqrt(med_mm2))
     grow = max(1, int(np.ceil(gap_mm / pitch)))
     # One region of tiles may hold several defects (tiles of two dents a few mm apart

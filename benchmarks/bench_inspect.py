@@ -9,8 +9,9 @@ into float32 and summing it, measured in the same run.
 
 The table ends with two refusals of the same capture for its scale (the model's card moved
 to 4-5x the capture's pixel footprint): the whole ``inspect`` call without a part mask
-(read checks, the capture's SHA-256, the scale check) and with the part given (the part's
-health is first measured from the finest period's frames, which the verdict reports).
+(read checks, the capture's SHA-256, the scale check) and with the part given (the scale
+check refuses first; the part's health, which the refusal reports, is then measured from
+a lattice of at most 32768 part pixels of the finest period's frames).
 
 A second table times the same capture with its radiometry stripped and 12 dark 24 px
 blocks that do not decode (issue 17's harder case), against its own float32 floor.
@@ -104,7 +105,7 @@ def _refusal_rows(cap, model, part, repeat):
     rows = []
     cases = [("refused capture (scale), no part mask: `inspect` whole call", {})]
     if part is not None:
-        cases.append(("refused capture (scale), part mask given (frame health first)", {"part_mask": part}))
+        cases.append(("refused capture (scale), part mask given (its health from the frames)", {"part_mask": part}))
     for label, kw in cases:
         defectkit.inspect(cap, model=far, **kw)
         t, v = timed(lambda: defectkit.inspect(cap, model=far, **kw), repeat)
@@ -135,8 +136,11 @@ def _hard_run(cap, model, floor_ref, repeat):
     runs = [defectkit.inspect(hard, model=model) for _ in range(repeat)]
     best = min(runs, key=lambda v: v.timing_ms["total"])
     hits, n_def = _on_truth(best, hard)
+    u = best.provenance.get("unjudged") or {}
     print(f"\n## Without stated radiometry, 12 undecodable 24 px blocks\n\nverdict: {best.verdict}; {n_def} "
-          f"defect region(s), {hits} on the true dent" + (f" ({best.reason})" if best.verdict == "error" else "") + "\n")
+          f"defect region(s), {hits} on the true dent" + (f" ({best.reason})" if best.verdict == "error" else "")
+          + f"; judged {best.judged_fraction:.5f} of the part, {u.get('no_signal_areas')} area(s) without signal "
+          "unjudged\n")
     print("| stage | time (ms) | ratio to the float32 floor |")
     print("|---|---|---|")
     print(f"| floor: `frames.astype(np.float32).sum(axis=0)`, min of 5 | {floor * 1e3:.1f} | 1.0 |")

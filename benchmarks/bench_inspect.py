@@ -11,7 +11,7 @@ The table ends with two refusals of the same capture for its scale (the model's 
 to 4-5x the capture's pixel footprint): the whole ``inspect`` call without a part mask
 (read checks, the capture's SHA-256, the scale check) and with the part given (the scale
 check refuses first; the part's health, which the refusal reports, is then measured from
-a lattice of at most 32768 part pixels of the finest period's frames).
+a lattice of at most 16384 part pixels of the finest period's frames).
 
 A second table times the same capture with its radiometry stripped and 12 dark 24 px
 blocks that do not decode (issue 17's harder case), against its own float32 floor.

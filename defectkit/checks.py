@@ -11,7 +11,6 @@ that cannot be judged answers ``error`` — never ``pass``.
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -337,7 +336,7 @@ def _median(a) -> float | None:
 
 
 #: Most part pixels :func:`frame_health` measures (a regular lattice of the part).
-HEALTH_SAMPLES = 1 << 15
+HEALTH_SAMPLES = 1 << 14
 
 
 def frame_health(capture, part) -> dict:
@@ -349,9 +348,9 @@ def frame_health(capture, part) -> dict:
     model's scale) still reports the part's health. ``over_exposed``: the part's share of
     pixels that clip in some frame. ``part_px``: the part's pixels; ``sampled_px``: those
     the figures were measured on, every part pixel of a lattice thinned to at most
-    :data:`HEALTH_SAMPLES` of them (a median and a share of 32 768 samples are the whole
-    part's to well under the 0.01 the checks read; at 1 MP the lattice is every 6th
-    pixel of every 6th row, a thirty-sixth of the fit).
+    :data:`HEALTH_SAMPLES` of them (a median and a share of 16 384 samples are the whole
+    part's to well under the 0.01 the checks read; at 1 MP the lattice is every 8th
+    pixel of every 8th row, a sixty-fourth of the fit).
     """
     from .decoding import fit_phase
 
@@ -382,10 +381,9 @@ def frame_health(capture, part) -> dict:
             ba = fit.amplitude / (fit.offset - black)
         return _median(np.where(fit.offset - black > 0, ba, np.nan))
 
-    # The two axes in two threads (numpy releases the GIL in the fits' array passes).
-    groups = list(_finest_groups(capture).values())
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        mod = list(pool.map(axis_median, groups))
+    # The two axes one after the other: on at most HEALTH_SAMPLES pixels a fit is a few
+    # milliseconds, less than starting and joining a thread pool.
+    mod = [axis_median(g) for g in _finest_groups(capture).values()]
     # Each part pixel's brightest sample over every frame: the stack's maximum image, read
     # at the part.
     clipped = float(np.mean(frames.max(axis=0)[part] >= capture.saturation_dn)) if n_part and len(frames) else 0.0

@@ -148,15 +148,17 @@ def _without_hole_rims(fm, spec, nf):
 
         density = camera_density(nf.frame.to_part(nf.position)[..., :2], mask)
     maps, raw = dict(fm.maps), dict(fm.raw)
+    changed = False
     for sc in scales:
         keep = whole_support(mask, sc * density)
         if keep.all():
-            return fm                                # no interior hole: nothing at any scale
+            continue                                 # no interior hole its kernel would notice
+        changed = True
         for key in (f"curv_s{sc:g}", f"curvedness_s{sc:g}"):
             for d in (maps, raw):
                 if key in d:
                     d[key] = np.where(keep, d[key], np.nan)
-    return dataclasses.replace(fm, maps=maps, raw=raw)
+    return dataclasses.replace(fm, maps=maps, raw=raw) if changed else fm
 
 
 def _judged_tiles(tf, part, valid, card):
@@ -430,10 +432,13 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     verdict = "fail" if rejected else "pass"
     reason = "; ".join(f"defect {d['id']} ({d['class']}) in zone {d['zone']}: {d['why']}" for d in rejected) \
         if rejected else (f"{len(defects)} defect(s), all tolerated by their zones" if defects else "no defect found")
-    if not rejected and prov["unjudged"]["share"] > 0:
-        u = prov["unjudged"]
-        reason += (f"; {100 * u['share']:.2f} % of the part unjudged ({u['no_signal_areas']} area(s) without signal, "
-                   f"{100 * u['no_signal_share']:.2f} %)")
+    u = prov["unjudged"]
+    if not rejected and u["share"] > 0:
+        # Unjudged area is never passed silently: a pass says how much of the part it
+        # could not see (the zones' coverage rules bound it).
+        reason += f"; {100 * u['share']:.2f} % of the part unjudged" + (
+            f" ({u['no_signal_areas']} area(s) without signal, {100 * u['no_signal_share']:.2f} %)"
+            if u["no_signal_areas"] else "")
     return Verdict(verdict, reason, top, threshold, defects, zones_out, clock.total(), run["model"], prov,
                    run["path"], smap, extras, None, judged_fraction)
 

@@ -11,7 +11,6 @@ that cannot be judged answers ``error`` — never ``pass``.
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -336,6 +335,10 @@ def _median(a) -> float | None:
     return round(m, 4)
 
 
+#: Most part pixels :func:`frame_health` measures (a regular lattice of the part).
+HEALTH_SAMPLES = 1 << 14
+
+
 def frame_health(capture, part) -> dict:
     """Health figures over the part's pixels from the frames alone, before decoding.
 
@@ -343,14 +346,21 @@ def frame_health(capture, part) -> dict:
     period's fringe amplitude over its black-corrected offset (B/A), fitted per pixel as
     the decoder does (linear response), so a check that refuses before decoding (the
     model's scale) still reports the part's health. ``over_exposed``: the part's share of
-    pixels that clip in some frame. ``part_px``: the pixels counted.
+    pixels that clip in some frame. ``part_px``: the part's pixels; ``sampled_px``: those
+    the figures were measured on, every part pixel of a lattice thinned to at most
+    :data:`HEALTH_SAMPLES` of them (a median and a share of 16 384 samples are the whole
+    part's to well under the 0.01 the checks read; at 1 MP the lattice is every 8th
+    pixel of every 8th row, a sixty-fourth of the fit).
     """
     from .decoding import fit_phase
 
     rad = capture.meta.camera.radiometry
     black = float(rad.black_dn) if rad is not None else 0.0
     part = np.asarray(part, bool)
-    frames = capture.frames
+    n_all = int(np.count_nonzero(part))
+    step = max(1, int(np.ceil(np.sqrt(n_all / HEALTH_SAMPLES))))
+    part = part[::step, ::step]
+    frames = capture.frames[:, ::step, ::step] if step > 1 else capture.frames
     flat_part = part.ravel()
     n_part = int(np.count_nonzero(flat_part))
 
@@ -371,14 +381,13 @@ def frame_health(capture, part) -> dict:
             ba = fit.amplitude / (fit.offset - black)
         return _median(np.where(fit.offset - black > 0, ba, np.nan))
 
-    # The two axes in two threads (numpy releases the GIL in the fits' array passes).
-    groups = list(_finest_groups(capture).values())
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        mod = list(pool.map(axis_median, groups))
+    # The two axes one after the other: on at most HEALTH_SAMPLES pixels a fit is a few
+    # milliseconds, less than starting and joining a thread pool.
+    mod = [axis_median(g) for g in _finest_groups(capture).values()]
     # Each part pixel's brightest sample over every frame: the stack's maximum image, read
     # at the part.
     clipped = float(np.mean(frames.max(axis=0)[part] >= capture.saturation_dn)) if n_part and len(frames) else 0.0
-    return {"source": "frames", "part_px": int(part.sum()), "modulation_median": mod,
+    return {"source": "frames", "part_px": n_all, "sampled_px": n_part, "modulation_median": mod,
             "over_exposed": round(clipped, 5)}
 
 

@@ -23,12 +23,13 @@ import time
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from . import checks, measure
 from ._errors import CannotJudge, DefectkitError, InputError
 from ._version import __version__
 from .classifiers import default_model_dir, load
-from .decoding import decode
+from .decoding import NO_SIGNAL, decode
 from .features import feature_maps, tile_features
 from .geometry import INLINE_BLOCK_MM, normals_from_decoded
 from .io import read_capture
@@ -123,6 +124,43 @@ def _read_part_mask(part_mask):
     return m > 0, str(part_mask)
 
 
+def _without_hole_rims(fm, spec, nf):
+    """The feature maps with the smoothed curvature (scales above 0) dropped (NaN) within
+    its kernel's reach of an interior hole of the features' mask (``whole_support``).
+
+    Beside an undecodable pocket the smoothing averages one side's texture and the map
+    reads curvature the surface lacks (at the 1.2 mm scale, 0.9-2.1 robust z became
+    5.0-7.1 at the rims of 1.4 mm pockets and lifted good tiles from 0.04 to 0.37 over a
+    0.358 threshold, issue 17); the tiles there are judged on what was measured, the
+    unsmoothed maps and the other families. Returns ``fm`` itself where the mask has no
+    interior hole.
+    """
+    from .features._curvature import whole_support
+
+    scales = [s for s in spec.scales_mm if s > 0] if "curvature" in spec.families else []
+    if not scales:
+        return fm
+    mask = fm.mask
+    if fm.grid is not None and fm.grid.grid_mm is not None:
+        density = 1.0 / fm.grid.grid_mm             # the canonical grid's pixels are grid_mm on the part
+    else:
+        from .features._canonical import camera_density
+
+        density = camera_density(nf.frame.to_part(nf.position)[..., :2], mask)
+    maps, raw = dict(fm.maps), dict(fm.raw)
+    changed = False
+    for sc in scales:
+        keep = whole_support(mask, sc * density)
+        if keep.all():
+            continue                                 # no interior hole its kernel would notice
+        changed = True
+        for key in (f"curv_s{sc:g}", f"curvedness_s{sc:g}"):
+            for d in (maps, raw):
+                if key in d:
+                    d[key] = np.where(keep, d[key], np.nan)
+    return dataclasses.replace(fm, maps=maps, raw=raw) if changed else fm
+
+
 def _judged_tiles(tf, part, valid, card):
     """Tiles with enough decoded pixels of the part to be judged, and the part's slivers.
 
@@ -196,8 +234,12 @@ def inspect(capture, *, model=None, zones=None, part_mask=None, deadline_ms: flo
         with its interior holes filled. ``provenance.part_mask`` says which: ``option``,
         ``capture`` or ``automatic``. Health (``provenance.health``), coverage and
         ``judged_fraction`` count the part's pixels only; where the part is known before
-        decoding, its health is measured from the frames first, so a refusal before the
-        decode (the model's scale) still reports it, and the decode's figures replace it.
+        decoding and a check refuses before the decode (the model's scale, exposure,
+        motion), its health is measured from the frames (``checks.frame_health``), so
+        the refusal still reports it; otherwise the decode's figures are reported.
+        Part pixels without any signal (dust, a dead area) are unjudged, not defects:
+        ``judged_fraction`` and each zone's share leave them out, and
+        ``provenance.unjudged`` counts them.
     deadline_ms : float, optional
         Give ``error: timeout`` rather than a late answer.
 
@@ -262,12 +304,19 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     zlab, zlist = rasterize_zones(zf, capture, source=zsrc)
     footprint = checks.prior_footprint_mm(capture)
     prov["pixel_footprint_mm"] = round(footprint, 6)
-    if given_mask is not None and np.shape(given_mask) == capture.shape:
+    known = np.asarray(given_mask, bool) if given_mask is not None and np.shape(given_mask) == capture.shape \
+        else None
+    try:
+        checks.check_scale(mdl.card, footprint)
+        checks.check_frames(capture, known)
+    except CannotJudge:
         # The part is known before decoding: its health is reported even when a check
-        # below refuses (the model's scale) before the decode would measure it.
-        prov["health"] = checks.frame_health(capture, np.asarray(given_mask, bool))
-    checks.check_scale(mdl.card, footprint)
-    checks.check_frames(capture, None if "health" not in prov else np.asarray(given_mask, bool))
+        # here refuses (the model's scale, exposure, motion) before the decode would
+        # measure it. Only then: a capture that goes on gets the decode's figures, and
+        # the scale check needs none, so a refusal costs no fit of the stack.
+        if known is not None:
+            prov["health"] = checks.frame_health(capture, known)
+        raise
     clock.lap("checks")
 
     dec = decode(capture)
@@ -287,7 +336,8 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     clock.lap("geometry_checks")
 
     spec = mdl.spec
-    fm = feature_maps(dec, dataclasses.replace(nf, valid=nf.valid & checks.part_core(part)), spec=spec)
+    fm = _without_hole_rims(feature_maps(dec, dataclasses.replace(nf, valid=nf.valid & checks.part_core(part)),
+                                         spec=spec), spec, nf)
     tf = tile_features(fm, spec=spec)
     mdl.check_names(tf.names)
     clock.lap("features")
@@ -301,21 +351,32 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     score, cls = mdl.classify(tf.X, guard=full)
     judged_t, sliver_t = _judged_tiles(tf, part, nf.valid, mdl.card)
     score, cls = _slivers_join(np.where(judged_t, score, np.nan), np.asarray(cls), sliver_t & ~judged_t, tf.grid)
-    smap = np.where(part, score[tf.index], np.nan)
+    # Where no light comes back at all (dust on the optics, a dead area of the sensor, a
+    # shadow) the capture holds nothing of the surface: unjudged, not a defect, and it
+    # counts against the part's judged share (zone rules: coverage). Pixels that return
+    # light without a fringe (scattered by a scratch, a pore) are evidence, and stay
+    # judged as the pockets measure.scatter_regions reports.
+    dark = part & (dec.reason == NO_SIGNAL)
+    smap = np.where(part & ~dark, score[tf.index], np.nan)
     run["score_map"] = smap
     judged = ~np.isnan(smap)            # +inf: a tile beyond the model's fitted range, judged a defect
     judged_fraction = run["judged_fraction"] = float(judged.sum() / part.sum())
+    prov["unjudged"] = _unjudged(part, judged, dark)
     clock.lap("classify")
 
-    area = measure.pixel_area_map(nf)
     tile_score = np.nan_to_num(score, nan=-np.inf)
-    regions = measure.defect_regions(threshold, tf, tile_score, cls, fm, nf, area)
-    regions += measure.scatter_regions(part & judged, nf, area)
-    # One physical defect, one record: regions whose measured extents touch are joined,
-    # and each is measured from its height profile (measure.measure_regions).
-    regions = measure.measure_regions(regions, nf, area)
+    # Footprints on demand, per window (measure.Footprints): a good part costs the measure
+    # stage nothing, a defect its own window.
+    area = measure.Footprints(nf)
+    if np.any(tile_score > threshold) or (part & judged & ~nf.valid).any():
+        regions = measure.defect_regions(threshold, tf, tile_score, cls, fm, nf, area)
+        regions += measure.scatter_regions(part & judged, nf, area)
+        # One physical defect, one record: regions whose measured extents touch are
+        # joined, and each is measured from its height profile (measure.measure_regions).
+        regions = measure.measure_regions(regions, nf, area)
+    else:
+        regions = []
     curv_key = next((k for k in fm.raw if k.startswith("curv_s")), None)
-    curv = None if curv_key is None else fm.on_camera(curv_key, raw=True)
     in_zone = [zlab == zi for zi in range(len(zlist))]       # once: defects and zones both use them
     defects = []
     for i, r in enumerate(regions, start=1):
@@ -323,7 +384,8 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
         zi = int(zlab[min(int(round(cv)), zlab.shape[0] - 1), min(int(round(cu)), zlab.shape[1] - 1)])
         prof = r["profile"]
         depth = None if prof is None else prof["depth_um"]
-        contrast = measure.curvature_contrast(curv, r["region"], in_zone[zi] & nf.valid & ~r["region"])
+        contrast = None if curv_key is None else measure.region_curvature_contrast(fm, curv_key, r["region"],
+                                                                                   in_zone[zi])
         defects.append({"id": i, "class": r["class"], "score": r["score"],
                         "centroid_px": [round(cu, 2), round(cv, 2)],
                         "centroid_mm": None if r["centroid_mm"] is None else [round(x, 4) for x in r["centroid_mm"]],
@@ -346,7 +408,7 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
         rules = z.rules
         crowd = False
         if rules.max_defects_per_100cm2 is not None and ds:
-            zmm2 = float(np.nansum(area[in_zone[zi] & nf.valid]))
+            zmm2 = float(np.nansum(area.whole()[in_zone[zi] & nf.valid]))
             crowd = len(ds) / max(zmm2 / 1e4, 1e-12) > rules.max_defects_per_100cm2
         for d in ds:
             sev, why = judge_defect(d, rules)
@@ -370,8 +432,25 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     verdict = "fail" if rejected else "pass"
     reason = "; ".join(f"defect {d['id']} ({d['class']}) in zone {d['zone']}: {d['why']}" for d in rejected) \
         if rejected else (f"{len(defects)} defect(s), all tolerated by their zones" if defects else "no defect found")
+    u = prov["unjudged"]
+    if not rejected and u["share"] > 0:
+        # Unjudged area is never passed silently: a pass says how much of the part it
+        # could not see (the zones' coverage rules bound it).
+        reason += f"; {100 * u['share']:.2f} % of the part unjudged" + (
+            f" ({u['no_signal_areas']} area(s) without signal, {100 * u['no_signal_share']:.2f} %)"
+            if u["no_signal_areas"] else "")
     return Verdict(verdict, reason, top, threshold, defects, zones_out, clock.total(), run["model"], prov,
                    run["path"], smap, extras, None, judged_fraction)
+
+
+def _unjudged(part, judged, dark) -> dict:
+    """What of the part went unjudged, for ``provenance.unjudged``: its share of the part,
+    and the share and number of connected areas without signal (``dark``) inside it."""
+    n_part = max(int(part.sum()), 1)
+    n_dark = int(dark.sum())
+    areas = int(ndimage.label(dark, structure=np.ones((3, 3), bool))[1]) if n_dark else 0
+    return {"share": round(float(1.0 - judged.sum() / n_part), 6), "no_signal_share": round(n_dark / n_part, 6),
+            "no_signal_areas": areas}
 
 
 def _extent_fields(r) -> dict:

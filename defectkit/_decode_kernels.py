@@ -78,6 +78,51 @@ def project_block(frames, start, stop, group, weights, n_groups):
     return coef, hi, lo, total
 
 
+# atan(a) ~ a * sum_k _ATAN_C[k] a^(2k) on [0, 1]: the minimax polynomial of degree 17 in
+# absolute error (Lawson's algorithm on 6000 Chebyshev-spaced points), max |error| 5.8e-9
+# rad, checked on 200001 points in tests/test_unwrap_kernels.py. Degree 17 on the octant
+# needs no second range reduction (a degree-15 fit errs by 3.7e-8, degree 13 by 2.5e-7).
+_ATAN_C = (0.9999998863829139, -0.3333259702776178, 0.19985906760561975, -0.14161229150057025,
+           0.10498945896258638, -0.07234856950037562, 0.03978121818925928, -0.01440135432137177,
+           0.00245672361295471)
+_ATAN_C0, _ATAN_C1, _ATAN_C2, _ATAN_C3, _ATAN_C4, _ATAN_C5, _ATAN_C6, _ATAN_C7, _ATAN_C8 = _ATAN_C
+_HALF_PI = 0.5 * math.pi
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def fast_atan2(y, x):
+    """``arctan2(y, x)`` in float64 by octant reduction and :data:`_ATAN_C`; max error 6e-9 rad.
+
+    Written without calls or data-dependent branches (the selects become blends), so a
+    loop over pixels vectorises: glibc's ``atan2f`` is a call per element, at 1 MP and six
+    periods some 150 ms, more than the rest of the fit. Signs follow ``np.arctan2``: a
+    signed zero ``y`` gives a signed result, ``x = -0`` counts as negative (``(+-0, -0)``
+    gives ``+-pi``). NaN in, NaN out; two infinities give NaN (numpy gives an odd multiple
+    of pi/4: the decoder's projections are finite).
+    """
+    ax = abs(x)
+    ay = abs(y)
+    swap = ay > ax
+    mx = ay if swap else ax
+    mn = ax if swap else ay
+    a = mn / mx if mx > 0.0 else 0.0
+    s = a * a
+    p = _ATAN_C8
+    p = p * s + _ATAN_C7
+    p = p * s + _ATAN_C6
+    p = p * s + _ATAN_C5
+    p = p * s + _ATAN_C4
+    p = p * s + _ATAN_C3
+    p = p * s + _ATAN_C2
+    p = p * s + _ATAN_C1
+    p = p * s + _ATAN_C0
+    r = a * p
+    r = _HALF_PI - r if swap else r
+    r = math.pi - r if math.copysign(1.0, x) < 0.0 else r
+    r = math.copysign(r, y)
+    return r if (x == x and y == y) else math.nan
+
+
 @njit(cache=True, error_model="numpy", inline="always")
 def _wrap_to(e, p):
     return e - p * math.floor(e / p + 0.5)
@@ -96,8 +141,8 @@ def linear_fit_block(coef, theta, hi, lo, clip_lo, clip_hi, minv, equal_steps, d
                      phase, offset, amplitude, var_unit, dof_px, saturated, rss, refit):
     """The linear fit's per-pixel statistics from a block's projection, written at ``start``.
 
-    ``coef`` (3, n) float32 from :func:`project_block`, ``theta`` (n,) float32 its
-    ``arctan2`` (numpy's vectorised one); ``hi, lo`` (n,) the period's extreme samples and
+    ``coef`` (3, n) float32 from :func:`project_block`, ``theta`` (n,) its ``arctan2``
+    (float32 or float64); ``hi, lo`` (n,) the period's extreme samples and
     ``clip_lo, clip_hi`` the clipping limits (NaN: none). Writes phase (rad in [0, 2 pi)),
     offset A, amplitude B, the phase variance per unit noise variance (``minv`` the
     inverse normal matrix), degrees of freedom, and marks in ``refit`` (n,) the pixels with
@@ -150,8 +195,8 @@ def fit_block(frames, start, stop, group, weights, n_groups, clip_lo, clip_hi, m
               phase, offset, amplitude, var_unit, dof_px, saturated, rss, frame_sum, refit):
     """Projection and linear fit of every period over pixels ``start:stop`` in one call.
 
-    :func:`project_block` then, per period ``g``, the phase ``arctan2`` (float32, the
-    same ``atan2f`` numpy's float32 ``arctan2`` calls) and :func:`linear_fit_block`,
+    :func:`project_block` then, per period ``g``, the phase (:func:`fast_atan2` of the
+    float32 projections, in float64) and :func:`linear_fit_block`,
     written into row ``g`` of the (G, P) fit arrays; ``frame_sum`` (P,) gets the sum of
     all frames and ``refit`` (G, n) marks the pixels to refit. Returns their count per
     period (G,).
@@ -160,12 +205,14 @@ def fit_block(frames, start, stop, group, weights, n_groups, clip_lo, clip_hi, m
     coef, hi, lo, total = project_block(frames, start, stop, group, weights, n_groups)
     for i in range(n):
         frame_sum[start + i] = total[i]
-    theta = np.empty(n, np.float32)
+    theta = np.empty(n)
     counts = np.zeros(n_groups, np.int64)
     for g in range(n_groups):
         cg = coef[g]
+        s_row = cg[2]
+        c_row = cg[1]
         for i in range(n):
-            theta[i] = math.atan2(cg[2, i], cg[1, i])
+            theta[i] = fast_atan2(np.float64(s_row[i]), np.float64(c_row[i]))
         counts[g] = linear_fit_block(cg, theta, hi[g], lo[g], clip_lo, clip_hi, minvs[g], equal_steps[g], dofs[g],
                                      start, phase[g], offset[g], amplitude[g], var_unit[g], dof_px[g],
                                      saturated[g], rss[g], refit[g])

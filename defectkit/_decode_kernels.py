@@ -461,6 +461,31 @@ def upsample(m, H, W, t):
     return out
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _level_at(k, i, L, c0, v0, C, Vv, bias, extra):
+    """Level ``k`` (0: the reference) of pixel ``i`` as :func:`ml_orders` rounds it: the
+    coordinate less its measured offset to the finest and the variance plus its excess
+    (the finest, ``k = L``, has neither). Returns ``(coordinate, variance)``."""
+    if k == 0:
+        return c0[i] - bias[0, i], np.float64(v0[i]) + extra[0, i]
+    if k < L:
+        return C[k - 1, i] - bias[k, i], np.float64(Vv[k - 1, i]) + extra[k, i]
+    return C[k - 1, i], np.float64(Vv[k - 1, i])
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _chain_step(x, V, c, v, p):
+    """One greedy rounding step of the estimate ``x, V`` to a level ``c, v`` of period ``p``.
+
+    Returns the level's unwrapped coordinate, its cost ``r^2 / s`` and its margin to the
+    neighbouring order ``p (p - 2 |r|) / s`` (``s = V + v``), and the updated ``x, V``.
+    """
+    r = _wrap_to(c - x, p)
+    s = V + v
+    g = V / s
+    return x + r, r * r / s, p * (p - 2.0 * abs(r)) / s, x + r * g, V * (1.0 - g)
+
+
 @njit(cache=True, error_model="numpy", nogil=True)
 def _ml_orders_at(idx, c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, Vo, do, dxo):
     """:func:`ml_orders`'s whole computation (the alternatives included) at the pixels
@@ -475,32 +500,17 @@ def _ml_orders_at(idx, c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, 
     margins = np.empty(L)
     for q in range(idx.shape[0]):
         i = idx[q]
-        cc[0] = c0[i] - bias[0, i]
-        vv[0] = np.float64(v0[i]) + extra[0, i]
-        for k in range(1, K):
-            if k < L:
-                cc[k] = C[k - 1, i] - bias[k, i]
-                vv[k] = np.float64(Vv[k - 1, i]) + extra[k, i]
-            else:
-                cc[k] = C[k - 1, i]
-                vv[k] = np.float64(Vv[k - 1, i])
+        for k in range(K):
+            cc[k], vv[k] = _level_at(k, i, L, c0, v0, C, Vv, bias, extra)
         # greedy chain with each level's margin to its neighbouring order
         best[0] = cc[0]
         x = cc[0]
         V = vv[0]
         cost = 0.0
         for k in range(1, K):
-            p = periods[k - 1]
-            r = _wrap_to(cc[k] - x, p)
-            best[k] = x + r
-            s = V + vv[k]
-            ck = r * r / s
+            best[k], ck, margins[k - 1], x, V = _chain_step(x, V, cc[k], vv[k], periods[k - 1])
             costs[k - 1] = ck
-            margins[k - 1] = p * (p - 2.0 * abs(r)) / s
             cost = cost + ck
-            g = V / s
-            x = x + r * g
-            V = V * (1.0 - g)
         rest = 0.0
         bound = math.inf
         arg = 0
@@ -532,14 +542,8 @@ def _ml_orders_at(idx, c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, 
                 aV = pV * (1.0 - g)
                 acost = pcost + r_alt * r_alt / s
                 for kk in range(k + 1, K):
-                    q = periods[kk - 1]
-                    rr = _wrap_to(cc[kk] - ax, q)
-                    alt[kk] = ax + rr
-                    ss = aV + vv[kk]
-                    acost = acost + rr * rr / ss
-                    gg = aV / ss
-                    ax = ax + rr * gg
-                    aV = aV * (1.0 - gg)
+                    alt[kk], ck, _, ax, aV = _chain_step(ax, aV, cc[kk], vv[kk], periods[kk - 1])
+                    acost = acost + ck
                 better = acost < cost
                 material = abs(ax - x) > math.sqrt(_nanmax2(V, aV))
                 cand_cost = cost if better else acost
@@ -567,65 +571,69 @@ def _ml_orders_at(idx, c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, 
         dxo[i] = dx
 
 
+#: Pixels per block of :func:`ml_orders_into`'s greedy pass: its per-pixel state (estimate,
+#: costs and margins per level) lives in block arrays that stay in L1.
+_ML_BLOCK = 256
+
+
 @njit(cache=True, error_model="numpy", nogil=True)
 def ml_orders_into(c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, Vo, do, dxo):
-    """``ml_orders`` into the outputs ``out, xo, Vo, do, dxo`` the caller allocated."""
+    """``ml_orders`` into the outputs ``out, xo, Vo, do, dxo`` the caller allocated.
+
+    The greedy chain and its margins everywhere, block by block with the level loop
+    outside the pixel loop (each level's step is then a plain elementwise loop, which
+    vectorises); the pixels of a block whose margin is below the threshold (a few, as a
+    rule) are done again with the alternatives by :func:`_ml_orders_at`.
+    """
     L, P = C.shape
     K = L + 1
-    cc = np.empty(K)
-    vv = np.empty(K)
-    best = np.empty(K)
-    costs = np.empty(L)
-    margins = np.empty(L)
-    pending = np.empty(P, np.int64)
-    n_pending = 0
-    # The greedy chain and its margins everywhere; the pixels whose margin is below the
-    # threshold (a few, as a rule) are done again with the alternatives afterwards, which
-    # keeps this loop small.
-    for i in range(P):
-        cc[0] = c0[i] - bias[0, i]
-        vv[0] = np.float64(v0[i]) + extra[0, i]
-        for k in range(1, K):
-            if k < L:
-                cc[k] = C[k - 1, i] - bias[k, i]
-                vv[k] = np.float64(Vv[k - 1, i]) + extra[k, i]
-            else:
-                cc[k] = C[k - 1, i]
-                vv[k] = np.float64(Vv[k - 1, i])
-        best[0] = cc[0]
-        x = cc[0]
-        V = vv[0]
+    nb = _ML_BLOCK
+    x = np.empty(nb)
+    V = np.empty(nb)
+    costs = np.empty((L, nb))
+    margins = np.empty((L, nb))
+    rest = np.empty(nb)
+    bound = np.empty(nb)
+    arg = np.empty(nb, np.int64)
+    pending = np.empty(nb, np.int64)
+    for b0 in range(0, P, nb):
+        n = min(nb, P - b0)
+        for j in range(n):
+            c, v = _level_at(0, b0 + j, L, c0, v0, C, Vv, bias, extra)
+            out[0, b0 + j] = c + bias[0, b0 + j]
+            x[j] = c
+            V[j] = v
         for k in range(1, K):
             p = periods[k - 1]
-            r = _wrap_to(cc[k] - x, p)
-            best[k] = x + r
-            s = V + vv[k]
-            costs[k - 1] = r * r / s
-            margins[k - 1] = p * (p - 2.0 * abs(r)) / s
-            g = V / s
-            x = x + r * g
-            V = V * (1.0 - g)
-        rest = 0.0
-        bound = math.inf
-        arg = 0
+            ck_row = costs[k - 1]
+            mk_row = margins[k - 1]
+            for j in range(n):
+                c, v = _level_at(k, b0 + j, L, c0, v0, C, Vv, bias, extra)
+                bk, ck_row[j], mk_row[j], x[j], V[j] = _chain_step(x[j], V[j], c, v, p)
+                out[k, b0 + j] = bk + bias[k, b0 + j] if k < L else bk
+        for j in range(n):
+            rest[j] = 0.0
+            bound[j] = math.inf
+            arg[j] = 0
         for k in range(K - 2, -1, -1):
-            bk = margins[k] - rest
-            if bk < bound:
-                bound = bk
-                arg = k
-            rest = rest + costs[k]
-        if not (bound >= threshold):
-            pending[n_pending] = i
-            n_pending += 1
-            continue
-        for k in range(K):
-            out[k, i] = best[k] + bias[k, i] if k < L else best[k]
-        xo[i] = x
-        Vo[i] = V
-        do[i] = bound
-        dxo[i] = periods[arg]
-    if n_pending:
-        _ml_orders_at(pending[:n_pending], c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, Vo, do, dxo)
+            for j in range(n):
+                bk = margins[k, j] - rest[j]
+                if bk < bound[j]:
+                    bound[j] = bk
+                    arg[j] = k
+                rest[j] = rest[j] + costs[k, j]
+        n_pending = 0
+        for j in range(n):
+            i = b0 + j
+            if not (bound[j] >= threshold):
+                pending[n_pending] = i
+                n_pending += 1
+            xo[i] = x[j]
+            Vo[i] = V[j]
+            do[i] = bound[j]
+            dxo[i] = periods[arg[j]]
+        if n_pending:
+            _ml_orders_at(pending[:n_pending], c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, Vo, do, dxo)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)

@@ -35,23 +35,17 @@ _BIG = 1e29
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def project_block(frames, start, stop, group, weights, n_groups):
-    """Least-squares projections of every period over pixels ``start:stop``.
-
-    ``frames`` (F, P) any real dtype; ``group`` (F,) int64: the period each frame belongs
-    to (-1: none); ``weights`` (F, 3) float32: the frame's column of its period's projector.
-    Returns ``coef`` (G, 3, n) float32 (A, B cos t, B sin t), the largest and smallest
-    sample of each period ``hi, lo`` (G, n) float32, and the sum of all F frames (n,)
-    float32.
-    """
+def _project_into(frames, start, group, weights, coef, hi, lo, total):
+    """:func:`project_block` of pixels ``start : start + n`` into ``coef`` (G, 3, n), ``hi,
+    lo`` (G, n) and ``total`` (n,), which it initialises."""
     F = frames.shape[0]
-    n = stop - start
-    coef = np.zeros((n_groups, 3, n), np.float32)
-    hi = np.full((n_groups, n), -np.inf, np.float32)
-    lo = np.full((n_groups, n), np.inf, np.float32)
-    total = np.zeros(n, np.float32)
+    n = total.shape[0]
+    coef[:] = 0.0
+    hi[:] = -np.inf
+    lo[:] = np.inf
+    total[:] = 0.0
     for k in range(F):
-        row = frames[k, start:stop]
+        row = frames[k, start:start + n]
         g = group[k]
         if g < 0:
             for i in range(n):
@@ -71,16 +65,36 @@ def project_block(frames, start, stop, group, weights, n_groups):
             a1[i] += w1 * x
             a2[i] += w2 * x
             total[i] += x
-            if x > h[i]:
-                h[i] = x
-            if x < m[i]:
-                m[i] = x
+            # selects, not conditional stores: the loop then vectorises (NaN never wins,
+            # as before)
+            hv = h[i]
+            mv = m[i]
+            h[i] = x if x > hv else hv
+            m[i] = x if x < mv else mv
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def project_block(frames, start, stop, group, weights, n_groups):
+    """Least-squares projections of every period over pixels ``start:stop``.
+
+    ``frames`` (F, P) any real dtype; ``group`` (F,) int64: the period each frame belongs
+    to (-1: none); ``weights`` (F, 3) float32: the frame's column of its period's projector.
+    Returns ``coef`` (G, 3, n) float32 (A, B cos t, B sin t), the largest and smallest
+    sample of each period ``hi, lo`` (G, n) float32, and the sum of all F frames (n,)
+    float32.
+    """
+    n = stop - start
+    coef = np.empty((n_groups, 3, n), np.float32)
+    hi = np.empty((n_groups, n), np.float32)
+    lo = np.empty((n_groups, n), np.float32)
+    total = np.empty(n, np.float32)
+    _project_into(frames, start, group, weights, coef, hi, lo, total)
     return coef, hi, lo, total
 
 
 # atan(a) ~ a * sum_k _ATAN_C[k] a^(2k) on [0, 1]: the minimax polynomial of degree 17 in
 # absolute error (Lawson's algorithm on 6000 Chebyshev-spaced points), max |error| 5.8e-9
-# rad, checked on 200001 points in tests/test_unwrap_kernels.py. Degree 17 on the octant
+# rad, checked on a million points in tests/test_decode_atan2.py. Degree 17 on the octant
 # needs no second range reduction (a degree-15 fit errs by 3.7e-8, degree 13 by 2.5e-7).
 _ATAN_C = (0.9999998863829139, -0.3333259702776178, 0.19985906760561975, -0.14161229150057025,
            0.10498945896258638, -0.07234856950037562, 0.03978121818925928, -0.01440135432137177,
@@ -138,14 +152,14 @@ def _nanmax2(a, b):
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def linear_fit_block(coef, theta, hi, lo, clip_lo, clip_hi, minv, equal_steps, dof, start,
-                     phase, offset, amplitude, var_unit, dof_px, saturated, rss, refit):
+                     phase, offset, amplitude, var_unit, dof_px, saturated, rss, refit, r0):
     """The linear fit's per-pixel statistics from a block's projection, written at ``start``.
 
     ``coef`` (3, n) float32 from :func:`project_block`, ``theta`` (n,) its ``arctan2``
     (float32 or float64); ``hi, lo`` (n,) the period's extreme samples and
     ``clip_lo, clip_hi`` the clipping limits (NaN: none). Writes phase (rad in [0, 2 pi)),
     offset A, amplitude B, the phase variance per unit noise variance (``minv`` the
-    inverse normal matrix), degrees of freedom, and marks in ``refit`` (n,) the pixels with
+    inverse normal matrix), degrees of freedom, and marks in ``refit[r0:r0 + n]`` the pixels with
     a clipped sample (black in every shift: dark, NaN, not refitted). Returns their count.
     """
     n = coef.shape[1]
@@ -155,6 +169,7 @@ def linear_fit_block(coef, theta, hi, lo, clip_lo, clip_hi, minv, equal_steps, d
     has_lo = clip_lo == clip_lo
     has_hi = clip_hi == clip_hi
     nref = 0
+    # Selects and bitwise logic instead of branches: the loop then vectorises.
     for i in range(n):
         j = start + i
         c1 = coef[1, i]
@@ -163,31 +178,33 @@ def linear_fit_block(coef, theta, hi, lo, clip_lo, clip_hi, minv, equal_steps, d
         B = math.sqrt(B2)
         A = np.float64(coef[0, i])
         th = np.float64(theta[i])
-        if th < 0:
-            th += 2.0 * math.pi
+        th = th + 2.0 * math.pi if th < 0 else th
         if equal_steps:
             vu = m11 / B2
         else:
             s_ = c2 / B
             c_ = c1 / B
             vu = (s_ * s_ * m11 - 2 * s_ * c_ * m12 + c_ * c_ * m22) / (B * B)
-        d = dof
-        clip = (has_hi and hi[i] >= clip_hi) or (has_lo and lo[i] <= clip_lo)
-        if has_lo and hi[i] <= clip_lo:
-            A = B = th = vu = math.nan
-            d = 0
-            clip = False
-        phase[j] = th
-        offset[j] = A
-        amplitude[j] = B
-        var_unit[j] = vu
-        dof_px[j] = d
+        h = hi[i]
+        m = lo[i]
+        dark = has_lo & (h <= clip_lo)
+        clip = ((has_hi & (h >= clip_hi)) | (has_lo & (m <= clip_lo))) & (not dark)
+        phase[j] = math.nan if dark else th
+        offset[j] = math.nan if dark else A
+        amplitude[j] = math.nan if dark else B
+        var_unit[j] = math.nan if dark else vu
+        dof_px[j] = 0 if dark else dof
         saturated[j] = False
         rss[j] = math.nan
-        refit[i] = clip
-        if clip:
-            nref += 1
+        refit[r0 + i] = clip
+        nref += np.int64(clip)
     return nref
+
+
+#: Pixels per chunk of :func:`fit_block`: every period's accumulators of a chunk (G x 5
+#: rows of float32) stay in L2 while the frames stream through; at 32 k pixels they were
+#: 2.3 MB, read and written once per frame from L3.
+_FIT_CHUNK = 4096
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -195,27 +212,40 @@ def fit_block(frames, start, stop, group, weights, n_groups, clip_lo, clip_hi, m
               phase, offset, amplitude, var_unit, dof_px, saturated, rss, frame_sum, refit):
     """Projection and linear fit of every period over pixels ``start:stop`` in one call.
 
-    :func:`project_block` then, per period ``g``, the phase (:func:`fast_atan2` of the
-    float32 projections, in float64) and :func:`linear_fit_block`,
-    written into row ``g`` of the (G, P) fit arrays; ``frame_sum`` (P,) gets the sum of
-    all frames and ``refit`` (G, n) marks the pixels to refit. Returns their count per
-    period (G,).
+    Chunk by chunk of :data:`_FIT_CHUNK` pixels: :func:`project_block` then, per period
+    ``g``, the phase (:func:`fast_atan2` of the float32 projections, in float64) and
+    :func:`linear_fit_block`, written into row ``g`` of the (G, P) fit arrays;
+    ``frame_sum`` (P,) gets the sum of all frames and ``refit`` (G, n) marks the pixels to
+    refit. Returns their count per period (G,).
     """
-    n = stop - start
-    coef, hi, lo, total = project_block(frames, start, stop, group, weights, n_groups)
-    for i in range(n):
-        frame_sum[start + i] = total[i]
-    theta = np.empty(n)
+    ch = min(_FIT_CHUNK, stop - start)
+    coef = np.empty((n_groups, 3, ch), np.float32)
+    hi = np.empty((n_groups, ch), np.float32)
+    lo = np.empty((n_groups, ch), np.float32)
+    total = np.empty(ch, np.float32)
+    theta = np.empty(ch)
     counts = np.zeros(n_groups, np.int64)
-    for g in range(n_groups):
-        cg = coef[g]
-        s_row = cg[2]
-        c_row = cg[1]
+    for c0 in range(start, stop, ch):
+        n = min(ch, stop - c0)
+        if n < ch:
+            # the ragged last chunk gets arrays of its own size (slices of the scratch would
+            # not be contiguous to numba, and the loops would not vectorise)
+            coef = np.empty((n_groups, 3, n), np.float32)
+            hi = np.empty((n_groups, n), np.float32)
+            lo = np.empty((n_groups, n), np.float32)
+            total = np.empty(n, np.float32)
+            theta = np.empty(n)
+        _project_into(frames, c0, group, weights, coef, hi, lo, total)
         for i in range(n):
-            theta[i] = fast_atan2(np.float64(s_row[i]), np.float64(c_row[i]))
-        counts[g] = linear_fit_block(cg, theta, hi[g], lo[g], clip_lo, clip_hi, minvs[g], equal_steps[g], dofs[g],
-                                     start, phase[g], offset[g], amplitude[g], var_unit[g], dof_px[g],
-                                     saturated[g], rss[g], refit[g])
+            frame_sum[c0 + i] = total[i]
+        for g in range(n_groups):
+            s_row = coef[g, 2]
+            c_row = coef[g, 1]
+            for i in range(n):
+                theta[i] = fast_atan2(np.float64(s_row[i]), np.float64(c_row[i]))
+            counts[g] += linear_fit_block(coef[g], theta, hi[g], lo[g], clip_lo, clip_hi, minvs[g], equal_steps[g],
+                                          dofs[g], c0, phase[g], offset[g], amplitude[g], var_unit[g], dof_px[g],
+                                          saturated[g], rss[g], refit[g], c0 - start)
     return counts
 
 

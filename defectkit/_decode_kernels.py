@@ -350,25 +350,38 @@ def period_variance(amplitude, var_unit, phase, s2, B2e, c_noise, c_var, scale, 
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def chain_differences_into(c0, v0, C, Vv, periods, D, fin):
-    """``chain_differences`` into the outputs ``D, fin`` the caller allocated."""
+    """``chain_differences`` into the outputs ``D, fin`` the caller allocated.
+
+    Block by block of :data:`_ML_BLOCK` pixels with the level loop outside the pixel loop,
+    as :func:`ml_orders_into` (:func:`_chain_step` without offsets or excess variances).
+    """
     L, P = C.shape
-    a = np.empty(L + 1)
-    for i in range(P):
-        x = c0[i]
-        V = np.float64(v0[i])
-        a[0] = x
+    nb = _ML_BLOCK
+    x = np.empty(nb)
+    V = np.empty(nb)
+    a = np.empty((L + 1, nb))
+    for b0 in range(0, P, nb):
+        n = min(nb, P - b0)
+        a0 = a[0]
+        for j in range(n):
+            x[j] = c0[b0 + j]
+            V[j] = np.float64(v0[b0 + j])
+            a0[j] = x[j]
         for k in range(L):
             p = periods[k]
-            r = _wrap_to(C[k, i] - x, p)
-            a[k + 1] = x + r
-            s = V + Vv[k, i]
-            g = V / s
-            x = x + r * g
-            V = V * (1.0 - g)
-        f = a[L]
-        for j in range(L):
-            D[j, i] = a[j] - f
-        fin[i] = f
+            ak = a[k + 1]
+            Ck = C[k]
+            Vk = Vv[k]
+            for j in range(n):
+                ak[j], _, _, x[j], V[j] = _chain_step(x[j], V[j], Ck[b0 + j], np.float64(Vk[b0 + j]), p)
+        aL = a[L]
+        for k in range(L):
+            ak = a[k]
+            Dk = D[k]
+            for j in range(n):
+                Dk[b0 + j] = ak[j] - aL[j]
+        for j in range(n):
+            fin[b0 + j] = aL[j]
 
 
 @njit(cache=True, error_model="numpy", nogil=True)

@@ -89,13 +89,16 @@ def check_sequence(capture, plans, uniform, flat_s, cols, black):
     # The noise the order check compares with: the smaller of the periods' median residual
     # (most periods are in order even when one is not) and the white frame's high-pass.
     stats = []
+    # Each period's plain fit on the bands, shared with _check_directions (the same fit).
+    fits = {}
     for axis, plan in plans.items():
         for p, fidx, sh in plan.phases:
             if len(sh) < 4:
                 continue
             X = Xb[fidx]
             A = X.mean(axis=0)
-            strong = _strong(fit_phase(X, sh, need_rss=False))
+            fits[(axis, p)] = fit_phase(X, sh, need_rss=False)
+            strong = _strong(fits[(axis, p)])
             if np.count_nonzero(strong) < 32:
                 continue
             sel = np.flatnonzero(strong)
@@ -106,7 +109,7 @@ def check_sequence(capture, plans, uniform, flat_s, cols, black):
             v, f = _order_residual(X[:, strong], sh, A[strong])
             stats.append((axis, p, fidx, sh, strong, v, float(np.median(f.amplitude ** 2))))
     if not stats:
-        _check_directions(src, capture, plans, Xb, idx, shape)
+        _check_directions(src, capture, plans, Xb, idx, shape, fits)
         return
     noise2 = max(1.0 / 12.0, min(float(np.median([t[5] for t in stats])), _noise_floor(Xb, shape, uniform)))
     for axis, p, fidx, sh, strong, v, B2 in stats:
@@ -128,7 +131,7 @@ def check_sequence(capture, plans, uniform, flat_s, cols, black):
             f"the frames of axis {axis} period {p:g} px do not follow the stated phase shifts (residual "
             f"{np.sqrt(v):.1f} DN rms against noise {np.sqrt(noise2):.1f} DN, fringe amplitude "
             f"{np.sqrt(B2):.0f} DN): frames out of order or from another sequence"))
-    _check_directions(src, capture, plans, Xb, idx, shape)
+    _check_directions(src, capture, plans, Xb, idx, shape, fits)
 
 
 def _noise_floor(Xb, shape, uniform):
@@ -254,14 +257,21 @@ def _phase_grad(f, shape):
     return gu.reshape(-1), gv.reshape(-1)
 
 
-def _check_directions(src, capture, plans, Xb, idx, shape):
-    """Reversed shifts (one period against the others, or an axis against the geometry), x/y swapped."""
+def _check_directions(src, capture, plans, Xb, idx, shape, fits=None):
+    """Reversed shifts (one period against the others, or an axis against the geometry), x/y swapped.
 
+    ``fits``: the periods' plain fits on ``Xb`` already made, by (axis, period); the others
+    are fitted here.
+    """
+
+    fits = {} if fits is None else fits
     grads = {}
     for axis, plan in plans.items():
         prev = None
         for p, fidx, sh in plan.phases:
-            f = fit_phase(Xb[fidx], sh, need_rss=False)
+            f = fits.get((axis, p))
+            if f is None:
+                f = fit_phase(Xb[fidx], sh, need_rss=False)
             gu, gv = _phase_grad(f, shape)
             # Only pixels that carry fringes count: dark ones (background, a black pocket)
             # have no phase, and their zero gradients would let an aliased period through

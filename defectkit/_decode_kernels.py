@@ -704,35 +704,60 @@ def ml_orders(c0, v0, C, Vv, periods, bias, extra, threshold):
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def variances_and_anchor_into(Vpred, extra, abs_raw, okf, vp, vmin, xa):
-    """``variances_and_anchor`` into the outputs ``vp, vmin, xa`` the caller allocated."""
+    """``variances_and_anchor`` into the outputs ``vp, vmin, xa`` the caller allocated.
+
+    Block by block of :data:`_ML_BLOCK` pixels with the level loops outside the pixel
+    loops (selects, no branches: they vectorise); the maxima over ``okf`` per pixel.
+    """
     K, P = Vpred.shape
     f = K - 1
     rmax = np.zeros(K)
     fin_all = True
-    for i in range(P):
-        m = math.inf
+    nb = _ML_BLOCK
+    m = np.empty(nb)
+    vpf = vp[f]
+    af = abs_raw[f]
+    for b0 in range(0, P, nb):
+        n = min(nb, P - b0)
+        for j in range(n):
+            m[j] = math.inf
         for k in range(K):
-            v = np.float64(Vpred[k, i])
-            if not (abs(v) < math.inf):
-                v = _BIG
+            Vk = Vpred[k]
+            vpk = vp[k]
             if k < f:
-                v = v + extra[k, i]
-            vp[k, i] = v
-            if v < m:
-                m = v
-        vmin[i] = m
-        x = abs_raw[f, i]
-        for j in range(f - 1, -1, -1):
-            if vp[j, i] <= m and vp[f, i] > m:
-                x = abs_raw[j, i]
-        xa[i] = x
-        if okf[i]:
-            for k in range(K):
-                r = m / vp[k, i]
-                if r > rmax[k]:
-                    rmax[k] = r
-            if not (vp[f, i] <= m):
-                fin_all = False
+                ek = extra[k]
+                for j in range(n):
+                    v = np.float64(Vk[b0 + j])
+                    v = (v if abs(v) < math.inf else _BIG) + ek[b0 + j]
+                    vpk[b0 + j] = v
+                    m[j] = v if v < m[j] else m[j]
+            else:
+                for j in range(n):
+                    v = np.float64(Vk[b0 + j])
+                    v = v if abs(v) < math.inf else _BIG
+                    vpk[b0 + j] = v
+                    m[j] = v if v < m[j] else m[j]
+        for j in range(n):
+            vmin[b0 + j] = m[j]
+            xa[b0 + j] = af[b0 + j]
+        # the anchor: the most precise level, the finest where tied (the coarsest of the
+        # others where several tie below it)
+        for k in range(f - 1, -1, -1):
+            vpk = vp[k]
+            ak = abs_raw[k]
+            for j in range(n):
+                i = b0 + j
+                xa[i] = ak[i] if ((vpk[i] <= m[j]) & (vpf[i] > m[j])) else xa[i]
+        for j in range(n):
+            i = b0 + j
+            if okf[i]:
+                mm = m[j]
+                for k in range(K):
+                    r = mm / vp[k, i]
+                    if r > rmax[k]:
+                        rmax[k] = r
+                if not (vpf[i] <= mm):
+                    fin_all = False
     return rmax, fin_all
 
 
@@ -923,35 +948,60 @@ def local_offset_power(abs_j, xa, vp_j, vmin, okf, H, W, all_valid):
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, xf, den, shares):
-    """``fuse`` into the outputs ``xf, den, shares`` the caller allocated."""
+    """``fuse`` into the outputs ``xf, den, shares`` the caller allocated.
+
+    Block by block of :data:`_ML_BLOCK` pixels with the level loops outside the pixel
+    loops (selects, no branches: they vectorise); the levels are summed in the same order.
+    """
     K, P = abs_raw.shape
     f = K - 1
-    for i in range(P):
-        m = vmin[i]
-        anc = f
-        for j in range(f - 1, -1, -1):
-            if vp[j, i] <= m and vp[f, i] > m:
-                anc = j
-        xa = abs_raw[anc, i]
-        ba = bias[anc, i] if anc < f else 0.0
-        num = 0.0
-        dn = 0.0
-        for j in range(K):
-            vb = vp[j, i]
-            bj = bias[j, i] if j < f else 0.0
-            dev = abs_raw[j, i] - xa - (bj - ba)
-            is_a = anc == j
-            keep = is_a or (dev * dev <= zz * (vb + m))
-            w = 0.0
-            if keep and vb < _BIG:
-                vj = vb + b_loc2[j, i] if (has_loc[j] and not is_a) else vb
-                w = 1.0 / vj
-            if w > 0:
-                num += abs_raw[j, i] * w
-            dn += w
-            shares[j, i] = w
-        xf[i] = num / dn
-        den[i] = dn
+    nb = _ML_BLOCK
+    anc = np.empty(nb, np.int64)
+    xa = np.empty(nb)
+    ba = np.empty(nb)
+    num = np.empty(nb)
+    dn = np.empty(nb)
+    vpf = vp[f]
+    for b0 in range(0, P, nb):
+        n = min(nb, P - b0)
+        for j in range(n):
+            anc[j] = f
+            xa[j] = abs_raw[f, b0 + j]
+            ba[j] = 0.0
+            num[j] = 0.0
+            dn[j] = 0.0
+        for k in range(f - 1, -1, -1):
+            vpk = vp[k]
+            ak = abs_raw[k]
+            bk = bias[k]
+            for j in range(n):
+                i = b0 + j
+                sel = (vpk[i] <= vmin[i]) & (vpf[i] > vmin[i])
+                anc[j] = k if sel else anc[j]
+                xa[j] = ak[i] if sel else xa[j]
+                ba[j] = bk[i] if sel else ba[j]
+        for k in range(K):
+            vpk = vp[k]
+            ak = abs_raw[k]
+            lk = b_loc2[k]
+            sk = shares[k]
+            loc = has_loc[k]
+            coarse = k < f
+            for j in range(n):
+                i = b0 + j
+                vb = vpk[i]
+                bj = bias[k, i] if coarse else 0.0
+                dev = ak[i] - xa[j] - (bj - ba[j])
+                is_a = anc[j] == k
+                keep = is_a | (dev * dev <= zz * (vb + vmin[i]))
+                vj = vb + lk[i] if (loc & (not is_a)) else vb
+                w = 1.0 / vj if (keep & (vb < _BIG)) else 0.0
+                num[j] = num[j] + ak[i] * w if w > 0 else num[j]
+                dn[j] = dn[j] + w
+                sk[i] = w
+        for j in range(n):
+            xf[b0 + j] = num[j] / dn[j]
+            den[b0 + j] = dn[j]
 
 
 @njit(cache=True, error_model="numpy", nogil=True)

@@ -94,7 +94,7 @@ def project_block(frames, start, stop, group, weights, n_groups):
 
 # atan(a) ~ a * sum_k _ATAN_C[k] a^(2k) on [0, 1]: the minimax polynomial of degree 17 in
 # absolute error (Lawson's algorithm on 6000 Chebyshev-spaced points), max |error| 5.8e-9
-# rad, checked on a million points in tests/test_decode_atan2.py. Degree 17 on the octant
+# rad, checked on a million points in tests/test_decode_kernel_math.py. Degree 17 on the octant
 # needs no second range reduction (a degree-15 fit errs by 3.7e-8, degree 13 by 2.5e-7).
 _ATAN_C = (0.9999998863829139, -0.3333259702776178, 0.19985906760561975, -0.14161229150057025,
            0.10498945896258638, -0.07234856950037562, 0.03978121818925928, -0.01440135432137177,
@@ -400,6 +400,50 @@ def chain_differences(c0, v0, C, Vv, periods):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
+def _median_inplace(a, n):
+    """``np.median(a[:n])`` of finite values, reordering ``a[:n]`` in place (no copy).
+
+    Quickselect of the upper middle element (Hoare partition, middle pivot): every element
+    before it is then no larger, so for even ``n`` the lower middle one is the largest of
+    them and the result ``(lower + upper) / 2`` as numpy and numba form it. np.median copies
+    its argument per call, which at 16 px tiles was most of the tile statistics' time.
+    """
+    if n == 0:
+        return math.nan
+    k = n >> 1
+    lo = 0
+    hi = n - 1
+    while lo < hi:
+        pivot = a[(lo + hi) >> 1]
+        i = lo
+        j = hi
+        while i <= j:
+            while a[i] < pivot:
+                i += 1
+            while a[j] > pivot:
+                j -= 1
+            if i <= j:
+                t = a[i]
+                a[i] = a[j]
+                a[j] = t
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            break
+    upper = a[k]
+    if n & 1:
+        return upper
+    lower = a[0]
+    for q in range(1, k):
+        lower = a[q] if a[q] > lower else lower
+    return (lower + upper) / 2
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
 def tile_median_sigma(d, sel, H, W, t, s, min_count, g_med, g_sig):
     """Per-tile median and 1.4826 MAD of ``d`` over ``sel`` on a stride-``s`` subsample.
 
@@ -430,11 +474,11 @@ def tile_median_sigma(d, sel, H, W, t, s, min_count, g_med, g_sig):
                 med[ty, tx] = g_med
                 sig[ty, tx] = g_sig
                 continue
-            m = np.median(buf[:n])
+            m = _median_inplace(buf, n)
             for k in range(n):
                 dev[k] = abs(buf[k] - m)
             med[ty, tx] = m
-            sig[ty, tx] = 1.4826 * np.median(dev[:n])
+            sig[ty, tx] = 1.4826 * _median_inplace(dev, n)
     return med, sig
 
 

@@ -1,5 +1,6 @@
-"""The decoder's compiled ``arctan2`` (:func:`defectkit._decode_kernels.fast_atan2`) against
-numpy's in float64: its error bound, signed zeros, axes and quadrants."""
+"""The decoder kernels' own arithmetic against numpy: the compiled ``arctan2``
+(:func:`defectkit._decode_kernels.fast_atan2`) against numpy's in float64 (its error bound,
+signed zeros, axes and quadrants) and the tile statistics' in-place median."""
 
 from __future__ import annotations
 
@@ -63,3 +64,15 @@ def test_zeros_axes_and_quadrants_follow_numpy_exactly():
     nan = np.float32(np.nan)
     got = _atan2_all(np.array([nan, 1.0, nan, 0.0], np.float32), np.array([1.0, nan, nan, nan], np.float32))
     assert np.isnan(got).all()
+
+
+def test_in_place_median_equals_numpy_exactly():
+    """The tile statistics' quickselect median against np.median: odd and even counts, ties."""
+    rng = np.random.default_rng(5)
+    for n in list(range(1, 70)) + [128, 257]:
+        for data in (rng.normal(0, 1, n), np.round(rng.normal(0, 2, n)), np.full(n, 3.5)):
+            buf = np.concatenate([data, rng.normal(0, 1, 7)])      # values beyond n are ignored
+            got = kern._median_inplace(buf, n)
+            assert got == np.median(data), (n, got, np.median(data))
+            assert_array_equal(np.sort(buf[:n]), np.sort(data))     # a permutation of a[:n]
+    assert np.isnan(kern._median_inplace(np.empty(3), 0))

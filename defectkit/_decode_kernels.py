@@ -444,6 +444,40 @@ def _median_inplace(a, n):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
+def field_median_sigma(d, sel, limit, target):
+    """Median and 1.4826 MAD of the finite ``d`` over ``sel``, and their count.
+
+    Beyond ``limit`` values every ``(count // target)``-th of them in pixel order, as
+    ``v = d[sel & isfinite(d)]; v[::n // target]`` takes them: two passes over the field
+    and no field-sized temporaries (the mask, the gathered copy and ``|v - median|``).
+    """
+    P = d.shape[0]
+    n = 0
+    for i in range(P):
+        v = d[i]
+        n += np.int64(sel[i] & (abs(v) < math.inf))
+    if n == 0:
+        return math.nan, math.nan, 0
+    step = n // target if n > limit else 1
+    m = (n + step - 1) // step
+    buf = np.empty(m)
+    q = 0
+    left = 0        # values to skip before the next one taken (no modulo per pixel)
+    for i in range(P):
+        v = d[i]
+        if sel[i] and abs(v) < math.inf:
+            if left == 0:
+                buf[q] = v
+                q += 1
+                left = step
+            left -= 1
+    g_med = _median_inplace(buf, m)
+    for k in range(m):
+        buf[k] = abs(buf[k] - g_med)
+    return g_med, 1.4826 * _median_inplace(buf, m), n
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
 def tile_median_sigma(d, sel, H, W, t, s, min_count, g_med, g_sig):
     """Per-tile median and 1.4826 MAD of ``d`` over ``sel`` on a stride-``s`` subsample.
 

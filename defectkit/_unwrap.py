@@ -52,14 +52,10 @@ def _tile_geometry(shape, tile):
 
 def _field_median_sigma(d, sel):
     """Median and 1.4826 MAD of ``d`` over ``sel`` (subsampled beyond 200k), and the count."""
-    v = d[sel & np.isfinite(d)]
-    n = v.size
-    if n == 0:
-        return math.nan, math.nan, 0
-    if n > 200000:
-        v = v[:: n // 100000]
-    g_med = float(np.median(v))
-    return g_med, float(1.4826 * np.median(np.abs(v - g_med))), n
+    from . import _decode_kernels as kern
+
+    g_med, g_sig, n = kern.field_median_sigma(d, sel, 200000, 100000)
+    return float(g_med), float(g_sig), int(n)
 
 
 def _level_name(periods, j):

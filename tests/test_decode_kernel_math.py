@@ -1,10 +1,12 @@
 """The decoder kernels' own arithmetic against numpy: the compiled ``arctan2``
 (:func:`defectkit._decode_kernels.fast_atan2`) against numpy's in float64 (its error bound,
-signed zeros, axes and quadrants) and the tile statistics' in-place median."""
+signed zeros, axes and quadrants), the tile statistics' in-place median and the field's
+median and MAD."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from numba import njit
 from numpy.testing import assert_allclose, assert_array_equal
 
@@ -76,3 +78,22 @@ def test_in_place_median_equals_numpy_exactly():
             assert got == np.median(data), (n, got, np.median(data))
             assert_array_equal(np.sort(buf[:n]), np.sort(data))     # a permutation of a[:n]
     assert np.isnan(kern._median_inplace(np.empty(3), 0))
+
+
+@pytest.mark.parametrize("P", [5000, 450_001])
+def test_field_median_sigma_equals_the_numpy_formulation(P):
+    """Median and MAD of the finite selected values, every (n // 100000)-th beyond 200k: the
+    numpy formulation it replaced, exactly."""
+    rng = np.random.default_rng(P)
+    d = rng.standard_t(3, P)
+    d[rng.random(P) < 0.01] = np.nan
+    d[rng.random(P) < 0.001] = np.inf
+    sel = rng.random(P) < 0.9
+    v = d[sel & np.isfinite(d)]
+    n = v.size
+    if n > 200000:
+        v = v[:: n // 100000]
+    med = float(np.median(v))
+    sig = float(1.4826 * np.median(np.abs(v - med)))
+    assert kern.field_median_sigma(d, sel, 200000, 100000) == (med, sig, n)
+    assert np.isnan(kern.field_median_sigma(d, np.zeros(P, bool), 200000, 100000)[0])

@@ -28,7 +28,11 @@ process of its own (Linux ``/proc``: resident set size, the peak reset after the
 are made).
 
 Run: ``python benchmarks/bench_decode_cases.py [--size 256] [--timing-sizes 1024 2236]
-[--baseline-ref GITREF] [--fringes PATH]``. ``--baseline-ref`` also runs the decoder as it
+[--baseline-ref GITREF] [--fringes PATH]``. For speed work: ``--equivalence-dump OUT.npz``
+saves the outputs of 33 captures of every kind (run it with another commit's worktree first
+on ``PYTHONPATH`` for a reference) and ``--equivalence-compare REF.npz NEW.npz`` lists, per
+capture, the pixels whose reason differs, the largest ``|d screen_xy|`` and relative
+``|d sigma_xy|``, and the ``info`` entries that differ. ``--baseline-ref`` also runs the decoder as it
 was at a git ref (``defectkit/decoding.py`` of that commit); ``--fringes`` a folder where
 the GPL Fringes package is installed (``pip install --target``), benchmarks only.
 """
@@ -299,6 +303,82 @@ def fringes_case(path, n, ba=1.0):
 
 # ----------------------------------------------------------------------------- report
 
+def equivalence_captures(C):
+    """(name, capture, decode keyword arguments) of every kind, for ``--equivalence-dump``.
+
+    The cases of :func:`cases` at 120 x 150 px, a blanked Gray bit, the four 48-frame
+    timing kinds at 200 x 200 with and without radiometry, clipped samples (8 bit, with
+    and without ``e_per_dn``, equal and unequal steps) and four of them decoded with
+    ``precision="float64"``: 33 captures.
+    """
+    spec = importlib.util.spec_from_file_location("conftest_decode", ROOT / "tests" / "conftest.py")
+    conf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(conf)
+
+    def no_radiometry(cap):
+        return Capture(frames=cap.frames, meta=cap.meta.model_copy(
+            update={"camera": cap.meta.camera.model_copy(update={"radiometry": None})}))
+
+    out = [(name, cap, kw) for name, cap, _, _, _, kw in cases(C, 120)]
+    out.append(("blanked gray bit", blanked_bit_case(C, 120)[0], {}))
+    for label, cap in timing_captures(200):
+        out += [(label, cap, {}), (label + ", no radiometry", no_radiometry(cap), {})]
+    h, w = 48, 64
+    xy = conf.smooth_screen_xy(h, w)
+    albedo = np.ones((h, w))
+    albedo[:, 20:40] = 1.3      # one or two of 8 shifts clip
+    albedo[:, 40:] = 20.0       # all but one or two clip
+    unequal = np.array([0.0, 0.7, 1.5, 2.4, 3.2, 3.9, 4.8, 5.6])
+    for e in (None, 20.0):
+        sensor = Sensor(bit_depth=8, full_well_dn=200.0, black_dn=5.0, e_per_dn=e, read_noise_dn=0.8)
+        for steps, tag in (({"steps": 8}, ""), ({"shifts": unequal}, ", unequal steps")):
+            cap = capture_from_screen_xy(xy, phase_sequence((1024, 32), **steps), camera=default_camera(w, h),
+                                         screen=default_screen(), sensor=sensor, rng=7, albedo=albedo)
+            out.append((f"clipped samples, e_per_dn {e}{tag}", cap, {}))
+    for name, cap, kw in out[:2] + [out[-6], out[-1]]:
+        out.append((name + ", precision float64", cap, dict(kw, precision="float64")))
+    return out
+
+
+def equivalence_dump(path, C):
+    """Decode :func:`equivalence_captures`; save screen_xy, sigma_xy, reason and info (.npz)."""
+    arrays, names = {}, []
+    for k, (name, cap, kw) in enumerate(equivalence_captures(C)):
+        d = defectkit.decode(cap, **kw)
+        arrays[f"xy{k}"], arrays[f"s{k}"], arrays[f"r{k}"] = d.screen_xy, d.sigma_xy, d.reason
+        arrays[f"info{k}"] = np.array(json.dumps(d.info, sort_keys=True, default=str))
+        names.append(name)
+    np.savez(path, names=np.array(names), **arrays)
+    print(f"{len(names)} captures -> {path}")
+
+
+def _info_diff(x, y, path=""):
+    if isinstance(x, dict) and isinstance(y, dict):
+        return [d for k in sorted(set(x) | set(y), key=str) for d in _info_diff(x.get(k), y.get(k), f"{path}/{k}")]
+    if isinstance(x, list) and isinstance(y, list) and len(x) == len(y):
+        return [d for i, (u, v) in enumerate(zip(x, y)) for d in _info_diff(u, v, f"{path}[{i}]")]
+    return [] if x == y else [f"{path}: {x} -> {y}"]
+
+
+def equivalence_compare(ref, new):
+    """Per capture of two dumps: pixels whose reason differs, the largest |d screen_xy| px and
+    relative |d sigma_xy|, and the info entries that differ."""
+    a, b = np.load(ref), np.load(new)
+    worst = [0, 0.0, 0.0]
+    for k, name in enumerate(a["names"]):
+        nd = int(np.count_nonzero(a[f"r{k}"] != b[f"r{k}"]))
+        dxy = np.abs(a[f"xy{k}"] - b[f"xy{k}"])
+        dsg = np.abs(a[f"s{k}"] - b[f"s{k}"]) / a[f"s{k}"]
+        dx = float(np.nanmax(dxy)) if np.isfinite(dxy).any() else 0.0
+        ds = float(np.nanmax(dsg)) if np.isfinite(dsg).any() else 0.0
+        worst = [max(worst[0], nd), max(worst[1], dx), max(worst[2], ds)]
+        info = _info_diff(json.loads(str(a[f"info{k}"])), json.loads(str(b[f"info{k}"])))
+        print(f"{k:2d} {str(name)[:58]:58s} reason differs {nd:4d}  max|d xy| {dx:.2e} px  max rel d sigma {ds:.2e}"
+              + (f"  info: {'; '.join(info)}" if info else ""))
+    print(f"worst: reason differs at {worst[0]} px, max |d screen_xy| {worst[1]:.3g} px, "
+          f"max relative |d sigma_xy| {worst[2]:.3g}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=192, help="case image height (width 1.25x)")
@@ -310,7 +390,17 @@ def main(argv=None):
     ap.add_argument("--baseline-ref", default=None, help="also run defectkit/decoding.py at this git ref")
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
     ap.add_argument("--fringes", type=Path, default=None, help="folder with Fringes installed (--target)")
+    ap.add_argument("--equivalence-dump", type=Path, default=None, metavar="NPZ",
+                    help="only decode the 33 equivalence captures and save their outputs here")
+    ap.add_argument("--equivalence-compare", type=Path, nargs=2, default=None, metavar=("REF", "NEW"),
+                    help="only compare two equivalence dumps")
     args = ap.parse_args(argv)
+    if args.equivalence_compare:
+        equivalence_compare(*args.equivalence_compare)
+        return
+    if args.equivalence_dump:
+        equivalence_dump(args.equivalence_dump, _load_cases())
+        return
     if args.rss_child:
         print(json.dumps(_rss_child(*args.rss_child)))
         return

@@ -35,23 +35,17 @@ _BIG = 1e29
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def project_block(frames, start, stop, group, weights, n_groups):
-    """Least-squares projections of every period over pixels ``start:stop``.
-
-    ``frames`` (F, P) any real dtype; ``group`` (F,) int64: the period each frame belongs
-    to (-1: none); ``weights`` (F, 3) float32: the frame's column of its period's projector.
-    Returns ``coef`` (G, 3, n) float32 (A, B cos t, B sin t), the largest and smallest
-    sample of each period ``hi, lo`` (G, n) float32, and the sum of all F frames (n,)
-    float32.
-    """
+def _project_into(frames, start, group, weights, coef, hi, lo, total):
+    """:func:`project_block` of pixels ``start : start + n`` into ``coef`` (G, 3, n), ``hi,
+    lo`` (G, n) and ``total`` (n,), which it initialises."""
     F = frames.shape[0]
-    n = stop - start
-    coef = np.zeros((n_groups, 3, n), np.float32)
-    hi = np.full((n_groups, n), -np.inf, np.float32)
-    lo = np.full((n_groups, n), np.inf, np.float32)
-    total = np.zeros(n, np.float32)
+    n = total.shape[0]
+    coef[:] = 0.0
+    hi[:] = -np.inf
+    lo[:] = np.inf
+    total[:] = 0.0
     for k in range(F):
-        row = frames[k, start:stop]
+        row = frames[k, start:start + n]
         g = group[k]
         if g < 0:
             for i in range(n):
@@ -71,11 +65,76 @@ def project_block(frames, start, stop, group, weights, n_groups):
             a1[i] += w1 * x
             a2[i] += w2 * x
             total[i] += x
-            if x > h[i]:
-                h[i] = x
-            if x < m[i]:
-                m[i] = x
+            # selects, not conditional stores: the loop then vectorises (NaN never wins,
+            # as before)
+            hv = h[i]
+            mv = m[i]
+            h[i] = x if x > hv else hv
+            m[i] = x if x < mv else mv
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def project_block(frames, start, stop, group, weights, n_groups):
+    """Least-squares projections of every period over pixels ``start:stop``.
+
+    ``frames`` (F, P) any real dtype; ``group`` (F,) int64: the period each frame belongs
+    to (-1: none); ``weights`` (F, 3) float32: the frame's column of its period's projector.
+    Returns ``coef`` (G, 3, n) float32 (A, B cos t, B sin t), the largest and smallest
+    sample of each period ``hi, lo`` (G, n) float32, and the sum of all F frames (n,)
+    float32.
+    """
+    n = stop - start
+    coef = np.empty((n_groups, 3, n), np.float32)
+    hi = np.empty((n_groups, n), np.float32)
+    lo = np.empty((n_groups, n), np.float32)
+    total = np.empty(n, np.float32)
+    _project_into(frames, start, group, weights, coef, hi, lo, total)
     return coef, hi, lo, total
+
+
+# atan(a) ~ a * sum_k _ATAN_C[k] a^(2k) on [0, 1]: the minimax polynomial of degree 17 in
+# absolute error (Lawson's algorithm on 6000 Chebyshev-spaced points), max |error| 5.8e-9
+# rad, checked on a million points in tests/test_decode_kernel_math.py. Degree 17 on the octant
+# needs no second range reduction (a degree-15 fit errs by 3.7e-8, degree 13 by 2.5e-7).
+_ATAN_C = (0.9999998863829139, -0.3333259702776178, 0.19985906760561975, -0.14161229150057025,
+           0.10498945896258638, -0.07234856950037562, 0.03978121818925928, -0.01440135432137177,
+           0.00245672361295471)
+_ATAN_C0, _ATAN_C1, _ATAN_C2, _ATAN_C3, _ATAN_C4, _ATAN_C5, _ATAN_C6, _ATAN_C7, _ATAN_C8 = _ATAN_C
+_HALF_PI = 0.5 * math.pi
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def fast_atan2(y, x):
+    """``arctan2(y, x)`` in float64 by octant reduction and :data:`_ATAN_C`; max error 6e-9 rad.
+
+    Written without calls or data-dependent branches (the selects become blends), so a
+    loop over pixels vectorises: glibc's ``atan2f`` is a call per element, at 1 MP and six
+    periods some 150 ms, more than the rest of the fit. Signs follow ``np.arctan2``: a
+    signed zero ``y`` gives a signed result, ``x = -0`` counts as negative (``(+-0, -0)``
+    gives ``+-pi``). NaN in, NaN out; two infinities give NaN (numpy gives an odd multiple
+    of pi/4: the decoder's projections are finite).
+    """
+    ax = abs(x)
+    ay = abs(y)
+    swap = ay > ax
+    mx = ay if swap else ax
+    mn = ax if swap else ay
+    a = mn / mx if mx > 0.0 else 0.0
+    s = a * a
+    p = _ATAN_C8
+    p = p * s + _ATAN_C7
+    p = p * s + _ATAN_C6
+    p = p * s + _ATAN_C5
+    p = p * s + _ATAN_C4
+    p = p * s + _ATAN_C3
+    p = p * s + _ATAN_C2
+    p = p * s + _ATAN_C1
+    p = p * s + _ATAN_C0
+    r = a * p
+    r = _HALF_PI - r if swap else r
+    r = math.pi - r if math.copysign(1.0, x) < 0.0 else r
+    r = math.copysign(r, y)
+    return r if (x == x and y == y) else math.nan
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -93,14 +152,14 @@ def _nanmax2(a, b):
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def linear_fit_block(coef, theta, hi, lo, clip_lo, clip_hi, minv, equal_steps, dof, start,
-                     phase, offset, amplitude, var_unit, dof_px, saturated, rss, refit):
+                     phase, offset, amplitude, var_unit, dof_px, saturated, rss, refit, r0):
     """The linear fit's per-pixel statistics from a block's projection, written at ``start``.
 
-    ``coef`` (3, n) float32 from :func:`project_block`, ``theta`` (n,) float32 its
-    ``arctan2`` (numpy's vectorised one); ``hi, lo`` (n,) the period's extreme samples and
+    ``coef`` (3, n) float32 from :func:`project_block`, ``theta`` (n,) its ``arctan2``
+    (float32 or float64); ``hi, lo`` (n,) the period's extreme samples and
     ``clip_lo, clip_hi`` the clipping limits (NaN: none). Writes phase (rad in [0, 2 pi)),
     offset A, amplitude B, the phase variance per unit noise variance (``minv`` the
-    inverse normal matrix), degrees of freedom, and marks in ``refit`` (n,) the pixels with
+    inverse normal matrix), degrees of freedom, and marks in ``refit[r0:r0 + n]`` the pixels with
     a clipped sample (black in every shift: dark, NaN, not refitted). Returns their count.
     """
     n = coef.shape[1]
@@ -110,6 +169,7 @@ def linear_fit_block(coef, theta, hi, lo, clip_lo, clip_hi, minv, equal_steps, d
     has_lo = clip_lo == clip_lo
     has_hi = clip_hi == clip_hi
     nref = 0
+    # Selects and bitwise logic instead of branches: the loop then vectorises.
     for i in range(n):
         j = start + i
         c1 = coef[1, i]
@@ -118,31 +178,33 @@ def linear_fit_block(coef, theta, hi, lo, clip_lo, clip_hi, minv, equal_steps, d
         B = math.sqrt(B2)
         A = np.float64(coef[0, i])
         th = np.float64(theta[i])
-        if th < 0:
-            th += 2.0 * math.pi
+        th = th + 2.0 * math.pi if th < 0 else th
         if equal_steps:
             vu = m11 / B2
         else:
             s_ = c2 / B
             c_ = c1 / B
             vu = (s_ * s_ * m11 - 2 * s_ * c_ * m12 + c_ * c_ * m22) / (B * B)
-        d = dof
-        clip = (has_hi and hi[i] >= clip_hi) or (has_lo and lo[i] <= clip_lo)
-        if has_lo and hi[i] <= clip_lo:
-            A = B = th = vu = math.nan
-            d = 0
-            clip = False
-        phase[j] = th
-        offset[j] = A
-        amplitude[j] = B
-        var_unit[j] = vu
-        dof_px[j] = d
+        h = hi[i]
+        m = lo[i]
+        dark = has_lo & (h <= clip_lo)
+        clip = ((has_hi & (h >= clip_hi)) | (has_lo & (m <= clip_lo))) & (not dark)
+        phase[j] = math.nan if dark else th
+        offset[j] = math.nan if dark else A
+        amplitude[j] = math.nan if dark else B
+        var_unit[j] = math.nan if dark else vu
+        dof_px[j] = 0 if dark else dof
         saturated[j] = False
         rss[j] = math.nan
-        refit[i] = clip
-        if clip:
-            nref += 1
+        refit[r0 + i] = clip
+        nref += np.int64(clip)
     return nref
+
+
+#: Pixels per chunk of :func:`fit_block`: every period's accumulators of a chunk (G x 5
+#: rows of float32) stay in L2 while the frames stream through; at 32 k pixels they were
+#: 2.3 MB, read and written once per frame from L3.
+_FIT_CHUNK = 4096
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -150,25 +212,40 @@ def fit_block(frames, start, stop, group, weights, n_groups, clip_lo, clip_hi, m
               phase, offset, amplitude, var_unit, dof_px, saturated, rss, frame_sum, refit):
     """Projection and linear fit of every period over pixels ``start:stop`` in one call.
 
-    :func:`project_block` then, per period ``g``, the phase ``arctan2`` (float32, the
-    same ``atan2f`` numpy's float32 ``arctan2`` calls) and :func:`linear_fit_block`,
-    written into row ``g`` of the (G, P) fit arrays; ``frame_sum`` (P,) gets the sum of
-    all frames and ``refit`` (G, n) marks the pixels to refit. Returns their count per
-    period (G,).
+    Chunk by chunk of :data:`_FIT_CHUNK` pixels: :func:`project_block` then, per period
+    ``g``, the phase (:func:`fast_atan2` of the float32 projections, in float64) and
+    :func:`linear_fit_block`, written into row ``g`` of the (G, P) fit arrays;
+    ``frame_sum`` (P,) gets the sum of all frames and ``refit`` (G, n) marks the pixels to
+    refit. Returns their count per period (G,).
     """
-    n = stop - start
-    coef, hi, lo, total = project_block(frames, start, stop, group, weights, n_groups)
-    for i in range(n):
-        frame_sum[start + i] = total[i]
-    theta = np.empty(n, np.float32)
+    ch = min(_FIT_CHUNK, stop - start)
+    coef = np.empty((n_groups, 3, ch), np.float32)
+    hi = np.empty((n_groups, ch), np.float32)
+    lo = np.empty((n_groups, ch), np.float32)
+    total = np.empty(ch, np.float32)
+    theta = np.empty(ch)
     counts = np.zeros(n_groups, np.int64)
-    for g in range(n_groups):
-        cg = coef[g]
+    for c0 in range(start, stop, ch):
+        n = min(ch, stop - c0)
+        if n < ch:
+            # the ragged last chunk gets arrays of its own size (slices of the scratch would
+            # not be contiguous to numba, and the loops would not vectorise)
+            coef = np.empty((n_groups, 3, n), np.float32)
+            hi = np.empty((n_groups, n), np.float32)
+            lo = np.empty((n_groups, n), np.float32)
+            total = np.empty(n, np.float32)
+            theta = np.empty(n)
+        _project_into(frames, c0, group, weights, coef, hi, lo, total)
         for i in range(n):
-            theta[i] = math.atan2(cg[2, i], cg[1, i])
-        counts[g] = linear_fit_block(cg, theta, hi[g], lo[g], clip_lo, clip_hi, minvs[g], equal_steps[g], dofs[g],
-                                     start, phase[g], offset[g], amplitude[g], var_unit[g], dof_px[g],
-                                     saturated[g], rss[g], refit[g])
+            frame_sum[c0 + i] = total[i]
+        for g in range(n_groups):
+            s_row = coef[g, 2]
+            c_row = coef[g, 1]
+            for i in range(n):
+                theta[i] = fast_atan2(np.float64(s_row[i]), np.float64(c_row[i]))
+            counts[g] += linear_fit_block(coef[g], theta, hi[g], lo[g], clip_lo, clip_hi, minvs[g], equal_steps[g],
+                                          dofs[g], c0, phase[g], offset[g], amplitude[g], var_unit[g], dof_px[g],
+                                          saturated[g], rss[g], refit[g], c0 - start)
     return counts
 
 
@@ -273,25 +350,38 @@ def period_variance(amplitude, var_unit, phase, s2, B2e, c_noise, c_var, scale, 
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def chain_differences_into(c0, v0, C, Vv, periods, D, fin):
-    """``chain_differences`` into the outputs ``D, fin`` the caller allocated."""
+    """``chain_differences`` into the outputs ``D, fin`` the caller allocated.
+
+    Block by block of :data:`_ML_BLOCK` pixels with the level loop outside the pixel loop,
+    as :func:`ml_orders_into` (:func:`_chain_step` without offsets or excess variances).
+    """
     L, P = C.shape
-    a = np.empty(L + 1)
-    for i in range(P):
-        x = c0[i]
-        V = np.float64(v0[i])
-        a[0] = x
+    nb = _ML_BLOCK
+    x = np.empty(nb)
+    V = np.empty(nb)
+    a = np.empty((L + 1, nb))
+    for b0 in range(0, P, nb):
+        n = min(nb, P - b0)
+        a0 = a[0]
+        for j in range(n):
+            x[j] = c0[b0 + j]
+            V[j] = np.float64(v0[b0 + j])
+            a0[j] = x[j]
         for k in range(L):
             p = periods[k]
-            r = _wrap_to(C[k, i] - x, p)
-            a[k + 1] = x + r
-            s = V + Vv[k, i]
-            g = V / s
-            x = x + r * g
-            V = V * (1.0 - g)
-        f = a[L]
-        for j in range(L):
-            D[j, i] = a[j] - f
-        fin[i] = f
+            ak = a[k + 1]
+            Ck = C[k]
+            Vk = Vv[k]
+            for j in range(n):
+                ak[j], _, _, x[j], V[j] = _chain_step(x[j], V[j], Ck[b0 + j], np.float64(Vk[b0 + j]), p)
+        aL = a[L]
+        for k in range(L):
+            ak = a[k]
+            Dk = D[k]
+            for j in range(n):
+                Dk[b0 + j] = ak[j] - aL[j]
+        for j in range(n):
+            fin[b0 + j] = aL[j]
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -307,6 +397,84 @@ def chain_differences(c0, v0, C, Vv, periods):
     fin = np.empty(C.shape[1])
     chain_differences_into(c0, v0, C, Vv, periods, D, fin)
     return D, fin
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _median_inplace(a, n):
+    """``np.median(a[:n])`` of finite values, reordering ``a[:n]`` in place (no copy).
+
+    Quickselect of the upper middle element (Hoare partition, middle pivot): every element
+    before it is then no larger, so for even ``n`` the lower middle one is the largest of
+    them and the result ``(lower + upper) / 2`` as numpy and numba form it. np.median copies
+    its argument per call, which at 16 px tiles was most of the tile statistics' time.
+    """
+    if n == 0:
+        return math.nan
+    k = n >> 1
+    lo = 0
+    hi = n - 1
+    while lo < hi:
+        pivot = a[(lo + hi) >> 1]
+        i = lo
+        j = hi
+        while i <= j:
+            while a[i] < pivot:
+                i += 1
+            while a[j] > pivot:
+                j -= 1
+            if i <= j:
+                t = a[i]
+                a[i] = a[j]
+                a[j] = t
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            break
+    upper = a[k]
+    if n & 1:
+        return upper
+    lower = a[0]
+    for q in range(1, k):
+        lower = a[q] if a[q] > lower else lower
+    return (lower + upper) / 2
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def field_median_sigma(d, sel, limit, target):
+    """Median and 1.4826 MAD of the finite ``d`` over ``sel``, and their count.
+
+    Beyond ``limit`` values every ``(count // target)``-th of them in pixel order, as
+    ``v = d[sel & isfinite(d)]; v[::n // target]`` takes them: two passes over the field
+    and no field-sized temporaries (the mask, the gathered copy and ``|v - median|``).
+    """
+    P = d.shape[0]
+    n = 0
+    for i in range(P):
+        v = d[i]
+        n += np.int64(sel[i] & (abs(v) < math.inf))
+    if n == 0:
+        return math.nan, math.nan, 0
+    step = n // target if n > limit else 1
+    m = (n + step - 1) // step
+    buf = np.empty(m)
+    q = 0
+    left = 0        # values to skip before the next one taken (no modulo per pixel)
+    for i in range(P):
+        v = d[i]
+        if sel[i] and abs(v) < math.inf:
+            if left == 0:
+                buf[q] = v
+                q += 1
+                left = step
+            left -= 1
+    g_med = _median_inplace(buf, m)
+    for k in range(m):
+        buf[k] = abs(buf[k] - g_med)
+    return g_med, 1.4826 * _median_inplace(buf, m), n
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -340,11 +508,11 @@ def tile_median_sigma(d, sel, H, W, t, s, min_count, g_med, g_sig):
                 med[ty, tx] = g_med
                 sig[ty, tx] = g_sig
                 continue
-            m = np.median(buf[:n])
+            m = _median_inplace(buf, n)
             for k in range(n):
                 dev[k] = abs(buf[k] - m)
             med[ty, tx] = m
-            sig[ty, tx] = 1.4826 * np.median(dev[:n])
+            sig[ty, tx] = 1.4826 * _median_inplace(dev, n)
     return med, sig
 
 
@@ -414,6 +582,31 @@ def upsample(m, H, W, t):
     return out
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _level_at(k, i, L, c0, v0, C, Vv, bias, extra):
+    """Level ``k`` (0: the reference) of pixel ``i`` as :func:`ml_orders` rounds it: the
+    coordinate less its measured offset to the finest and the variance plus its excess
+    (the finest, ``k = L``, has neither). Returns ``(coordinate, variance)``."""
+    if k == 0:
+        return c0[i] - bias[0, i], np.float64(v0[i]) + extra[0, i]
+    if k < L:
+        return C[k - 1, i] - bias[k, i], np.float64(Vv[k - 1, i]) + extra[k, i]
+    return C[k - 1, i], np.float64(Vv[k - 1, i])
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _chain_step(x, V, c, v, p):
+    """One greedy rounding step of the estimate ``x, V`` to a level ``c, v`` of period ``p``.
+
+    Returns the level's unwrapped coordinate, its cost ``r^2 / s`` and its margin to the
+    neighbouring order ``p (p - 2 |r|) / s`` (``s = V + v``), and the updated ``x, V``.
+    """
+    r = _wrap_to(c - x, p)
+    s = V + v
+    g = V / s
+    return x + r, r * r / s, p * (p - 2.0 * abs(r)) / s, x + r * g, V * (1.0 - g)
+
+
 @njit(cache=True, error_model="numpy", nogil=True)
 def _ml_orders_at(idx, c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, Vo, do, dxo):
     """:func:`ml_orders`'s whole computation (the alternatives included) at the pixels
@@ -428,32 +621,17 @@ def _ml_orders_at(idx, c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, 
     margins = np.empty(L)
     for q in range(idx.shape[0]):
         i = idx[q]
-        cc[0] = c0[i] - bias[0, i]
-        vv[0] = np.float64(v0[i]) + extra[0, i]
-        for k in range(1, K):
-            if k < L:
-                cc[k] = C[k - 1, i] - bias[k, i]
-                vv[k] = np.float64(Vv[k - 1, i]) + extra[k, i]
-            else:
-                cc[k] = C[k - 1, i]
-                vv[k] = np.float64(Vv[k - 1, i])
+        for k in range(K):
+            cc[k], vv[k] = _level_at(k, i, L, c0, v0, C, Vv, bias, extra)
         # greedy chain with each level's margin to its neighbouring order
         best[0] = cc[0]
         x = cc[0]
         V = vv[0]
         cost = 0.0
         for k in range(1, K):
-            p = periods[k - 1]
-            r = _wrap_to(cc[k] - x, p)
-            best[k] = x + r
-            s = V + vv[k]
-            ck = r * r / s
+            best[k], ck, margins[k - 1], x, V = _chain_step(x, V, cc[k], vv[k], periods[k - 1])
             costs[k - 1] = ck
-            margins[k - 1] = p * (p - 2.0 * abs(r)) / s
             cost = cost + ck
-            g = V / s
-            x = x + r * g
-            V = V * (1.0 - g)
         rest = 0.0
         bound = math.inf
         arg = 0
@@ -485,14 +663,8 @@ def _ml_orders_at(idx, c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, 
                 aV = pV * (1.0 - g)
                 acost = pcost + r_alt * r_alt / s
                 for kk in range(k + 1, K):
-                    q = periods[kk - 1]
-                    rr = _wrap_to(cc[kk] - ax, q)
-                    alt[kk] = ax + rr
-                    ss = aV + vv[kk]
-                    acost = acost + rr * rr / ss
-                    gg = aV / ss
-                    ax = ax + rr * gg
-                    aV = aV * (1.0 - gg)
+                    alt[kk], ck, _, ax, aV = _chain_step(ax, aV, cc[kk], vv[kk], periods[kk - 1])
+                    acost = acost + ck
                 better = acost < cost
                 material = abs(ax - x) > math.sqrt(_nanmax2(V, aV))
                 cand_cost = cost if better else acost
@@ -520,65 +692,69 @@ def _ml_orders_at(idx, c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, 
         dxo[i] = dx
 
 
+#: Pixels per block of :func:`ml_orders_into`'s greedy pass: its per-pixel state (estimate,
+#: costs and margins per level) lives in block arrays that stay in L1.
+_ML_BLOCK = 256
+
+
 @njit(cache=True, error_model="numpy", nogil=True)
 def ml_orders_into(c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, Vo, do, dxo):
-    """``ml_orders`` into the outputs ``out, xo, Vo, do, dxo`` the caller allocated."""
+    """``ml_orders`` into the outputs ``out, xo, Vo, do, dxo`` the caller allocated.
+
+    The greedy chain and its margins everywhere, block by block with the level loop
+    outside the pixel loop (each level's step is then a plain elementwise loop, which
+    vectorises); the pixels of a block whose margin is below the threshold (a few, as a
+    rule) are done again with the alternatives by :func:`_ml_orders_at`.
+    """
     L, P = C.shape
     K = L + 1
-    cc = np.empty(K)
-    vv = np.empty(K)
-    best = np.empty(K)
-    costs = np.empty(L)
-    margins = np.empty(L)
-    pending = np.empty(P, np.int64)
-    n_pending = 0
-    # The greedy chain and its margins everywhere; the pixels whose margin is below the
-    # threshold (a few, as a rule) are done again with the alternatives afterwards, which
-    # keeps this loop small.
-    for i in range(P):
-        cc[0] = c0[i] - bias[0, i]
-        vv[0] = np.float64(v0[i]) + extra[0, i]
-        for k in range(1, K):
-            if k < L:
-                cc[k] = C[k - 1, i] - bias[k, i]
-                vv[k] = np.float64(Vv[k - 1, i]) + extra[k, i]
-            else:
-                cc[k] = C[k - 1, i]
-                vv[k] = np.float64(Vv[k - 1, i])
-        best[0] = cc[0]
-        x = cc[0]
-        V = vv[0]
+    nb = _ML_BLOCK
+    x = np.empty(nb)
+    V = np.empty(nb)
+    costs = np.empty((L, nb))
+    margins = np.empty((L, nb))
+    rest = np.empty(nb)
+    bound = np.empty(nb)
+    arg = np.empty(nb, np.int64)
+    pending = np.empty(nb, np.int64)
+    for b0 in range(0, P, nb):
+        n = min(nb, P - b0)
+        for j in range(n):
+            c, v = _level_at(0, b0 + j, L, c0, v0, C, Vv, bias, extra)
+            out[0, b0 + j] = c + bias[0, b0 + j]
+            x[j] = c
+            V[j] = v
         for k in range(1, K):
             p = periods[k - 1]
-            r = _wrap_to(cc[k] - x, p)
-            best[k] = x + r
-            s = V + vv[k]
-            costs[k - 1] = r * r / s
-            margins[k - 1] = p * (p - 2.0 * abs(r)) / s
-            g = V / s
-            x = x + r * g
-            V = V * (1.0 - g)
-        rest = 0.0
-        bound = math.inf
-        arg = 0
+            ck_row = costs[k - 1]
+            mk_row = margins[k - 1]
+            for j in range(n):
+                c, v = _level_at(k, b0 + j, L, c0, v0, C, Vv, bias, extra)
+                bk, ck_row[j], mk_row[j], x[j], V[j] = _chain_step(x[j], V[j], c, v, p)
+                out[k, b0 + j] = bk + bias[k, b0 + j] if k < L else bk
+        for j in range(n):
+            rest[j] = 0.0
+            bound[j] = math.inf
+            arg[j] = 0
         for k in range(K - 2, -1, -1):
-            bk = margins[k] - rest
-            if bk < bound:
-                bound = bk
-                arg = k
-            rest = rest + costs[k]
-        if not (bound >= threshold):
-            pending[n_pending] = i
-            n_pending += 1
-            continue
-        for k in range(K):
-            out[k, i] = best[k] + bias[k, i] if k < L else best[k]
-        xo[i] = x
-        Vo[i] = V
-        do[i] = bound
-        dxo[i] = periods[arg]
-    if n_pending:
-        _ml_orders_at(pending[:n_pending], c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, Vo, do, dxo)
+            for j in range(n):
+                bk = margins[k, j] - rest[j]
+                if bk < bound[j]:
+                    bound[j] = bk
+                    arg[j] = k
+                rest[j] = rest[j] + costs[k, j]
+        n_pending = 0
+        for j in range(n):
+            i = b0 + j
+            if not (bound[j] >= threshold):
+                pending[n_pending] = i
+                n_pending += 1
+            xo[i] = x[j]
+            Vo[i] = V[j]
+            do[i] = bound[j]
+            dxo[i] = periods[arg[j]]
+        if n_pending:
+            _ml_orders_at(pending[:n_pending], c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, Vo, do, dxo)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -606,35 +782,60 @@ def ml_orders(c0, v0, C, Vv, periods, bias, extra, threshold):
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def variances_and_anchor_into(Vpred, extra, abs_raw, okf, vp, vmin, xa):
-    """``variances_and_anchor`` into the outputs ``vp, vmin, xa`` the caller allocated."""
+    """``variances_and_anchor`` into the outputs ``vp, vmin, xa`` the caller allocated.
+
+    Block by block of :data:`_ML_BLOCK` pixels with the level loops outside the pixel
+    loops (selects, no branches: they vectorise); the maxima over ``okf`` per pixel.
+    """
     K, P = Vpred.shape
     f = K - 1
     rmax = np.zeros(K)
     fin_all = True
-    for i in range(P):
-        m = math.inf
+    nb = _ML_BLOCK
+    m = np.empty(nb)
+    vpf = vp[f]
+    af = abs_raw[f]
+    for b0 in range(0, P, nb):
+        n = min(nb, P - b0)
+        for j in range(n):
+            m[j] = math.inf
         for k in range(K):
-            v = np.float64(Vpred[k, i])
-            if not (abs(v) < math.inf):
-                v = _BIG
+            Vk = Vpred[k]
+            vpk = vp[k]
             if k < f:
-                v = v + extra[k, i]
-            vp[k, i] = v
-            if v < m:
-                m = v
-        vmin[i] = m
-        x = abs_raw[f, i]
-        for j in range(f - 1, -1, -1):
-            if vp[j, i] <= m and vp[f, i] > m:
-                x = abs_raw[j, i]
-        xa[i] = x
-        if okf[i]:
-            for k in range(K):
-                r = m / vp[k, i]
-                if r > rmax[k]:
-                    rmax[k] = r
-            if not (vp[f, i] <= m):
-                fin_all = False
+                ek = extra[k]
+                for j in range(n):
+                    v = np.float64(Vk[b0 + j])
+                    v = (v if abs(v) < math.inf else _BIG) + ek[b0 + j]
+                    vpk[b0 + j] = v
+                    m[j] = v if v < m[j] else m[j]
+            else:
+                for j in range(n):
+                    v = np.float64(Vk[b0 + j])
+                    v = v if abs(v) < math.inf else _BIG
+                    vpk[b0 + j] = v
+                    m[j] = v if v < m[j] else m[j]
+        for j in range(n):
+            vmin[b0 + j] = m[j]
+            xa[b0 + j] = af[b0 + j]
+        # the anchor: the most precise level, the finest where tied (the coarsest of the
+        # others where several tie below it)
+        for k in range(f - 1, -1, -1):
+            vpk = vp[k]
+            ak = abs_raw[k]
+            for j in range(n):
+                i = b0 + j
+                xa[i] = ak[i] if ((vpk[i] <= m[j]) & (vpf[i] > m[j])) else xa[i]
+        for j in range(n):
+            i = b0 + j
+            if okf[i]:
+                mm = m[j]
+                for k in range(K):
+                    r = mm / vp[k, i]
+                    if r > rmax[k]:
+                        rmax[k] = r
+                if not (vpf[i] <= mm):
+                    fin_all = False
     return rmax, fin_all
 
 
@@ -825,35 +1026,60 @@ def local_offset_power(abs_j, xa, vp_j, vmin, okf, H, W, all_valid):
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, xf, den, shares):
-    """``fuse`` into the outputs ``xf, den, shares`` the caller allocated."""
+    """``fuse`` into the outputs ``xf, den, shares`` the caller allocated.
+
+    Block by block of :data:`_ML_BLOCK` pixels with the level loops outside the pixel
+    loops (selects, no branches: they vectorise); the levels are summed in the same order.
+    """
     K, P = abs_raw.shape
     f = K - 1
-    for i in range(P):
-        m = vmin[i]
-        anc = f
-        for j in range(f - 1, -1, -1):
-            if vp[j, i] <= m and vp[f, i] > m:
-                anc = j
-        xa = abs_raw[anc, i]
-        ba = bias[anc, i] if anc < f else 0.0
-        num = 0.0
-        dn = 0.0
-        for j in range(K):
-            vb = vp[j, i]
-            bj = bias[j, i] if j < f else 0.0
-            dev = abs_raw[j, i] - xa - (bj - ba)
-            is_a = anc == j
-            keep = is_a or (dev * dev <= zz * (vb + m))
-            w = 0.0
-            if keep and vb < _BIG:
-                vj = vb + b_loc2[j, i] if (has_loc[j] and not is_a) else vb
-                w = 1.0 / vj
-            if w > 0:
-                num += abs_raw[j, i] * w
-            dn += w
-            shares[j, i] = w
-        xf[i] = num / dn
-        den[i] = dn
+    nb = _ML_BLOCK
+    anc = np.empty(nb, np.int64)
+    xa = np.empty(nb)
+    ba = np.empty(nb)
+    num = np.empty(nb)
+    dn = np.empty(nb)
+    vpf = vp[f]
+    for b0 in range(0, P, nb):
+        n = min(nb, P - b0)
+        for j in range(n):
+            anc[j] = f
+            xa[j] = abs_raw[f, b0 + j]
+            ba[j] = 0.0
+            num[j] = 0.0
+            dn[j] = 0.0
+        for k in range(f - 1, -1, -1):
+            vpk = vp[k]
+            ak = abs_raw[k]
+            bk = bias[k]
+            for j in range(n):
+                i = b0 + j
+                sel = (vpk[i] <= vmin[i]) & (vpf[i] > vmin[i])
+                anc[j] = k if sel else anc[j]
+                xa[j] = ak[i] if sel else xa[j]
+                ba[j] = bk[i] if sel else ba[j]
+        for k in range(K):
+            vpk = vp[k]
+            ak = abs_raw[k]
+            lk = b_loc2[k]
+            sk = shares[k]
+            loc = has_loc[k]
+            coarse = k < f
+            for j in range(n):
+                i = b0 + j
+                vb = vpk[i]
+                bj = bias[k, i] if coarse else 0.0
+                dev = ak[i] - xa[j] - (bj - ba[j])
+                is_a = anc[j] == k
+                keep = is_a | (dev * dev <= zz * (vb + vmin[i]))
+                vj = vb + lk[i] if (loc & (not is_a)) else vb
+                w = 1.0 / vj if (keep & (vb < _BIG)) else 0.0
+                num[j] = num[j] + ak[i] * w if w > 0 else num[j]
+                dn[j] = dn[j] + w
+                sk[i] = w
+        for j in range(n):
+            xf[b0 + j] = num[j] / dn[j]
+            den[b0 + j] = dn[j]
 
 
 @njit(cache=True, error_model="numpy", nogil=True)

@@ -126,10 +126,12 @@ def main(argv=None):
         extra = f", {dc.width_mm[0]:g}-{dc.width_mm[1]:g} mm wide" if dc.type == "scratch" else \
             f", sigma {dc.radius_mm[0]:g}-{dc.radius_mm[1]:g} mm"
         print(f"| {dc.type}{extra} | {dc.depth_um[0]:g}-{dc.depth_um[1]:g} | {n} | {_rate(hm, n)} | {_rate(hz, n)} |")
+    taught = model.card.metrics.get("trained_defects", {})
+    said = "; ".join(f"{t} {v['depth_um'][0]:g}-{v['depth_um'][1]:g} µm deep, {v['size_mm'][0]:.2g}-{v['size_mm'][1]:.2g} mm"
+                     for t, v in sorted(taught.items()) if t in ("dent", "bump", "scratch"))
     print("\nA defect counts as found when the score over its truth pixels (the tile score, or the filter's z "
-          "brought to the camera) exceeds the threshold. Orange peel 0.08-0.2 µm at 0.8-2 mm, waviness 0-2 µm; "
-          "the shipped model was trained on 2-8 µm dents and bumps and 1-4 µm scratches 0.15-0.4 mm wide "
-          "(its card's `trained_defects`), so these are outside what it was taught.\n")
+          "brought to the camera) exceeds the threshold. Orange peel 0.08-0.2 µm at 0.8-2 mm, waviness 0-2 µm. "
+          f"The shipped model's card records what it was taught (`metrics.trained_defects`: {said}).\n")
 
 
 if __name__ == "__main__":

@@ -267,7 +267,7 @@ def _expected_types(dataset) -> list:
 
 
 def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int = 0, name: str = "model",
-          progress=None, overwrite: bool = False, command: str = "", matched_filter: bool = True) -> Path:
+          progress=None, overwrite: bool = False, command: str = "", matched_filter: bool = False) -> Path:
     """Train the supervised RBF-SVM (good vs each defect type) and export it as ONNX.
 
     Hyper-parameters (C, gamma) by grouped cross-validation over captures; probabilities
@@ -278,9 +278,12 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
     ``matched_filter`` (with the spec's ``matched`` family): the whitened matched filter
     stands beside the SVM as a second detector. Its threshold on ``matched_max`` (the
     card's ``matched_threshold``) and the SVM's each take half the part-level budget, and
-    a tile is called when either calls it (``OnnxModel.score``). The filter reads faint
-    bowls in coloured texture that the SVM, fitted on the training world's texture, misses
-    on other texture spectra (``bench_transfer.py``, ``bench_faint.py``).
+    a tile is called when either calls it (``OnnxModel.score``). Off by default, by
+    measurement: it found a few more faint dents and bumps (bench_faint's sets: dents 9 ->
+    10 of 32, bumps 2 -> 4 of 17 at 1 of 45 false calls), but its z-score assumes the
+    noise is the same over the part, and where it is not (a capture without stated
+    radiometry, its corners and the rims of undecodable holes: z 11-13 where the SVM
+    scores 0.04) it calls good texture. The SVM reads the filter as features either way.
     """
     spec = spec or FeatureSpec()
     t0 = time.perf_counter()

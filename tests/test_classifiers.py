@@ -69,7 +69,7 @@ def trained(tmp_path_factory):
 
     tmp = tmp_path_factory.mktemp("train")
     ds = _tiny_dataset(tmp, n=24, seed=1, types=("dent", "scratch"))
-    model_dir = training.train(ds, tmp / "model", progress=False)
+    model_dir = training.train(ds, tmp / "model", progress=False, matched_filter=True)
     return ds, model_dir, tmp
 
 
@@ -141,7 +141,7 @@ def test_onnx_agrees_with_scikit_learn(trained):
     X = data["X"]
     s_onnx = _svm_alone(model_dir).score(X)          # the ONNX graph's own score, without the filter's rule
     # Rebuild the scikit-learn side: the same training run, deterministic.
-    m2 = training.train(ds, tmp / "model2", progress=False)
+    m2 = training.train(ds, tmp / "model2", progress=False, matched_filter=True)
     assert json.loads((m2 / "model.json").read_text())["onnx_sha256"] == model.card.onnx_sha256
     # Parity against scikit-learn on the exported pipeline itself.
     est = _refit_pipeline(ds, model.card)

@@ -200,10 +200,8 @@ def test_median_is_numpys_in_float64():
     assert checks._median(np.array([np.nan, np.inf])) is None
 
 
-def test_frame_health_is_the_whole_stack_formulation():
-    """frame_health gathers only the finest period's frames over the part; the figures
-    are those of fitting the part's samples of the whole stack (the former formulation)."""
-    from defectkit.decoding import fit_phase
+def _clipped_sphere():
+    """A 64 x 48 capture of a sphere with a 10 x 4 block clipped in every frame."""
     from defectkit.synth import Scene, render
 
     cap = render(Scene.model_validate({
@@ -213,7 +211,15 @@ def test_frame_health_is_the_whole_stack_formulation():
         "sequence": {"periods_px": [4096, 64], "steps": 4, "uniform": False}, "seed": 3})).capture
     frames = cap.frames.copy()
     frames[:, 10:14, 20:30] = cap.saturation_dn           # some clipped samples on the part
-    cap = type(cap)(frames=frames, meta=cap.meta, truth=cap.truth, path=None)
+    return type(cap)(frames=frames, meta=cap.meta, truth=cap.truth, path=None)
+
+
+def test_frame_health_is_the_whole_stack_formulation():
+    """frame_health gathers only the finest period's frames over the part; the figures
+    are those of fitting the part's samples of the whole stack (the former formulation)."""
+    from defectkit.decoding import fit_phase
+
+    cap = _clipped_sphere()
     yy, xx = np.mgrid[0:48, 0:64]
     part = (yy - 24) ** 2 + (xx - 30) ** 2 < 20 ** 2
     got = checks.frame_health(cap, part)
@@ -240,16 +246,7 @@ def test_frame_health_of_a_large_part_from_its_lattice(monkeypatch):
     of them: with the cap lowered to 256 of a 2524 px part (every 4th pixel of every 4th
     row, 154 px) B/A reads 0.9776 and 0.9774 for the whole part's 0.9791 (both axes), the
     clipped share 1.95 % for 1.59 % (a 10 x 4 block clipped)."""
-    from defectkit.synth import Scene, render
-
-    cap = render(Scene.model_validate({
-        "camera": {"width": 64, "height": 48, "field_mm": 20.0},
-        "part": {"shape": "sphere", "radius_mm": 300.0, "size_mm": [30.0, 30.0]},
-        "screen": {"size_px": [2560, 1440], "pitch_mm": [0.2, 0.2]},
-        "sequence": {"periods_px": [4096, 64], "steps": 4, "uniform": False}, "seed": 3})).capture
-    frames = cap.frames.copy()
-    frames[:, 10:14, 20:30] = cap.saturation_dn
-    cap = type(cap)(frames=frames, meta=cap.meta, truth=cap.truth, path=None)
+    cap = _clipped_sphere()
     yy, xx = np.mgrid[0:48, 0:64]
     part = (yy - 24) ** 2 + (xx - 30) ** 2 < 30 ** 2
     whole = checks.frame_health(cap, part)

@@ -185,14 +185,19 @@ def _split(ids, frac=0.25, seed=0):
     return np.array([i in held for i in ids])
 
 
+def _worst_per_part(scores, is_good, caps, good_caps) -> np.ndarray:
+    """Each good capture's largest good-tile score (the score that calls the part)."""
+    return np.array([scores[(caps == c) & is_good].max() for c in good_caps if np.any((caps == c) & is_good)])
+
+
 def _threshold_for(scores, is_good, caps, good_caps, false_call_rate):
     """Threshold for a part-level false-call rate: a good part is called when any of its
     tiles is, so the rate is set on each held-back good capture's largest tile score (a
     tile-level rate would be multiplied by the number of tiles per part)."""
-    per_part = [scores[(caps == c) & is_good].max() for c in good_caps if np.any((caps == c) & is_good)]
-    if not per_part:
+    per_part = _worst_per_part(scores, is_good, caps, good_caps)
+    if not per_part.size:
         return 0.5
-    return float(np.quantile(np.array(per_part), 1 - false_call_rate, method="higher"))
+    return float(np.quantile(per_part, 1 - false_call_rate, method="higher"))
 
 
 def _out_of_fold_good_scores(model, X, y, caps, n_splits=4):
@@ -371,7 +376,7 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
            for k, c in enumerate(classes) if k and (yh == k).any()},
     }
     if oof is not None:
-        worst = np.array([np.max(oof[(caps == c) & (y == 0)]) for c in all_good if np.any((caps == c) & (y == 0))])
+        worst = _worst_per_part(oof, y == 0, caps, all_good)
         metrics["rates_with_intervals"]["part_false_call_out_of_fold"] = _rate(int(np.sum(worst > thr)), len(worst))
     metrics["n_support_vectors"] = int(model[-1].calibrated_classifiers_[0].estimator.n_support_.sum())
     metrics["train_seconds"] = round(time.perf_counter() - t0, 1)

@@ -26,7 +26,8 @@ from sklearn.model_selection import GridSearchCV, GroupKFold
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 from sklearn.svm import SVC, OneClassSVM
-from defectkit._errors import InputError
+from defectkit import checks
+from defectkit._errors import CannotJudge, InputError
 from defectkit._progress import progress as _progress
 from defectkit.decoding import decode
 from defectkit.features import FeatureSpec, RobustZScaler, feature_maps, matched_filter_z, tile_features
@@ -72,24 +73,37 @@ def tile_labels(truth, tf, *, min_pixels: int = 3, min_fraction: float = 0.02):
     return label, types
 
 
-def capture_maps(capture, spec):
+def capture_maps(capture, spec, *, checked: bool = False):
     """Decode, normals and feature maps of one capture: ``(FeatureMaps, decoded, normals)``.
 
     Normals are refined as inline inspection refines them (``INLINE_BLOCK_MM``) and the
     maps leave out the part's rim as inspection does (``checks.part_core`` of the
     automatic part mask), so a model sees at training time the features it will score.
+
+    ``checked``: run inspection's checks on the way (camera, exposure and motion, the
+    decode's signal, focus and period agreement, the screen region, the normals against
+    the stated geometry) and raise ``CannotJudge`` where ``inspect`` would refuse the
+    capture; the model's scale range is the one check left out (teach-in sets it).
     """
+    if checked:
+        checks.check_camera(capture)
+        checks.check_frames(capture, capture.part_mask)
     dec = decode(capture)
-    nf = normals_from_decoded(capture, dec, coarse_block_mm=INLINE_BLOCK_MM)
     part, _ = part_mask(dec, capture.part_mask)
+    if checked:
+        checks.check_screen_region(capture, dec, capture.part_mask)
+        checks.check_decoded(dec, part)
+    nf = normals_from_decoded(capture, dec, coarse_block_mm=INLINE_BLOCK_MM)
+    if checked:
+        checks.check_normals(nf)
     core = dataclasses.replace(nf, valid=nf.valid & part_core(part))
     return feature_maps(dec, core, spec=spec), dec, nf
 
 
-def capture_tiles(capture, spec):
+def capture_tiles(capture, spec, *, checked: bool = False):
     """Decode, normals and tile features of one capture: ``(TileFeatures, decoded, normals)``
     (``capture_maps``, then ``features.tile_features``)."""
-    fm, dec, nf = capture_maps(capture, spec)
+    fm, dec, nf = capture_maps(capture, spec, checked=checked)
     return tile_features(fm, spec=spec), dec, nf
 
 
@@ -416,10 +430,21 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
                          f"(and for a part-level false-call rate of {false_call_rate:g}, "
                          f"{max(2, math.ceil(1 / false_call_rate) - 1)} in all)")
     spec = spec or FeatureSpec()
-    Xs, names, footprints = [], None, []
+    Xs, names, footprints, seen = [], None, [], {}
     for p in _progress(paths, desc="teach", unit="capture", enable=progress):
         cap = read_capture(p)
-        tf, _, nf = capture_tiles(cap, spec)
+        # The same frames twice (a folder copied, a capture listed twice) would count one
+        # part as two and make the threshold's quantile look better resolved than it is.
+        key = _frames_sha256(cap)
+        if key in seen:
+            raise InputError(str(p), "frames.tif", f"holds the same frames as {seen[key]}: teach-in needs N "
+                                                   "different good parts (a duplicate counts one part twice)")
+        seen[key] = str(p)
+        try:
+            tf, _, nf = capture_tiles(cap, spec, checked=True)
+        except CannotJudge as exc:
+            raise InputError(str(p), "", f"inspect would refuse this capture ({exc.category}: {exc}); teach-in "
+                                         "learns only from captures it can judge") from None
         keep = tf.valid_fraction >= 0.5
         if not keep.any():
             raise InputError(str(p), "", "no tile of this capture is at least half valid: it cannot teach what a "
@@ -440,13 +465,34 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
     pipe = make_pipeline(RobustZScaler(), OneClassSVM(kernel="rbf", nu=ref.nu, gamma=ref.gamma)).fit(X)
     metrics = {"teach_captures": len(paths), "teach_tiles": int(X.shape[0]),
                "resolvable_false_call_rate": 1.0 / (len(paths) + 1),
-               "cross_fitted_false_call_rate_target": false_call_rate}
+               "cross_fitted_false_call_rate_target": false_call_rate,
+               "warnings": teach_warnings(len(paths), false_call_rate)}
     return export_model(pipe, out, kind="one_class", spec=spec, feature_names=names, threshold=thr,
                         threshold_rule=(f"the {1 - false_call_rate:.3f} quantile (upper) of the largest "
                                         f"leave-one-capture-out tile score of each of {len(paths)} good captures: "
                                         f"a part-level false-call rate of {false_call_rate}"),
                         name=name, metrics=metrics, command=command, overwrite=overwrite,
                         pixel_mm=(float(np.nanmin(footprints)), float(np.nanmax(footprints))))
+
+
+def teach_warnings(n_captures: int, false_call_rate: float) -> list[str]:
+    """What a teach-in of ``n_captures`` good parts cannot promise at ``false_call_rate``.
+
+    A new good part's worst tile beats all N taught parts' with probability 1 / (N + 1), so
+    N parts resolve a part-level false-call rate of 1 / (N + 1) at best; the card records
+    the warning and the CLI prints it.
+    """
+    resolvable = 1.0 / (n_captures + 1)
+    if resolvable <= false_call_rate:
+        return []
+    return [f"{n_captures} captures resolve a part-level false-call rate of {resolvable:.2g} at best; for "
+            f"{false_call_rate:g} teach at least {math.ceil(1 / false_call_rate) - 1} good parts"]
+
+
+def _frames_sha256(capture) -> str:
+    """The frames' bytes alone (not capture.json): a copied folder with a new description
+    is still the same part."""
+    return hashlib.sha256(memoryview(np.ascontiguousarray(capture.frames)).cast("B")).hexdigest()
 
 
 def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:

@@ -7,7 +7,6 @@ the field (``shared/interfaces.md``). Set ``DEFECTKIT_DEBUG=1`` for tracebacks.
 
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 from typing import Optional
@@ -290,12 +289,8 @@ def teach(captures: list[Path] = typer.Argument(..., help="capture folders of go
     folder = _guard(training.teach, captures, out, false_call_rate=false_call_rate,
                     command=" ".join(["defectkit"] + sys.argv[1:]))
     typer.echo(f"teach-in model -> {folder}")
-    resolvable = 1.0 / (len(captures) + 1)
-    if resolvable > false_call_rate:
-        # A new good part's worst tile beats all N taught parts' with probability 1/(N+1).
-        typer.echo(f"note: {len(captures)} captures resolve a part-level false-call rate of {resolvable:.2g} at "
-                   f"best; for {false_call_rate:g} teach at least {math.ceil(1 / false_call_rate) - 1} good "
-                   "parts", err=True)
+    for w in training.teach_warnings(len(captures), false_call_rate):
+        typer.echo(f"note: {w}", err=True)
 
 
 @app.command()

@@ -7,6 +7,17 @@ from pathlib import Path
 import numpy as np
 
 
+def rate_cell(k: int, n: int) -> str:
+    """A rate as the tables print it: ``k/n (n) [lo, hi]``, the exact (Clopper-Pearson) 95 %
+    interval; ``-`` where nothing was counted."""
+    from defectkit.classifiers.metrics import clopper_pearson
+
+    if not n:
+        return "-"
+    lo, hi = clopper_pearson(int(k), int(n))
+    return f"{k / n:.3f} ({n}) [{lo:.3f}, {hi:.3f}]"
+
+
 def timed(fn, repeat=1):
     """Best wall time of ``repeat`` calls and the last result."""
     best, out = np.inf, None

@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from defectkit.classifiers.metrics import bootstrap_auc, clopper_pearson
+from _common import rate_cell  # noqa: E402  (benchmarks/ is the script's folder)
+from defectkit.classifiers.metrics import bootstrap_auc
 
 
 def faint_distribution(good_fraction: float):
@@ -75,11 +76,6 @@ def _scores(folder, model):
     return out
 
 
-def _rate(k, n):
-    lo, hi = clopper_pearson(k, n)
-    return f"{k / n:.3f} ({n}) [{lo:.3f}, {hi:.3f}]" if n else "-"
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=120)
@@ -113,8 +109,8 @@ def main(argv=None):
         a, lo, hi = bootstrap_auc(y, s)
         fc = int(np.sum(s[y == 0] > t))
         cfc = int(sum(c[key] > t for c in calib))
-        print(f"| {name} | {t:.3g} | {a:.3f} [{lo:.3f}, {hi:.3f}] | {_rate(fc, int((y == 0).sum()))} "
-              f"| {_rate(cfc, len(calib))} |")
+        print(f"| {name} | {t:.3g} | {a:.3f} [{lo:.3f}, {hi:.3f}] | {rate_cell(fc, int((y == 0).sum()))} "
+              f"| {rate_cell(cfc, len(calib))} |")
     print("\n| defect type | depth (µm) | n | recall, shipped model [95 % CI] | recall, matched filter [95 % CI] |")
     print("|---|---|---|---|---|")
     dist = faint_distribution(0.4)
@@ -125,7 +121,7 @@ def main(argv=None):
         hz = sum(h[1] for h in hits)
         extra = f", {dc.width_mm[0]:g}-{dc.width_mm[1]:g} mm wide" if dc.type == "scratch" else \
             f", sigma {dc.radius_mm[0]:g}-{dc.radius_mm[1]:g} mm"
-        print(f"| {dc.type}{extra} | {dc.depth_um[0]:g}-{dc.depth_um[1]:g} | {n} | {_rate(hm, n)} | {_rate(hz, n)} |")
+        print(f"| {dc.type}{extra} | {dc.depth_um[0]:g}-{dc.depth_um[1]:g} | {n} | {rate_cell(hm, n)} | {rate_cell(hz, n)} |")
     taught = model.card.metrics.get("trained_defects", {})
     said = "; ".join(f"{t} {v['depth_um'][0]:g}-{v['depth_um'][1]:g} µm deep, {v['size_mm'][0]:.2g}-{v['size_mm'][1]:.2g} mm"
                      for t, v in sorted(taught.items()) if t in ("dent", "bump", "scratch"))

@@ -32,7 +32,7 @@ import time
 
 import numpy as np
 
-from defectkit.classifiers.metrics import clopper_pearson
+from _common import rate_cell  # noqa: E402  (benchmarks/ is the script's folder)
 from defectkit.classifiers.metrics import roc_auc as _auc
 
 SCALES = (0.05, 0.1, 0.2, 0.4)
@@ -94,16 +94,14 @@ def main(argv=None):
         bs, ds = bs[np.isfinite(bs)], ds[np.isfinite(ds)]
         good, bad = y == 0, y == 1
         fc, rc = int(np.sum(S[s][good] > card.threshold)), int(np.sum(S[s][bad] > card.threshold))
-        flo, fhi = clopper_pearson(fc, int(good.sum()))
-        rlo, rhi = clopper_pearson(rc, int(bad.sum()))
         w = int(round(FIELD_MM / s))
         bb = np.array([_auc(y[b], B[s][b]) for b in boot])
         bb = bb[np.isfinite(bb)]
         base_cell = f"{_auc(y, B[s]):.3f} [{np.percentile(bb, 2.5):.3f}, {np.percentile(bb, 97.5):.3f}]"
         print(f"| {s:g} | {w} x {int(round(0.75 * w))} | {a:.3f} [{np.percentile(bs, 2.5):.3f}, "
               f"{np.percentile(bs, 97.5):.3f}] | {a - _auc(y, ref):+.3f} [{np.percentile(ds, 2.5):+.3f}, "
-              f"{np.percentile(ds, 97.5):+.3f}] | {fc / max(good.sum(), 1):.3f} ({int(good.sum())}) [{flo:.3f}, {fhi:.3f}] "
-              f"| {rc / max(bad.sum(), 1):.3f} ({int(bad.sum())}) [{rlo:.3f}, {rhi:.3f}] | {base_cell} | {t_render[s]:.0f} |")
+              f"{np.percentile(ds, 97.5):+.3f}] | {rate_cell(fc, int(good.sum()))} "
+              f"| {rate_cell(rc, int(bad.sum()))} | {base_cell} | {t_render[s]:.0f} |")
     print(f"\nThreshold {card.threshold:.3f} (the card's). The four AUCs span "
           f"{max(_auc(y, S[s]) for s in SCALES) - min(_auc(y, S[s]) for s in SCALES):.3f} (issue 15's bar: within "
           "0.02 of each other). Mirror parts only; other materials are in `bench_model.py`.\n")

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from defectkit.classifiers.metrics import clopper_pearson
+from _common import rate_cell  # noqa: E402  (benchmarks/ is the script's folder)
 from defectkit.classifiers.metrics import roc_auc as _auc
 
 ROWS = {
@@ -127,12 +127,9 @@ def main(argv=None):
         ci_g = _ci([_auc(yi[a], mi[a]) - _auc(yo[b], mo[b]) for a, b in boots])
         good, bad = yo == 0, yo == 1
         fc, rc = int(np.sum(mo[good] > r["threshold"])), int(np.sum(mo[bad] > r["threshold"]))
-        flo, fhi = clopper_pearson(fc, int(good.sum()))
-        rlo, rhi = clopper_pearson(rc, int(bad.sum()))
         print(f"| {r['name']} | {ai:.3f} [{ci_i[0]:.3f}, {ci_i[1]:.3f}] | {ao:.3f} [{ci_o[0]:.3f}, {ci_o[1]:.3f}] "
               f"| {ai - ao:+.3f} [{ci_g[0]:+.3f}, {ci_g[1]:+.3f}] "
-              f"| {fc / max(good.sum(), 1):.3f} ({int(good.sum())}) [{flo:.3f}, {fhi:.3f}] "
-              f"| {rc / max(bad.sum(), 1):.3f} ({int(bad.sum())}) [{rlo:.3f}, {rhi:.3f}] "
+              f"| {rate_cell(fc, int(good.sum()))} | {rate_cell(rc, int(bad.sum()))} "
               f"| {_auc(yi, bi):.3f} / {_auc(yo, bo):.3f} |")
     print("\nIssue 15's bars: a gap of at most 0.02 for every held-out factor, and at least 200 parts per row.\n")
 

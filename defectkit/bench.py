@@ -50,6 +50,8 @@ BENCHMARKS = {
     "bench_model.py": Benchmark("The shipped model on an independent synthetic set", (), ("--n", "10"), True),
     "bench_faint.py": Benchmark("Faint defects, reported apart: the shipped model beside the whitened matched filter",
                                 (), ("--n", "8", "--calib", "6")),
+    "bench_teach.py": Benchmark("Teach-in at one station: its own good parts, held out, and its defective ones",
+                                (), ("--teach", "3", "--good", "3", "--defective", "2", "--stations", "mirror")),
     "bench_scales.py": Benchmark("Four station scales, one model, beside a whitened matched filter",
                                  (), ("--n", "4")),
     "bench_transfer.py": Benchmark("Judged across worlds: one factor held out of training per row",

@@ -300,9 +300,12 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
     a tile is called when either calls it (``OnnxModel.score``). Off by default, by
     measurement: it found a few more faint dents and bumps (bench_faint's sets: dents 9 ->
     10 of 32, bumps 2 -> 4 of 17 at 1 of 45 false calls), but its z-score assumes the
-    noise is the same over the part, and where it is not (a capture without stated
-    radiometry, its corners and the rims of undecodable holes: z 11-13 where the SVM
-    scores 0.04) it calls good texture. The SVM reads the filter as features either way.
+    noise is the same over the part, and where it is not it calls good texture: on the
+    1 MP inline capture (bench_inspect's) its largest z off the dent is 11.6, at a corner
+    (the outermost ring the filter reads), and 14.6 without stated radiometry and with 12
+    undecodable holes, where the whitening amplifies the kinks of the holes' smooth fill
+    (``tests/test_matched_filter.py``, the xfail); the good parts' 1 % threshold is 8.55.
+    The SVM reads the filter as features either way.
     """
     spec = spec or FeatureSpec()
     t0 = time.perf_counter()

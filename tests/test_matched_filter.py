@@ -90,3 +90,27 @@ def test_whitening_beats_the_plain_template_on_coloured_texture():
         zp = np.abs(y - med) / (1.4826 * np.median(np.abs(y[core] - med)))
         assert zw[80, 100] > 1.5 * np.nanmax(np.where(away, zw, np.nan)), seed
         assert zw[80, 100] > 2.0 * zp[80, 100], (seed, zw[80, 100], zp[80, 100])
+
+
+@pytest.mark.xfail(strict=True, reason="undecodable holes lift the good texture's largest z (issue 15, open): the "
+                   "inpainted fill is smooth where the texture is not, and the whitening amplifies the kinks at its "
+                   "rims where the texture has no white measurement floor, as rendered parts' curvature on the feature grid "
+                   "has none (12 holes of 5 x 5 px: 4.1-4.7 without, 6.5-10.3 with; on the 1 MP "
+                   "inline capture without radiometry 14.6 off the dent). Neither a spectrum from an apodised "
+                   "field nor leaving out the pixels whose kernel mass reads the fill mends it, and a higher "
+                   "whitening floor (REG 0.1) mends this texture but doubles the border artefact on rendered parts")
+def test_holes_do_not_lift_the_good_textures_largest_z():
+    rng = np.random.default_rng(0)
+    lifted = []
+    for _ in range(3):
+        c = 1e-4 * gaussian_filter(rng.standard_normal((202, 202)), 3.0)     # _peel without its floor
+        m = np.ones(c.shape, bool)
+        holed = m.copy()
+        for _ in range(12):
+            v, u = rng.integers(10, 187, 2)
+            holed[v:v + 5, u:u + 5] = False
+        z0 = matched_filter_z(c, m, grid_mm=GRID)
+        zh = matched_filter_z(c, holed, grid_mm=GRID)
+        lifted.append(np.nanmax(zh) / np.nanmax(z0))
+    # The fill may move the largest z by sampling, not by a factor.
+    np.testing.assert_allclose(lifted, 1.0, rtol=0.15, atol=0)

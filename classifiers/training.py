@@ -214,6 +214,26 @@ def _threshold_for(scores, is_good, caps, good_caps, false_call_rate):
     return float(np.quantile(per_part, 1 - false_call_rate, method="higher"))
 
 
+def _extreme_value_threshold(per_part, false_call_rate: float, min_parts: int = 20):
+    """The upper ``1 - false_call_rate`` quantile of each good part's largest score from a
+    Gumbel law fitted to them (maximum likelihood), and the rule's words.
+
+    A part's largest z-score over many nearly independent pixels follows the Gumbel law
+    of maxima; its fitted quantile rests on every part, where the empirical quantile of N
+    parts at a rate below 1 / N is their largest, one part's (on the shipped model's 94
+    good training parts: 8.55, a border artefact, against a fitted 5.9 that no part of
+    133 held out exceeded). Fewer than ``min_parts`` parts: the empirical quantile.
+    """
+    per_part = np.asarray(per_part, dtype=np.float64)
+    if per_part.size < min_parts:
+        return float(np.quantile(per_part, 1 - false_call_rate, method="higher")), "the empirical quantile"
+    from scipy.stats import gumbel_r
+
+    loc, scale = gumbel_r.fit(per_part)
+    return (float(gumbel_r.ppf(1 - false_call_rate, loc, scale)),
+            f"the quantile of a Gumbel law fitted to them (location {loc:.3g}, scale {scale:.3g})")
+
+
 def _out_of_fold_good_scores(model, X, y, caps, n_splits=4):
     """``1 - P(good)`` of every tile, each from a copy of ``model`` fitted without its
     capture (``GroupKFold`` over captures); None where a fold cannot be fitted (a class
@@ -348,10 +368,10 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
     if matched_filter and "matched_max" in data["names"]:
         z = X[:, data["names"].index("matched_max")]
         rate = false_call_rate / 2
-        zt = _threshold_for(z, y == 0, caps, all_good, rate)
+        zt, how = _extreme_value_threshold(_worst_per_part(z, y == 0, caps, all_good), rate)
         if zt > 0:
-            zt_rule = (f"the {1 - rate:.3f} quantile (upper) of the largest matched_max of each of {len(all_good)} "
-                       f"good captures (the filter learns nothing, so none is held out): half the part-level "
+            zt_rule = (f"the {1 - rate:.3f} quantile of the largest matched_max of each of {len(all_good)} good "
+                       f"captures, {how} (the filter learns nothing, so none is held out): half the part-level "
                        f"false-call budget of {false_call_rate}")
         else:
             zt, rate = None, false_call_rate

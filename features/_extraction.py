@@ -39,7 +39,10 @@ __all__ = ["FEATURES_VERSION", "FAMILIES", "FeatureSpec", "FeatureMaps", "TileFe
 #: 3: every map on the canonical grid of ``grid_mm`` per pixel (``features._canonical``),
 #: so tiles, LBP radii, GLCM distances and the AR window are lengths on the part; with
 #: ``grid_mm=None`` the maps are version 2's, value for value.
-FEATURES_VERSION = 3
+#: 4: the matched filter fills holes by biharmonic interpolation and extends the border
+#: smoothly (value and slope), where it mirrored the border and filled holes to first
+#: order; every other feature is version 3's.
+FEATURES_VERSION = 4
 FAMILIES = ("inclination", "curvature", "ar", "lbp", "glcm", "reflectance", "matched")
 
 
@@ -59,7 +62,7 @@ class FeatureSpec(StrictModel):
     (``models/default``) records exactly these values.
     """
 
-    version: Literal[3] = FEATURES_VERSION
+    version: Literal[4] = FEATURES_VERSION
     grid_mm: Optional[float] = Field(0.3, gt=0.0, le=10.0)
     tile_px: int = Field(16, ge=4, le=1024)
     families: tuple[Literal["inclination", "curvature", "ar", "lbp", "glcm", "reflectance", "matched"], ...] = FAMILIES

@@ -54,11 +54,63 @@ def _smoothed_psd(F, width_bins: float = 2.0):
     return S + REG * float(S.mean()) + 1e-300
 
 
+#: The border extension's taper: a share of the padding over which the extended field
+#: falls to the part's median (see ``_smooth_extension``).
+TAPER = 0.35
+
+
+def _smooth_extension(x, pad: int, taper: float = TAPER):
+    """``x`` extended by ``pad`` pixels on every side, continuous in value and slope.
+
+    Each row, then each column (so the corners are the product of both), continues along
+    its edge's own slope and falls to 0 (the part's median) under a raised-cosine taper
+    over ``taper * (pad + 1)`` pixels. A mirrored border (numpy's ``reflect``) keeps the
+    value but flips the slope: a kink with power at every frequency, which the whitening
+    amplifies where a smooth texture has none (on rendered parts the outermost ring the
+    filter reads rose to z 8.5-11.6 on good surfaces).
+    """
+    k = np.arange(1, pad + 1, dtype=np.float64)
+    span = max(2.0, taper * (pad + 1))
+    tau = np.where(k < span, 0.5 + 0.5 * np.cos(np.pi * k / span), 0.0)
+
+    def along_rows(a):
+        lo = (a[:, :1] + (a[:, :1] - a[:, 1:2]) * k) * tau
+        hi = (a[:, -1:] + (a[:, -1:] - a[:, -2:-1]) * k) * tau
+        return np.concatenate([lo[:, ::-1], a, hi], axis=1)
+
+    if min(x.shape) < 2 or pad < 1:
+        return np.pad(x, max(pad, 0))
+    return along_rows(along_rows(x).T).T
+
+
+def _fill_holes(x, valid, reach: int):
+    """``x`` with its invalid pixels within ``reach`` of a valid one filled by the
+    biharmonic interpolant (``skimage.restoration.inpaint_biharmonic``), those farther
+    set to 0 (the part's median).
+
+    The biharmonic fill meets the data in value and slope: a first-order fill (OpenCV's
+    Telea inpainting, used before) leaves kinks at a hole's rim that the whitening
+    amplified into z 7-10 on good texture around twelve 5 x 5 px holes
+    (``tests/test_matched_filter.py``). Beyond ``reach`` nothing the filter keeps reads
+    the fill, so the far background of a part is not solved for.
+    """
+    import cv2
+    from skimage.restoration import inpaint_biharmonic
+
+    far = cv2.distanceTransform((~valid).astype(np.uint8), cv2.DIST_L2, 5) > reach
+    x = np.where(far, 0.0, x)
+    fill = ~valid & ~far
+    if fill.any():
+        x = inpaint_biharmonic(x, fill, split_into_regions=True)
+    return x
+
+
 def matched_filter_z(curvature, mask, *, grid_mm: float, sigmas_mm=DEFAULT_SIGMAS_MM) -> np.ndarray:
     """Whitened matched-filter z-score of bowl-shaped defects in a mean-curvature map.
 
-    The spectrum is the part's own (holes inpainted, the border mirrored), smoothed and
-    floored; a defect much larger than the texture's correlation barely moves it.
+    The spectrum is the part's own (holes filled by biharmonic interpolation, the border
+    extended smoothly), smoothed and floored; a defect much larger than the texture's
+    correlation barely moves it.
 
     Parameters
     ----------
@@ -85,22 +137,19 @@ def matched_filter_z(curvature, mask, *, grid_mm: float, sigmas_mm=DEFAULT_SIGMA
     out = np.full(c.shape, np.nan)
     if m.sum() < 64:
         return out
-    import cv2
 
     med, _ = median_mad(c[m])
-    # Holes inpainted and the border mirrored by three of the widest template's sigmas: a
-    # step at the mask's edge has power at every frequency, which the whitening would
-    # amplify where the texture has none, and the FFT's circular convolution must not
-    # wrap one border onto the other.
+    # Holes filled and the border extended by three of the widest template's sigmas, both
+    # smoothly: a step or a kink at the mask's edge has power at every frequency, which
+    # the whitening would amplify where the texture has none, and the FFT's circular
+    # convolution must not wrap one border onto the other.
+    pad = int(np.ceil(3 * max(sigmas_mm) / grid_mm))
     x = np.where(m, c - med, 0.0)
     if not m.all():
-        scale = float(np.max(np.abs(x))) or 1.0
-        x = cv2.inpaint((x / scale).astype(np.float32), (~m).astype(np.uint8), 3, cv2.INPAINT_TELEA)
-        x = x.astype(np.float64) * scale
+        x = _fill_holes(x, m, pad)
         x[m] = c[m] - med
-    pad = int(np.ceil(3 * max(sigmas_mm) / grid_mm))
     H, W = c.shape
-    x = np.pad(x, pad, mode="reflect" if min(H, W) > pad else "symmetric")
+    x = _smooth_extension(x, pad)
     F = np.fft.rfft2(x)
     S = _smoothed_psd(F)
     best = np.zeros(c.shape)

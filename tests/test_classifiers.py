@@ -295,3 +295,30 @@ def test_evaluate_cli_refuses_bad_model_with_one_line(tmp_path):
     res = CliRunner().invoke(app, ["evaluate", str(tmp_path / "ds"), "--model", str(d)])
     assert res.exit_code == 2
     assert len(res.stderr.strip().splitlines()) == 1 and "model.json" in res.stderr
+
+
+def test_the_matched_threshold_is_a_fitted_gumbel_quantile():
+    """Each good part's largest z follows the Gumbel law of maxima: the fitted 0.99 quantile
+    from 94 parts (the shipped model's count) lands near the law's own, where the empirical
+    quantile of 94 at a rate below 1/94 is the largest part's, and one outlying part moves
+    the fit a little and the empirical quantile all the way."""
+    from scipy.stats import gumbel_r
+
+    from defectkit.classifiers.training import _extreme_value_threshold
+
+    true = gumbel_r.ppf(0.99, 3.6, 0.49)                      # 5.85
+    fitted = []
+    for seed in range(20):
+        x = gumbel_r.rvs(3.6, 0.49, size=94, random_state=seed)
+        t, how = _extreme_value_threshold(x, 0.01)
+        fitted.append(t)
+        assert "Gumbel" in how
+    assert_allclose(np.mean(fitted), true, rtol=0.02, atol=0)
+    assert_allclose(np.std(fitted), 0.0, rtol=0, atol=0.35)
+    x = gumbel_r.rvs(3.6, 0.49, size=94, random_state=0)
+    x[0] = 8.55                                               # the border artefact of version 3
+    t, _ = _extreme_value_threshold(x, 0.01)
+    assert 5.5 < t < 6.6 and np.quantile(x, 0.99, method="higher") == 8.55
+    # Under 20 parts there is too little to fit: the empirical quantile, said so.
+    t, how = _extreme_value_threshold(x[:10], 0.01)
+    assert t == np.max(x[:10]) and how == "the empirical quantile"

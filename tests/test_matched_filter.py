@@ -92,14 +92,12 @@ def test_whitening_beats_the_plain_template_on_coloured_texture():
         assert zw[80, 100] > 2.0 * zp[80, 100], (seed, zw[80, 100], zp[80, 100])
 
 
-@pytest.mark.xfail(strict=True, reason="undecodable holes lift the good texture's largest z (issue 15, open): the "
-                   "inpainted fill is smooth where the texture is not, and the whitening amplifies the kinks at its "
-                   "rims where the texture has no white measurement floor, as rendered parts' curvature on the feature grid "
-                   "has none (12 holes of 5 x 5 px: 4.1-4.7 without, 6.5-10.3 with; on the 1 MP "
-                   "inline capture without radiometry 14.6 off the dent). Neither a spectrum from an apodised "
-                   "field nor leaving out the pixels whose kernel mass reads the fill mends it, and a higher "
-                   "whitening floor (REG 0.1) mends this texture but doubles the border artefact on rendered parts")
 def test_holes_do_not_lift_the_good_textures_largest_z():
+    """Twelve 5 x 5 px holes in a texture without a white measurement floor (rendered
+    parts' curvature on the feature grid has none): with the first-order (Telea) fill of
+    features version 3 the largest z rose from 4.1-4.7 to 6.5-10.3, the whitening
+    amplifying the kinks at the holes' rims; the biharmonic fill meets the data in value
+    and slope."""
     rng = np.random.default_rng(0)
     lifted = []
     for _ in range(3):
@@ -114,3 +112,41 @@ def test_holes_do_not_lift_the_good_textures_largest_z():
         lifted.append(np.nanmax(zh) / np.nanmax(z0))
     # The fill may move the largest z by sampling, not by a factor.
     np.testing.assert_allclose(lifted, 1.0, rtol=0.15, atol=0)
+
+
+def test_the_border_reads_like_the_interior_on_a_rendered_part():
+    """Item 30 of the shipped model's training set (``defectkit synth --n 240 --seed 1``):
+    a good mirror plane whose outermost ring the filter reads rose to z 8.55 with the
+    mirrored border of features version 3 (the interior's largest: 4.6), which set the
+    matched filter's 1 % threshold over all 94 good parts. With the smooth extension the
+    ring reads like the interior."""
+    from scipy.ndimage import distance_transform_edt
+
+    from defectkit.classifiers.training import capture_maps
+    from defectkit.features import FeatureSpec
+    from defectkit.synth import render
+    from defectkit.synth.dataset import default_distribution, sample_scene
+
+    cap = render(sample_scene(default_distribution(), 1, 30)).capture
+    fm, _, _ = capture_maps(cap, FeatureSpec())
+    z = fm.raw["matched"]
+    d = distance_transform_edt(np.pad(fm.mask, 1))[1:-1, 1:-1]
+    ok = np.isfinite(z)
+    ring, inner = np.max(z[ok & (d < 10)]), np.max(z[ok & (d >= 10)])
+    assert 3.0 < inner < 6.0                     # a good part: no defect to find
+    assert ring < 1.25 * inner, (ring, inner)
+
+
+def test_the_hole_fill_is_biharmonic_and_leaves_the_data():
+    """The fill meets the data (valid pixels unchanged to the bit) and interpolates a
+    smooth field across a hole far better than a constant would."""
+    from defectkit.features._matched import _fill_holes
+
+    v, u = np.mgrid[0:60, 0:80].astype(np.float64)
+    x = np.sin(u / 9.0) * np.cos(v / 11.0)
+    valid = np.ones(x.shape, bool)
+    valid[25:32, 30:38] = False
+    filled = _fill_holes(np.where(valid, x, 0.0), valid, reach=16)
+    np.testing.assert_array_equal(filled[valid], x[valid])
+    err = np.abs(filled - x)[~valid]
+    np.testing.assert_allclose(err, 0.0, rtol=0, atol=0.01 * np.ptp(x))

@@ -40,6 +40,19 @@ def wrap_to(e, p):
 
 # ----------------------------------------------------------------------------- temporal
 
+def _rows(arrays, dtype):
+    """The (P,) ``arrays`` as one (n, P) array: a view where they are consecutive rows of
+    one C-contiguous array of ``dtype`` (the decoder's periods are), else a stacked copy."""
+    base = arrays[0].base if isinstance(arrays[0], np.ndarray) else None
+    if (isinstance(base, np.ndarray) and base.ndim == 2 and base.dtype == dtype and base.flags.c_contiguous
+            and all(isinstance(a, np.ndarray) and a.base is base and a.shape == base.shape[1:] for a in arrays)):
+        offs = [(a.__array_interface__["data"][0] - base.__array_interface__["data"][0]) for a in arrays]
+        k0, step = divmod(offs[0], base.strides[0])
+        if step == 0 and offs == [(k0 + i) * base.strides[0] for i in range(len(arrays))]:
+            return base[k0:k0 + len(arrays)]
+    return np.stack([np.asarray(a, dtype=dtype) for a in arrays])
+
+
 def _tile_geometry(shape, tile):
     """Tile size, stride of the robust statistics and minimum count per tile, px."""
     H, W = shape
@@ -103,8 +116,8 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True):
     f = K - 1
     t, stride, min_count = _tile_geometry(shape, tile)
     per = np.array([p for p, _, _ in levels], dtype=np.float64)
-    C = np.stack([np.asarray(c, dtype=np.float64) for _, c, _ in levels])
-    Vpred = np.stack([np.asarray(v0, dtype=np.float32)] + [np.asarray(v, dtype=np.float32) for _, _, v in levels])
+    C = _rows([c for _, c, _ in levels], np.float64)
+    Vpred = _rows([v0] + [v for _, _, v in levels], np.float32)
     c0 = np.asarray(c0, dtype=np.float64)
     use = np.ascontiguousarray(use, dtype=bool)
     # Pass 1: greedy rounding with the predicted variances gives every period's coordinate;

@@ -540,6 +540,8 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
             q_eff = plan.phases[-1][0] / (_TWO_PI * np.sqrt(1.0 / inv))
             flags.append((~(q_eff >= opts.min_snr), LOW_MODULATION))
         prepared[axis] = (kind, per, flags)
+    # The fits' other arrays are not read again: at 5 MP they are some 140 B per pixel.
+    fits = finest = f = None
     base = reason == 0
     work = {}
     for axis, (kind, per, flags) in prepared.items():
@@ -607,6 +609,8 @@ def _period_levels(axis, plan, fits, s2_32, shape):
 
     The amplitude's noise bias is taken out of B^2 so that low modulation is not
     over-trusted; variances in float32 (weights and tests only; coordinates stay float64).
+    The coordinate and variance are written over the fit's ``phase`` and ``var_unit``,
+    which are not valid afterwards.
     """
     H, W = shape
     P = H * W
@@ -624,7 +628,11 @@ def _period_levels(axis, plan, fits, s2_32, shape):
         # A period whose amplitude is not detected at 3 sigma (B^2 against its chi-square
         # with two degrees of freedom under no fringe) has a uniform phase: it carries no
         # information (an all but infinite variance); it does not gate the pixel.
-        c, v = np.empty(P), np.empty(P, np.float32)
+        # The coordinate and variance overwrite the fit's phase and unit variance (the
+        # kernel reads each pixel's before it writes it; neither is read again): no new
+        # whole-field arrays, and an axis's periods stay rows of the fit's stacked arrays,
+        # which unwrap_temporal then reads without stacking a copy.
+        c, v = f.phase, f.var_unit
         kern.period_variance_into(f.amplitude, f.var_unit, f.phase, s2_32, B2e, c_noise,
                                   np.float32((p / _TWO_PI) ** 2), p / _TWO_PI, np.float32(_UNINFORMATIVE), c, v)
         per.append((p, c, v))

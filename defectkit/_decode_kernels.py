@@ -1096,3 +1096,135 @@ def fuse(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz):
     shares = np.empty((K, P), np.float32)
     fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, xf, den, shares)
     return xf, den, shares
+
+
+# ----------------------------------------------------------------------------- Gray code
+# What defectkit._graycode's numpy formulation computes (it stays there, as the reference
+# the tests compare with and for the rare forms these do not cover), one pass per pixel
+# instead of a dozen whole-field float64 passes per bit.
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _gray_to_binary(g):
+    b = g
+    s = g >> 1
+    while s != 0:
+        b ^= s
+        s >>= 1
+    return b
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def gray_code_into(flat, i0, i1, thr, sigma, lo, hi, margins, code):
+    """Bit margins and code index of pixels ``lo:hi``, as ``_graycode._gray_decode``.
+
+    ``flat`` (F, P) frames; ``i0, i1`` (n_bits,) int64 frame of each bit (lowest bit first)
+    and of its inverse (-1: none, then ``thr`` (P,) the white-black midpoint is the
+    reference). ``margins`` (n_bits, P) float64 ``(x - x_inv) / (sqrt 2 sigma)`` or
+    ``(x - thr) / sigma``; ``code`` (P,) int64 the binary index of the Gray code.
+    """
+    nb = i0.shape[0]
+    s2 = math.sqrt(2.0)
+    # blocks with the bit loop outside the pixel loop: each step is a plain elementwise
+    # loop, which vectorises (per pixel over the bits it did not, and ran 2x numpy's time)
+    blk = _ML_BLOCK * 4
+    g = np.empty(blk, np.int64)
+    for b0 in range(lo, hi, blk):
+        n = min(blk, hi - b0)
+        for j in range(n):
+            g[j] = 0
+        for k in range(nb):
+            x = flat[i0[k], b0:b0 + n]
+            mk = margins[k, b0:b0 + n]
+            one = np.int64(1) << k
+            if i1[k] >= 0:
+                y = flat[i1[k], b0:b0 + n]
+                for j in range(n):
+                    m = (np.float64(x[j]) - np.float64(y[j])) / (s2 * sigma[b0 + j])
+                    mk[j] = m
+                    g[j] |= one if m > 0 else 0
+            else:
+                for j in range(n):
+                    m = (np.float64(x[j]) - thr[b0 + j]) / sigma[b0 + j]
+                    mk[j] = m
+                    g[j] |= one if m > 0 else 0
+        for j in range(n):
+            code[b0 + j] = _gray_to_binary(g[j])
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def gray_to_phase_into(code, s_eff, cw, v0, p0, z, lo, hi, c, bad):
+    """``_graycode._gray_to_phase`` for stripes of at most half the period, pixels ``lo:hi``:
+    the coarsest period's coordinate ``c`` rounded from the stripe centre, and ``bad``
+    where it lands farther from it than the stripe, the noise and the blur allow."""
+    half = np.float32(s_eff / 2.0)
+    zf = np.float32(z)
+    blur = np.float32(0.25 * (p0 - s_eff))
+    for i in range(lo, hi):
+        c_ref = (code[i] + 0.5) * s_eff
+        m = np.rint((c_ref - cw[i]) / p0)
+        ci = cw[i] + m * p0
+        c[i] = ci
+        # the tolerance in float32, as numpy forms it from sqrt(v0) float32
+        tol = half + zf * np.sqrt(v0[i]) + blur
+        bad[i] = not (abs(ci - c_ref) <= np.float64(tol))
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def weak_bits_into(margins, code, s_eff, x, H, W, z, lo, hi, bad):
+    """``_graycode.weak_bits`` with ``phase_resolves`` over pixels ``lo:hi`` into ``bad``.
+
+    The footprint (:func:`defectkit._graycode._footprint`) and the median of the strong
+    bits are formed only where exactly one bit is weak.
+    """
+    nb = margins.shape[0]
+    strong = np.empty(max(nb, 1))
+    for i in range(lo, hi):
+        n_weak = 0
+        b_idx = 0
+        for k in range(nb):
+            if not (abs(margins[k, i]) >= z):
+                if n_weak == 0:
+                    b_idx = k
+                n_weak += 1
+        if n_weak != 1:
+            bad[i] = n_weak > 1
+            continue
+        k0 = code[i]
+        g = k0 ^ (k0 >> 1)
+        k_alt = _gray_to_binary(g ^ (np.int64(1) << b_idx))
+        adjacent = abs(k_alt - k0) == 1
+        boundary = max(k0, k_alt) * s_eff
+        m_w = abs(margins[b_idx, i])
+        if nb > 1:
+            n = 0
+            for k in range(nb):
+                if k != b_idx:
+                    v = abs(margins[k, i])
+                    j = n
+                    while j > 0 and strong[j - 1] > v:
+                        strong[j] = strong[j - 1]
+                        j -= 1
+                    strong[j] = v
+                    n += 1
+            m_full = strong[(nb - 2) // 2]
+        else:
+            m_full = math.inf
+        r = i // W
+        col = i - r * W
+        gu = math.nan
+        gv = math.nan
+        if W > 2 and 0 < col < W - 1:
+            gu = abs(x[i + 1] - x[i - 1]) / 2
+        if H > 2 and 0 < r < H - 1:
+            gv = abs(x[i + W] - x[i - W]) / 2
+        # np.fmax: NaN only where both are
+        step = gv if gu != gu else (gu if gv != gv else (gu if gu >= gv else gv))
+        step = 0.0 if step != step else (1.7976931348623157e308 if step == math.inf else step)
+        foot = 0.5 * step + 0.5
+        m_w = 0.0 if m_w != m_w else m_w
+        reach = foot * (m_w + z) / m_full + 0.5
+        q = 0.25 * s_eff
+        reach = math.nan if reach != reach else (reach if reach <= q else q)
+        reach = 0.0 if reach != reach else reach
+        near = abs(x[i] - boundary) <= reach
+        bad[i] = not (adjacent and near)

@@ -48,10 +48,46 @@ def _gray_span(gray) -> float:
 
 
 def _gray_decode(gray, flat, uniform, sigma):
-    """Bits present, their margins, the code index and the effective stripe, once per block."""
-    bits, margins = _gray_margins(gray, flat, uniform, sigma)
-    k, s_eff = _gray_code_index(bits, margins, gray["stripe"])
-    return bits, margins, k, s_eff
+    """Bits present, their margins, the code index and the effective stripe.
+
+    In one compiled pass per pixel (:func:`defectkit._decode_kernels.gray_code_into`); the
+    numpy formulation (:func:`_gray_margins`, :func:`_gray_code_index`) is the reference.
+    """
+    from . import _decode_kernels as kern
+
+    bits = sorted(gray["bits"])
+    b_lo = bits[0]
+    if bits != list(range(b_lo, b_lo + len(bits))):
+        raise ValueError(f"gray bits {bits} are not contiguous")
+    i0 = np.array([gray["bits"][b][0] for b in bits], dtype=np.int64)
+    i1 = np.array([-1 if gray["bits"][b][1] is None else gray["bits"][b][1] for b in bits], dtype=np.int64)
+    thr = np.empty(0)
+    if (i1 < 0).any():
+        white = [i for i, lv in uniform if lv == 1.0]
+        black = [i for i, lv in uniform if lv == 0.0]
+        thr = 0.5 * (flat[white].astype(np.float64).mean(0) + flat[black].astype(np.float64).mean(0))
+    P = flat.shape[1]
+    margins = np.empty((len(bits), P))
+    k = np.empty(P, dtype=np.int64)
+    sigma = np.ascontiguousarray(sigma, dtype=np.float64)
+    kern.gray_code_into(flat, i0, i1, thr, sigma, 0, P, margins, k)
+    return bits, margins, k, gray["stripe"] * 2 ** b_lo
+
+
+def gray_to_phase(code, cw, v0, p0, z_order):
+    """:func:`_gray_to_phase` from the coarsest period's variance ``v0`` (float32): the
+    coordinate and the pixels flagged. Stripes of at most half the period in one compiled
+    pass (:func:`defectkit._decode_kernels.gray_to_phase_into`), others by numpy."""
+    from . import _decode_kernels as kern
+
+    _, _, k, s_eff = code
+    if s_eff <= p0 / 2.0 * (1 + 1e-9) and np.asarray(v0).dtype == np.float32 and np.asarray(cw).dtype == np.float64:
+        c = np.empty(k.size)
+        bad = np.empty(k.size, dtype=bool)
+        kern.gray_to_phase_into(k, float(s_eff), cw, v0, float(p0), float(z_order), 0, k.size, c, bad)
+        return c, bad
+    c, _, bad = _gray_to_phase(code, cw, np.sqrt(v0), p0, z_order)
+    return c, bad
 
 
 def _gray_reference(code):
@@ -112,6 +148,22 @@ def _gray_to_phase(code, cw, s0, p0, z_order):
 
 
 def weak_bits(code, x, z, *, phase_resolves: bool, shape=None):
+    """Pixels whose Gray code cannot be trusted: :func:`_weak_bits_reference`, with the
+    phase and the field's shape in one compiled pass
+    (:func:`defectkit._decode_kernels.weak_bits_into`)."""
+    if not (phase_resolves and shape is not None):
+        return _weak_bits_reference(code, x, z, phase_resolves=phase_resolves, shape=shape)
+    from . import _decode_kernels as kern
+
+    _, margins, k, s_eff = code
+    H, W = shape
+    bad = np.empty(k.size, dtype=bool)
+    kern.weak_bits_into(margins, k, float(s_eff), np.ascontiguousarray(x, dtype=np.float64), H, W, float(z),
+                        0, k.size, bad)
+    return bad
+
+
+def _weak_bits_reference(code, x, z, *, phase_resolves: bool, shape=None):
     """Pixels whose Gray code cannot be trusted: a bit margin below ``z`` noise sigma.
 
     A single weak bit is harmless only where it is the bit that flips between the two

@@ -35,7 +35,7 @@ from scipy.ndimage import uniform_filter
 
 from . import _diagnosis
 from ._errors import CaptureError
-from ._graycode import _gray_decode, _gray_reference, _gray_span, _gray_to_phase, weak_bits
+from ._graycode import _gray_decode, _gray_reference, _gray_span, gray_to_phase, weak_bits
 from ._noise import _chi2_median_ratio, _noise_from_residuals, _noise_spatial  # noqa: F401  (re-exported)
 from ._phase import (_BLOCK, _PhaseFit, _design, _profile_at, _projector, fit_from_projection, fit_phase,  # noqa: F401  (re-exported)
                      gamma_from_ratio, harmonic_evidence, profile_harmonic_ratio,
@@ -657,7 +657,7 @@ def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, o
         code = _gray_decode(plan.gray, flat, uniform, sigma)
         if per:
             p0, cw, v0 = per[0]
-            c0, _, bad = _gray_to_phase(code, cw, np.sqrt(v0), p0, opts.z_order)
+            c0, bad = gray_to_phase(code, cw, v0, p0, opts.z_order)
             flag(bad, ORDER)
             x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
                                                tile=opts.tile, fuse=opts.fuse)

@@ -97,3 +97,83 @@ def test_field_median_sigma_equals_the_numpy_formulation(P):
     sig = float(1.4826 * np.median(np.abs(v - med)))
     assert kern.field_median_sigma(d, sel, 200000, 100000) == (med, sig, n)
     assert np.isnan(kern.field_median_sigma(d, np.zeros(P, bool), 200000, 100000)[0])
+
+
+# ----------------------------------------------------------------------------- Gray code
+
+def _gray_case(rng, H=40, W=50, n_bits=6, inverted=True):
+    """Frames of a Gray code with noise, weak (mid-grey) and NaN-free blanked bits."""
+    from defectkit.patterns import gray_code
+
+    P = H * W
+    k_true = rng.integers(0, 2 ** n_bits, P)
+    g = gray_code(k_true)
+    F = 2 * n_bits + 2
+    flat = np.empty((F, P), np.uint8)
+    bits = {}
+    for b in range(n_bits):
+        on = (g >> b) & 1
+        x = np.where(on, 180.0, 20.0) + rng.normal(0, 3, P)
+        # some weak pixels: a blurred edge or a blanked frame
+        weak = rng.random(P) < 0.08
+        x = np.where(weak, 100.0 + rng.normal(0, 3, P), x)
+        flat[2 * b] = np.clip(np.rint(x), 0, 255)
+        flat[2 * b + 1] = np.clip(np.rint(200.0 - x), 0, 255)
+        bits[b] = (2 * b, 2 * b + 1 if inverted or b % 2 else None)
+    flat[-2] = 200
+    flat[-1] = 0
+    uniform = [(F - 2, 1.0), (F - 1, 0.0)]
+    sigma = rng.uniform(2.0, 4.0, P)
+    return {"stripe": 8.0, "bits": bits}, flat, uniform, sigma
+
+
+@pytest.mark.parametrize("inverted", [True, False])
+def test_gray_code_kernel_matches_the_numpy_formulation(inverted):
+    from defectkit import _graycode
+
+    rng = np.random.default_rng(11)
+    gray, flat, uniform, sigma = _gray_case(rng, inverted=inverted)
+    bits, margins, k, s_eff = _graycode._gray_decode(gray, flat, uniform, sigma)
+    bits_r, margins_r = _graycode._gray_margins(gray, flat, uniform, sigma)
+    k_r, s_r = _graycode._gray_code_index(bits_r, margins_r, gray["stripe"])
+    assert bits == bits_r and s_eff == s_r
+    assert_array_equal(margins, margins_r)
+    assert_array_equal(k, k_r)
+
+
+@pytest.mark.parametrize("n_bits", [1, 2, 6])
+def test_weak_bits_kernel_matches_the_numpy_formulation(n_bits):
+    from defectkit import _graycode
+
+    rng = np.random.default_rng(5 + n_bits)
+    H, W = 40, 50
+    gray, flat, uniform, sigma = _gray_case(rng, H, W, n_bits)
+    code = _graycode._gray_decode(gray, flat, uniform, sigma)
+    _, margins, k, s_eff = code
+    # coordinates near the stripe boundaries, some NaN, a NaN margin
+    x = (k + rng.uniform(-0.2, 1.2, k.size)) * s_eff
+    x[rng.random(k.size) < 0.05] = np.nan
+    margins[0, 7] = np.nan
+    got = _graycode.weak_bits(code, x, 4.0, phase_resolves=True, shape=(H, W))
+    ref = _graycode._weak_bits_reference(code, x, 4.0, phase_resolves=True, shape=(H, W))
+    assert ref.any() and not ref.all()
+    assert_array_equal(got, ref)
+
+
+def test_gray_to_phase_kernel_matches_the_numpy_formulation():
+    from defectkit import _graycode
+
+    rng = np.random.default_rng(2)
+    gray, flat, uniform, sigma = _gray_case(rng)
+    code = _graycode._gray_decode(gray, flat, uniform, sigma)
+    k, s_eff = code[2], code[3]
+    p0 = 32.0
+    x = (k + rng.uniform(0, 1, k.size)) * s_eff + rng.normal(0, 2.0, k.size)
+    cw = np.mod(x, p0)
+    cw[3] = np.nan
+    v0 = rng.uniform(0.01, 4.0, k.size).astype(np.float32)
+    c, bad = _graycode.gray_to_phase(code, cw, v0, p0, 4.0)
+    c_r, _, bad_r = _graycode._gray_to_phase(code, cw, np.sqrt(v0), p0, 4.0)
+    assert bad_r.any() and not bad_r.all()
+    assert_array_equal(c, c_r)
+    assert_array_equal(bad, bad_r)

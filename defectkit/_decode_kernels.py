@@ -214,7 +214,8 @@ def fit_block(frames, start, stop, group, weights, n_groups, clip_lo, clip_hi, m
 
     Chunk by chunk of :data:`_FIT_CHUNK` pixels: :func:`project_block` then, per period
     ``g``, the phase (:func:`fast_atan2` of the float32 projections, in float64) and
-    :func:`linear_fit_block`, written into row ``g`` of the (G, P) fit arrays;
+    :func:`linear_fit_block`, written into row ``g`` of the fit arrays ((G, P) arrays, or
+    tuples of G (P,) rows);
     ``frame_sum`` (P,) gets the sum of all frames and ``refit`` (G, n) marks the pixels to
     refit. Returns their count per period (G,).
     """
@@ -349,8 +350,8 @@ def period_variance(amplitude, var_unit, phase, s2, B2e, c_noise, c_var, scale, 
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def chain_differences_into(c0, v0, C, Vv, periods, D, fin):
-    """``chain_differences`` into the outputs ``D, fin`` the caller allocated.
+def chain_differences_into(c0, v0, C, Vv, periods, lo, hi, D, fin):
+    """``chain_differences`` of pixels ``lo:hi`` into the outputs ``D, fin`` the caller allocated.
 
     Block by block of :data:`_ML_BLOCK` pixels with the level loop outside the pixel loop,
     as :func:`ml_orders_into` (:func:`_chain_step` without offsets or excess variances).
@@ -360,8 +361,8 @@ def chain_differences_into(c0, v0, C, Vv, periods, D, fin):
     x = np.empty(nb)
     V = np.empty(nb)
     a = np.empty((L + 1, nb))
-    for b0 in range(0, P, nb):
-        n = min(nb, P - b0)
+    for b0 in range(lo, hi, nb):
+        n = min(nb, hi - b0)
         a0 = a[0]
         for j in range(n):
             x[j] = c0[b0 + j]
@@ -395,7 +396,7 @@ def chain_differences(c0, v0, C, Vv, periods):
     """
     D = np.empty(C.shape)
     fin = np.empty(C.shape[1])
-    chain_differences_into(c0, v0, C, Vv, periods, D, fin)
+    chain_differences_into(c0, v0, C, Vv, periods, 0, C.shape[1], D, fin)
     return D, fin
 
 
@@ -698,8 +699,8 @@ _ML_BLOCK = 256
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def ml_orders_into(c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, Vo, do, dxo):
-    """``ml_orders`` into the outputs ``out, xo, Vo, do, dxo`` the caller allocated.
+def ml_orders_into(c0, v0, C, Vv, periods, bias, extra, threshold, lo, hi, out, xo, Vo, do, dxo):
+    """``ml_orders`` of pixels ``lo:hi`` into the outputs ``out, xo, Vo, do, dxo`` the caller allocated.
 
     The greedy chain and its margins everywhere, block by block with the level loop
     outside the pixel loop (each level's step is then a plain elementwise loop, which
@@ -717,8 +718,8 @@ def ml_orders_into(c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, Vo, 
     bound = np.empty(nb)
     arg = np.empty(nb, np.int64)
     pending = np.empty(nb, np.int64)
-    for b0 in range(0, P, nb):
-        n = min(nb, P - b0)
+    for b0 in range(lo, hi, nb):
+        n = min(nb, hi - b0)
         for j in range(n):
             c, v = _level_at(0, b0 + j, L, c0, v0, C, Vv, bias, extra)
             out[0, b0 + j] = c + bias[0, b0 + j]
@@ -776,13 +777,14 @@ def ml_orders(c0, v0, C, Vv, periods, bias, extra, threshold):
     Vo = np.empty(P)
     do = np.empty(P)
     dxo = np.empty(P)
-    ml_orders_into(c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, Vo, do, dxo)
+    ml_orders_into(c0, v0, C, Vv, periods, bias, extra, threshold, 0, P, out, xo, Vo, do, dxo)
     return out, xo, Vo, do, dxo
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def variances_and_anchor_into(Vpred, extra, abs_raw, okf, vp, vmin, xa):
-    """``variances_and_anchor`` into the outputs ``vp, vmin, xa`` the caller allocated.
+def variances_and_anchor_into(Vpred, extra, abs_raw, okf, lo, hi, vp, vmin, xa):
+    """``variances_and_anchor`` of pixels ``lo:hi`` into the outputs ``vp, vmin, xa`` the caller
+    allocated (the maxima and ``fin_all`` over those pixels).
 
     Block by block of :data:`_ML_BLOCK` pixels with the level loops outside the pixel
     loops (selects, no branches: they vectorise); the maxima over ``okf`` per pixel.
@@ -795,8 +797,8 @@ def variances_and_anchor_into(Vpred, extra, abs_raw, okf, vp, vmin, xa):
     m = np.empty(nb)
     vpf = vp[f]
     af = abs_raw[f]
-    for b0 in range(0, P, nb):
-        n = min(nb, P - b0)
+    for b0 in range(lo, hi, nb):
+        n = min(nb, hi - b0)
         for j in range(n):
             m[j] = math.inf
         for k in range(K):
@@ -850,7 +852,7 @@ def variances_and_anchor(Vpred, extra, abs_raw, okf):
     vp = np.empty((K, P))
     vmin = np.empty(P)
     xa = np.empty(P)
-    rmax, fin_all = variances_and_anchor_into(Vpred, extra, abs_raw, okf, vp, vmin, xa)
+    rmax, fin_all = variances_and_anchor_into(Vpred, extra, abs_raw, okf, 0, P, vp, vmin, xa)
     return vp, vmin, xa, rmax, fin_all
 
 
@@ -1025,8 +1027,9 @@ def local_offset_power(abs_j, xa, vp_j, vmin, okf, H, W, all_valid):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, xf, den, shares):
-    """``fuse`` into the outputs ``xf, den, shares`` the caller allocated.
+def fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, lo, hi, xf, den):
+    """``fuse`` of pixels ``lo:hi`` into the outputs ``xf, den`` the caller allocated (the
+    levels' weights, which only ``info`` reads on a sample, come from :func:`fuse_weights_at`).
 
     Block by block of :data:`_ML_BLOCK` pixels with the level loops outside the pixel
     loops (selects, no branches: they vectorise); the levels are summed in the same order.
@@ -1040,8 +1043,8 @@ def fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, xf, den, shares):
     num = np.empty(nb)
     dn = np.empty(nb)
     vpf = vp[f]
-    for b0 in range(0, P, nb):
-        n = min(nb, P - b0)
+    for b0 in range(lo, hi, nb):
+        n = min(nb, hi - b0)
         for j in range(n):
             anc[j] = f
             xa[j] = abs_raw[f, b0 + j]
@@ -1062,7 +1065,6 @@ def fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, xf, den, shares):
             vpk = vp[k]
             ak = abs_raw[k]
             lk = b_loc2[k]
-            sk = shares[k]
             loc = has_loc[k]
             coarse = k < f
             for j in range(n):
@@ -1076,7 +1078,6 @@ def fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, xf, den, shares):
                 w = 1.0 / vj if (keep & (vb < _BIG)) else 0.0
                 num[j] = num[j] + ak[i] * w if w > 0 else num[j]
                 dn[j] = dn[j] + w
-                sk[i] = w
         for j in range(n):
             xf[b0 + j] = num[j] / dn[j]
             den[b0 + j] = dn[j]
@@ -1093,9 +1094,36 @@ def fuse(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz):
     K, P = abs_raw.shape
     xf = np.empty(P)
     den = np.empty(P)
-    shares = np.empty((K, P), np.float32)
-    fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, xf, den, shares)
-    return xf, den, shares
+    fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, 0, P, xf, den)
+    return xf, den, fuse_weights_at(np.arange(P), abs_raw, vp, vmin, bias, b_loc2, has_loc, zz)
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def fuse_weights_at(idx, abs_raw, vp, vmin, bias, b_loc2, has_loc, zz):
+    """Each level's weight in :func:`fuse_into` at the pixels ``idx``, (K, n) float32: its
+    computation pixel by pixel, the anchor and the selects as there."""
+    K = abs_raw.shape[0]
+    f = K - 1
+    out = np.empty((K, idx.shape[0]), np.float32)
+    for q in range(idx.shape[0]):
+        i = idx[q]
+        anc = f
+        xa = abs_raw[f, i]
+        ba = 0.0
+        for k in range(f - 1, -1, -1):
+            if (vp[k, i] <= vmin[i]) & (vp[f, i] > vmin[i]):
+                anc = k
+                xa = abs_raw[k, i]
+                ba = bias[k, i]
+        for k in range(K):
+            vb = vp[k, i]
+            bj = bias[k, i] if k < f else 0.0
+            dev = abs_raw[k, i] - xa - (bj - ba)
+            is_a = anc == k
+            keep = is_a | (dev * dev <= zz * (vb + vmin[i]))
+            vj = vb + b_loc2[k, i] if (has_loc[k] & (not is_a)) else vb
+            out[k, q] = 1.0 / vj if (keep & (vb < _BIG)) else 0.0
+    return out
 
 
 # ----------------------------------------------------------------------------- Gray code

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 
+from ._unwrap import split_pixels
 from .patterns import gray_to_binary
 
 _TWO_PI = 2.0 * np.pi
@@ -47,7 +48,7 @@ def _gray_span(gray) -> float:
     return gray["stripe"] * 2 ** bits[0] * 2 ** len(bits)
 
 
-def _gray_decode(gray, flat, uniform, sigma):
+def _gray_decode(gray, flat, uniform, sigma, threads=1):
     """Bits present, their margins, the code index and the effective stripe.
 
     In one compiled pass per pixel (:func:`defectkit._decode_kernels.gray_code_into`); the
@@ -70,11 +71,11 @@ def _gray_decode(gray, flat, uniform, sigma):
     margins = np.empty((len(bits), P))
     k = np.empty(P, dtype=np.int64)
     sigma = np.ascontiguousarray(sigma, dtype=np.float64)
-    kern.gray_code_into(flat, i0, i1, thr, sigma, 0, P, margins, k)
+    split_pixels(lambda lo, hi: kern.gray_code_into(flat, i0, i1, thr, sigma, lo, hi, margins, k), P, threads)
     return bits, margins, k, gray["stripe"] * 2 ** b_lo
 
 
-def gray_to_phase(code, cw, v0, p0, z_order):
+def gray_to_phase(code, cw, v0, p0, z_order, threads=1):
     """:func:`_gray_to_phase` from the coarsest period's variance ``v0`` (float32): the
     coordinate and the pixels flagged. Stripes of at most half the period in one compiled
     pass (:func:`defectkit._decode_kernels.gray_to_phase_into`), others by numpy."""
@@ -84,7 +85,8 @@ def gray_to_phase(code, cw, v0, p0, z_order):
     if s_eff <= p0 / 2.0 * (1 + 1e-9) and np.asarray(v0).dtype == np.float32 and np.asarray(cw).dtype == np.float64:
         c = np.empty(k.size)
         bad = np.empty(k.size, dtype=bool)
-        kern.gray_to_phase_into(k, float(s_eff), cw, v0, float(p0), float(z_order), 0, k.size, c, bad)
+        split_pixels(lambda lo, hi: kern.gray_to_phase_into(k, float(s_eff), cw, v0, float(p0), float(z_order), lo, hi,
+                                                            c, bad), k.size, threads)
         return c, bad
     c, _, bad = _gray_to_phase(code, cw, np.sqrt(v0), p0, z_order)
     return c, bad
@@ -147,7 +149,7 @@ def _gray_to_phase(code, cw, s0, p0, z_order):
     return np.full(k.size, np.nan), s0, bad
 
 
-def weak_bits(code, x, z, *, phase_resolves: bool, shape=None):
+def weak_bits(code, x, z, *, phase_resolves: bool, shape=None, threads=1):
     """Pixels whose Gray code cannot be trusted: :func:`_weak_bits_reference`, with the
     phase and the field's shape in one compiled pass
     (:func:`defectkit._decode_kernels.weak_bits_into`)."""
@@ -158,8 +160,9 @@ def weak_bits(code, x, z, *, phase_resolves: bool, shape=None):
     _, margins, k, s_eff = code
     H, W = shape
     bad = np.empty(k.size, dtype=bool)
-    kern.weak_bits_into(margins, k, float(s_eff), np.ascontiguousarray(x, dtype=np.float64), H, W, float(z),
-                        0, k.size, bad)
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    split_pixels(lambda lo, hi: kern.weak_bits_into(margins, k, float(s_eff), x, H, W, float(z), lo, hi, bad),
+                 k.size, threads)
     return bad
 
 

@@ -25,6 +25,7 @@ field into regions; each region's whole-period offset comes from the capture's
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from scipy import ndimage
@@ -39,6 +40,20 @@ def wrap_to(e, p):
 
 
 # ----------------------------------------------------------------------------- temporal
+
+def split_pixels(fn, P, threads):
+    """``[fn(lo, hi)]`` over ``threads`` contiguous ranges of the ``P`` pixels, in threads
+    where there are several (the kernels are nogil), in range order.
+
+    Pointwise kernels give the same result whatever the split; below 2^16 pixels, or with
+    one thread, it is one call.
+    """
+    if threads <= 1 or P < (1 << 16):
+        return [fn(0, P)]
+    cuts = [(P * t // threads) // 256 * 256 for t in range(threads)] + [P]
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        return list(pool.map(lambda r: fn(*r), zip(cuts[:-1], cuts[1:])))
+
 
 def _rows(arrays, dtype):
     """The (P,) ``arrays`` as one (n, P) array: a view where they are consecutive rows of
@@ -75,7 +90,7 @@ def _level_name(periods, j):
     return f"{periods[j]:g}" if j else ("reference" if periods[0] is None else f"{periods[0]:g}")
 
 
-def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True):
+def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, threads=1):
     """Orders from the empirical errors, then the fused coordinate; see the module text.
 
     Parameters
@@ -94,6 +109,9 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True):
         Side of the tiles over which the periods' offsets and excess spread are measured, px.
     fuse : bool
         Fuse the periods; else return the finest period's coordinate.
+    threads : int
+        Threads that share the pointwise passes, each a contiguous range of pixels (the
+        result does not depend on it).
 
     Returns
     -------
@@ -126,7 +144,8 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True):
     # offers them): the kernels' own allocations fault in every 4 kB page, which at 1 MP
     # cost as much system time as their arithmetic.
     D, fin = np.empty((f, P)), np.empty(P)
-    kern.chain_differences_into(c0, Vpred[0], C, Vpred[1:], per, D, fin)
+    split_pixels(lambda lo, hi: kern.chain_differences_into(c0, Vpred[0], C, Vpred[1:], per, lo, hi, D, fin),
+                 P, threads)
     ok = use & np.isfinite(fin)
     bias = np.zeros((f, P))
     extra = np.zeros((f, P))
@@ -154,7 +173,8 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True):
     # Pass 2: bias-corrected coordinates, empirical variances, joint maximum likelihood.
     zz = z_order * z_order
     abs_raw, x, V, dchi2, dx = np.empty((K, P)), np.empty(P), np.empty(P), np.empty(P), np.empty(P)
-    kern.ml_orders_into(c0, Vpred[0], C, Vpred[1:], per, bias, extra, zz, abs_raw, x, V, dchi2, dx)
+    split_pixels(lambda lo, hi: kern.ml_orders_into(c0, Vpred[0], C, Vpred[1:], per, bias, extra, zz, lo, hi,
+                                                    abs_raw, x, V, dchi2, dx), P, threads)
     del C       # memory: at 5 MP every (levels, P) float64 array is 80 MB per level
     uncertain = dchi2 < zz
     resolved, contradicted = _neighbour_evidence(x, V, dx, uncertain, use, shape, z_order, dchi2=dchi2)
@@ -173,7 +193,10 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True):
     # disagrees with the anchor beyond z sigma at a pixel is left out there.
     okf = use & ~uncertain & np.isfinite(abs_raw[f])
     vp, v_min, x_a = np.empty((K, P)), np.empty(P), np.empty(P)
-    rmax, finest_everywhere = kern.variances_and_anchor_into(Vpred, extra, abs_raw, okf, vp, v_min, x_a)
+    parts = split_pixels(lambda lo, hi: kern.variances_and_anchor_into(Vpred, extra, abs_raw, okf, lo, hi,
+                                                                       vp, v_min, x_a), P, threads)
+    rmax = np.max([r for r, _ in parts], axis=0)
+    finest_everywhere = all(a for _, a in parts)
     del Vpred, extra
     all_valid = bool(okf.all())
     b_loc2 = np.zeros((K, P))
@@ -185,18 +208,24 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True):
             continue
         kern.local_offset_power_into(abs_raw[j], x_a, vp[j], v_min, okf, H, W, all_valid, b_loc2[j])
         has_loc[j] = True
-    xf, den, shares = np.empty(P), np.empty(P), np.empty((K, P), np.float32)
-    kern.fuse_into(abs_raw, vp, v_min, bias, b_loc2, has_loc, zz, xf, den, shares)
+    xf, den = np.empty(P), np.empty(P)
+    split_pixels(lambda lo, hi: kern.fuse_into(abs_raw, vp, v_min, bias, b_loc2, has_loc, zz, lo, hi, xf, den),
+                 P, threads)
     m = use & np.isfinite(xf)
     msub = np.flatnonzero(m)[::16]
+    # The weights only on the sample info reads (a (K, P) array of them was 12 B per pixel).
+    shares = kern.fuse_weights_at(msub, abs_raw, vp, v_min, bias, b_loc2, has_loc, zz)
+    del abs_raw, vp, v_min, x_a, bias, b_loc2, m
+    dsub = den[msub]
     for j in range(f):
         info.setdefault(f"{_level_name(periods, j)} - {periods[f]:g}", {})["weight_share_median"] = (
-            round(float(np.median(shares[j][msub] / den[msub])), 4) if msub.size else None)
-    info["finest_share_median"] = round(float(np.median(shares[f][msub] / den[msub])), 4) if msub.size else None
+            round(float(np.median(shares[j] / dsub)), 4) if msub.size else None)
+    info["finest_share_median"] = round(float(np.median(shares[f] / dsub)), 4) if msub.size else None
     info["fusion"] = ("empirical weights: predicted noise + excess spread per tile + local offset to the most precise "
                       "period; that period alone where another disagrees beyond z")
     with np.errstate(divide="ignore"):
-        return xf, 1.0 / np.sqrt(den), uncertain, info
+        # in place: 1 / sqrt(den), without two more whole-field arrays
+        return xf, np.divide(1.0, np.sqrt(den, out=den), out=den), uncertain, info
 
 
 def _neighbour_evidence(x, V, dx, uncertain, use, shape, z, dchi2=None, recheck=100.0):

@@ -63,9 +63,14 @@ OK, NO_SIGNAL, LOW_MODULATION, SATURATED, ORDER, OFF_SCREEN, AMBIGUOUS, SPATIAL 
 _TWO_PI = 2.0 * np.pi
 #: Variance (px^2) of a period that shows no fringe: it adds nothing to the likelihood.
 _UNINFORMATIVE = 1e30
-#: Threads that unwrap the two axes side by side (1: one after the other). Batch workers
-#: that already fill the cores set it to 1.
+#: Threads the decoder uses: the fit's pixel blocks, the two axes side by side on small
+#: fields, the pointwise passes of one axis on large ones (1: none). Batch workers that
+#: already fill the cores set it to 1. The result does not depend on it.
 AXIS_THREADS = 2
+#: Fields of at least this many pixels unwrap one axis after the other, each axis's
+#: pointwise passes shared by the threads: two axes side by side hold two axes' working
+#: sets at once (at 5 MP some 0.7 GB more at the peak).
+SERIAL_AXES_PX = 1 << 21
 
 
 @dataclasses.dataclass(frozen=True)
@@ -489,11 +494,13 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
             sigma = np.sqrt(rad.read_noise_dn ** 2 + shot + q2) * noise_factor
         else:
             sigma = np.sqrt(np.maximum(level_model(level), 0.0) + q2)
+        level = shot = None
     sigma = np.broadcast_to(np.maximum(sigma, math.sqrt(q2)), (P,)).astype(np.float64)
 
     if frame_sum is None:
         frame_sum = np.sum(flat, axis=0, dtype=np.float32 if F <= 256 else np.float64)
     mean = frame_sum.astype(np.float64) / F
+    del frame_sum
     reflectance = (mean - black) / max(full - black, 1.0)
 
     reason = np.zeros(P, dtype=np.uint8)
@@ -509,6 +516,8 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
                           sigma, float(opts.min_signal_snr), reason, SATURATED, NO_SIGNAL)
     else:
         flag(~(mean - black >= opts.min_signal_snr * sigma), NO_SIGNAL)
+    if any(plan.phases for plan in plans.values()):
+        mean = None         # the offset comes from the fits: 8 B per pixel less from here on
 
     s2_32 = (sigma * sigma).astype(np.float32)
     screen_xy = np.full((P, 2), np.nan)
@@ -539,6 +548,7 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
             inv = sum(1.0 / v for _, _, v in per)
             q_eff = plan.phases[-1][0] / (_TWO_PI * np.sqrt(1.0 / inv))
             flags.append((~(q_eff >= opts.min_snr), LOW_MODULATION))
+            inv = q_eff = None
         prepared[axis] = (kind, per, flags)
     # The fits' other arrays are not read again: at 5 MP they are some 140 B per pixel.
     fits = finest = f = None
@@ -549,17 +559,33 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         for mask, _ in flags:
             use &= ~mask
         work[axis] = dict(axis=axis, plan=plans[axis], kind=kind, per=per, use=use, flat=flat, uniform=uniform,
-                          sigma=sigma, capture=capture, opts=opts, shape=(H, W), size=screen_size[axis])
-    done = dict(zip(work, _map(lambda w: _decode_axis(**w), work.values(), threads)))
+                          sigma=sigma, capture=capture, opts=opts, shape=(H, W), size=screen_size[axis],
+                          threads=AXIS_THREADS if P >= SERIAL_AXES_PX else 1)
+    per = None
+    done = {}
+
+    def run_axis(w):
+        # each axis's coordinate goes into the outputs as soon as it is made (one axis's
+        # pair of float64 fields less at the peak when they run one after the other)
+        x, s, axis_flags, extra_info = _decode_axis(**w)
+        axis = w["axis"]
+        # its periods' coordinates are not read again: freed before the next axis
+        w["per"] = levels[axis] = None
+        prepared[axis] = prepared[axis][:1] + (None,) + prepared[axis][2:]
+        j = {"x": 0, "y": 1}[axis]
+        screen_xy[:, j] = x
+        sigma_xy[:, j] = s
+        done[w["axis"]] = (axis_flags, extra_info)
+
+    _map(run_axis, work.values(), threads and P < SERIAL_AXES_PX)
+    del work
     for axis, (kind, per, flags) in prepared.items():
         j = {"x": 0, "y": 1}[axis]
-        x, s, axis_flags, extra_info = done[axis]
+        axis_flags, extra_info = done[axis]
         for mask, code in flags + axis_flags:
             flag(mask, code)
         axes_info[axis].update(extra_info)
         absolute[j] = kind != "spatial"
-        screen_xy[:, j] = x
-        sigma_xy[:, j] = s
 
     offset = (sum(offsets) / len(offsets)) if offsets else mean - black
     bad = reason != 0
@@ -639,9 +665,10 @@ def _period_levels(axis, plan, fits, s2_32, shape):
     return per
 
 
-def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, opts, shape, size):
+def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, opts, shape, size, threads=1):
     """Unwrap and fuse one axis. Returns (coordinate (P,), sigma (P,), [(mask, reason code)]
-    in the order they apply, info). ``use``: the pixels not flagged before this axis."""
+    in the order they apply, info). ``use``: the pixels not flagged before this axis;
+    ``threads`` share its pointwise passes."""
     H, W = shape
     P = H * W
     S = size
@@ -654,14 +681,14 @@ def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, o
     x = s = None        # every route below sets both; an axis with neither stays NaN
     uinfo = {}
     if kind in ("gray", "ambiguous") and plan.gray is not None:
-        code = _gray_decode(plan.gray, flat, uniform, sigma)
+        code = _gray_decode(plan.gray, flat, uniform, sigma, threads=threads)
         if per:
             p0, cw, v0 = per[0]
-            c0, bad = gray_to_phase(code, cw, v0, p0, opts.z_order)
+            c0, bad = gray_to_phase(code, cw, v0, p0, opts.z_order, threads=threads)
             flag(bad, ORDER)
             x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
-                                               tile=opts.tile, fuse=opts.fuse)
-            flag(weak_bits(code, x, opts.z_order, phase_resolves=True, shape=(H, W)), ORDER)
+                                               tile=opts.tile, fuse=opts.fuse, threads=threads)
+            flag(weak_bits(code, x, opts.z_order, phase_resolves=True, shape=(H, W), threads=threads), ORDER)
         else:
             x, s = _gray_reference(code)
             unc = weak_bits(code, x, opts.z_order, phase_resolves=False)
@@ -679,7 +706,7 @@ def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, o
         for mask, _ in flags:
             use &= ~mask
         x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
-                                           tile=opts.tile, fuse=opts.fuse)
+                                           tile=opts.tile, fuse=opts.fuse, threads=threads)
         flag(unc, ORDER)
         srcs = sorted(set(sources.values()))
         info.update(offset_source="+".join(srcs) if srcs else "none", regions=len(sources))
@@ -688,7 +715,7 @@ def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, o
         lo = (S - 1) / 2.0 - p0 / 2.0
         c0 = np.where(c0w >= lo + p0, c0w - p0, c0w)
         x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
-                                           tile=opts.tile, fuse=opts.fuse)
+                                           tile=opts.tile, fuse=opts.fuse, threads=threads)
         flag(unc, ORDER)
     if x is None:
         x, s = np.full(P, np.nan), np.full(P, np.nan)
@@ -743,7 +770,15 @@ def _fit_field(flat, plans, fit_kwargs, precision):
     hi_arg = np.nan if clip_hi is None else float(clip_hi)
     if linear:
         G = len(phases)
-        stacked, rows = _PhaseFit.allocate_stacked(P, [len(sh) - 3 for _, _, _, sh in phases])
+        # One stacked array per axis (its periods' rows), handed to the kernel as tuples of
+        # rows: an axis's arrays are freed with it, and unwrap_temporal reads its periods'
+        # coordinates as rows of one array.
+        rows = []
+        for axis in plans:
+            dofs_axis = [len(sh) - 3 for a, _, _, sh in phases if a == axis]
+            if dofs_axis:
+                rows += _PhaseFit.allocate_stacked(P, dofs_axis)[1]
+        stacked = {k: tuple(getattr(f, k) for f in rows) for k in _PhaseFit._ARRAYS}
         for (axis, p, _, _), f in zip(phases, rows):
             fits[(axis, p)] = f
         minvs = np.stack([c[0] for c in consts])

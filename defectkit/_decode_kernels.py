@@ -44,12 +44,44 @@ def _project_into(frames, start, group, weights, coef, hi, lo, total):
     hi[:] = -np.inf
     lo[:] = np.inf
     total[:] = 0.0
-    for k in range(F):
+    k = 0
+    while k < F:
         row = frames[k, start:start + n]
         g = group[k]
         if g < 0:
             for i in range(n):
                 total[i] += np.float32(row[i])
+            k += 1
+            continue
+        if k + 1 < F and group[k + 1] == g:
+            # two frames of one period in one pass: the accumulators are read and written
+            # once for both, the sums formed in the same order as frame by frame
+            row2 = frames[k + 1, start:start + n]
+            w0 = weights[k, 0]
+            w1 = weights[k, 1]
+            w2 = weights[k, 2]
+            u0 = weights[k + 1, 0]
+            u1 = weights[k + 1, 1]
+            u2 = weights[k + 1, 2]
+            a0 = coef[g, 0]
+            a1 = coef[g, 1]
+            a2 = coef[g, 2]
+            h = hi[g]
+            m = lo[g]
+            for i in range(n):
+                x = np.float32(row[i])
+                y = np.float32(row2[i])
+                a0[i] = (a0[i] + w0 * x) + u0 * y
+                a1[i] = (a1[i] + w1 * x) + u1 * y
+                a2[i] = (a2[i] + w2 * x) + u2 * y
+                total[i] = (total[i] + x) + y
+                hv = h[i]
+                mv = m[i]
+                hv = x if x > hv else hv
+                mv = x if x < mv else mv
+                h[i] = y if y > hv else hv
+                m[i] = y if y < mv else mv
+            k += 2
             continue
         w0 = weights[k, 0]
         w1 = weights[k, 1]
@@ -71,6 +103,7 @@ def _project_into(frames, start, group, weights, coef, hi, lo, total):
             mv = m[i]
             h[i] = x if x > hv else hv
             m[i] = x if x < mv else mv
+        k += 1
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -151,16 +184,18 @@ def _nanmax2(a, b):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def linear_fit_block(coef, theta, hi, lo, clip_lo, clip_hi, minv, equal_steps, dof, start,
-                     phase, offset, amplitude, var_unit, dof_px, saturated, rss, refit, r0):
+def linear_fit_block(coef, theta, hi, lo, clip_lo, clip_hi, minv, equal_steps, start,
+                     phase, offset, amplitude, var_unit, saturated, refit, r0):
     """The linear fit's per-pixel statistics from a block's projection, written at ``start``.
 
     ``coef`` (3, n) float32 from :func:`project_block`, ``theta`` (n,) its ``arctan2``
     (float32 or float64); ``hi, lo`` (n,) the period's extreme samples and
     ``clip_lo, clip_hi`` the clipping limits (NaN: none). Writes phase (rad in [0, 2 pi)),
     offset A, amplitude B, the phase variance per unit noise variance (``minv`` the
-    inverse normal matrix), degrees of freedom, and marks in ``refit[r0:r0 + n]`` the pixels with
-    a clipped sample (black in every shift: dark, NaN, not refitted). Returns their count.
+    inverse normal matrix), and marks in ``refit[r0:r0 + n]`` the pixels with a clipped
+    sample (black in every shift: dark, NaN, not refitted). Returns their count. The
+    residual and degrees of freedom of the whole field are not formed (nothing reads them;
+    their stores were a sixth of the fit's time).
     """
     n = coef.shape[1]
     m11 = minv[1, 1]
@@ -193,9 +228,7 @@ def linear_fit_block(coef, theta, hi, lo, clip_lo, clip_hi, minv, equal_steps, d
         offset[j] = math.nan if dark else A
         amplitude[j] = math.nan if dark else B
         var_unit[j] = math.nan if dark else vu
-        dof_px[j] = 0 if dark else dof
         saturated[j] = False
-        rss[j] = math.nan
         refit[r0 + i] = clip
         nref += np.int64(clip)
     return nref
@@ -208,8 +241,8 @@ _FIT_CHUNK = 4096
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def fit_block(frames, start, stop, group, weights, n_groups, clip_lo, clip_hi, minvs, equal_steps, dofs,
-              phase, offset, amplitude, var_unit, dof_px, saturated, rss, frame_sum, refit):
+def fit_block(frames, start, stop, group, weights, n_groups, clip_lo, clip_hi, minvs, equal_steps,
+              phase, offset, amplitude, var_unit, saturated, frame_sum, refit):
     """Projection and linear fit of every period over pixels ``start:stop`` in one call.
 
     Chunk by chunk of :data:`_FIT_CHUNK` pixels: :func:`project_block` then, per period
@@ -245,8 +278,8 @@ def fit_block(frames, start, stop, group, weights, n_groups, clip_lo, clip_hi, m
             for i in range(n):
                 theta[i] = fast_atan2(np.float64(s_row[i]), np.float64(c_row[i]))
             counts[g] += linear_fit_block(coef[g], theta, hi[g], lo[g], clip_lo, clip_hi, minvs[g], equal_steps[g],
-                                          dofs[g], c0, phase[g], offset[g], amplitude[g], var_unit[g], dof_px[g],
-                                          saturated[g], rss[g], refit[g], c0 - start)
+                                          c0, phase[g], offset[g], amplitude[g], var_unit[g], saturated[g],
+                                          refit[g], c0 - start)
     return counts
 
 

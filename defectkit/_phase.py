@@ -40,11 +40,14 @@ class _PhaseFit:
         return cls(**{k: np.empty(size, dtype=dtypes.get(k, np.float32)) for k in cls._ARRAYS}, dof=dof)
 
     @classmethod
-    def allocate_stacked(cls, size: int, dofs) -> tuple[dict, list]:
+    def allocate_stacked(cls, size: int, dofs, stats: bool = True) -> tuple[dict, list]:
         """The arrays of ``len(dofs)`` fits stacked, (G, size) each (one compiled call fills
-        all rows), and the fits whose arrays are their rows."""
+        all rows), and the fits whose arrays are their rows. ``stats=False``: no ``rss`` and
+        ``dof_px`` (None), which a whole field's fit never reads."""
         dtypes = {"phase": np.float64, "dof_px": np.int16, "saturated": bool}
-        stacked = {k: np.empty((len(dofs), size), dtype=dtypes.get(k, np.float32)) for k in cls._ARRAYS}
+        keys = cls._ARRAYS if stats else tuple(k for k in cls._ARRAYS if k not in ("rss", "dof_px"))
+        stacked = {k: np.empty((len(dofs), size), dtype=dtypes.get(k, np.float32)) for k in keys}
+        stacked.update({k: [None] * len(dofs) for k in cls._ARRAYS if k not in keys})
         return stacked, [cls(**{k: a[g] for k, a in stacked.items()}, dof=d) for g, d in enumerate(dofs)]
 
     @classmethod
@@ -61,7 +64,8 @@ class _PhaseFit:
             self.linear.store(sl, f.linear)
 
     def view(self, sl: slice) -> "_PhaseFit":
-        out = _PhaseFit(**{k: getattr(self, k)[sl] for k in self._ARRAYS}, dof=self.dof)
+        out = _PhaseFit(**{k: None if getattr(self, k) is None else getattr(self, k)[sl] for k in self._ARRAYS},
+                        dof=self.dof)
         out.linear = None if self.linear is None else self.linear.view(sl)
         return out
 

@@ -777,13 +777,12 @@ def _fit_field(flat, plans, fit_kwargs, precision):
         for axis in plans:
             dofs_axis = [len(sh) - 3 for a, _, _, sh in phases if a == axis]
             if dofs_axis:
-                rows += _PhaseFit.allocate_stacked(P, dofs_axis)[1]
-        stacked = {k: tuple(getattr(f, k) for f in rows) for k in _PhaseFit._ARRAYS}
+                rows += _PhaseFit.allocate_stacked(P, dofs_axis, stats=False)[1]
+        stacked = {k: tuple(getattr(f, k) for f in rows) for k in _PhaseFit._ARRAYS if k not in ("rss", "dof_px")}
         for (axis, p, _, _), f in zip(phases, rows):
             fits[(axis, p)] = f
         minvs = np.stack([c[0] for c in consts])
         equal = np.array([c[1] for c in consts])
-        dofs = np.array([len(sh) - 3 for _, _, _, sh in phases], dtype=np.int64)
 
     def block(start):
         stop = min(P, start + _BLOCK)
@@ -791,14 +790,16 @@ def _fit_field(flat, plans, fit_kwargs, precision):
         if linear:
             # One compiled call: projection, phase and statistics of every period.
             refit = np.empty((G, stop - start), dtype=bool)
-            nref = kern.fit_block(flat, start, stop, group, weights, G, lo_arg, hi_arg, minvs, equal, dofs,
+            nref = kern.fit_block(flat, start, stop, group, weights, G, lo_arg, hi_arg, minvs, equal,
                                   stacked["phase"], stacked["offset"], stacked["amplitude"], stacked["var_unit"],
-                                  stacked["dof_px"], stacked["saturated"], stacked["rss"], frame_sum, refit)
+                                  stacked["saturated"], frame_sum, refit)
             for g, (axis, p, idx, sh) in enumerate(phases):
                 if nref[g]:
                     v = fits[(axis, p)].view(sl)
+                    # the refit's residual and degrees of freedom are not kept (see fit_block)
+                    n = stop - start
                     refit_clipped(flat[idx, sl], np.flatnonzero(refit[g]), consts[g][2], clip_lo, clip_hi, v.offset,
-                                  v.amplitude, v.phase, v.var_unit, v.rss, v.dof_px, v.saturated)
+                                  v.amplitude, v.phase, v.var_unit, np.empty(n), np.empty(n, np.int64), v.saturated)
             return
         # Gauss-Newton on the response model needs the samples anyway
         coef, hi, lo, total = kern.project_block(flat, start, stop, group, weights, len(phases))

@@ -1289,3 +1289,23 @@ def weak_bits_into(margins, code, s_eff, x, H, W, z, lo, hi, bad):
         reach = 0.0 if reach != reach else reach
         near = abs(x[i] - boundary) <= reach
         bad[i] = not (adjacent and near)
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def every_nth_true(mask, step):
+    """``np.flatnonzero(mask)[::step]`` (a copy) without the full index array, which at 5 MP
+    is 40 MB at the decoder's peak."""
+    n = 0
+    for i in range(mask.shape[0]):
+        n += np.int64(mask[i])
+    out = np.empty((n + step - 1) // step, np.int64)
+    q = 0
+    left = 0
+    for i in range(mask.shape[0]):
+        if mask[i]:
+            if left == 0:
+                out[q] = i
+                q += 1
+                left = step
+            left -= 1
+    return out

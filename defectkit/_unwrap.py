@@ -212,7 +212,7 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, thr
     split_pixels(lambda lo, hi: kern.fuse_into(abs_raw, vp, v_min, bias, b_loc2, has_loc, zz, lo, hi, xf, den),
                  P, threads)
     m = use & np.isfinite(xf)
-    msub = np.flatnonzero(m)[::16]
+    msub = kern.every_nth_true(m, 16)
     # The weights only on the sample info reads (a (K, P) array of them was 12 B per pixel).
     shares = kern.fuse_weights_at(msub, abs_raw, vp, v_min, bias, b_loc2, has_loc, zz)
     del abs_raw, vp, v_min, x_a, bias, b_loc2, m

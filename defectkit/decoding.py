@@ -713,7 +713,8 @@ def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, o
     elif per:
         p0, c0w, v0 = per[0]
         lo = (S - 1) / 2.0 - p0 / 2.0
-        c0 = np.where(c0w >= lo + p0, c0w - p0, c0w)
+        # in place: the coarsest period's wrapped coordinate is not read again
+        c0 = np.subtract(c0w, p0, out=c0w, where=c0w >= lo + p0)
         x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
                                            tile=opts.tile, fuse=opts.fuse, threads=threads)
         flag(unc, ORDER)

@@ -177,3 +177,11 @@ def test_gray_to_phase_kernel_matches_the_numpy_formulation():
     assert bad_r.any() and not bad_r.all()
     assert_array_equal(c, c_r)
     assert_array_equal(bad, bad_r)
+
+
+def test_every_nth_true_is_flatnonzero_strided():
+    rng = np.random.default_rng(4)
+    for n in (0, 1, 17, 5000):
+        m = rng.random(n) < 0.3
+        for step in (1, 3, 16):
+            assert_array_equal(kern.every_nth_true(m, step), np.flatnonzero(m)[::step])

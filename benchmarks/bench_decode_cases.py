@@ -22,8 +22,11 @@ The timing table decodes 48-frame stacks of every kind (with and without radiome
 only or Gray + phase, equal or unequal steps) and gives each as a ratio to the float32
 floor ``frames.astype(np.float32).sum(axis=0)`` (minimum of 5 runs, same process).
 
-The decoder unwraps the two axes in two threads (``defectkit.decoding.AXIS_THREADS``); the
-floor is numpy's single-threaded pass. Peak memory of one decode per size comes from a
+The decoder uses ``defectkit.decoding.AXIS_THREADS`` threads (2): the fit's pixel blocks,
+then below ``SERIAL_AXES_PX`` (2^21 px) the two axes side by side, at and above it one axis
+after the other with each axis's pointwise passes split over the threads (less memory);
+the floor is numpy's single-threaded pass. Under load, wall times vary several-fold: read
+the ratio and the process CPU time together. Peak memory of one decode per size comes from a
 process of its own (Linux ``/proc``: resident set size, the peak reset after the frames
 are made).
 

@@ -44,12 +44,44 @@ def _project_into(frames, start, group, weights, coef, hi, lo, total):
     hi[:] = -np.inf
     lo[:] = np.inf
     total[:] = 0.0
-    for k in range(F):
+    k = 0
+    while k < F:
         row = frames[k, start:start + n]
         g = group[k]
         if g < 0:
             for i in range(n):
                 total[i] += np.float32(row[i])
+            k += 1
+            continue
+        if k + 1 < F and group[k + 1] == g:
+            # two frames of one period in one pass: the accumulators are read and written
+            # once for both, the sums formed in the same order as frame by frame
+            row2 = frames[k + 1, start:start + n]
+            w0 = weights[k, 0]
+            w1 = weights[k, 1]
+            w2 = weights[k, 2]
+            u0 = weights[k + 1, 0]
+            u1 = weights[k + 1, 1]
+            u2 = weights[k + 1, 2]
+            a0 = coef[g, 0]
+            a1 = coef[g, 1]
+            a2 = coef[g, 2]
+            h = hi[g]
+            m = lo[g]
+            for i in range(n):
+                x = np.float32(row[i])
+                y = np.float32(row2[i])
+                a0[i] = (a0[i] + w0 * x) + u0 * y
+                a1[i] = (a1[i] + w1 * x) + u1 * y
+                a2[i] = (a2[i] + w2 * x) + u2 * y
+                total[i] = (total[i] + x) + y
+                hv = h[i]
+                mv = m[i]
+                hv = x if x > hv else hv
+                mv = x if x < mv else mv
+                h[i] = y if y > hv else hv
+                m[i] = y if y < mv else mv
+            k += 2
             continue
         w0 = weights[k, 0]
         w1 = weights[k, 1]
@@ -71,6 +103,7 @@ def _project_into(frames, start, group, weights, coef, hi, lo, total):
             mv = m[i]
             h[i] = x if x > hv else hv
             m[i] = x if x < mv else mv
+        k += 1
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -151,16 +184,18 @@ def _nanmax2(a, b):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def linear_fit_block(coef, theta, hi, lo, clip_lo, clip_hi, minv, equal_steps, dof, start,
-                     phase, offset, amplitude, var_unit, dof_px, saturated, rss, refit, r0):
+def linear_fit_block(coef, theta, hi, lo, clip_lo, clip_hi, minv, equal_steps, start,
+                     phase, offset, amplitude, var_unit, saturated, refit, r0):
     """The linear fit's per-pixel statistics from a block's projection, written at ``start``.
 
     ``coef`` (3, n) float32 from :func:`project_block`, ``theta`` (n,) its ``arctan2``
     (float32 or float64); ``hi, lo`` (n,) the period's extreme samples and
     ``clip_lo, clip_hi`` the clipping limits (NaN: none). Writes phase (rad in [0, 2 pi)),
     offset A, amplitude B, the phase variance per unit noise variance (``minv`` the
-    inverse normal matrix), degrees of freedom, and marks in ``refit[r0:r0 + n]`` the pixels with
-    a clipped sample (black in every shift: dark, NaN, not refitted). Returns their count.
+    inverse normal matrix), and marks in ``refit[r0:r0 + n]`` the pixels with a clipped
+    sample (black in every shift: dark, NaN, not refitted). Returns their count. The
+    residual and degrees of freedom of the whole field are not formed (nothing reads them;
+    their stores were a sixth of the fit's time).
     """
     n = coef.shape[1]
     m11 = minv[1, 1]
@@ -193,9 +228,7 @@ def linear_fit_block(coef, theta, hi, lo, clip_lo, clip_hi, minv, equal_steps, d
         offset[j] = math.nan if dark else A
         amplitude[j] = math.nan if dark else B
         var_unit[j] = math.nan if dark else vu
-        dof_px[j] = 0 if dark else dof
         saturated[j] = False
-        rss[j] = math.nan
         refit[r0 + i] = clip
         nref += np.int64(clip)
     return nref
@@ -208,13 +241,14 @@ _FIT_CHUNK = 4096
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def fit_block(frames, start, stop, group, weights, n_groups, clip_lo, clip_hi, minvs, equal_steps, dofs,
-              phase, offset, amplitude, var_unit, dof_px, saturated, rss, frame_sum, refit):
+def fit_block(frames, start, stop, group, weights, n_groups, clip_lo, clip_hi, minvs, equal_steps,
+              phase, offset, amplitude, var_unit, saturated, frame_sum, refit):
     """Projection and linear fit of every period over pixels ``start:stop`` in one call.
 
     Chunk by chunk of :data:`_FIT_CHUNK` pixels: :func:`project_block` then, per period
     ``g``, the phase (:func:`fast_atan2` of the float32 projections, in float64) and
-    :func:`linear_fit_block`, written into row ``g`` of the (G, P) fit arrays;
+    :func:`linear_fit_block`, written into row ``g`` of the fit arrays ((G, P) arrays, or
+    tuples of G (P,) rows);
     ``frame_sum`` (P,) gets the sum of all frames and ``refit`` (G, n) marks the pixels to
     refit. Returns their count per period (G,).
     """
@@ -244,8 +278,8 @@ def fit_block(frames, start, stop, group, weights, n_groups, clip_lo, clip_hi, m
             for i in range(n):
                 theta[i] = fast_atan2(np.float64(s_row[i]), np.float64(c_row[i]))
             counts[g] += linear_fit_block(coef[g], theta, hi[g], lo[g], clip_lo, clip_hi, minvs[g], equal_steps[g],
-                                          dofs[g], c0, phase[g], offset[g], amplitude[g], var_unit[g], dof_px[g],
-                                          saturated[g], rss[g], refit[g], c0 - start)
+                                          c0, phase[g], offset[g], amplitude[g], var_unit[g], saturated[g],
+                                          refit[g], c0 - start)
     return counts
 
 
@@ -349,8 +383,8 @@ def period_variance(amplitude, var_unit, phase, s2, B2e, c_noise, c_var, scale, 
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def chain_differences_into(c0, v0, C, Vv, periods, D, fin):
-    """``chain_differences`` into the outputs ``D, fin`` the caller allocated.
+def chain_differences_into(c0, v0, C, Vv, periods, lo, hi, D, fin):
+    """``chain_differences`` of pixels ``lo:hi`` into the outputs ``D, fin`` the caller allocated.
 
     Block by block of :data:`_ML_BLOCK` pixels with the level loop outside the pixel loop,
     as :func:`ml_orders_into` (:func:`_chain_step` without offsets or excess variances).
@@ -360,8 +394,8 @@ def chain_differences_into(c0, v0, C, Vv, periods, D, fin):
     x = np.empty(nb)
     V = np.empty(nb)
     a = np.empty((L + 1, nb))
-    for b0 in range(0, P, nb):
-        n = min(nb, P - b0)
+    for b0 in range(lo, hi, nb):
+        n = min(nb, hi - b0)
         a0 = a[0]
         for j in range(n):
             x[j] = c0[b0 + j]
@@ -395,7 +429,7 @@ def chain_differences(c0, v0, C, Vv, periods):
     """
     D = np.empty(C.shape)
     fin = np.empty(C.shape[1])
-    chain_differences_into(c0, v0, C, Vv, periods, D, fin)
+    chain_differences_into(c0, v0, C, Vv, periods, 0, C.shape[1], D, fin)
     return D, fin
 
 
@@ -698,8 +732,8 @@ _ML_BLOCK = 256
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def ml_orders_into(c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, Vo, do, dxo):
-    """``ml_orders`` into the outputs ``out, xo, Vo, do, dxo`` the caller allocated.
+def ml_orders_into(c0, v0, C, Vv, periods, bias, extra, threshold, lo, hi, out, xo, Vo, do, dxo):
+    """``ml_orders`` of pixels ``lo:hi`` into the outputs ``out, xo, Vo, do, dxo`` the caller allocated.
 
     The greedy chain and its margins everywhere, block by block with the level loop
     outside the pixel loop (each level's step is then a plain elementwise loop, which
@@ -717,8 +751,8 @@ def ml_orders_into(c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, Vo, 
     bound = np.empty(nb)
     arg = np.empty(nb, np.int64)
     pending = np.empty(nb, np.int64)
-    for b0 in range(0, P, nb):
-        n = min(nb, P - b0)
+    for b0 in range(lo, hi, nb):
+        n = min(nb, hi - b0)
         for j in range(n):
             c, v = _level_at(0, b0 + j, L, c0, v0, C, Vv, bias, extra)
             out[0, b0 + j] = c + bias[0, b0 + j]
@@ -776,13 +810,14 @@ def ml_orders(c0, v0, C, Vv, periods, bias, extra, threshold):
     Vo = np.empty(P)
     do = np.empty(P)
     dxo = np.empty(P)
-    ml_orders_into(c0, v0, C, Vv, periods, bias, extra, threshold, out, xo, Vo, do, dxo)
+    ml_orders_into(c0, v0, C, Vv, periods, bias, extra, threshold, 0, P, out, xo, Vo, do, dxo)
     return out, xo, Vo, do, dxo
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def variances_and_anchor_into(Vpred, extra, abs_raw, okf, vp, vmin, xa):
-    """``variances_and_anchor`` into the outputs ``vp, vmin, xa`` the caller allocated.
+def variances_and_anchor_into(Vpred, extra, abs_raw, okf, lo, hi, vp, vmin, xa):
+    """``variances_and_anchor`` of pixels ``lo:hi`` into the outputs ``vp, vmin, xa`` the caller
+    allocated (the maxima and ``fin_all`` over those pixels).
 
     Block by block of :data:`_ML_BLOCK` pixels with the level loops outside the pixel
     loops (selects, no branches: they vectorise); the maxima over ``okf`` per pixel.
@@ -795,8 +830,8 @@ def variances_and_anchor_into(Vpred, extra, abs_raw, okf, vp, vmin, xa):
     m = np.empty(nb)
     vpf = vp[f]
     af = abs_raw[f]
-    for b0 in range(0, P, nb):
-        n = min(nb, P - b0)
+    for b0 in range(lo, hi, nb):
+        n = min(nb, hi - b0)
         for j in range(n):
             m[j] = math.inf
         for k in range(K):
@@ -850,7 +885,7 @@ def variances_and_anchor(Vpred, extra, abs_raw, okf):
     vp = np.empty((K, P))
     vmin = np.empty(P)
     xa = np.empty(P)
-    rmax, fin_all = variances_and_anchor_into(Vpred, extra, abs_raw, okf, vp, vmin, xa)
+    rmax, fin_all = variances_and_anchor_into(Vpred, extra, abs_raw, okf, 0, P, vp, vmin, xa)
     return vp, vmin, xa, rmax, fin_all
 
 
@@ -1025,8 +1060,9 @@ def local_offset_power(abs_j, xa, vp_j, vmin, okf, H, W, all_valid):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, xf, den, shares):
-    """``fuse`` into the outputs ``xf, den, shares`` the caller allocated.
+def fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, lo, hi, xf, den):
+    """``fuse`` of pixels ``lo:hi`` into the outputs ``xf, den`` the caller allocated (the
+    levels' weights, which only ``info`` reads on a sample, come from :func:`fuse_weights_at`).
 
     Block by block of :data:`_ML_BLOCK` pixels with the level loops outside the pixel
     loops (selects, no branches: they vectorise); the levels are summed in the same order.
@@ -1040,8 +1076,8 @@ def fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, xf, den, shares):
     num = np.empty(nb)
     dn = np.empty(nb)
     vpf = vp[f]
-    for b0 in range(0, P, nb):
-        n = min(nb, P - b0)
+    for b0 in range(lo, hi, nb):
+        n = min(nb, hi - b0)
         for j in range(n):
             anc[j] = f
             xa[j] = abs_raw[f, b0 + j]
@@ -1062,7 +1098,6 @@ def fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, xf, den, shares):
             vpk = vp[k]
             ak = abs_raw[k]
             lk = b_loc2[k]
-            sk = shares[k]
             loc = has_loc[k]
             coarse = k < f
             for j in range(n):
@@ -1076,7 +1111,6 @@ def fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, xf, den, shares):
                 w = 1.0 / vj if (keep & (vb < _BIG)) else 0.0
                 num[j] = num[j] + ak[i] * w if w > 0 else num[j]
                 dn[j] = dn[j] + w
-                sk[i] = w
         for j in range(n):
             xf[b0 + j] = num[j] / dn[j]
             den[b0 + j] = dn[j]
@@ -1093,6 +1127,185 @@ def fuse(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz):
     K, P = abs_raw.shape
     xf = np.empty(P)
     den = np.empty(P)
-    shares = np.empty((K, P), np.float32)
-    fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, xf, den, shares)
-    return xf, den, shares
+    fuse_into(abs_raw, vp, vmin, bias, b_loc2, has_loc, zz, 0, P, xf, den)
+    return xf, den, fuse_weights_at(np.arange(P), abs_raw, vp, vmin, bias, b_loc2, has_loc, zz)
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def fuse_weights_at(idx, abs_raw, vp, vmin, bias, b_loc2, has_loc, zz):
+    """Each level's weight in :func:`fuse_into` at the pixels ``idx``, (K, n) float32: its
+    computation pixel by pixel, the anchor and the selects as there."""
+    K = abs_raw.shape[0]
+    f = K - 1
+    out = np.empty((K, idx.shape[0]), np.float32)
+    for q in range(idx.shape[0]):
+        i = idx[q]
+        anc = f
+        xa = abs_raw[f, i]
+        ba = 0.0
+        for k in range(f - 1, -1, -1):
+            if (vp[k, i] <= vmin[i]) & (vp[f, i] > vmin[i]):
+                anc = k
+                xa = abs_raw[k, i]
+                ba = bias[k, i]
+        for k in range(K):
+            vb = vp[k, i]
+            bj = bias[k, i] if k < f else 0.0
+            dev = abs_raw[k, i] - xa - (bj - ba)
+            is_a = anc == k
+            keep = is_a | (dev * dev <= zz * (vb + vmin[i]))
+            vj = vb + b_loc2[k, i] if (has_loc[k] & (not is_a)) else vb
+            out[k, q] = 1.0 / vj if (keep & (vb < _BIG)) else 0.0
+    return out
+
+
+# ----------------------------------------------------------------------------- Gray code
+# What defectkit._graycode's numpy formulation computes (it stays there, as the reference
+# the tests compare with and for the rare forms these do not cover), one pass per pixel
+# instead of a dozen whole-field float64 passes per bit.
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _gray_to_binary(g):
+    b = g
+    s = g >> 1
+    while s != 0:
+        b ^= s
+        s >>= 1
+    return b
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def gray_code_into(flat, i0, i1, thr, sigma, lo, hi, margins, code):
+    """Bit margins and code index of pixels ``lo:hi``, as ``_graycode._gray_decode``.
+
+    ``flat`` (F, P) frames; ``i0, i1`` (n_bits,) int64 frame of each bit (lowest bit first)
+    and of its inverse (-1: none, then ``thr`` (P,) the white-black midpoint is the
+    reference). ``margins`` (n_bits, P) float64 ``(x - x_inv) / (sqrt 2 sigma)`` or
+    ``(x - thr) / sigma``; ``code`` (P,) int64 the binary index of the Gray code.
+    """
+    nb = i0.shape[0]
+    s2 = math.sqrt(2.0)
+    # blocks with the bit loop outside the pixel loop: each step is a plain elementwise
+    # loop, which vectorises (per pixel over the bits it did not, and ran 2x numpy's time)
+    blk = _ML_BLOCK * 4
+    g = np.empty(blk, np.int64)
+    for b0 in range(lo, hi, blk):
+        n = min(blk, hi - b0)
+        for j in range(n):
+            g[j] = 0
+        for k in range(nb):
+            x = flat[i0[k], b0:b0 + n]
+            mk = margins[k, b0:b0 + n]
+            one = np.int64(1) << k
+            if i1[k] >= 0:
+                y = flat[i1[k], b0:b0 + n]
+                for j in range(n):
+                    m = (np.float64(x[j]) - np.float64(y[j])) / (s2 * sigma[b0 + j])
+                    mk[j] = m
+                    g[j] |= one if m > 0 else 0
+            else:
+                for j in range(n):
+                    m = (np.float64(x[j]) - thr[b0 + j]) / sigma[b0 + j]
+                    mk[j] = m
+                    g[j] |= one if m > 0 else 0
+        for j in range(n):
+            code[b0 + j] = _gray_to_binary(g[j])
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def gray_to_phase_into(code, s_eff, cw, v0, p0, z, lo, hi, c, bad):
+    """``_graycode._gray_to_phase`` for stripes of at most half the period, pixels ``lo:hi``:
+    the coarsest period's coordinate ``c`` rounded from the stripe centre, and ``bad``
+    where it lands farther from it than the stripe, the noise and the blur allow."""
+    half = np.float32(s_eff / 2.0)
+    zf = np.float32(z)
+    blur = np.float32(0.25 * (p0 - s_eff))
+    for i in range(lo, hi):
+        c_ref = (code[i] + 0.5) * s_eff
+        m = np.rint((c_ref - cw[i]) / p0)
+        ci = cw[i] + m * p0
+        c[i] = ci
+        # the tolerance in float32, as numpy forms it from sqrt(v0) float32
+        tol = half + zf * np.sqrt(v0[i]) + blur
+        bad[i] = not (abs(ci - c_ref) <= np.float64(tol))
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def weak_bits_into(margins, code, s_eff, x, H, W, z, lo, hi, bad):
+    """``_graycode.weak_bits`` with ``phase_resolves`` over pixels ``lo:hi`` into ``bad``.
+
+    The footprint (:func:`defectkit._graycode._footprint`) and the median of the strong
+    bits are formed only where exactly one bit is weak.
+    """
+    nb = margins.shape[0]
+    strong = np.empty(max(nb, 1))
+    for i in range(lo, hi):
+        n_weak = 0
+        b_idx = 0
+        for k in range(nb):
+            if not (abs(margins[k, i]) >= z):
+                if n_weak == 0:
+                    b_idx = k
+                n_weak += 1
+        if n_weak != 1:
+            bad[i] = n_weak > 1
+            continue
+        k0 = code[i]
+        g = k0 ^ (k0 >> 1)
+        k_alt = _gray_to_binary(g ^ (np.int64(1) << b_idx))
+        adjacent = abs(k_alt - k0) == 1
+        boundary = max(k0, k_alt) * s_eff
+        m_w = abs(margins[b_idx, i])
+        if nb > 1:
+            n = 0
+            for k in range(nb):
+                if k != b_idx:
+                    v = abs(margins[k, i])
+                    j = n
+                    while j > 0 and strong[j - 1] > v:
+                        strong[j] = strong[j - 1]
+                        j -= 1
+                    strong[j] = v
+                    n += 1
+            m_full = strong[(nb - 2) // 2]
+        else:
+            m_full = math.inf
+        r = i // W
+        col = i - r * W
+        gu = math.nan
+        gv = math.nan
+        if W > 2 and 0 < col < W - 1:
+            gu = abs(x[i + 1] - x[i - 1]) / 2
+        if H > 2 and 0 < r < H - 1:
+            gv = abs(x[i + W] - x[i - W]) / 2
+        # np.fmax: NaN only where both are
+        step = gv if gu != gu else (gu if gv != gv else (gu if gu >= gv else gv))
+        step = 0.0 if step != step else (1.7976931348623157e308 if step == math.inf else step)
+        foot = 0.5 * step + 0.5
+        m_w = 0.0 if m_w != m_w else m_w
+        reach = foot * (m_w + z) / m_full + 0.5
+        q = 0.25 * s_eff
+        reach = math.nan if reach != reach else (reach if reach <= q else q)
+        reach = 0.0 if reach != reach else reach
+        near = abs(x[i] - boundary) <= reach
+        bad[i] = not (adjacent and near)
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def every_nth_true(mask, step):
+    """``np.flatnonzero(mask)[::step]`` (a copy) without the full index array, which at 5 MP
+    is 40 MB at the decoder's peak."""
+    n = 0
+    for i in range(mask.shape[0]):
+        n += np.int64(mask[i])
+    out = np.empty((n + step - 1) // step, np.int64)
+    q = 0
+    left = 0
+    for i in range(mask.shape[0]):
+        if mask[i]:
+            if left == 0:
+                out[q] = i
+                q += 1
+                left = step
+            left -= 1
+    return out

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 
+from ._unwrap import split_pixels
 from .patterns import gray_to_binary
 
 _TWO_PI = 2.0 * np.pi
@@ -47,11 +48,48 @@ def _gray_span(gray) -> float:
     return gray["stripe"] * 2 ** bits[0] * 2 ** len(bits)
 
 
-def _gray_decode(gray, flat, uniform, sigma):
-    """Bits present, their margins, the code index and the effective stripe, once per block."""
-    bits, margins = _gray_margins(gray, flat, uniform, sigma)
-    k, s_eff = _gray_code_index(bits, margins, gray["stripe"])
-    return bits, margins, k, s_eff
+def _gray_decode(gray, flat, uniform, sigma, threads=1):
+    """Bits present, their margins, the code index and the effective stripe.
+
+    In one compiled pass per pixel (:func:`defectkit._decode_kernels.gray_code_into`); the
+    numpy formulation (:func:`_gray_margins`, :func:`_gray_code_index`) is the reference.
+    """
+    from . import _decode_kernels as kern
+
+    bits = sorted(gray["bits"])
+    b_lo = bits[0]
+    if bits != list(range(b_lo, b_lo + len(bits))):
+        raise ValueError(f"gray bits {bits} are not contiguous")
+    i0 = np.array([gray["bits"][b][0] for b in bits], dtype=np.int64)
+    i1 = np.array([-1 if gray["bits"][b][1] is None else gray["bits"][b][1] for b in bits], dtype=np.int64)
+    thr = np.empty(0)
+    if (i1 < 0).any():
+        white = [i for i, lv in uniform if lv == 1.0]
+        black = [i for i, lv in uniform if lv == 0.0]
+        thr = 0.5 * (flat[white].astype(np.float64).mean(0) + flat[black].astype(np.float64).mean(0))
+    P = flat.shape[1]
+    margins = np.empty((len(bits), P))
+    k = np.empty(P, dtype=np.int64)
+    sigma = np.ascontiguousarray(sigma, dtype=np.float64)
+    split_pixels(lambda lo, hi: kern.gray_code_into(flat, i0, i1, thr, sigma, lo, hi, margins, k), P, threads)
+    return bits, margins, k, gray["stripe"] * 2 ** b_lo
+
+
+def gray_to_phase(code, cw, v0, p0, z_order, threads=1):
+    """:func:`_gray_to_phase` from the coarsest period's variance ``v0`` (float32): the
+    coordinate and the pixels flagged. Stripes of at most half the period in one compiled
+    pass (:func:`defectkit._decode_kernels.gray_to_phase_into`), others by numpy."""
+    from . import _decode_kernels as kern
+
+    _, _, k, s_eff = code
+    if s_eff <= p0 / 2.0 * (1 + 1e-9) and np.asarray(v0).dtype == np.float32 and np.asarray(cw).dtype == np.float64:
+        c = np.empty(k.size)
+        bad = np.empty(k.size, dtype=bool)
+        split_pixels(lambda lo, hi: kern.gray_to_phase_into(k, float(s_eff), cw, v0, float(p0), float(z_order), lo, hi,
+                                                            c, bad), k.size, threads)
+        return c, bad
+    c, _, bad = _gray_to_phase(code, cw, np.sqrt(v0), p0, z_order)
+    return c, bad
 
 
 def _gray_reference(code):
@@ -111,7 +149,24 @@ def _gray_to_phase(code, cw, s0, p0, z_order):
     return np.full(k.size, np.nan), s0, bad
 
 
-def weak_bits(code, x, z, *, phase_resolves: bool, shape=None):
+def weak_bits(code, x, z, *, phase_resolves: bool, shape=None, threads=1):
+    """Pixels whose Gray code cannot be trusted: :func:`_weak_bits_reference`, with the
+    phase and the field's shape in one compiled pass
+    (:func:`defectkit._decode_kernels.weak_bits_into`)."""
+    if not (phase_resolves and shape is not None):
+        return _weak_bits_reference(code, x, z, phase_resolves=phase_resolves, shape=shape)
+    from . import _decode_kernels as kern
+
+    _, margins, k, s_eff = code
+    H, W = shape
+    bad = np.empty(k.size, dtype=bool)
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    split_pixels(lambda lo, hi: kern.weak_bits_into(margins, k, float(s_eff), x, H, W, float(z), lo, hi, bad),
+                 k.size, threads)
+    return bad
+
+
+def _weak_bits_reference(code, x, z, *, phase_resolves: bool, shape=None):
     """Pixels whose Gray code cannot be trusted: a bit margin below ``z`` noise sigma.
 
     A single weak bit is harmless only where it is the bit that flips between the two

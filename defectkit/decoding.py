@@ -35,7 +35,7 @@ from scipy.ndimage import uniform_filter
 
 from . import _diagnosis
 from ._errors import CaptureError
-from ._graycode import _gray_decode, _gray_reference, _gray_span, _gray_to_phase, weak_bits
+from ._graycode import _gray_decode, _gray_reference, _gray_span, gray_to_phase, weak_bits
 from ._noise import _chi2_median_ratio, _noise_from_residuals, _noise_spatial  # noqa: F401  (re-exported)
 from ._phase import (_BLOCK, _PhaseFit, _design, _profile_at, _projector, fit_from_projection, fit_phase,  # noqa: F401  (re-exported)
                      gamma_from_ratio, harmonic_evidence, profile_harmonic_ratio,
@@ -63,9 +63,14 @@ OK, NO_SIGNAL, LOW_MODULATION, SATURATED, ORDER, OFF_SCREEN, AMBIGUOUS, SPATIAL 
 _TWO_PI = 2.0 * np.pi
 #: Variance (px^2) of a period that shows no fringe: it adds nothing to the likelihood.
 _UNINFORMATIVE = 1e30
-#: Threads that unwrap the two axes side by side (1: one after the other). Batch workers
-#: that already fill the cores set it to 1.
+#: Threads the decoder uses: the fit's pixel blocks, the two axes side by side on small
+#: fields, the pointwise passes of one axis on large ones (1: none). Batch workers that
+#: already fill the cores set it to 1. The result does not depend on it.
 AXIS_THREADS = 2
+#: Fields of at least this many pixels unwrap one axis after the other, each axis's
+#: pointwise passes shared by the threads: two axes side by side hold two axes' working
+#: sets at once (at 5 MP some 0.7 GB more at the peak).
+SERIAL_AXES_PX = 1 << 21
 
 
 @dataclasses.dataclass(frozen=True)
@@ -489,11 +494,13 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
             sigma = np.sqrt(rad.read_noise_dn ** 2 + shot + q2) * noise_factor
         else:
             sigma = np.sqrt(np.maximum(level_model(level), 0.0) + q2)
+        level = shot = None
     sigma = np.broadcast_to(np.maximum(sigma, math.sqrt(q2)), (P,)).astype(np.float64)
 
     if frame_sum is None:
         frame_sum = np.sum(flat, axis=0, dtype=np.float32 if F <= 256 else np.float64)
     mean = frame_sum.astype(np.float64) / F
+    del frame_sum
     reflectance = (mean - black) / max(full - black, 1.0)
 
     reason = np.zeros(P, dtype=np.uint8)
@@ -509,6 +516,8 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
                           sigma, float(opts.min_signal_snr), reason, SATURATED, NO_SIGNAL)
     else:
         flag(~(mean - black >= opts.min_signal_snr * sigma), NO_SIGNAL)
+    if any(plan.phases for plan in plans.values()):
+        mean = None         # the offset comes from the fits: 8 B per pixel less from here on
 
     s2_32 = (sigma * sigma).astype(np.float32)
     screen_xy = np.full((P, 2), np.nan)
@@ -539,7 +548,10 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
             inv = sum(1.0 / v for _, _, v in per)
             q_eff = plan.phases[-1][0] / (_TWO_PI * np.sqrt(1.0 / inv))
             flags.append((~(q_eff >= opts.min_snr), LOW_MODULATION))
+            inv = q_eff = None
         prepared[axis] = (kind, per, flags)
+    # The fits' other arrays are not read again: at 5 MP they are some 140 B per pixel.
+    fits = finest = f = None
     base = reason == 0
     work = {}
     for axis, (kind, per, flags) in prepared.items():
@@ -547,17 +559,33 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         for mask, _ in flags:
             use &= ~mask
         work[axis] = dict(axis=axis, plan=plans[axis], kind=kind, per=per, use=use, flat=flat, uniform=uniform,
-                          sigma=sigma, capture=capture, opts=opts, shape=(H, W), size=screen_size[axis])
-    done = dict(zip(work, _map(lambda w: _decode_axis(**w), work.values(), threads)))
+                          sigma=sigma, capture=capture, opts=opts, shape=(H, W), size=screen_size[axis],
+                          threads=AXIS_THREADS if P >= SERIAL_AXES_PX else 1)
+    per = None
+    done = {}
+
+    def run_axis(w):
+        # each axis's coordinate goes into the outputs as soon as it is made (one axis's
+        # pair of float64 fields less at the peak when they run one after the other)
+        x, s, axis_flags, extra_info = _decode_axis(**w)
+        axis = w["axis"]
+        # its periods' coordinates are not read again: freed before the next axis
+        w["per"] = levels[axis] = None
+        prepared[axis] = prepared[axis][:1] + (None,) + prepared[axis][2:]
+        j = {"x": 0, "y": 1}[axis]
+        screen_xy[:, j] = x
+        sigma_xy[:, j] = s
+        done[w["axis"]] = (axis_flags, extra_info)
+
+    _map(run_axis, work.values(), threads and P < SERIAL_AXES_PX)
+    del work
     for axis, (kind, per, flags) in prepared.items():
         j = {"x": 0, "y": 1}[axis]
-        x, s, axis_flags, extra_info = done[axis]
+        axis_flags, extra_info = done[axis]
         for mask, code in flags + axis_flags:
             flag(mask, code)
         axes_info[axis].update(extra_info)
         absolute[j] = kind != "spatial"
-        screen_xy[:, j] = x
-        sigma_xy[:, j] = s
 
     offset = (sum(offsets) / len(offsets)) if offsets else mean - black
     bad = reason != 0
@@ -607,6 +635,8 @@ def _period_levels(axis, plan, fits, s2_32, shape):
 
     The amplitude's noise bias is taken out of B^2 so that low modulation is not
     over-trusted; variances in float32 (weights and tests only; coordinates stay float64).
+    The coordinate and variance are written over the fit's ``phase`` and ``var_unit``,
+    which are not valid afterwards.
     """
     H, W = shape
     P = H * W
@@ -624,16 +654,21 @@ def _period_levels(axis, plan, fits, s2_32, shape):
         # A period whose amplitude is not detected at 3 sigma (B^2 against its chi-square
         # with two degrees of freedom under no fringe) has a uniform phase: it carries no
         # information (an all but infinite variance); it does not gate the pixel.
-        c, v = np.empty(P), np.empty(P, np.float32)
+        # The coordinate and variance overwrite the fit's phase and unit variance (the
+        # kernel reads each pixel's before it writes it; neither is read again): no new
+        # whole-field arrays, and an axis's periods stay rows of the fit's stacked arrays,
+        # which unwrap_temporal then reads without stacking a copy.
+        c, v = f.phase, f.var_unit
         kern.period_variance_into(f.amplitude, f.var_unit, f.phase, s2_32, B2e, c_noise,
                                   np.float32((p / _TWO_PI) ** 2), p / _TWO_PI, np.float32(_UNINFORMATIVE), c, v)
         per.append((p, c, v))
     return per
 
 
-def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, opts, shape, size):
+def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, opts, shape, size, threads=1):
     """Unwrap and fuse one axis. Returns (coordinate (P,), sigma (P,), [(mask, reason code)]
-    in the order they apply, info). ``use``: the pixels not flagged before this axis."""
+    in the order they apply, info). ``use``: the pixels not flagged before this axis;
+    ``threads`` share its pointwise passes."""
     H, W = shape
     P = H * W
     S = size
@@ -646,14 +681,14 @@ def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, o
     x = s = None        # every route below sets both; an axis with neither stays NaN
     uinfo = {}
     if kind in ("gray", "ambiguous") and plan.gray is not None:
-        code = _gray_decode(plan.gray, flat, uniform, sigma)
+        code = _gray_decode(plan.gray, flat, uniform, sigma, threads=threads)
         if per:
             p0, cw, v0 = per[0]
-            c0, _, bad = _gray_to_phase(code, cw, np.sqrt(v0), p0, opts.z_order)
+            c0, bad = gray_to_phase(code, cw, v0, p0, opts.z_order, threads=threads)
             flag(bad, ORDER)
             x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
-                                               tile=opts.tile, fuse=opts.fuse)
-            flag(weak_bits(code, x, opts.z_order, phase_resolves=True, shape=(H, W)), ORDER)
+                                               tile=opts.tile, fuse=opts.fuse, threads=threads)
+            flag(weak_bits(code, x, opts.z_order, phase_resolves=True, shape=(H, W), threads=threads), ORDER)
         else:
             x, s = _gray_reference(code)
             unc = weak_bits(code, x, opts.z_order, phase_resolves=False)
@@ -671,16 +706,17 @@ def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, o
         for mask, _ in flags:
             use &= ~mask
         x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
-                                           tile=opts.tile, fuse=opts.fuse)
+                                           tile=opts.tile, fuse=opts.fuse, threads=threads)
         flag(unc, ORDER)
         srcs = sorted(set(sources.values()))
         info.update(offset_source="+".join(srcs) if srcs else "none", regions=len(sources))
     elif per:
         p0, c0w, v0 = per[0]
         lo = (S - 1) / 2.0 - p0 / 2.0
-        c0 = np.where(c0w >= lo + p0, c0w - p0, c0w)
+        # in place: the coarsest period's wrapped coordinate is not read again
+        c0 = np.subtract(c0w, p0, out=c0w, where=c0w >= lo + p0)
         x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
-                                           tile=opts.tile, fuse=opts.fuse)
+                                           tile=opts.tile, fuse=opts.fuse, threads=threads)
         flag(unc, ORDER)
     if x is None:
         x, s = np.full(P, np.nan), np.full(P, np.nan)
@@ -735,12 +771,19 @@ def _fit_field(flat, plans, fit_kwargs, precision):
     hi_arg = np.nan if clip_hi is None else float(clip_hi)
     if linear:
         G = len(phases)
-        stacked, rows = _PhaseFit.allocate_stacked(P, [len(sh) - 3 for _, _, _, sh in phases])
+        # One stacked array per axis (its periods' rows), handed to the kernel as tuples of
+        # rows: an axis's arrays are freed with it, and unwrap_temporal reads its periods'
+        # coordinates as rows of one array.
+        rows = []
+        for axis in plans:
+            dofs_axis = [len(sh) - 3 for a, _, _, sh in phases if a == axis]
+            if dofs_axis:
+                rows += _PhaseFit.allocate_stacked(P, dofs_axis, stats=False)[1]
+        stacked = {k: tuple(getattr(f, k) for f in rows) for k in _PhaseFit._ARRAYS if k not in ("rss", "dof_px")}
         for (axis, p, _, _), f in zip(phases, rows):
             fits[(axis, p)] = f
         minvs = np.stack([c[0] for c in consts])
         equal = np.array([c[1] for c in consts])
-        dofs = np.array([len(sh) - 3 for _, _, _, sh in phases], dtype=np.int64)
 
     def block(start):
         stop = min(P, start + _BLOCK)
@@ -748,14 +791,16 @@ def _fit_field(flat, plans, fit_kwargs, precision):
         if linear:
             # One compiled call: projection, phase and statistics of every period.
             refit = np.empty((G, stop - start), dtype=bool)
-            nref = kern.fit_block(flat, start, stop, group, weights, G, lo_arg, hi_arg, minvs, equal, dofs,
+            nref = kern.fit_block(flat, start, stop, group, weights, G, lo_arg, hi_arg, minvs, equal,
                                   stacked["phase"], stacked["offset"], stacked["amplitude"], stacked["var_unit"],
-                                  stacked["dof_px"], stacked["saturated"], stacked["rss"], frame_sum, refit)
+                                  stacked["saturated"], frame_sum, refit)
             for g, (axis, p, idx, sh) in enumerate(phases):
                 if nref[g]:
                     v = fits[(axis, p)].view(sl)
+                    # the refit's residual and degrees of freedom are not kept (see fit_block)
+                    n = stop - start
                     refit_clipped(flat[idx, sl], np.flatnonzero(refit[g]), consts[g][2], clip_lo, clip_hi, v.offset,
-                                  v.amplitude, v.phase, v.var_unit, v.rss, v.dof_px, v.saturated)
+                                  v.amplitude, v.phase, v.var_unit, np.empty(n), np.empty(n, np.int64), v.saturated)
             return
         # Gauss-Newton on the response model needs the samples anyway
         coef, hi, lo, total = kern.project_block(flat, start, stop, group, weights, len(phases))

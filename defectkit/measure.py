@@ -325,6 +325,57 @@ def _axes_mm(xy, w):
     return float(np.ptp(a)), float(np.ptp(b))
 
 
+def _quadratic_design(x, y):
+    """The columns ``1, x, y, x², xy, y²`` of the nominal quadratic, (n, 6)."""
+    return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], -1)
+
+
+def _quadratic(coef, x, y):
+    """The quadratic ``coef`` (:func:`_quadratic_design`'s order) at ``x``, ``y``."""
+    c0, c1, c2, c3, c4, c5 = (float(c) for c in coef)
+    return c0 + x * (c1 + c3 * x + c4 * y) + y * (c2 + c5 * y)
+
+
+def _quadratic_fit(x, y, h):
+    """Least-squares coefficients of :func:`_quadratic_design` for heights ``h`` at
+    centred ring points ``x``, ``y`` (1-D).
+
+    From the 6 x 6 normal equations of the unit-norm columns rather than an SVD of the
+    (n, 6) design: the ring of a 3 mm dent at 0.06 mm per pixel holds some 50 000 points
+    and ``np.linalg.lstsq`` on them cost about 20 ms per refit, five refits a defect. The
+    columns are centred and scaled, so the Gram matrix's condition number (the design's
+    squared) stays near 1e3 for a ring a few mm across, and the solution matches
+    ``lstsq``'s to rounding (``tests/test_measure_windows.py``); ``lstsq`` of the small
+    system keeps its minimum-norm answer where the ring is degenerate (collinear points).
+    """
+    A = _quadratic_design(np.asarray(x, np.float64), np.asarray(y, np.float64))
+    norm = np.sqrt(np.einsum("ij,ij->j", A, A))
+    norm[norm == 0] = 1.0
+    A /= norm
+    G = A.T @ A
+    b = A.T @ np.asarray(h, np.float64)
+    coef, *_ = np.linalg.lstsq(G, b, rcond=None)
+    return coef / norm
+
+
+def _fill_holes(mask):
+    """``ndimage.binary_fill_holes(mask)``, exactly: the background's 4-connected
+    components that do not touch the window's border are holes.
+
+    One labelling instead of ``binary_fill_holes``' dilation of the border inward until
+    it stops, which costs a pass over the window per pixel of its depth (tens of passes
+    on a dent's window).
+    """
+    lab, n = ndimage.label(~mask)
+    if n == 0:
+        return mask.copy()
+    edge = np.zeros(n + 1, bool)
+    for side in (lab[0], lab[-1], lab[:, 0], lab[:, -1]):
+        edge[side] = True
+    edge[0] = True                     # label 0: the mask itself
+    return ~edge[lab] | mask
+
+
 def defect_profile(normals, region, cls: str = "", area_map=None, *, fraction: float = PROFILE_FRACTION,
                    margin_mm: float = MARGIN_MM, margin_px: int = 6, max_iter: int = 6) -> dict | None:
     """A defect's height profile from a local reconstruction: its depth, extent and area.
@@ -409,13 +460,12 @@ def defect_profile(normals, region, cls: str = "", area_map=None, *, fraction: f
         X, Y = xy[..., 0], xy[..., 1]
         xc, yc = np.nanmean(X[ring]), np.nanmean(Y[ring])
         Xc, Yc = np.nan_to_num(X - xc), np.nan_to_num(Y - yc)
-        A = np.stack([np.ones_like(Xc), Xc, Yc, Xc * Xc, Xc * Yc, Yc * Yc], -1)
         # The nominal surface: a quadratic on the ring, refitted without the ring's
         # outliers (a neighbouring defect, a pocket's rim) so that they do not tilt it.
         fit = ring
         for _ in range(3):
-            coef, *_ = np.linalg.lstsq(A[fit], h[fit], rcond=None)
-            d = np.where(ok, h - A @ coef, np.nan)
+            coef = _quadratic_fit(Xc[fit], Yc[fit], h[fit])
+            d = np.where(ok, h - _quadratic(coef, Xc, Yc), np.nan)
             res = d[ring]
             noise = 1.4826 * float(np.median(np.abs(res - np.median(res))))
             keep = ring & (np.abs(np.nan_to_num(d)) <= 3.0 * noise + 1e-12)
@@ -444,7 +494,7 @@ def defect_profile(normals, region, cls: str = "", area_map=None, *, fraction: f
         # is sampled into beads along its line.
         lab, _ = ndimage.label(ndimage.binary_dilation(above, structure=np.ones((3, 3), bool)),
                                structure=np.ones((3, 3), bool))
-        comp = ndimage.binary_fill_holes(above & (lab == lab[pv, pu]))
+        comp = _fill_holes(above & (lab == lab[pv, pu]))
         new = np.zeros(region.shape, bool)
         new[win] = comp
         result = (win, d, new, peak, noise, sign, xy, lo)

@@ -69,3 +69,36 @@ def test_whole_support_marks_interior_hole_rims_only():
     assert not keep[(dist > 0) & (dist <= 3)].any() and not keep[~m].any()
     assert keep[dist > 4.5].all()
     assert (~keep & m).sum() == 128
+
+
+def test_quadratic_fit_is_lstsq_of_the_design():
+    """The normal-equations fit of the nominal quadratic against ``np.linalg.lstsq`` of the
+    (n, 6) design (the former formulation): rings of a few mm at 0.06 and 0.3 mm per
+    pixel, heights of a curved part plus µm texture; coefficients and residuals agree to
+    rounding."""
+    rng = np.random.default_rng(3)
+    for half_mm, pitch in [(4.0, 0.06), (2.0, 0.3), (12.0, 0.06)]:
+        g = np.arange(-half_mm, half_mm, pitch)
+        X, Y = np.meshgrid(g, g * 0.9)
+        ring = np.hypot(X, Y) > 0.6 * half_mm
+        x, y = X[ring] - X[ring].mean(), Y[ring] - Y[ring].mean()
+        h = 1e-3 + 2e-4 * x - 1e-4 * y + (x * x + 0.3 * x * y + y * y) / 5000.0 + 1e-4 * rng.standard_normal(x.size)
+        A = measure._quadratic_design(x, y)
+        ref, *_ = np.linalg.lstsq(A, h, rcond=None)
+        coef = measure._quadratic_fit(x, y, h)
+        np.testing.assert_allclose(coef, ref, rtol=1e-8, atol=1e-15)
+        np.testing.assert_allclose(h - measure._quadratic(coef, x, y), h - A @ ref, rtol=0, atol=1e-12)
+
+
+def test_fill_holes_is_binary_fill_holes():
+    """Random masks (sparse to dense, holes touching the border and not) and a ring: the
+    labelling fill equals ``ndimage.binary_fill_holes`` pixel for pixel."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(4)
+    masks = [ndimage.binary_dilation(rng.random((60, 80)) < p) for p in (0.02, 0.05, 0.1, 0.3)]
+    yy, xx = np.mgrid[0:50, 0:50]
+    r = np.hypot(yy - 25, xx - 25)
+    masks += [(r > 8) & (r < 15), np.zeros((5, 7), bool), np.ones((5, 7), bool)]
+    for m in masks:
+        np.testing.assert_array_equal(measure._fill_holes(m), ndimage.binary_fill_holes(m))

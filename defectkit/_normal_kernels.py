@@ -200,3 +200,57 @@ def offset_change_rows(r0, r1, hraw, h0, ok, hprev, hout):
             else:
                 hout[i, j] = _NAN
     return worst
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def feature_camera_planes(valid, slopes, pos, o, R, transform, refl, mod, want_refl,
+                          mask, ok, okf, p0, q0, x0, y0, rw, r0, mw, m0):
+    """The camera fields :func:`defectkit.features.feature_maps` resamples onto its grid,
+    in one pass over the pixels instead of some twenty whole-field numpy passes.
+
+    ``valid`` (H, W) bool, ``slopes`` (H, W, 2), ``pos`` (H, W, 3) camera-frame points
+    taken to the part frame by ``(pos - o) @ R`` where ``transform`` (else ``pos``'s first
+    two components are the part-frame x, y already). Writes ``mask`` (valid with finite
+    slopes), ``ok`` (``mask`` with finite part-frame x, y) and ``okf`` (its float weight),
+    and the slopes and x, y where ``ok``, 0 elsewhere (``p0``, ``q0``, ``x0``, ``y0``).
+    With ``want_refl``: ``refl`` (H, W) and ``mod`` (H, W, k), ``mod``'s NaN-ignoring
+    minimum over its last axis (``np.fmin.reduce``), their weights ``ok`` and finite
+    (``rw``, ``mw``) and their values there, 0 elsewhere (``r0``, ``m0``).
+    """
+    H, W = valid.shape
+    K = mod.shape[2]
+    for i in range(H):
+        for j in range(W):
+            s0, s1 = slopes[i, j, 0], slopes[i, j, 1]
+            m = valid[i, j] and math.isfinite(s0) and math.isfinite(s1)
+            if transform:
+                qx, qy, qz = pos[i, j, 0] - o[0], pos[i, j, 1] - o[1], pos[i, j, 2] - o[2]
+                x = qx * R[0, 0] + qy * R[1, 0] + qz * R[2, 0]
+                y = qx * R[0, 1] + qy * R[1, 1] + qz * R[2, 1]
+            else:
+                x, y = pos[i, j, 0], pos[i, j, 1]
+            g = m and math.isfinite(x) and math.isfinite(y)
+            mask[i, j] = m
+            ok[i, j] = g
+            if g:
+                okf[i, j] = 1.0
+                p0[i, j], q0[i, j], x0[i, j], y0[i, j] = s0, s1, x, y
+            else:
+                okf[i, j] = 0.0
+                p0[i, j], q0[i, j], x0[i, j], y0[i, j] = 0.0, 0.0, 0.0, 0.0
+            if want_refl:
+                r = float(refl[i, j])
+                if g and math.isfinite(r):
+                    rw[i, j], r0[i, j] = 1.0, r
+                else:
+                    rw[i, j], r0[i, j] = 0.0, 0.0
+                mm = _NAN
+                for k in range(K):
+                    v = float(mod[i, j, k])
+                    if math.isnan(mm) or v < mm:
+                        if not math.isnan(v):
+                            mm = v
+                if g and math.isfinite(mm):
+                    mw[i, j], m0[i, j] = 1.0, mm
+                else:
+                    mw[i, j], m0[i, j] = 0.0, 0.0

@@ -33,7 +33,7 @@ from defectkit._grid import jacobian_planes, px_per_mm
 
 from ._utils import tile_index
 
-__all__ = ["GridMap", "camera_density", "grid_map", "to_grid", "to_camera", "to_camera_window", "tile_layout"]
+__all__ = ["GridMap", "camera_density", "grid_map", "to_grid", "resample_weighted", "to_camera", "to_camera_window", "tile_layout"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,6 +66,9 @@ class GridMap:
 def camera_density(xy, mask) -> float:
     """Median linear pixel density of the camera field, px per mm, from a sparse lattice.
 
+    ``xy`` is the (H, W, 2) part-frame x, y or a pair of (H, W) planes (values outside
+    ``mask`` are ignored).
+
     The footprint Jacobian on every ``step``-th pixel (``step`` keeping about 128 samples
     along the shorter side) gives the density of that lattice; times ``step`` it is the
     camera's. A smooth footprint (every station's) has the same median either way, at a
@@ -73,7 +76,11 @@ def camera_density(xy, mask) -> float:
     """
     H, W = mask.shape
     step = max(1, min(H, W) // 128)
-    planes = jacobian_planes(xy[::step, ::step], mask[::step, ::step])
+    if isinstance(xy, tuple):            # the x and y planes: only the lattice is stacked
+        sub = np.stack([xy[0][::step, ::step], xy[1][::step, ::step]], -1)
+    else:
+        sub = xy[::step, ::step]
+    planes = jacobian_planes(sub, mask[::step, ::step])
     return px_per_mm(planes) * step
 
 
@@ -109,16 +116,28 @@ def to_grid(gm: GridMap, fields, mask, *, min_support: float = 0.5):
     mask = np.asarray(mask, bool)
     if gm.identity:
         return [np.where(mask, np.asarray(f, np.float64), np.nan) for f in fields], mask.copy()
+    return resample_weighted(gm, [np.where(mask, np.asarray(f, np.float64), 0.0) for f in fields],
+                             mask.astype(np.float64), min_support=min_support)
+
+
+def resample_weighted(gm: GridMap, zeroed, weight, *, min_support: float = 0.5):
+    """:func:`to_grid` of fields already zero outside their mask, with the mask as a
+    float ``weight`` (1 on it, 0 off it): its resampling, on a map that is not the
+    identity.
+
+    What ``to_grid`` computes after its masking, for callers that prepared the
+    zero-filled fields themselves (``feature_maps``' compiled pass).
+    """
     Hg, Wg = gm.grid_shape
     down = gm.scale[0] * gm.scale[1] >= 1.0
     interp = cv2.INTER_AREA if down else cv2.INTER_LINEAR
     rs = lambda a: cv2.resize(a, (Wg, Hg), interpolation=interp)  # noqa: E731
-    w = rs(mask.astype(np.float64))
+    w = rs(weight)
     gmask = w >= min_support
     out = []
     with np.errstate(invalid="ignore", divide="ignore"):
-        for f in fields:
-            s = rs(np.where(mask, np.asarray(f, np.float64), 0.0))
+        for f in zeroed:
+            s = rs(f)
             np.divide(s, w, out=s)
             s[~gmask] = np.nan
             out.append(s)

@@ -23,7 +23,7 @@ from defectkit._validation import StrictModel
 from defectkit._grid import jacobian_planes
 
 from ._utils import _median_mad_flat, px_per_mm
-from ._canonical import GridMap, camera_density, grid_map, tile_layout, to_camera, to_grid
+from ._canonical import GridMap, camera_density, grid_map, resample_weighted, tile_layout, to_camera, to_grid
 from ._ar import ar_residual, fit_ar, local_contrast, local_energy
 from ._curvature import _smoothed_shape_operator
 from ._inclination import inclination
@@ -145,6 +145,10 @@ def feature_maps(decoded, normals, *, spec: FeatureSpec | None = None) -> Featur
     one back to the camera pixels); with ``grid_mm=None`` on the camera pixels.
     """
     spec = spec or FeatureSpec()
+    if spec.grid_mm is not None:
+        fused = _on_grid_fused(decoded, normals, spec)
+        if fused is not None:
+            return fused
     slopes = np.asarray(normals.slopes, dtype=np.float64)
     mask = np.asarray(normals.valid, dtype=bool) & np.isfinite(slopes).all(axis=-1)
     xy = normals.frame.to_part(normals.position)[..., :2]
@@ -169,6 +173,53 @@ def feature_maps(decoded, normals, *, spec: FeatureSpec | None = None) -> Featur
                 mod[~mask] = np.nan
     raw, maps = _maps(slopes, mask, xy, refl, mod, spec)
     return FeatureMaps(maps=maps, raw=raw, mask=mask, grid=gm)
+
+
+def _on_grid_fused(decoded, normals, spec):
+    """:func:`feature_maps` on a canonical grid that is not the camera's, with the camera
+    fields it resamples prepared in one compiled pass (``_normal_kernels.
+    feature_camera_planes``); None where the grid is the identity (the caller's path).
+
+    The same masks, weights and zero-filled values as ``to_grid`` is given in
+    :func:`feature_maps`' own path, so the grid fields are equal to rounding: only the
+    part-frame x, y are summed in the kernel's order rather than a matrix product's. At
+    1 MP that path's whole-field passes (the masks, ``to_part``, ``np.fmin.reduce`` of the
+    modulation, the zero fills) cost some 120 ms before a pixel was resampled.
+    """
+    from defectkit import _normal_kernels as nk
+
+    valid = np.ascontiguousarray(normals.valid, dtype=bool)
+    H, W = valid.shape
+    slopes = np.asarray(normals.slopes, dtype=np.float64)
+    frame = normals.frame
+    if hasattr(frame, "origin") and hasattr(frame, "R"):
+        pos, transform = np.asarray(normals.position, dtype=np.float64), True
+        o, R = np.asarray(frame.origin, np.float64), np.ascontiguousarray(frame.R, np.float64)
+    else:
+        pos, transform = frame.to_part(normals.position), False
+        o, R = np.zeros(3), np.eye(3)
+    want = "reflectance" in spec.families
+    refl = np.asarray(decoded.reflectance) if want else np.zeros((1, 1))
+    mod = np.asarray(decoded.modulation) if want else np.zeros((1, 1, 1))
+    if mod.ndim != 3 or np.shape(slopes) != (H, W, 2) or np.shape(pos)[:2] != (H, W):
+        return None                          # not a decoded field's layout: the numpy path says why
+    mask, ok = np.empty((H, W), bool), np.empty((H, W), bool)
+    okf, p0, q0, x0, y0 = (np.empty((H, W)) for _ in range(5))
+    rw, r0, mw, m0 = (np.empty((H, W)) if want else np.empty((1, 1)) for _ in range(4))
+    nk.feature_camera_planes(valid, slopes, pos, o, R, transform, refl, mod, want,
+                             mask, ok, okf, p0, q0, x0, y0, rw, r0, mw, m0)
+    gm = grid_map(mask.shape, camera_density((x0, y0), ok), spec.grid_mm)
+    if gm.identity:
+        return None
+    (p, q, x, y), gmask = resample_weighted(gm, (p0, q0, x0, y0), okf)
+    refl = mod = None
+    if want:
+        (refl,), _ = resample_weighted(gm, (r0,), rw)
+        refl[~gmask] = np.nan
+        (mod,), _ = resample_weighted(gm, (m0,), mw)
+        mod[~gmask] = np.nan
+    raw, maps = _maps(np.stack([p, q], -1), gmask, np.stack([x, y], -1), refl, mod, spec)
+    return FeatureMaps(maps=maps, raw=raw, mask=gmask, grid=gm)
 
 
 def _maps(slopes, mask, xy, refl, mod, spec):

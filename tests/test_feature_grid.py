@@ -216,3 +216,46 @@ def test_distribution_draws_footprints_log_uniformly():
     assert d2.pixel_mm is None and 30.0 <= sample_scene(d2, 7, 0).camera.field_mm <= 32.0
     with pytest.raises(Exception, match="pixel_mm"):
         Distribution.model_validate({"pixel_mm": [0.0, 0.2]})
+
+
+@pytest.mark.parametrize("part_frame", [False, True])
+def test_fused_camera_pass_is_the_numpy_path(part_frame, monkeypatch):
+    """``feature_maps`` on the canonical grid through its compiled camera pass against the
+    numpy path it replaced (masks, ``to_part``, ``np.fmin.reduce`` of the modulation,
+    ``to_grid``): fields with holes, NaN slopes and one-axis modulation, seen at 0.05 and
+    0.08 mm per pixel; a rotated ``PartFrame`` (the kernel's own transform) and a frame
+    with only ``to_part``. Every map's NaN pattern is equal, the values within 1e-9 of
+    the map's scale (rounding of the part-frame transform), and so are the tile features."""
+    import sys
+    from pathlib import Path
+
+    from defectkit.features import _extraction
+    from defectkit.geometry import PartFrame
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from test_speed_equivalence import make_field
+
+    spec = FeatureSpec()
+    for H, W, px_mm, seed in ((300, 400, 0.05, 3), (357, 449, 0.08, 2)):
+        dec, nf = make_field(H, W, px_mm, seed)
+        if part_frame:
+            c, s = np.cos(0.3), np.sin(0.3)
+            R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            o = np.array([1.5, -2.0, 300.0])
+            cam = nf.position @ R.T + o                  # camera-frame points of the same part
+            nf = types.SimpleNamespace(valid=nf.valid, slopes=nf.slopes, position=cam, frame=PartFrame(o, R))
+        new = feature_maps(dec, nf, spec=spec)
+        assert new.grid is not None and not new.grid.identity
+        with monkeypatch.context() as m:
+            m.setattr(_extraction, "_on_grid_fused", lambda *a: None)
+            old = feature_maps(dec, nf, spec=spec)
+        np.testing.assert_array_equal(new.mask, old.mask)
+        assert new.maps.keys() == old.maps.keys() and new.raw.keys() == old.raw.keys()
+        for d in ("maps", "raw"):
+            for k, b in getattr(old, d).items():
+                a = getattr(new, d)[k]
+                np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+                scale = float(np.nanmedian(np.abs(b))) or 1.0
+                np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * scale, err_msg=f"{d}[{k}]")
+        tn, to = tile_features(new, spec=spec), tile_features(old, spec=spec)
+        np.testing.assert_allclose(tn.X, to.X, rtol=1e-9, atol=1e-9)

@@ -254,3 +254,132 @@ def feature_camera_planes(valid, slopes, pos, o, R, transform, refl, mod, want_r
                     mw[i, j], m0[i, j] = 1.0, mm
                 else:
                     mw[i, j], m0[i, j] = 0.0, 0.0
+
+
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def surface_iter_rows(r0, r1, K, sxy, pitch, SR, St, R, o, nh, p_dot_n, h, first, valid_in, xp, yp, sl, ok):
+    """:func:`surface_rows` without ``store`` for a camera without lens distortion (sight
+    rays formed from ``K``), written so that its pixel loop vectorizes; the same
+    arithmetic, value for value (``tests/test_refinement.py`` compares the two bit for
+    bit).
+
+    Three things kept ``surface_rows`` scalar (some 35 ns a pixel, 40 ms a pass at 1 MP):
+    its (H, W, 2) arrays are indexed with strides numba reads at run time, which LLVM can
+    only gather and scatter; its invalid pixels branch out of the loop body; and the
+    first pass and the distortion (``rays`` read from memory) branch in the body. Here
+    ``sxy`` and ``sl`` are read as rows of 2 W values, so the strides are constants, and every pixel is
+    computed, the invalid ones selected away; the prior plane of the first pass is the
+    height 0 (``h`` must be 0 on ``valid_in``: ``0 + p . n`` is ``p . n`` exactly), so
+    that pass differs from the others by a select, not a branch. ``sxy`` and ``sl`` are
+    given as (H, 2 W) views. ``sl`` holds whatever the arithmetic gave where ``ok`` is
+    False (nothing reads it there) instead of its former contents.
+    """
+    H, W = valid_in.shape
+    s2, l2 = sxy, sl
+    k00, k01, k02, k11, k12 = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    n0, n1, n2 = nh[0], nh[1], nh[2]
+    pa, pb = pitch[0], pitch[1]
+    o0, o1, o2 = o[0], o[1], o[2]
+    S00, S01, S10, S11, S20, S21 = SR[0, 0], SR[0, 1], SR[1, 0], SR[1, 1], SR[2, 0], SR[2, 1]
+    t0, t1, t2 = St[0], St[1], St[2]
+    R00, R01, R02 = R[0, 0], R[0, 1], R[0, 2]
+    R10, R11, R12 = R[1, 0], R[1, 1], R[1, 2]
+    R20, R21, R22 = R[2, 0], R[2, 1], R[2, 2]
+    later = not first
+    for i in range(r0, r1):
+        v = float(i)
+        ry = (v - k12) / k11
+        skew = k02 + k01 * (v - k12) / k11
+        hr, sr, vr, lr = h[i], s2[i], valid_in[i], l2[i]
+        xr, yr, okr = xp[i], yp[i], ok[i]
+        for j in range(W):
+            rx = (float(j) - skew) / k00
+            dn = rx * n0 + ry * n1 + n2          # rz = 1
+            lam = (hr[j] + p_dot_n) / dn
+            lam = lam if (lam > 0) | later else _NAN
+            px, py, pz = rx * lam, ry * lam, 1.0 * lam
+            a = sr[2 * j] * pa
+            b = sr[2 * j + 1] * pb
+            lx = a * S00 + b * S01 + t0
+            ly = a * S10 + b * S11 + t1
+            lz = a * S20 + b * S21 + t2
+            vx, vy, vz = lx - px, ly - py, lz - pz
+            iv = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
+            ip = 1.0 / math.sqrt(px * px + py * py + pz * pz)
+            mx, my, mz = vx * iv - px * ip, vy * iv - py * ip, vz * iv - pz * ip
+            im = 1.0 / math.sqrt(mx * mx + my * my + mz * mz)
+            nx, ny, nz = mx * im, my * im, mz * im
+            qx, qy, qz = px - o0, py - o1, pz - o2
+            ax = nx * R00 + ny * R10 + nz * R20
+            ay = nx * R01 + ny * R11 + nz * R21
+            az = nx * R02 + ny * R12 + nz * R22
+            iz = -1.0 / az
+            s0 = ax * iz
+            s1 = ay * iz
+            # Finite slopes imply a finite surface point (an infinite or NaN one makes the
+            # normal NaN), so the first pass's test of the point is this one too.
+            good = vr[j] & (abs(s0) < math.inf) & (abs(s1) < math.inf)
+            okr[j] = good
+            xr[j] = qx * R00 + qy * R10 + qz * R20 if good else _NAN
+            yr[j] = qx * R01 + qy * R11 + qz * R21 if good else _NAN
+            lr[2 * j] = s0
+            lr[2 * j + 1] = s1
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def surface_store_rows(r0, r1, K, sxy, pitch, SR, St, R, o, nh, p_dot_n, h, valid_in,
+                       normal_out, pos_out, slopes_out, height_out):
+    """:func:`surface_rows` with ``store`` for a camera without lens distortion, in the
+    vectorizing form of :func:`surface_iter_rows`: the same values (bit for bit), NaN
+    off ``valid_in``. ``sxy`` and ``slopes_out`` are (H, 2 W) views, ``normal_out`` and
+    ``pos_out`` (H, 3 W).
+    """
+    H, W = valid_in.shape
+    k00, k01, k02, k11, k12 = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    n0, n1, n2 = nh[0], nh[1], nh[2]
+    pa, pb = pitch[0], pitch[1]
+    o0, o1, o2 = o[0], o[1], o[2]
+    S00, S01, S10, S11, S20, S21 = SR[0, 0], SR[0, 1], SR[1, 0], SR[1, 1], SR[2, 0], SR[2, 1]
+    t0, t1, t2 = St[0], St[1], St[2]
+    R00, R01, R02 = R[0, 0], R[0, 1], R[0, 2]
+    R10, R11, R12 = R[1, 0], R[1, 1], R[1, 2]
+    R20, R21, R22 = R[2, 0], R[2, 1], R[2, 2]
+    for i in range(r0, r1):
+        v = float(i)
+        ry = (v - k12) / k11
+        skew = k02 + k01 * (v - k12) / k11
+        hr, sr, vr = h[i], sxy[i], valid_in[i]
+        nr, pr, lr, zr = normal_out[i], pos_out[i], slopes_out[i], height_out[i]
+        for j in range(W):
+            rx = (float(j) - skew) / k00
+            dn = rx * n0 + ry * n1 + n2          # rz = 1
+            lam = (hr[j] + p_dot_n) / dn
+            px, py, pz = rx * lam, ry * lam, 1.0 * lam
+            a = sr[2 * j] * pa
+            b = sr[2 * j + 1] * pb
+            lx = a * S00 + b * S01 + t0
+            ly = a * S10 + b * S11 + t1
+            lz = a * S20 + b * S21 + t2
+            vx, vy, vz = lx - px, ly - py, lz - pz
+            iv = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
+            ip = 1.0 / math.sqrt(px * px + py * py + pz * pz)
+            mx, my, mz = vx * iv - px * ip, vy * iv - py * ip, vz * iv - pz * ip
+            im = 1.0 / math.sqrt(mx * mx + my * my + mz * mz)
+            nx, ny, nz = mx * im, my * im, mz * im
+            qx, qy, qz = px - o0, py - o1, pz - o2
+            ax = nx * R00 + ny * R10 + nz * R20
+            ay = nx * R01 + ny * R11 + nz * R21
+            az = nx * R02 + ny * R12 + nz * R22
+            iz = -1.0 / az
+            g = vr[j]
+            nr[3 * j] = nx if g else _NAN
+            nr[3 * j + 1] = ny if g else _NAN
+            nr[3 * j + 2] = nz if g else _NAN
+            pr[3 * j] = px if g else _NAN
+            pr[3 * j + 1] = py if g else _NAN
+            pr[3 * j + 2] = pz if g else _NAN
+            lr[2 * j] = ax * iz if g else _NAN
+            lr[2 * j + 1] = ay * iz if g else _NAN
+            zr[j] = qx * R02 + qy * R12 + qz * R22 if g else _NAN

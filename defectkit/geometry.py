@@ -56,6 +56,11 @@ INLINE_BLOCK_MM = 0.5
 #: numpy loop of :func:`normals_from_decoded` instead (the reference the tests compare).
 _COMPILED_BLOCKS = True
 
+#: The block refinement's per-pixel passes in their vectorizing form for cameras without
+#: lens distortion (``_normal_kernels.surface_iter_rows`` / ``surface_store_rows``); False
+#: runs ``surface_rows`` everywhere (the same values bit for bit; the tests compare them).
+_VECTOR_PASSES = True
+
 #: Threads of the block refinement's compiled passes (they release the GIL).
 NORMAL_THREADS = max(1, min(2, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
 
@@ -488,10 +493,17 @@ def _refine_on_blocks(capture, decoded, frame, valid, factor, method, tol_mm, ma
     height = np.where(valid, 0.0, np.nan)
     valid_in = np.ascontiguousarray(valid)
     change, it, first = np.inf, 0, True
+    sxy2, sl2 = sxy.reshape(H, 2 * W), sl.reshape(H, 2 * W)
     for it in range(1, max_iter + 1):
-        _run_chunks(lambda a, b: nk.surface_rows(a, b, K, rays, use_rays, sxy, pitch, SR, St, R, o, nh, p_dot_n,
-                                                 height, first, valid_in, xp, yp, sl, ok, dummy3, dummy3,
-                                                 dummy2, dummy1, False), rows)
+        if use_rays or not _VECTOR_PASSES:
+            _run_chunks(lambda a, b: nk.surface_rows(a, b, K, rays, use_rays, sxy, pitch, SR, St, R, o, nh, p_dot_n,
+                                                     height, first, valid_in, xp, yp, sl, ok, dummy3, dummy3,
+                                                     dummy2, dummy1, False), rows)
+        else:
+            # The vectorizing form (2.4-2.9x faster, the same values); the first pass
+            # reads the prior plane as height 0, which ``height`` is on ``valid``.
+            _run_chunks(lambda a, b: nk.surface_iter_rows(a, b, K, sxy2, pitch, SR, St, R, o, nh, p_dot_n, height,
+                                                          first, valid_in, xp, yp, sl2, ok), rows)
         first = False
         _run_chunks(lambda a, b: nk.block_gradient_rows(a, b, f, xp, yp, sl, ok, su, sv, cnt), brows)
         hraw = _coarse_heights(su, sv, cnt, f, (H, W), method)
@@ -508,9 +520,14 @@ def _refine_on_blocks(capture, decoded, frame, valid, factor, method, tol_mm, ma
             break
     normal, pos = np.empty((H, W, 3)), np.empty((H, W, 3))
     slopes, zpart = np.empty((H, W, 2)), np.empty((H, W))
-    _run_chunks(lambda a, b: nk.surface_rows(a, b, K, rays, use_rays, sxy, pitch, SR, St, R, o, nh, p_dot_n,
-                                             height, False, valid_in, xp, yp, sl, ok, normal, pos, slopes, zpart,
-                                             True), rows)
+    if use_rays or not _VECTOR_PASSES:
+        _run_chunks(lambda a, b: nk.surface_rows(a, b, K, rays, use_rays, sxy, pitch, SR, St, R, o, nh, p_dot_n,
+                                                 height, False, valid_in, xp, yp, sl, ok, normal, pos, slopes,
+                                                 zpart, True), rows)
+    else:
+        n3, p3, s2 = normal.reshape(H, 3 * W), pos.reshape(H, 3 * W), slopes.reshape(H, 2 * W)
+        _run_chunks(lambda a, b: nk.surface_store_rows(a, b, K, sxy2, pitch, SR, St, R, o, nh, p_dot_n, height,
+                                                       valid_in, n3, p3, s2, zpart), rows)
     return NormalField(normal=normal, position=pos, valid=valid_in, slopes=slopes, height=zpart, frame=frame,
                        iterations=it, final_change_mm=change, block_px=f)
 

@@ -95,6 +95,21 @@ def test_compiled_block_refinement_is_the_numpy_loop(curved, monkeypatch):
         assert_allclose(a[v], b[v], rtol=1e-12, atol=atol, err_msg=name)
 
 
+def test_vectorizing_passes_are_surface_rows_bit_for_bit(curved, monkeypatch):
+    """The block refinement's vectorizing passes (``surface_iter_rows``,
+    ``surface_store_rows``) against ``surface_rows`` they replace for cameras without
+    distortion: the same iterations, change, validity and every output array equal, NaN
+    pattern included."""
+    import defectkit.geometry as geometry
+
+    cap, dec, _, coarse = curved
+    monkeypatch.setattr(geometry, "_VECTOR_PASSES", False)
+    ref = normals_from_decoded(cap, dec, coarse_block_mm=0.5)
+    assert ref.iterations == coarse.iterations and ref.final_change_mm == coarse.final_change_mm
+    for name in ("valid", "normal", "position", "slopes", "height"):
+        assert np.array_equal(getattr(coarse, name), getattr(ref, name), equal_nan=name != "valid"), name
+
+
 def test_compiled_block_refinement_with_lens_distortion(curved, monkeypatch):
     """With distortion the compiled passes read the undistorted sight rays (cv2) instead of
     forming them from K: the same field as the numpy loop, which reads the same rays."""

@@ -162,3 +162,65 @@ def cos_to_axis(normal, valid, axis, limit):
                 n += 1
                 below += c < limit
     return n, below, nan
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def shift_normal_sums(means, r0, r1):
+    """Rows ``r0:r1`` (of the 2-pixel core) of the Lucas-Kanade sums of
+    ``checks.motion_px``: ``(Sxx, Sxy, Syy)`` of the first mean image's central-difference
+    gradients (``np.gradient``'s interior, ``(f[k+1] - f[k-1]) / 2``) and, per further
+    image ``g``, ``(Sx·d, Sy·d)`` of its difference ``d`` from the first; float64 values
+    of the float32 images, each row summed then the rows added.
+
+    Returns ``M`` (3,) and ``B`` (G - 1, 2).
+    """
+    G, H, W = means.shape
+    M = np.zeros(3)
+    B = np.zeros((G - 1, 2))
+    rb = np.zeros((G - 1, 2))
+    for i in range(max(r0, 2), min(r1, H - 2)):
+        sxx = sxy = syy = 0.0
+        for g in range(G - 1):
+            rb[g, 0] = 0.0
+            rb[g, 1] = 0.0
+        for j in range(2, W - 2):
+            gx = (float(means[0, i, j + 1]) - float(means[0, i, j - 1])) / 2.0
+            gy = (float(means[0, i + 1, j]) - float(means[0, i - 1, j])) / 2.0
+            sxx += gx * gx
+            sxy += gx * gy
+            syy += gy * gy
+            r = float(means[0, i, j])
+            for g in range(G - 1):
+                d = float(means[g + 1, i, j]) - r
+                rb[g, 0] += gx * d
+                rb[g, 1] += gy * d
+        M[0] += sxx
+        M[1] += sxy
+        M[2] += syy
+        for g in range(G - 1):
+            B[g, 0] += rb[g, 0]
+            B[g, 1] += rb[g, 1]
+    return M, B
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def shift_residual_sums(means, d, r0, r1):
+    """Rows ``r0:r1`` (of the 2-pixel core) of the sum of squared residuals
+    ``(m_g - m_0) - gx d_g0 - gy d_g1`` for each further image ``g`` (``d`` (G - 1, 2),
+    the fitted shifts), as :func:`shift_normal_sums` forms the gradients."""
+    G, H, W = means.shape
+    S = np.zeros(G - 1)
+    rs = np.zeros(G - 1)
+    for i in range(max(r0, 2), min(r1, H - 2)):
+        for g in range(G - 1):
+            rs[g] = 0.0
+        for j in range(2, W - 2):
+            gx = (float(means[0, i, j + 1]) - float(means[0, i, j - 1])) / 2.0
+            gy = (float(means[0, i + 1, j]) - float(means[0, i - 1, j])) / 2.0
+            r = float(means[0, i, j])
+            for g in range(G - 1):
+                e = float(means[g + 1, i, j]) - r - gx * d[g, 0] - gy * d[g, 1]
+                rs[g] += e * e
+        for g in range(G - 1):
+            S[g] += rs[g]
+    return S

@@ -12,6 +12,9 @@ that cannot be judged answers ``error`` — never ``pass``.
 from __future__ import annotations
 
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import cv2
 import numpy as np
 
@@ -38,6 +41,9 @@ MAX_GRID_DOWNSAMPLE = 6.5
 #: consistent setup gives: parts are near their prior (capture-format.md), so a larger
 #: one means the stated screen pose, pitch or prior is wrong.
 MAX_PRIOR_DEVIATION_DEG = 20.0
+
+#: Threads of :func:`motion_px`'s compiled sums (by rows; the kernels release the GIL).
+CHECK_THREADS = max(1, min(2, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
 
 #: Widest field of view (degrees, across the sensor's larger side) a pinhole ``K`` may
 #: give: beyond it the focal length is almost surely in mm, not pixels.
@@ -129,7 +135,7 @@ def check_scale(card, footprint_mm: float) -> None:
                                "train or teach a model at this scale")
 
 
-def motion_px(capture) -> float:
+def motion_px(capture, *, _means=None) -> float:
     """Largest significant image shift (px) between the mean images of the phase groups.
 
     Every period of every axis shows the same part at the same mean level (the fringe
@@ -137,7 +143,76 @@ def motion_px(capture) -> float:
     groups shifts them. The global translation is the least-squares (Lucas-Kanade) fit of
     ``A_j - A_0 = grad A_0 . d`` over the field; it counts only when it exceeds five times
     its own standard error, so a field without structure is never called moving.
+
+    The mean images and the fit's sums in compiled passes (:mod:`defectkit._check_kernels`;
+    ``_means``: the images :func:`check_frames` read with the clip mask); the same
+    figures as the numpy formulation (:func:`_motion_px_numpy`) but for the sums' order.
     """
+    from ._check_kernels import shift_normal_sums, shift_residual_sums
+
+    means = _means if _means is not None else _peak_and_means(capture)[1]
+    if means is None:
+        return 0.0
+    G, H, W = means.shape
+    if min(H, W) < 8:
+        return 0.0
+    Mv, B = _row_sums(shift_normal_sums, means)
+    M = np.array([[Mv[0], Mv[1]], [Mv[1], Mv[2]]])
+    if np.linalg.det(M) <= 1e-9 * (np.trace(M) ** 2 + 1e-300):
+        return 0.0
+    Minv = np.linalg.inv(M)
+    d = B @ Minv.T                                     # each row Minv @ b
+    S = _row_sums(shift_residual_sums, means, np.ascontiguousarray(d))
+    n_core = (H - 4) * (W - 4)
+    worst = 0.0
+    for g in range(G - 1):
+        se = np.sqrt(np.maximum(np.diag(Minv) * (S[g] / n_core), 0.0))
+        if np.all(np.isfinite(d[g])) and np.any(np.abs(d[g]) > 5 * se):
+            worst = max(worst, float(np.hypot(*d[g])))
+    return worst
+
+
+def _phase_groups(capture):
+    groups = {}
+    for i, e in enumerate(capture.sequence):
+        if e.type == "phase":
+            groups.setdefault((e.axis, e.period_px), []).append(i)
+    return list(groups.values())
+
+
+def _peak_and_means(capture):
+    """The stack's clip mask (``frames.max(axis=0) >= saturation``) and, where there are
+    two phase groups or more, their mean images (G, H, W) float32 (else None): numpy's
+    reductions of uint8 or uint16 stacks are already a few ms a pass."""
+    frames = capture.frames
+    peak = frames.max(axis=0) >= capture.saturation_dn
+    groups = _phase_groups(capture)
+    if len(groups) < 2:
+        return peak, None
+    means = np.empty((len(groups),) + frames.shape[1:], np.float32)
+    for k, idx in enumerate(groups):
+        _frames_of(frames, idx).mean(axis=0, dtype=np.float32, out=means[k])
+    return peak, means
+
+
+def _row_sums(kernel, means, *args):
+    """``kernel(means, *args, r0, r1)`` over the rows in :data:`CHECK_THREADS` threads
+    (the kernels release the GIL), the partial sums added."""
+    H = means.shape[1]
+    edges = np.linspace(0, H, CHECK_THREADS + 1).round().astype(int)
+    chunks = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+    if len(chunks) == 1:
+        return kernel(means, *args, *chunks[0])
+    with ThreadPoolExecutor(max_workers=len(chunks)) as pool:
+        parts = list(pool.map(lambda c: kernel(means, *args, *c), chunks))
+    if isinstance(parts[0], tuple):
+        return tuple(sum(p[k] for p in parts) for k in range(len(parts[0])))
+    return sum(parts)
+
+
+def _motion_px_numpy(capture) -> float:
+    """:func:`motion_px` as numpy expressions (the formulation the compiled passes
+    replaced; the tests compare the two)."""
     groups = {}
     for i, e in enumerate(capture.sequence):
         if e.type == "phase":
@@ -183,12 +258,13 @@ def check_frames(capture, part=None) -> None:
     The over-exposed share counts the part's pixels when ``part`` (an (H, W) bool mask) is
     known, else the field's; motion is one global shift, measured over the field.
     """
-    peak = capture.frames.max(axis=0) >= capture.saturation_dn
+    # The clip mask and the groups' mean images from one read of the stack.
+    peak, means = _peak_and_means(capture)
     clipped = np.mean(peak if part is None else peak[part])
     if clipped > 0.5:
         where = "pixels" if part is None else "the part's pixels"
         raise CannotJudge("health", f"over-exposed: {100 * clipped:.0f} % of {where} clip")
-    shift = motion_px(capture)
+    shift = motion_px(capture, _means=means) if means is not None else 0.0
     if shift > 0.5:
         raise CannotJudge("health", f"motion between frames: the periods' mean images are {shift:.1f} px apart")
 

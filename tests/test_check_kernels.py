@@ -265,3 +265,26 @@ def test_frames_of_is_fancy_indexing():
         assert np.array_equal(got, f[idx])
         assert np.array_equal(got.mean(axis=0, dtype=np.float32), f[idx].mean(axis=0, dtype=np.float32))
     assert np.shares_memory(checks._frames_of(f, [2, 3, 4]), f)
+
+
+@pytest.mark.parametrize("shift", [0, 1, 3])
+def test_motion_px_is_the_numpy_formulation(shift):
+    """The motion check's compiled sums (``shift_normal_sums``, ``shift_residual_sums``,
+    in threads by rows) against the numpy expressions they replaced: a part with edges in
+    the field, its later frames rolled by 0, 1 and 3 px; the shift within 1e-9 relative and
+    the same decision. The clip mask and mean images are numpy's bit for bit."""
+    from defectkit.capture import Capture
+
+    cap = _clipped_sphere()
+    frames = cap.frames.copy()
+    if shift:
+        n = len(frames) // 2
+        frames[n:] = np.roll(frames[n:], shift, axis=2)
+    moved = Capture(frames=frames, meta=cap.meta)
+    got, ref = checks.motion_px(moved), checks._motion_px_numpy(moved)
+    assert got == pytest.approx(ref, rel=1e-9, abs=1e-12)
+    assert (got > 0.5) == (ref > 0.5) and (ref > 0.5) == (shift > 0)
+    peak, means = checks._peak_and_means(moved)
+    np.testing.assert_array_equal(peak, moved.frames.max(axis=0) >= moved.saturation_dn)
+    for k, idx in enumerate(checks._phase_groups(moved)):
+        np.testing.assert_array_equal(means[k], moved.frames[idx].mean(axis=0, dtype=np.float32))

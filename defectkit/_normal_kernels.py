@@ -203,59 +203,68 @@ def offset_change_rows(r0, r1, hraw, h0, ok, hprev, hout):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def feature_camera_planes(valid, slopes, pos, o, R, transform, refl, mod, want_refl,
-                          mask, ok, okf, p0, q0, x0, y0, rw, r0, mw, m0):
+def feature_camera_planes(valid, slopes, pos, o, R, refl, mod, want_refl, mask, ok, A, B, C):
     """The camera fields :func:`defectkit.features.feature_maps` resamples onto its grid,
     in one pass over the pixels instead of some twenty whole-field numpy passes.
 
     ``valid`` (H, W) bool, ``slopes`` (H, W, 2), ``pos`` (H, W, 3) camera-frame points
-    taken to the part frame by ``(pos - o) @ R`` where ``transform`` (else ``pos``'s first
-    two components are the part-frame x, y already). Writes ``mask`` (valid with finite
-    slopes), ``ok`` (``mask`` with finite part-frame x, y) and ``okf`` (its float weight),
-    and the slopes and x, y where ``ok``, 0 elsewhere (``p0``, ``q0``, ``x0``, ``y0``).
-    With ``want_refl``: ``refl`` (H, W) and ``mod`` (H, W, k), ``mod``'s NaN-ignoring
-    minimum over its last axis (``np.fmin.reduce``), their weights ``ok`` and finite
-    (``rw``, ``mw``) and their values there, 0 elsewhere (``r0``, ``m0``).
+    taken to the part frame by ``(pos - o) @ R`` (a caller with the part-frame x, y gives
+    them with z 0, ``o`` 0 and ``R`` the identity, which gives them back exactly where
+    both are finite). All C-contiguous. Writes ``mask`` (valid with finite
+    slopes) and ``ok`` (``mask`` with finite part-frame x, y), and, as channels for
+    ``cv2.resize`` (up to four per image, resampled in one pass at half the cost of four
+    planes, the same values), ``A`` (H, W, 4): ``ok`` as a float weight, then the slopes
+    and x where ``ok`` (0 elsewhere); ``B`` (H, W, 4): y likewise, then with
+    ``want_refl`` the weight of ``refl`` (``ok`` and finite) and ``refl`` there, and the
+    weight of ``mod``'s NaN-ignoring minimum over its last axis (``np.fmin.reduce``);
+    ``C`` (H, W): that minimum where its weight is 1. Zeros where unused.
     """
     H, W = valid.shape
     K = mod.shape[2]
+    # Rows as flat views (constant strides: numba's (H, W, k) indexing reads its strides
+    # at run time, which keeps LLVM from vectorizing), invalid pixels selected away.
+    sl2, p3 = slopes.reshape(H, 2 * W), pos.reshape(H, 3 * W)
+    a4, b4 = A.reshape(H, 4 * W), B.reshape(H, 4 * W)
+    mk = mod.reshape(mod.shape[0], mod.shape[1] * K)
+    o0, o1, o2 = o[0], o[1], o[2]
+    R00, R01, R10, R11, R20, R21 = R[0, 0], R[0, 1], R[1, 0], R[1, 1], R[2, 0], R[2, 1]
     for i in range(H):
+        sr, pr, vr, ar, br = sl2[i], p3[i], valid[i], a4[i], b4[i]
+        mr, okr, cr = mask[i], ok[i], C[i]
+        # One loop for both callers: a branch in the body would keep it scalar.
         for j in range(W):
-            s0, s1 = slopes[i, j, 0], slopes[i, j, 1]
-            m = valid[i, j] and math.isfinite(s0) and math.isfinite(s1)
-            if transform:
-                qx, qy, qz = pos[i, j, 0] - o[0], pos[i, j, 1] - o[1], pos[i, j, 2] - o[2]
-                x = qx * R[0, 0] + qy * R[1, 0] + qz * R[2, 0]
-                y = qx * R[0, 1] + qy * R[1, 1] + qz * R[2, 1]
-            else:
-                x, y = pos[i, j, 0], pos[i, j, 1]
-            g = m and math.isfinite(x) and math.isfinite(y)
-            mask[i, j] = m
-            ok[i, j] = g
-            if g:
-                okf[i, j] = 1.0
-                p0[i, j], q0[i, j], x0[i, j], y0[i, j] = s0, s1, x, y
-            else:
-                okf[i, j] = 0.0
-                p0[i, j], q0[i, j], x0[i, j], y0[i, j] = 0.0, 0.0, 0.0, 0.0
-            if want_refl:
-                r = float(refl[i, j])
-                if g and math.isfinite(r):
-                    rw[i, j], r0[i, j] = 1.0, r
-                else:
-                    rw[i, j], r0[i, j] = 0.0, 0.0
+            s0, s1 = sr[2 * j], sr[2 * j + 1]
+            m = vr[j] & (abs(s0) < math.inf) & (abs(s1) < math.inf)
+            qx, qy, qz = pr[3 * j] - o0, pr[3 * j + 1] - o1, pr[3 * j + 2] - o2
+            x = qx * R00 + qy * R10 + qz * R20
+            y = qx * R01 + qy * R11 + qz * R21
+            g = m & (abs(x) < math.inf) & (abs(y) < math.inf)
+            mr[j] = m
+            okr[j] = g
+            ar[4 * j] = 1.0 if g else 0.0
+            ar[4 * j + 1] = s0 if g else 0.0
+            ar[4 * j + 2] = s1 if g else 0.0
+            ar[4 * j + 3] = x if g else 0.0
+            br[4 * j] = y if g else 0.0
+        if want_refl:
+            rr, mmr = refl[i], mk[i]
+            for j in range(W):
+                g = okr[j]
+                r = float(rr[j])
+                rg = g & (abs(r) < math.inf)
+                br[4 * j + 1] = 1.0 if rg else 0.0
+                br[4 * j + 2] = r if rg else 0.0
                 mm = _NAN
                 for k in range(K):
-                    v = float(mod[i, j, k])
-                    if math.isnan(mm) or v < mm:
-                        if not math.isnan(v):
-                            mm = v
-                if g and math.isfinite(mm):
-                    mw[i, j], m0[i, j] = 1.0, mm
-                else:
-                    mw[i, j], m0[i, j] = 0.0, 0.0
-
-
+                    v = float(mmr[K * j + k])
+                    mm = v if (mm != mm or v < mm) and v == v else mm
+                mg = g & (abs(mm) < math.inf)
+                br[4 * j + 3] = 1.0 if mg else 0.0
+                cr[j] = mm if mg else 0.0
+        else:
+            for j in range(W):
+                br[4 * j + 1] = br[4 * j + 2] = br[4 * j + 3] = 0.0
+                cr[j] = 0.0
 
 
 @njit(cache=True, error_model="numpy", nogil=True)

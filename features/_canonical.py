@@ -126,12 +126,16 @@ def resample_weighted(gm: GridMap, zeroed, weight, *, min_support: float = 0.5):
     identity.
 
     What ``to_grid`` computes after its masking, for callers that prepared the
-    zero-filled fields themselves (``feature_maps``' compiled pass).
+    zero-filled fields themselves (``feature_maps``' compiled pass). With ``weight`` None
+    the fields come back resampled only (and None for the mask): multi-channel images
+    whose weights are among their channels, divided by the caller.
     """
     Hg, Wg = gm.grid_shape
     down = gm.scale[0] * gm.scale[1] >= 1.0
     interp = cv2.INTER_AREA if down else cv2.INTER_LINEAR
     rs = lambda a: cv2.resize(a, (Wg, Hg), interpolation=interp)  # noqa: E731
+    if weight is None:                     # the caller divides: the resampled fields alone
+        return [rs(f) for f in zeroed], None
     w = rs(weight)
     gmask = w >= min_support
     out = []

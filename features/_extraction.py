@@ -193,31 +193,41 @@ def _on_grid_fused(decoded, normals, spec):
     slopes = np.asarray(normals.slopes, dtype=np.float64)
     frame = normals.frame
     if hasattr(frame, "origin") and hasattr(frame, "R"):
-        pos, transform = np.asarray(normals.position, dtype=np.float64), True
+        pos = np.ascontiguousarray(normals.position, dtype=np.float64)
         o, R = np.asarray(frame.origin, np.float64), np.ascontiguousarray(frame.R, np.float64)
     else:
-        pos, transform = frame.to_part(normals.position), False
+        # Part-frame x, y given: through the identity with z 0, which keeps them exact
+        # where both are finite (and only there are they used).
+        xy = np.asarray(frame.to_part(normals.position))
+        pos = np.zeros(xy.shape[:2] + (3,))
+        pos[..., :2] = xy[..., :2]
         o, R = np.zeros(3), np.eye(3)
+    slopes = np.ascontiguousarray(slopes)
     want = "reflectance" in spec.families
-    refl = np.asarray(decoded.reflectance) if want else np.zeros((1, 1))
-    mod = np.asarray(decoded.modulation) if want else np.zeros((1, 1, 1))
-    if mod.ndim != 3 or np.shape(slopes) != (H, W, 2) or np.shape(pos)[:2] != (H, W):
+    refl = np.ascontiguousarray(decoded.reflectance) if want else np.zeros((1, 1))
+    mod = np.ascontiguousarray(decoded.modulation) if want else np.zeros((1, 1, 1))
+    if mod.ndim != 3 or np.shape(slopes) != (H, W, 2) or np.shape(pos) != (H, W, 3):
         return None                          # not a decoded field's layout: the numpy path says why
     mask, ok = np.empty((H, W), bool), np.empty((H, W), bool)
-    okf, p0, q0, x0, y0 = (np.empty((H, W)) for _ in range(5))
-    rw, r0, mw, m0 = (np.empty((H, W)) if want else np.empty((1, 1)) for _ in range(4))
-    nk.feature_camera_planes(valid, slopes, pos, o, R, transform, refl, mod, want,
-                             mask, ok, okf, p0, q0, x0, y0, rw, r0, mw, m0)
-    gm = grid_map(mask.shape, camera_density((x0, y0), ok), spec.grid_mm)
+    A, B, C = np.empty((H, W, 4)), np.empty((H, W, 4)), np.empty((H, W))
+    nk.feature_camera_planes(valid, slopes, pos, o, R, refl, mod, want, mask, ok, A, B, C)
+    gm = grid_map(mask.shape, camera_density((A[..., 3], B[..., 0]), ok), spec.grid_mm)
     if gm.identity:
         return None
-    (p, q, x, y), gmask = resample_weighted(gm, (p0, q0, x0, y0), okf)
+    # to_grid's arithmetic on the resampled channels: each value over its weight, NaN
+    # where the weight is under the minimum support (a half).
+    ra, rb, *rc = resample_weighted(gm, (A, B, C) if want else (A, B), None)[0]
     refl = mod = None
-    if want:
-        (refl,), _ = resample_weighted(gm, (r0,), rw)
-        refl[~gmask] = np.nan
-        (mod,), _ = resample_weighted(gm, (m0,), mw)
-        mod[~gmask] = np.nan
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = ra[..., 0]
+        gmask = w >= 0.5
+        p, q, x, y = ra[..., 1] / w, ra[..., 2] / w, ra[..., 3] / w, rb[..., 0] / w
+        for f in (p, q, x, y):
+            f[~gmask] = np.nan
+        if want:
+            refl, mod = rb[..., 2] / rb[..., 1], rc[0] / rb[..., 3]
+            refl[~(rb[..., 1] >= 0.5) | ~gmask] = np.nan
+            mod[~(rb[..., 3] >= 0.5) | ~gmask] = np.nan
     raw, maps = _maps(np.stack([p, q], -1), gmask, np.stack([x, y], -1), refl, mod, spec)
     return FeatureMaps(maps=maps, raw=raw, mask=gmask, grid=gm)
 

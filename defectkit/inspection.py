@@ -20,6 +20,7 @@ import datetime
 import hashlib
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -276,7 +277,13 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
         capture = read_capture(capture)
     else:
         run["path"] = capture.path or ""
-    prov["capture_sha256"] = capture_sha256(capture)
+    # The hash in a thread beside the chain (hashlib releases the GIL on large buffers):
+    # 33 ms of a 1 MP stack that no stage waits for; the verdict does (_hash_done), and
+    # its key keeps its place in the provenance.
+    prov["capture_sha256"] = None
+    pool = ThreadPoolExecutor(max_workers=1)
+    run["sha256"] = pool.submit(capture_sha256, capture)
+    pool.shutdown(wait=False)
     prov.update(_traceability(capture.meta))
     mdl = model if hasattr(model, "score") else load(model if model is not None else default_model_dir())
     run["model"] = {"name": mdl.card.name, "sha256": mdl.sha256}
@@ -439,8 +446,17 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
         reason += f"; {100 * u['share']:.2f} % of the part unjudged" + (
             f" ({u['no_signal_areas']} area(s) without signal, {100 * u['no_signal_share']:.2f} %)"
             if u["no_signal_areas"] else "")
+    _hash_done(run)
     return Verdict(verdict, reason, top, threshold, defects, zones_out, clock.total(), run["model"], prov,
                    run["path"], smap, extras, None, judged_fraction)
+
+
+def _hash_done(run) -> None:
+    """The capture's SHA-256 into the provenance, once its thread has finished (a hash
+    that failed raises here, as it would have where it was computed inline)."""
+    fut = run.pop("sha256", None)
+    if fut is not None:
+        run["prov"]["capture_sha256"] = fut.result()
 
 
 def _unjudged(part, judged, dark) -> dict:
@@ -462,6 +478,10 @@ def _extent_fields(r) -> dict:
 
 
 def _error(reason, category, clock, run, smap=None, judged_fraction=None) -> Verdict:
+    try:
+        _hash_done(run)
+    except Exception:               # the refusal stands; the hash is then unknown
+        pass
     thr = run["threshold"]
     return Verdict("error", reason, float("nan"), thr if np.isfinite(thr) else float("nan"), [], [],
                    clock.total(), run["model"], run["prov"], run["path"], smap, {}, category, judged_fraction)

@@ -42,7 +42,8 @@ MAX_GRID_DOWNSAMPLE = 6.5
 #: one means the stated screen pose, pitch or prior is wrong.
 MAX_PRIOR_DEVIATION_DEG = 20.0
 
-#: Threads of :func:`motion_px`'s compiled sums (by rows; the kernels release the GIL).
+#: Threads of the checks' compiled passes (:func:`motion_px`'s sums by rows, the two
+#: axes' medians of :func:`decoded_health`; the kernels release the GIL).
 CHECK_THREADS = max(1, min(2, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
 
 #: Widest field of view (degrees, across the sensor's larger side) a pinhole ``K`` may
@@ -487,8 +488,15 @@ def decoded_health(decoded, part) -> dict:
         m = masked_median(mod, c, lit, True)
         return round(float(m), 4) if np.isfinite(m) else None
 
+    # The two axes' medians in two threads (the kernel releases the GIL): three reads of
+    # the field each, some 13 ms a channel at 1 MP.
+    if CHECK_THREADS > 1 and mod.shape[-1] == 2:
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            medians = list(pool.map(med, (0, 1)))
+    else:
+        medians = [med(0), med(1)]
     return {"source": "decode", "part_px": int(n),
-            "modulation_median": [med(0), med(1)],
+            "modulation_median": medians,
             "decoded": round(float(nv / n), 5) if n else None,
             "reasons": {int(k): round(float(c / max(n, 1)), 5) for k, c in enumerate(counts) if c and k}}
 

@@ -46,9 +46,28 @@ DARK_CLASSES = frozenset({"dent", "crater", "pore", "scratch", "scatter"})
 MIN_SCATTER_PX = 4
 
 
+def _part_xy(frame, points) -> np.ndarray:
+    """Part-frame x, y (..., 2) of camera-frame points: ``frame.to_part(points)[..., :2]``.
+
+    For a :class:`~defectkit.geometry.PartFrame` as two sums of products on the
+    coordinate planes, equal to the matrix product's to rounding and some three times
+    faster on a window (numpy's matmul with a 3 x 3 operand runs a slow generic loop);
+    the window's points are read several times per defect.
+    """
+    R, o = getattr(frame, "R", None), getattr(frame, "origin", None)
+    if R is None or o is None:
+        return frame.to_part(points)[..., :2]
+    q = np.asarray(points, np.float64) - o
+    q0, q1, q2 = q[..., 0], q[..., 1], q[..., 2]
+    out = np.empty(q.shape[:-1] + (2,))
+    out[..., 0] = q0 * R[0, 0] + q1 * R[1, 0] + q2 * R[2, 0]
+    out[..., 1] = q0 * R[0, 1] + q1 * R[1, 1] + q2 * R[2, 1]
+    return out
+
+
 def pixel_area_map(normals) -> np.ndarray:
     """Each valid pixel's footprint on the part, mm² (NaN where invalid)."""
-    xy = normals.frame.to_part(normals.position)[..., :2]
+    xy = _part_xy(normals.frame, normals.position)
     return pixel_area_mm2(jacobian_planes(xy, np.asarray(normals.valid, bool)))
 
 
@@ -82,7 +101,7 @@ class Footprints:
         u0, u1, _ = box[1].indices(W)
         g0, g1, h0, h1 = max(0, v0 - 1), min(H, v1 + 1), max(0, u0 - 1), min(W, u1 + 1)
         grown = (slice(g0, g1), slice(h0, h1))
-        xy = self.normals.frame.to_part(self.normals.position[grown])[..., :2]
+        xy = _part_xy(self.normals.frame, self.normals.position[grown])
         a = pixel_area_mm2(jacobian_planes(xy, np.asarray(self.normals.valid[grown], bool)))
         return a[v0 - g0:v1 - g0, u0 - h0:u1 - h0]
 
@@ -94,7 +113,7 @@ class Footprints:
         H, W = self.shape
         step = max(1, min(H, W) // 128)
         sub = (slice(None, None, step), slice(None, None, step))
-        xy = self.normals.frame.to_part(self.normals.position[sub])[..., :2]
+        xy = _part_xy(self.normals.frame, self.normals.position[sub])
         a = pixel_area_mm2(jacobian_planes(xy, np.asarray(self.normals.valid[sub], bool))) / (step * step)
         return float(np.nanmedian(a)) if np.isfinite(a).any() else None
 
@@ -134,7 +153,7 @@ def _bbox(mask):
 def _box_xy(normals, box):
     """Part-frame x, y (mm) of the pixels of ``box`` only: a pointwise transform, the
     whole frame's values on the box."""
-    return normals.frame.to_part(normals.position[box])[..., :2]
+    return _part_xy(normals.frame, normals.position[box])
 
 
 def _nonzero(mask):
@@ -430,7 +449,7 @@ def defect_profile(normals, region, cls: str = "", area_map=None, *, fraction: f
     last = None
     # mm -> px by the pixel pitch on the part around the seed.
     box = _window(region.shape, region, max(margin_px, int(2 * _half_width_px(region))))
-    xy0 = normals.frame.to_part(normals.position[box])[..., :2]
+    xy0 = _part_xy(normals.frame, normals.position[box])
     am = pixel_area_mm2(jacobian_planes(xy0, np.asarray(normals.valid[box], bool)))
     pitch = float(np.sqrt(np.nanmedian(am))) if np.isfinite(am).any() else 1.0
     m = max(margin_px / 2.0, margin_mm / pitch)
@@ -440,7 +459,7 @@ def defect_profile(normals, region, cls: str = "", area_map=None, *, fraction: f
         ring_w = max(2.0 * m, 1.0 * r)            # the ring's own width
         win = _window(region.shape, extent | region, int(np.ceil(gap + ring_w)) + 1)
         valid = normals.valid[win]
-        xy = normals.frame.to_part(normals.position[win])[..., :2]
+        xy = _part_xy(normals.frame, normals.position[win])
         gu, gv = footprint_gradients(normals.slopes[win], xy, valid)
         ok = valid & np.isfinite(gu) & np.isfinite(gv)
         if ok.sum() < 20:
@@ -579,7 +598,7 @@ def _extent_measures(mask, normals, area_map, median_mm2) -> dict:
     fa = area_map[vv, uu]
     fa = np.where(np.isfinite(fa), fa, median_mm2)
     area = float(np.sum(fa))
-    xy = normals.frame.to_part(normals.position[vv, uu])[..., :2]
+    xy = _part_xy(normals.frame, normals.position[vv, uu])
     fin = np.isfinite(xy).all(-1)
     out = {"area_mm2": area, "centroid_px": [float(uu.mean()), float(vv.mean())], "centroid_mm": None,
            "length_mm": None, "width_mm": None}

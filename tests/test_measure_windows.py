@@ -102,3 +102,24 @@ def test_fill_holes_is_binary_fill_holes():
     masks += [(r > 8) & (r < 15), np.zeros((5, 7), bool), np.ones((5, 7), bool)]
     for m in masks:
         np.testing.assert_array_equal(measure._fill_holes(m), ndimage.binary_fill_holes(m))
+
+
+def test_part_xy_is_to_part():
+    """measure's part-frame x, y of a PartFrame against ``to_part(...)[..., :2]`` (rounding
+    only), NaN points included; a frame with only ``to_part`` is passed through."""
+    import types
+
+    from defectkit.geometry import PartFrame
+
+    rng = np.random.default_rng(5)
+    R = np.linalg.qr(rng.standard_normal((3, 3)))[0]
+    frame = PartFrame(np.array([1.0, -2.0, 300.0]), R)
+    pts = rng.standard_normal((40, 50, 3)) * 20 + [0, 0, 300]
+    pts[3, 4] = np.nan
+    ref = frame.to_part(pts)[..., :2]
+    got = measure._part_xy(frame, pts)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(ref))
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(measure._part_xy(frame, pts[5]), ref[5], rtol=1e-12, atol=1e-12)
+    plain = types.SimpleNamespace(to_part=lambda p: np.asarray(p) * 2.0)
+    np.testing.assert_array_equal(measure._part_xy(plain, pts), pts[..., :2] * 2.0)

@@ -392,3 +392,70 @@ def surface_store_rows(r0, r1, K, sxy, pitch, SR, St, R, o, nh, p_dot_n, h, vali
             lr[2 * j] = ax * iz if g else _NAN
             lr[2 * j + 1] = ay * iz if g else _NAN
             zr[j] = qx * R02 + qy * R12 + qz * R22 if g else _NAN
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _central(a, b):
+    """``_d``'s interior rule on the forward (``a``) and backward (``b``) differences."""
+    c = a + b
+    c *= 0.5
+    return c if c == c else (b if a != a else a)
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _row_derivatives(f, i, H, W, du, dv):
+    """``_d`` along columns (``du``) and rows (``dv``) of row ``i`` of ``f``, each in its
+    own loop without branches (the border rules outside them)."""
+    r = f[i]
+    if W < 2:
+        du[:] = _NAN
+    else:
+        du[0] = r[1] - r[0]
+        du[W - 1] = r[W - 1] - r[W - 2]
+        for j in range(1, W - 1):
+            du[j] = _central(r[j + 1] - r[j], r[j] - r[j - 1])
+    if H < 2:
+        dv[:] = _NAN
+    elif i == 0:
+        n = f[1]
+        for j in range(W):
+            dv[j] = n[j] - r[j]
+    elif i == H - 1:
+        p = f[H - 2]
+        for j in range(W):
+            dv[j] = r[j] - p[j]
+    else:
+        n, p = f[i + 1], f[i - 1]
+        for j in range(W):
+            dv[j] = _central(n[j] - r[j], r[j] - p[j])
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def block_gradient_rows_vec(b0, b1, f, xp, yp, sl2, ok, su, sv, cnt):
+    """:func:`block_gradient_rows` in loops that vectorize: per pixel row the grid
+    derivatives of ``xp`` and ``yp`` and the gradients ``gu``, ``gv`` in row buffers, then
+    the block sums over the ``ok`` pixels in the same order as there (the same values,
+    bit for bit; ``tests/test_refinement.py``). ``sl2`` is the slopes' (H, 2 W) view."""
+    H, W = ok.shape
+    xu, xv, yu, yv = np.empty(W), np.empty(W), np.empty(W), np.empty(W)
+    gu, gv = np.empty(W), np.empty(W)
+    for bi in range(b0, b1):
+        for bj in range(su.shape[1]):
+            su[bi, bj] = 0.0
+            sv[bi, bj] = 0.0
+            cnt[bi, bj] = 0.0
+        for i in range(bi * f, min((bi + 1) * f, H)):
+            _row_derivatives(xp, i, H, W, xu, xv)
+            _row_derivatives(yp, i, H, W, yu, yv)
+            s = sl2[i]
+            for j in range(W):
+                s0, s1 = s[2 * j], s[2 * j + 1]
+                gu[j] = s0 * xu[j] + s1 * yu[j]
+                gv[j] = s0 * xv[j] + s1 * yv[j]
+            okr = ok[i]
+            for j in range(W):
+                if okr[j]:
+                    bj = j // f
+                    su[bi, bj] += gu[j]
+                    sv[bi, bj] += gv[j]
+                    cnt[bi, bj] += 1.0

@@ -56,9 +56,10 @@ INLINE_BLOCK_MM = 0.5
 #: numpy loop of :func:`normals_from_decoded` instead (the reference the tests compare).
 _COMPILED_BLOCKS = True
 
-#: The block refinement's per-pixel passes in their vectorizing form for cameras without
-#: lens distortion (``_normal_kernels.surface_iter_rows`` / ``surface_store_rows``); False
-#: runs ``surface_rows`` everywhere (the same values bit for bit; the tests compare them).
+#: The block refinement's per-pixel passes in their vectorizing forms
+#: (``_normal_kernels.surface_iter_rows`` / ``surface_store_rows`` for cameras without
+#: lens distortion, ``block_gradient_rows_vec``); False runs ``surface_rows`` and
+#: ``block_gradient_rows`` (the same values bit for bit; the tests compare them).
 _VECTOR_PASSES = True
 
 #: Threads of the block refinement's compiled passes (they release the GIL).
@@ -505,7 +506,10 @@ def _refine_on_blocks(capture, decoded, frame, valid, factor, method, tol_mm, ma
             _run_chunks(lambda a, b: nk.surface_iter_rows(a, b, K, sxy2, pitch, SR, St, R, o, nh, p_dot_n, height,
                                                           first, valid_in, xp, yp, sl2, ok), rows)
         first = False
-        _run_chunks(lambda a, b: nk.block_gradient_rows(a, b, f, xp, yp, sl, ok, su, sv, cnt), brows)
+        if _VECTOR_PASSES:
+            _run_chunks(lambda a, b: nk.block_gradient_rows_vec(a, b, f, xp, yp, sl2, ok, su, sv, cnt), brows)
+        else:
+            _run_chunks(lambda a, b: nk.block_gradient_rows(a, b, f, xp, yp, sl, ok, su, sv, cnt), brows)
         hraw = _coarse_heights(su, sv, cnt, f, (H, W), method)
         if hraw is None:       # no block holds a valid gradient: the full-resolution solve
             gu, gv = footprint_gradients(sl, np.stack([xp, yp], -1), ok)

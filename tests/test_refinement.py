@@ -97,9 +97,9 @@ def test_compiled_block_refinement_is_the_numpy_loop(curved, monkeypatch):
 
 def test_vectorizing_passes_are_surface_rows_bit_for_bit(curved, monkeypatch):
     """The block refinement's vectorizing passes (``surface_iter_rows``,
-    ``surface_store_rows``) against ``surface_rows`` they replace for cameras without
-    distortion: the same iterations, change, validity and every output array equal, NaN
-    pattern included."""
+    ``surface_store_rows``, ``block_gradient_rows_vec``) against ``surface_rows`` and
+    ``block_gradient_rows`` they replace (for cameras without distortion): the same
+    iterations, change, validity and every output array equal, NaN pattern included."""
     import defectkit.geometry as geometry
 
     cap, dec, _, coarse = curved

@@ -60,7 +60,23 @@ _LBP_ROWS = 16
 
 def lbp_uniform(image, P: int, R: int) -> np.ndarray:
     """``skimage.feature.local_binary_pattern(image, P, R, method="uniform")`` as int64,
-    value for value, vectorised over the image.
+    value for value: :func:`_lbp_uniform_numpy`'s codes from a compiled per-pixel loop
+    (``features._texture_kernels``), some ten times faster on the canonical grid."""
+    from ._texture_kernels import lbp_uniform_codes
+
+    img = np.ascontiguousarray(image, dtype=np.float64)
+    ang = 2 * np.pi * np.arange(P, dtype=np.double) / P
+    rp = np.round(-float(R) * np.sin(ang), 5)
+    cp = np.round(float(R) * np.cos(ang), 5)
+    codes = np.empty(img.shape, dtype=np.int64)
+    lbp_uniform_codes(img, rp, cp, codes)
+    return codes
+
+
+def _lbp_uniform_numpy(image, P: int, R: int) -> np.ndarray:
+    """``skimage.feature.local_binary_pattern(image, P, R, method="uniform")`` as int64,
+    value for value, vectorised over the image (the formulation :func:`lbp_uniform`'s
+    kernel replaced; the tests compare the two).
 
     The same arithmetic in the same order as scikit-image's per-pixel loop: neighbour
     ``k`` at ``(r + rp_k, c + cp_k)`` with ``rp, cp`` the circle's offsets rounded to 5

@@ -239,13 +239,14 @@ def test_lbp_invariant_to_90_degree_rotation():
 
 @pytest.mark.parametrize("shape", [(48, 61), (5, 7), (1, 12), (3, 3), (37, 2)])
 def test_lbp_uniform_equals_scikit_image(shape):
-    """The vectorised LBP is scikit-image's ``uniform`` method code for code: integer
-    images with many ties (few levels), borders (zero outside), every radius."""
+    """The LBP (compiled, and the former vectorised numpy passes) is scikit-image's
+    ``uniform`` method code for code: integer images with many ties (few levels),
+    borders (zero outside), every radius."""
     import cv2
     from scipy.ndimage import binary_erosion
     from skimage.feature import local_binary_pattern
 
-    from defectkit.features._texture import _CROSS, lbp_uniform
+    from defectkit.features._texture import _CROSS, _lbp_uniform_numpy, lbp_uniform
 
     rng = np.random.default_rng(sum(shape))
     for levels in (2, 3, 40, 32000):
@@ -253,6 +254,8 @@ def test_lbp_uniform_equals_scikit_image(shape):
         for R in (1, 2, 3):
             want = local_binary_pattern(img, 8 * R, R, method="uniform").astype(np.int64)
             np.testing.assert_array_equal(lbp_uniform(img, 8 * R, R), want)
+            # The compiled loop against the numpy passes it replaced, code for code.
+            np.testing.assert_array_equal(lbp_uniform(img, 8 * R, R), _lbp_uniform_numpy(img, 8 * R, R))
     m = rng.random(shape) > 0.2
     for R in (1, 2, 3):
         ero = cv2.erode(m.view(np.uint8), _CROSS, iterations=R, borderType=cv2.BORDER_CONSTANT, borderValue=0)

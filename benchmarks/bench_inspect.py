@@ -16,7 +16,10 @@ a lattice of at most 16384 part pixels of the finest period's frames).
 A second table times the same capture with its radiometry stripped and 12 dark 24 px
 blocks that do not decode (issue 17's harder case), against its own float32 floor.
 
-Run: ``python benchmarks/bench_inspect.py [--size 1024] [--repeat 3] [--plots DIR]``.
+Run: ``python benchmarks/bench_inspect.py [--size 1024] [--repeat 3] [--plots DIR] [--cache DIR]``.
+``--cache DIR`` writes the rendered capture there (``bench_inspect_<size>``, capture
+format, truth included) on the first run and reads it back on later ones: rendering the
+1 MP capture takes some 40 s of a run whose inspections take a few.
 """
 
 from __future__ import annotations
@@ -37,6 +40,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=1024)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--cache", type=Path, default=None,
+                    help="folder to keep the rendered capture in between runs (written once, then read)")
     add_plot_option(ap)
     args = ap.parse_args(argv)
     n = args.size
@@ -49,16 +54,16 @@ def main(argv=None):
         "sequence": {"periods_px": [4096, 512, 64], "steps": 8, "uniform": False},
         "supersample": 1, "seed": 2}
     t0 = time.perf_counter()
-    cap = render(Scene.model_validate(base)).capture
+    cap, source = _capture(base, args.cache, n)
     t_render = time.perf_counter() - t0
     model, model_note = _model_for(cap, base)
     assert cap.frames.shape == (48, n, n)
     floor, _ = timed(lambda: np.sum(cap.frames, axis=0, dtype=np.float32), args.repeat)
     floor_copy, _ = timed(lambda: cap.frames.astype(np.float32).sum(axis=0), args.repeat)
     defectkit.inspect(cap, model=model)    # warm-up: first-call costs are not inline latency
-    runs = [defectkit.inspect(cap, model=model) for _ in range(args.repeat)]
+    runs, cpu = _timed_runs(cap, model, args.repeat)
     best = min(runs, key=lambda v: v.timing_ms["total"])
-    print(f"# bench_inspect: {n} x {n}, 48 frames, {model_note} (capture rendered in {t_render:.1f} s)\n")
+    print(f"# bench_inspect: {n} x {n}, 48 frames, {model_note} (capture {source} in {t_render:.1f} s)\n")
     hits, n_def = _on_truth(best, cap)
     print(f"verdict: {best.verdict}; {n_def} defect region(s), {hits} of them on the true dent"
           + (f" ({best.reason})" if best.verdict == "error" else "") + "\n")
@@ -79,13 +84,38 @@ def main(argv=None):
           f"The capture has one 4 µm dent; {n_def - hits} region(s) off it are false calls"
           + (" of a few-part teach-in (see `defectkit teach`'s resolvable false-call rate): this benchmark "
              "measures the chain's cost, `bench_model.py` the shipped model's quality." if "teach-in" in model_note
-             else "."))
+             else ".")
+          + f" The process's CPU time per call (all threads), min of {args.repeat}: {cpu * 1e3:.0f} ms.")
     _hard_run(cap, model, floor_copy, args.repeat)
     fig, ax = figure(figsize=(5.5, 3.2))
     ax.barh(stages, [best.timing_ms[k] / (floor_copy * 1e3) for k in stages])
     ax.set_xlabel("time per stage / float32 convert-and-sum of the stack (same run)")
     ax.set_title(f"inline inspection, {n} x {n}, 48 frames", fontsize=9)
     save(fig, args.plots, "inline-stages.png", "inline latency per stage")
+
+
+def _capture(base, cache, n):
+    """The bench capture and how it was obtained: rendered, or read from ``cache`` (where
+    a first run with the option wrote it)."""
+    if cache is not None:
+        folder = Path(cache) / f"bench_inspect_{n}"
+        if (folder / "capture.json").exists():
+            return defectkit.read_capture(folder), f"read from {folder}"
+    cap = render(Scene.model_validate(base)).capture
+    if cache is None:
+        return cap, "rendered"
+    defectkit.write_capture(folder, cap, overwrite=True)
+    return cap, f"rendered (and written to {folder})"
+
+
+def _timed_runs(cap, model, repeat):
+    """``repeat`` inspections and the least process CPU time (every thread's) of one."""
+    runs, cpu = [], float("inf")
+    for _ in range(repeat):
+        c0 = time.process_time()
+        runs.append(defectkit.inspect(cap, model=model))
+        cpu = min(cpu, time.process_time() - c0)
+    return runs, cpu
 
 
 def _refusal_rows(cap, model, part, repeat):
@@ -133,7 +163,7 @@ def _hard_run(cap, model, floor_ref, repeat):
     hard = _without_radiometry_with_holes(cap)
     floor, _ = timed(lambda: hard.frames.astype(np.float32).sum(axis=0), 5)
     defectkit.inspect(hard, model=model)
-    runs = [defectkit.inspect(hard, model=model) for _ in range(repeat)]
+    runs, cpu = _timed_runs(hard, model, repeat)
     best = min(runs, key=lambda v: v.timing_ms["total"])
     hits, n_def = _on_truth(best, hard)
     u = best.provenance.get("unjudged") or {}
@@ -147,7 +177,8 @@ def _hard_run(cap, model, floor_ref, repeat):
     for k, v in best.timing_ms.items():
         print(f"| {k} | {v:.1f} | {v / 1e3 / floor:.1f} |")
     print(f"\nThe whole inspection is {best.timing_ms['total'] / 1e3 / floor:.0f}x the float32 floor of this run "
-          f"(normals refinement: {best.provenance.get('normals', {}).get('refinement')}).")
+          f"(normals refinement: {best.provenance.get('normals', {}).get('refinement')}); the process's CPU time "
+          f"per call (all threads), min of {repeat}: {cpu * 1e3:.0f} ms.")
 
 
 def _on_truth(verdict, cap):

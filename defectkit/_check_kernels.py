@@ -164,63 +164,108 @@ def cos_to_axis(normal, valid, axis, limit):
     return n, below, nan
 
 
-@njit(cache=True, error_model="numpy", nogil=True)
+@njit(cache=True, error_model="numpy", nogil=True, fastmath={"reassoc"})
+def _row_gradients(means, i, W, gx, gy):
+    """Central differences of the first mean image's row ``i`` (``np.gradient``'s interior,
+    ``(f[k+1] - f[k-1]) / 2``) at columns ``2 .. W-3``, into ``gx``, ``gy``."""
+    r, up, dn = means[0, i], means[0, i - 1], means[0, i + 1]
+    for j in range(2, W - 2):
+        gx[j] = (float(r[j + 1]) - float(r[j - 1])) / 2.0
+        gy[j] = (float(dn[j]) - float(up[j])) / 2.0
+
+
+# ``reassoc`` lets LLVM vectorize the sums (they are added in another order, which moves
+# them by rounding only: the tests hold the shift to 1e-9 of numpy's); the rows are read as
+# 1-D views, whose unit strides LLVM sees.
+@njit(cache=True, error_model="numpy", nogil=True, fastmath={"reassoc"})
 def shift_normal_sums(means, r0, r1):
     """Rows ``r0:r1`` (of the 2-pixel core) of the Lucas-Kanade sums of
     ``checks.motion_px``: ``(Sxx, Sxy, Syy)`` of the first mean image's central-difference
-    gradients (``np.gradient``'s interior, ``(f[k+1] - f[k-1]) / 2``) and, per further
-    image ``g``, ``(Sx·d, Sy·d)`` of its difference ``d`` from the first; float64 values
-    of the float32 images, each row summed then the rows added.
+    gradients and, per further image ``g``, ``(Sx·d, Sy·d)`` of its difference ``d`` from
+    the first; float64 values of the float32 images, each row summed then the rows added.
 
     Returns ``M`` (3,) and ``B`` (G - 1, 2).
     """
     G, H, W = means.shape
     M = np.zeros(3)
     B = np.zeros((G - 1, 2))
-    rb = np.zeros((G - 1, 2))
+    gx, gy = np.zeros(W), np.zeros(W)
     for i in range(max(r0, 2), min(r1, H - 2)):
+        _row_gradients(means, i, W, gx, gy)
         sxx = sxy = syy = 0.0
-        for g in range(G - 1):
-            rb[g, 0] = 0.0
-            rb[g, 1] = 0.0
         for j in range(2, W - 2):
-            gx = (float(means[0, i, j + 1]) - float(means[0, i, j - 1])) / 2.0
-            gy = (float(means[0, i + 1, j]) - float(means[0, i - 1, j])) / 2.0
-            sxx += gx * gx
-            sxy += gx * gy
-            syy += gy * gy
-            r = float(means[0, i, j])
-            for g in range(G - 1):
-                d = float(means[g + 1, i, j]) - r
-                rb[g, 0] += gx * d
-                rb[g, 1] += gy * d
+            sxx += gx[j] * gx[j]
+            sxy += gx[j] * gy[j]
+            syy += gy[j] * gy[j]
         M[0] += sxx
         M[1] += sxy
         M[2] += syy
+        r = means[0, i]
         for g in range(G - 1):
-            B[g, 0] += rb[g, 0]
-            B[g, 1] += rb[g, 1]
+            m = means[g + 1, i]
+            bx = by = 0.0
+            for j in range(2, W - 2):
+                d = float(m[j]) - float(r[j])
+                bx += gx[j] * d
+                by += gy[j] * d
+            B[g, 0] += bx
+            B[g, 1] += by
     return M, B
 
 
-@njit(cache=True, error_model="numpy", nogil=True)
+@njit(cache=True, error_model="numpy", nogil=True, fastmath={"reassoc"})
 def shift_residual_sums(means, d, r0, r1):
     """Rows ``r0:r1`` (of the 2-pixel core) of the sum of squared residuals
     ``(m_g - m_0) - gx d_g0 - gy d_g1`` for each further image ``g`` (``d`` (G - 1, 2),
     the fitted shifts), as :func:`shift_normal_sums` forms the gradients."""
     G, H, W = means.shape
     S = np.zeros(G - 1)
-    rs = np.zeros(G - 1)
+    gx, gy = np.zeros(W), np.zeros(W)
     for i in range(max(r0, 2), min(r1, H - 2)):
+        _row_gradients(means, i, W, gx, gy)
+        r = means[0, i]
         for g in range(G - 1):
-            rs[g] = 0.0
-        for j in range(2, W - 2):
-            gx = (float(means[0, i, j + 1]) - float(means[0, i, j - 1])) / 2.0
-            gy = (float(means[0, i + 1, j]) - float(means[0, i - 1, j])) / 2.0
-            r = float(means[0, i, j])
-            for g in range(G - 1):
-                e = float(means[g + 1, i, j]) - r - gx * d[g, 0] - gy * d[g, 1]
-                rs[g] += e * e
-        for g in range(G - 1):
-            S[g] += rs[g]
+            m = means[g + 1, i]
+            d0, d1 = d[g, 0], d[g, 1]
+            acc = 0.0
+            for j in range(2, W - 2):
+                e = float(m[j]) - float(r[j]) - gx[j] * d0 - gy[j] * d1
+                acc += e * e
+            S[g] += acc
     return S
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def stack_peak_and_means(frames, members, counts, saturation, r0, r1, peak, means):
+    """Rows ``r0:r1`` of the stack's clip mask and its groups' mean images, in one read.
+
+    ``peak`` (H, W) bool: some frame reaches ``saturation`` (``frames.max(axis=0) >=
+    saturation``); ``means`` (G, H, W) float32: group ``g``'s frames ``members[g,
+    :counts[g]]`` added in order in float32 and divided by their count in float32, as
+    ``frames[idx].mean(axis=0, dtype=np.float32)`` does (integer sums below 2**24 are
+    exact in float32, so the values are numpy's bit for bit). Rows are read as 1-D
+    views: unit strides, which LLVM vectorizes.
+    """
+    N, H, W = frames.shape
+    G = members.shape[0]
+    acc = np.empty(W, np.float32)
+    top = np.empty(W, frames.dtype)
+    for i in range(r0, r1):
+        top[:] = frames[0, i]
+        for f in range(1, N):
+            row = frames[f, i]
+            for j in range(W):
+                top[j] = max(top[j], row[j])
+        pr = peak[i]
+        for j in range(W):
+            pr[j] = top[j] >= saturation
+        for g in range(G):
+            acc[:] = 0.0
+            for k in range(counts[g]):
+                row = frames[members[g, k], i]
+                for j in range(W):
+                    acc[j] += np.float32(row[j])
+            nn = np.float32(counts[g])
+            mr = means[g, i]
+            for j in range(W):
+                mr[j] = acc[j] / nn

@@ -183,8 +183,31 @@ def _phase_groups(capture):
 
 def _peak_and_means(capture):
     """The stack's clip mask (``frames.max(axis=0) >= saturation``) and, where there are
-    two phase groups or more, their mean images (G, H, W) float32 (else None): numpy's
-    reductions of uint8 or uint16 stacks are already a few ms a pass."""
+    two phase groups or more, their mean images (G, H, W) float32 (else None): one
+    compiled read of the stack (``_check_kernels.stack_peak_and_means``, rows in
+    :data:`CHECK_THREADS` threads), bit for bit :func:`_peak_and_means_numpy`'s."""
+    from ._check_kernels import stack_peak_and_means
+
+    frames = capture.frames
+    if frames.ndim != 3 or frames.dtype.kind not in "ui" or frames.shape[0] == 0:
+        return _peak_and_means_numpy(capture)
+    groups = _phase_groups(capture)
+    groups = groups if len(groups) >= 2 else []
+    N, H, W = frames.shape
+    G = len(groups)
+    members = np.zeros((G, max([len(g) for g in groups] + [1])), np.int64)
+    counts = np.array([len(g) for g in groups], np.int64)
+    for k, g in enumerate(groups):
+        members[k, :len(g)] = g
+    peak, means = np.empty((H, W), bool), np.empty((G, H, W), np.float32)
+    fr = np.ascontiguousarray(frames)
+    sat = float(capture.saturation_dn)
+    _in_row_threads(H, lambda a, b: stack_peak_and_means(fr, members, counts, sat, a, b, peak, means))
+    return peak, (means if G else None)
+
+
+def _peak_and_means_numpy(capture):
+    """:func:`_peak_and_means` as numpy reductions (the tests compare the two)."""
     frames = capture.frames
     peak = frames.max(axis=0) >= capture.saturation_dn
     groups = _phase_groups(capture)
@@ -196,16 +219,21 @@ def _peak_and_means(capture):
     return peak, means
 
 
-def _row_sums(kernel, means, *args):
-    """``kernel(means, *args, r0, r1)`` over the rows in :data:`CHECK_THREADS` threads
-    (the kernels release the GIL), the partial sums added."""
-    H = means.shape[1]
+def _in_row_threads(H, fn):
+    """``[fn(r0, r1) for each row range]`` over :data:`CHECK_THREADS` ranges of ``0:H``, in
+    that many threads (the kernels release the GIL)."""
     edges = np.linspace(0, H, CHECK_THREADS + 1).round().astype(int)
     chunks = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
-    if len(chunks) == 1:
-        return kernel(means, *args, *chunks[0])
+    if len(chunks) <= 1:
+        return [fn(*c) for c in chunks]
     with ThreadPoolExecutor(max_workers=len(chunks)) as pool:
-        parts = list(pool.map(lambda c: kernel(means, *args, *c), chunks))
+        return list(pool.map(lambda c: fn(*c), chunks))
+
+
+def _row_sums(kernel, means, *args):
+    """``kernel(means, *args, r0, r1)`` over the rows in :data:`CHECK_THREADS` threads,
+    the partial sums added."""
+    parts = _in_row_threads(means.shape[1], lambda a, b: kernel(means, *args, a, b))
     if isinstance(parts[0], tuple):
         return tuple(sum(p[k] for p in parts) for k in range(len(parts[0])))
     return sum(parts)

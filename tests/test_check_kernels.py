@@ -272,7 +272,8 @@ def test_motion_px_is_the_numpy_formulation(shift):
     """The motion check's compiled sums (``shift_normal_sums``, ``shift_residual_sums``,
     in threads by rows) against the numpy expressions they replaced: a part with edges in
     the field, its later frames rolled by 0, 1 and 3 px; the shift within 1e-9 relative and
-    the same decision. The clip mask and mean images are numpy's bit for bit."""
+    the same decision. The clip mask and mean images (one compiled read of the stack) are
+    numpy's bit for bit."""
     from defectkit.capture import Capture
 
     cap = _clipped_sphere()
@@ -288,3 +289,6 @@ def test_motion_px_is_the_numpy_formulation(shift):
     np.testing.assert_array_equal(peak, moved.frames.max(axis=0) >= moved.saturation_dn)
     for k, idx in enumerate(checks._phase_groups(moved)):
         np.testing.assert_array_equal(means[k], moved.frames[idx].mean(axis=0, dtype=np.float32))
+    ref_peak, ref_means = checks._peak_and_means_numpy(moved)
+    np.testing.assert_array_equal(peak, ref_peak)
+    np.testing.assert_array_equal(means, ref_means)

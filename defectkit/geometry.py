@@ -566,6 +566,12 @@ def _coarse_heights(su, sv, cnt, f, shape, method):
     # One cell of linear extrapolation on every side: the outer half-blocks lie beyond the
     # outermost block centres, and a flat continuation there would cost slope x f / 2.
     hp = np.pad(hcoarse, 1, mode="reflect", reflect_type="odd")
+    if f in (2, 4, 8, 16):
+        # cv2.remap places its samples on a 1/32 px grid; the block fractions (2k + 1) / 2f
+        # lie on it for these f, and then an upscale by f, cropped by one block, samples
+        # the same points with the same weights: equal to rounding, a tenth of the time.
+        up = cv2.resize(hp, (hp.shape[1] * f, hp.shape[0] * f), interpolation=cv2.INTER_LINEAR)
+        return up[f:f + H, f:f + W]
     mx, my = _block_maps(H, W, f)
     return cv2.remap(hp, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 

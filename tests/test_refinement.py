@@ -159,3 +159,36 @@ def test_compiled_block_refinement_on_a_field_blocks_do_not_tile(curved, monkeyp
     assert v[-1].any() and v[:, -1].any()
     assert_allclose(fast.normal[v], ref.normal[v], rtol=1e-12, atol=1e-12)
     assert_allclose(fast.height[v], ref.height[v], rtol=1e-12, atol=1e-9)
+
+
+@pytest.mark.parametrize("f, shape", [(2, (101, 64)), (4, (96, 130)), (8, (1024, 1000)), (16, (200, 333))])
+def test_block_upscale_is_the_remap(f, shape):
+    """The coarse heights brought back to the pixels by an upscale and a crop (block
+    sizes a power of two) against ``cv2.remap`` at the block maps (the former way):
+    equal to rounding, the ragged last blocks included."""
+    import cv2
+
+    from defectkit import geometry
+
+    H, W = shape
+    hc, wc = -(-H // f), -(-W // f)
+    rng = np.random.default_rng(f)
+    su, sv = rng.standard_normal((hc, wc)) * 1e-3, rng.standard_normal((hc, wc)) * 1e-3
+    cnt = np.full((hc, wc), float(f * f))
+    cnt[rng.random((hc, wc)) < 0.05] = 0.0                  # blocks without a valid pixel
+    got = geometry._coarse_heights(su, sv, cnt, f, (H, W), "dct")
+    # The same solve, brought back by the remap.
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cu, cv = su / cnt * f, sv / cnt * f
+    cm = (cnt > 0) & np.isfinite(cu) & np.isfinite(cv)
+    hcoarse = geometry.integrate(np.where(cm, cu, np.nan), np.where(cm, cv, np.nan), cm, method="dct",
+                                 spacing=(1.0, 1.0))
+    from scipy import ndimage
+    _, (iy, ix) = ndimage.distance_transform_edt(~cm, return_indices=True)
+    jy, jx = np.mgrid[0:hc, 0:wc]
+    hcoarse = hcoarse[iy, ix] + cu[iy, ix] * (jx - ix) + cv[iy, ix] * (jy - iy)
+    hp = np.pad(hcoarse, 1, mode="reflect", reflect_type="odd")
+    mx, my = geometry._block_maps(H, W, f)
+    want = cv2.remap(hp, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    assert got.shape == (H, W)
+    assert_allclose(got, want, rtol=0, atol=1e-12 * float(np.abs(want).max()))

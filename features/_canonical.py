@@ -33,7 +33,8 @@ from defectkit._grid import jacobian_planes, px_per_mm
 
 from ._utils import tile_index
 
-__all__ = ["GridMap", "camera_density", "grid_map", "to_grid", "resample_weighted", "to_camera", "to_camera_window", "tile_layout"]
+__all__ = ["GridMap", "camera_density", "grid_map", "to_grid", "resample_weighted", "to_camera", "to_camera_window",
+           "tile_layout"]
 
 
 @dataclasses.dataclass(frozen=True)

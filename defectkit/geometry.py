@@ -56,6 +56,12 @@ INLINE_BLOCK_MM = 0.5
 #: numpy loop of :func:`normals_from_decoded` instead (the reference the tests compare).
 _COMPILED_BLOCKS = True
 
+#: The block refinement's per-pixel passes in their vectorizing forms
+#: (``_normal_kernels.surface_iter_rows`` / ``surface_store_rows`` for cameras without
+#: lens distortion, ``block_gradient_rows_vec``); False runs ``surface_rows`` and
+#: ``block_gradient_rows`` (the same values bit for bit; the tests compare them).
+_VECTOR_PASSES = True
+
 #: Threads of the block refinement's compiled passes (they release the GIL).
 NORMAL_THREADS = max(1, min(2, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
 
@@ -488,12 +494,22 @@ def _refine_on_blocks(capture, decoded, frame, valid, factor, method, tol_mm, ma
     height = np.where(valid, 0.0, np.nan)
     valid_in = np.ascontiguousarray(valid)
     change, it, first = np.inf, 0, True
+    sxy2, sl2 = sxy.reshape(H, 2 * W), sl.reshape(H, 2 * W)
     for it in range(1, max_iter + 1):
-        _run_chunks(lambda a, b: nk.surface_rows(a, b, K, rays, use_rays, sxy, pitch, SR, St, R, o, nh, p_dot_n,
-                                                 height, first, valid_in, xp, yp, sl, ok, dummy3, dummy3,
-                                                 dummy2, dummy1, False), rows)
+        if use_rays or not _VECTOR_PASSES:
+            _run_chunks(lambda a, b: nk.surface_rows(a, b, K, rays, use_rays, sxy, pitch, SR, St, R, o, nh, p_dot_n,
+                                                     height, first, valid_in, xp, yp, sl, ok, dummy3, dummy3,
+                                                     dummy2, dummy1, False), rows)
+        else:
+            # The vectorizing form (2.4-2.9x faster, the same values); the first pass
+            # reads the prior plane as height 0, which ``height`` is on ``valid``.
+            _run_chunks(lambda a, b: nk.surface_iter_rows(a, b, K, sxy2, pitch, SR, St, R, o, nh, p_dot_n, height,
+                                                          first, valid_in, xp, yp, sl2, ok), rows)
         first = False
-        _run_chunks(lambda a, b: nk.block_gradient_rows(a, b, f, xp, yp, sl, ok, su, sv, cnt), brows)
+        if _VECTOR_PASSES:
+            _run_chunks(lambda a, b: nk.block_gradient_rows_vec(a, b, f, xp, yp, sl2, ok, su, sv, cnt), brows)
+        else:
+            _run_chunks(lambda a, b: nk.block_gradient_rows(a, b, f, xp, yp, sl, ok, su, sv, cnt), brows)
         hraw = _coarse_heights(su, sv, cnt, f, (H, W), method)
         if hraw is None:       # no block holds a valid gradient: the full-resolution solve
             gu, gv = footprint_gradients(sl, np.stack([xp, yp], -1), ok)
@@ -508,9 +524,14 @@ def _refine_on_blocks(capture, decoded, frame, valid, factor, method, tol_mm, ma
             break
     normal, pos = np.empty((H, W, 3)), np.empty((H, W, 3))
     slopes, zpart = np.empty((H, W, 2)), np.empty((H, W))
-    _run_chunks(lambda a, b: nk.surface_rows(a, b, K, rays, use_rays, sxy, pitch, SR, St, R, o, nh, p_dot_n,
-                                             height, False, valid_in, xp, yp, sl, ok, normal, pos, slopes, zpart,
-                                             True), rows)
+    if use_rays or not _VECTOR_PASSES:
+        _run_chunks(lambda a, b: nk.surface_rows(a, b, K, rays, use_rays, sxy, pitch, SR, St, R, o, nh, p_dot_n,
+                                                 height, False, valid_in, xp, yp, sl, ok, normal, pos, slopes,
+                                                 zpart, True), rows)
+    else:
+        n3, p3, s2 = normal.reshape(H, 3 * W), pos.reshape(H, 3 * W), slopes.reshape(H, 2 * W)
+        _run_chunks(lambda a, b: nk.surface_store_rows(a, b, K, sxy2, pitch, SR, St, R, o, nh, p_dot_n, height,
+                                                       valid_in, n3, p3, s2, zpart), rows)
     return NormalField(normal=normal, position=pos, valid=valid_in, slopes=slopes, height=zpart, frame=frame,
                        iterations=it, final_change_mm=change, block_px=f)
 
@@ -545,6 +566,12 @@ def _coarse_heights(su, sv, cnt, f, shape, method):
     # One cell of linear extrapolation on every side: the outer half-blocks lie beyond the
     # outermost block centres, and a flat continuation there would cost slope x f / 2.
     hp = np.pad(hcoarse, 1, mode="reflect", reflect_type="odd")
+    if f in (2, 4, 8, 16):
+        # cv2.remap places its samples on a 1/32 px grid; the block fractions (2k + 1) / 2f
+        # lie on it for these f, and then an upscale by f, cropped by one block, samples
+        # the same points with the same weights: equal to rounding, a tenth of the time.
+        up = cv2.resize(hp, (hp.shape[1] * f, hp.shape[0] * f), interpolation=cv2.INTER_LINEAR)
+        return up[f:f + H, f:f + W]
     mx, my = _block_maps(H, W, f)
     return cv2.remap(hp, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 

@@ -46,9 +46,28 @@ DARK_CLASSES = frozenset({"dent", "crater", "pore", "scratch", "scatter"})
 MIN_SCATTER_PX = 4
 
 
+def _part_xy(frame, points) -> np.ndarray:
+    """Part-frame x, y (..., 2) of camera-frame points: ``frame.to_part(points)[..., :2]``.
+
+    For a :class:`~defectkit.geometry.PartFrame` as two sums of products on the
+    coordinate planes, equal to the matrix product's to rounding and some three times
+    faster on a window (numpy's matmul with a 3 x 3 operand runs a slow generic loop);
+    the window's points are read several times per defect.
+    """
+    R, o = getattr(frame, "R", None), getattr(frame, "origin", None)
+    if R is None or o is None:
+        return frame.to_part(points)[..., :2]
+    q = np.asarray(points, np.float64) - o
+    q0, q1, q2 = q[..., 0], q[..., 1], q[..., 2]
+    out = np.empty(q.shape[:-1] + (2,))
+    out[..., 0] = q0 * R[0, 0] + q1 * R[1, 0] + q2 * R[2, 0]
+    out[..., 1] = q0 * R[0, 1] + q1 * R[1, 1] + q2 * R[2, 1]
+    return out
+
+
 def pixel_area_map(normals) -> np.ndarray:
     """Each valid pixel's footprint on the part, mm² (NaN where invalid)."""
-    xy = normals.frame.to_part(normals.position)[..., :2]
+    xy = _part_xy(normals.frame, normals.position)
     return pixel_area_mm2(jacobian_planes(xy, np.asarray(normals.valid, bool)))
 
 
@@ -82,7 +101,7 @@ class Footprints:
         u0, u1, _ = box[1].indices(W)
         g0, g1, h0, h1 = max(0, v0 - 1), min(H, v1 + 1), max(0, u0 - 1), min(W, u1 + 1)
         grown = (slice(g0, g1), slice(h0, h1))
-        xy = self.normals.frame.to_part(self.normals.position[grown])[..., :2]
+        xy = _part_xy(self.normals.frame, self.normals.position[grown])
         a = pixel_area_mm2(jacobian_planes(xy, np.asarray(self.normals.valid[grown], bool)))
         return a[v0 - g0:v1 - g0, u0 - h0:u1 - h0]
 
@@ -94,7 +113,7 @@ class Footprints:
         H, W = self.shape
         step = max(1, min(H, W) // 128)
         sub = (slice(None, None, step), slice(None, None, step))
-        xy = self.normals.frame.to_part(self.normals.position[sub])[..., :2]
+        xy = _part_xy(self.normals.frame, self.normals.position[sub])
         a = pixel_area_mm2(jacobian_planes(xy, np.asarray(self.normals.valid[sub], bool))) / (step * step)
         return float(np.nanmedian(a)) if np.isfinite(a).any() else None
 
@@ -134,7 +153,7 @@ def _bbox(mask):
 def _box_xy(normals, box):
     """Part-frame x, y (mm) of the pixels of ``box`` only: a pointwise transform, the
     whole frame's values on the box."""
-    return normals.frame.to_part(normals.position[box])[..., :2]
+    return _part_xy(normals.frame, normals.position[box])
 
 
 def _nonzero(mask):
@@ -325,6 +344,57 @@ def _axes_mm(xy, w):
     return float(np.ptp(a)), float(np.ptp(b))
 
 
+def _quadratic_design(x, y):
+    """The columns ``1, x, y, x², xy, y²`` of the nominal quadratic, (n, 6)."""
+    return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], -1)
+
+
+def _quadratic(coef, x, y):
+    """The quadratic ``coef`` (:func:`_quadratic_design`'s order) at ``x``, ``y``."""
+    c0, c1, c2, c3, c4, c5 = (float(c) for c in coef)
+    return c0 + x * (c1 + c3 * x + c4 * y) + y * (c2 + c5 * y)
+
+
+def _quadratic_fit(x, y, h):
+    """Least-squares coefficients of :func:`_quadratic_design` for heights ``h`` at
+    centred ring points ``x``, ``y`` (1-D).
+
+    From the 6 x 6 normal equations of the unit-norm columns rather than an SVD of the
+    (n, 6) design: the ring of a 3 mm dent at 0.06 mm per pixel holds some 50 000 points
+    and ``np.linalg.lstsq`` on them cost about 20 ms per refit, five refits a defect. The
+    columns are centred and scaled, so the Gram matrix's condition number (the design's
+    squared) stays near 1e3 for a ring a few mm across, and the solution matches
+    ``lstsq``'s to rounding (``tests/test_measure_windows.py``); ``lstsq`` of the small
+    system keeps its minimum-norm answer where the ring is degenerate (collinear points).
+    """
+    A = _quadratic_design(np.asarray(x, np.float64), np.asarray(y, np.float64))
+    norm = np.sqrt(np.einsum("ij,ij->j", A, A))
+    norm[norm == 0] = 1.0
+    A /= norm
+    G = A.T @ A
+    b = A.T @ np.asarray(h, np.float64)
+    coef, *_ = np.linalg.lstsq(G, b, rcond=None)
+    return coef / norm
+
+
+def _fill_holes(mask):
+    """``ndimage.binary_fill_holes(mask)``, exactly: the background's 4-connected
+    components that do not touch the window's border are holes.
+
+    One labelling instead of ``binary_fill_holes``' dilation of the border inward until
+    it stops, which costs a pass over the window per pixel of its depth (tens of passes
+    on a dent's window).
+    """
+    lab, n = ndimage.label(~mask)
+    if n == 0:
+        return mask.copy()
+    edge = np.zeros(n + 1, bool)
+    for side in (lab[0], lab[-1], lab[:, 0], lab[:, -1]):
+        edge[side] = True
+    edge[0] = True                     # label 0: the mask itself
+    return ~edge[lab] | mask
+
+
 def defect_profile(normals, region, cls: str = "", area_map=None, *, fraction: float = PROFILE_FRACTION,
                    margin_mm: float = MARGIN_MM, margin_px: int = 6, max_iter: int = 6) -> dict | None:
     """A defect's height profile from a local reconstruction: its depth, extent and area.
@@ -379,7 +449,7 @@ def defect_profile(normals, region, cls: str = "", area_map=None, *, fraction: f
     last = None
     # mm -> px by the pixel pitch on the part around the seed.
     box = _window(region.shape, region, max(margin_px, int(2 * _half_width_px(region))))
-    xy0 = normals.frame.to_part(normals.position[box])[..., :2]
+    xy0 = _part_xy(normals.frame, normals.position[box])
     am = pixel_area_mm2(jacobian_planes(xy0, np.asarray(normals.valid[box], bool)))
     pitch = float(np.sqrt(np.nanmedian(am))) if np.isfinite(am).any() else 1.0
     m = max(margin_px / 2.0, margin_mm / pitch)
@@ -389,7 +459,7 @@ def defect_profile(normals, region, cls: str = "", area_map=None, *, fraction: f
         ring_w = max(2.0 * m, 1.0 * r)            # the ring's own width
         win = _window(region.shape, extent | region, int(np.ceil(gap + ring_w)) + 1)
         valid = normals.valid[win]
-        xy = normals.frame.to_part(normals.position[win])[..., :2]
+        xy = _part_xy(normals.frame, normals.position[win])
         gu, gv = footprint_gradients(normals.slopes[win], xy, valid)
         ok = valid & np.isfinite(gu) & np.isfinite(gv)
         if ok.sum() < 20:
@@ -409,13 +479,12 @@ def defect_profile(normals, region, cls: str = "", area_map=None, *, fraction: f
         X, Y = xy[..., 0], xy[..., 1]
         xc, yc = np.nanmean(X[ring]), np.nanmean(Y[ring])
         Xc, Yc = np.nan_to_num(X - xc), np.nan_to_num(Y - yc)
-        A = np.stack([np.ones_like(Xc), Xc, Yc, Xc * Xc, Xc * Yc, Yc * Yc], -1)
         # The nominal surface: a quadratic on the ring, refitted without the ring's
         # outliers (a neighbouring defect, a pocket's rim) so that they do not tilt it.
         fit = ring
         for _ in range(3):
-            coef, *_ = np.linalg.lstsq(A[fit], h[fit], rcond=None)
-            d = np.where(ok, h - A @ coef, np.nan)
+            coef = _quadratic_fit(Xc[fit], Yc[fit], h[fit])
+            d = np.where(ok, h - _quadratic(coef, Xc, Yc), np.nan)
             res = d[ring]
             noise = 1.4826 * float(np.median(np.abs(res - np.median(res))))
             keep = ring & (np.abs(np.nan_to_num(d)) <= 3.0 * noise + 1e-12)
@@ -444,7 +513,7 @@ def defect_profile(normals, region, cls: str = "", area_map=None, *, fraction: f
         # is sampled into beads along its line.
         lab, _ = ndimage.label(ndimage.binary_dilation(above, structure=np.ones((3, 3), bool)),
                                structure=np.ones((3, 3), bool))
-        comp = ndimage.binary_fill_holes(above & (lab == lab[pv, pu]))
+        comp = _fill_holes(above & (lab == lab[pv, pu]))
         new = np.zeros(region.shape, bool)
         new[win] = comp
         result = (win, d, new, peak, noise, sign, xy, lo)
@@ -529,7 +598,7 @@ def _extent_measures(mask, normals, area_map, median_mm2) -> dict:
     fa = area_map[vv, uu]
     fa = np.where(np.isfinite(fa), fa, median_mm2)
     area = float(np.sum(fa))
-    xy = normals.frame.to_part(normals.position[vv, uu])[..., :2]
+    xy = _part_xy(normals.frame, normals.position[vv, uu])
     fin = np.isfinite(xy).all(-1)
     out = {"area_mm2": area, "centroid_px": [float(uu.mean()), float(vv.mean())], "centroid_mm": None,
            "length_mm": None, "width_mm": None}

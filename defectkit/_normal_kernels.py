@@ -267,6 +267,27 @@ def feature_camera_planes(valid, slopes, pos, o, R, refl, mod, want_refl, mask, 
                 cr[j] = 0.0
 
 
+@njit(cache=True, error_model="numpy", nogil=True, inline="always")
+def _mirror_normal(px, py, pz, a, b, SR, St, R):
+    """The two vectorizing passes' shared arithmetic: the unit normal that mirrors the
+    sight ray to the surface point ``p`` (camera mm) onto the screen point at ``a, b``
+    (screen mm; the screen's rotation columns ``SR`` and origin ``St``), and that normal
+    in the part frame (``R``'s columns). Inlined, so each pass stays one loop body."""
+    lx = a * SR[0, 0] + b * SR[0, 1] + St[0]
+    ly = a * SR[1, 0] + b * SR[1, 1] + St[1]
+    lz = a * SR[2, 0] + b * SR[2, 1] + St[2]
+    vx, vy, vz = lx - px, ly - py, lz - pz
+    iv = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
+    ip = 1.0 / math.sqrt(px * px + py * py + pz * pz)
+    mx, my, mz = vx * iv - px * ip, vy * iv - py * ip, vz * iv - pz * ip
+    im = 1.0 / math.sqrt(mx * mx + my * my + mz * mz)
+    nx, ny, nz = mx * im, my * im, mz * im
+    ax = nx * R[0, 0] + ny * R[1, 0] + nz * R[2, 0]
+    ay = nx * R[0, 1] + ny * R[1, 1] + nz * R[2, 1]
+    az = nx * R[0, 2] + ny * R[1, 2] + nz * R[2, 2]
+    return px, py, pz, nx, ny, nz, ax, ay, az
+
+
 @njit(cache=True, error_model="numpy", nogil=True)
 def surface_iter_rows(r0, r1, K, sxy, pitch, SR, St, R, o, nh, p_dot_n, h, first, valid_in, xp, yp, sl, ok):
     """:func:`surface_rows` without ``store`` for a camera without lens distortion (sight
@@ -291,8 +312,6 @@ def surface_iter_rows(r0, r1, K, sxy, pitch, SR, St, R, o, nh, p_dot_n, h, first
     n0, n1, n2 = nh[0], nh[1], nh[2]
     pa, pb = pitch[0], pitch[1]
     o0, o1, o2 = o[0], o[1], o[2]
-    S00, S01, S10, S11, S20, S21 = SR[0, 0], SR[0, 1], SR[1, 0], SR[1, 1], SR[2, 0], SR[2, 1]
-    t0, t1, t2 = St[0], St[1], St[2]
     R00, R01, R02 = R[0, 0], R[0, 1], R[0, 2]
     R10, R11, R12 = R[1, 0], R[1, 1], R[1, 2]
     R20, R21, R22 = R[2, 0], R[2, 1], R[2, 2]
@@ -308,22 +327,9 @@ def surface_iter_rows(r0, r1, K, sxy, pitch, SR, St, R, o, nh, p_dot_n, h, first
             dn = rx * n0 + ry * n1 + n2          # rz = 1
             lam = (hr[j] + p_dot_n) / dn
             lam = lam if (lam > 0) | later else _NAN
-            px, py, pz = rx * lam, ry * lam, 1.0 * lam
-            a = sr[2 * j] * pa
-            b = sr[2 * j + 1] * pb
-            lx = a * S00 + b * S01 + t0
-            ly = a * S10 + b * S11 + t1
-            lz = a * S20 + b * S21 + t2
-            vx, vy, vz = lx - px, ly - py, lz - pz
-            iv = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
-            ip = 1.0 / math.sqrt(px * px + py * py + pz * pz)
-            mx, my, mz = vx * iv - px * ip, vy * iv - py * ip, vz * iv - pz * ip
-            im = 1.0 / math.sqrt(mx * mx + my * my + mz * mz)
-            nx, ny, nz = mx * im, my * im, mz * im
+            px, py, pz, nx, ny, nz, ax, ay, az = _mirror_normal(rx * lam, ry * lam, 1.0 * lam,
+                                                                sr[2 * j] * pa, sr[2 * j + 1] * pb, SR, St, R)
             qx, qy, qz = px - o0, py - o1, pz - o2
-            ax = nx * R00 + ny * R10 + nz * R20
-            ay = nx * R01 + ny * R11 + nz * R21
-            az = nx * R02 + ny * R12 + nz * R22
             iz = -1.0 / az
             s0 = ax * iz
             s1 = ay * iz
@@ -350,8 +356,6 @@ def surface_store_rows(r0, r1, K, sxy, pitch, SR, St, R, o, nh, p_dot_n, h, vali
     n0, n1, n2 = nh[0], nh[1], nh[2]
     pa, pb = pitch[0], pitch[1]
     o0, o1, o2 = o[0], o[1], o[2]
-    S00, S01, S10, S11, S20, S21 = SR[0, 0], SR[0, 1], SR[1, 0], SR[1, 1], SR[2, 0], SR[2, 1]
-    t0, t1, t2 = St[0], St[1], St[2]
     R00, R01, R02 = R[0, 0], R[0, 1], R[0, 2]
     R10, R11, R12 = R[1, 0], R[1, 1], R[1, 2]
     R20, R21, R22 = R[2, 0], R[2, 1], R[2, 2]
@@ -365,22 +369,9 @@ def surface_store_rows(r0, r1, K, sxy, pitch, SR, St, R, o, nh, p_dot_n, h, vali
             rx = (float(j) - skew) / k00
             dn = rx * n0 + ry * n1 + n2          # rz = 1
             lam = (hr[j] + p_dot_n) / dn
-            px, py, pz = rx * lam, ry * lam, 1.0 * lam
-            a = sr[2 * j] * pa
-            b = sr[2 * j + 1] * pb
-            lx = a * S00 + b * S01 + t0
-            ly = a * S10 + b * S11 + t1
-            lz = a * S20 + b * S21 + t2
-            vx, vy, vz = lx - px, ly - py, lz - pz
-            iv = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
-            ip = 1.0 / math.sqrt(px * px + py * py + pz * pz)
-            mx, my, mz = vx * iv - px * ip, vy * iv - py * ip, vz * iv - pz * ip
-            im = 1.0 / math.sqrt(mx * mx + my * my + mz * mz)
-            nx, ny, nz = mx * im, my * im, mz * im
+            px, py, pz, nx, ny, nz, ax, ay, az = _mirror_normal(rx * lam, ry * lam, 1.0 * lam,
+                                                                sr[2 * j] * pa, sr[2 * j + 1] * pb, SR, St, R)
             qx, qy, qz = px - o0, py - o1, pz - o2
-            ax = nx * R00 + ny * R10 + nz * R20
-            ay = nx * R01 + ny * R11 + nz * R21
-            az = nx * R02 + ny * R12 + nz * R22
             iz = -1.0 / az
             g = vr[j]
             nr[3 * j] = nx if g else _NAN

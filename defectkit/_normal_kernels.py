@@ -33,6 +33,30 @@ from numba import njit
 _NAN = np.nan
 
 
+@njit(cache=True, error_model="numpy", nogil=True, inline="always")
+def _mirror_normal(px, py, pz, a, b, SR, St, R):
+    """The refinement passes' shared arithmetic: the unit normal that mirrors the sight
+    ray to the surface point ``p`` (camera mm) onto the screen point at ``a, b`` (screen
+    mm; the screen's rotation columns ``SR`` and origin ``St``), ``n = unit(unit(l - p) -
+    unit(p))`` (``geometry.reflection_normals``), and that normal in the part frame
+    (``n @ R``). One division per norm (a reciprocal, then products): equal to the
+    quotients to an ulp, at a third of the cost of nine divisions. Inlined, so each pass
+    stays one loop body (and the vectorizing ones vectorize)."""
+    lx = a * SR[0, 0] + b * SR[0, 1] + St[0]
+    ly = a * SR[1, 0] + b * SR[1, 1] + St[1]
+    lz = a * SR[2, 0] + b * SR[2, 1] + St[2]
+    vx, vy, vz = lx - px, ly - py, lz - pz
+    iv = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
+    ip = 1.0 / math.sqrt(px * px + py * py + pz * pz)
+    mx, my, mz = vx * iv - px * ip, vy * iv - py * ip, vz * iv - pz * ip
+    im = 1.0 / math.sqrt(mx * mx + my * my + mz * mz)
+    nx, ny, nz = mx * im, my * im, mz * im
+    ax = nx * R[0, 0] + ny * R[1, 0] + nz * R[2, 0]
+    ay = nx * R[0, 1] + ny * R[1, 1] + nz * R[2, 1]
+    az = nx * R[0, 2] + ny * R[1, 2] + nz * R[2, 2]
+    return px, py, pz, nx, ny, nz, ax, ay, az
+
+
 @njit(cache=True, error_model="numpy", nogil=True)
 def surface_rows(r0, r1, K, rays, use_rays, sxy, pitch, SR, St, R, o, nh, p_dot_n, h, first, valid_in,
                  xp, yp, sl, ok, normal_out, pos_out, slopes_out, height_out, store):
@@ -84,26 +108,11 @@ def surface_rows(r0, r1, K, rays, use_rays, sxy, pitch, SR, St, R, o, nh, p_dot_
             else:
                 lam = (h[i, j] + p_dot_n) / dn
             px, py, pz = rx * lam, ry * lam, rz * lam
-            # The screen point in the camera frame (geometry.screen_to_camera).
-            a = sxy[i, j, 0] * pitch[0]
-            b = sxy[i, j, 1] * pitch[1]
-            lx = a * SR[0, 0] + b * SR[0, 1] + St[0]
-            ly = a * SR[1, 0] + b * SR[1, 1] + St[1]
-            lz = a * SR[2, 0] + b * SR[2, 1] + St[2]
-            # n = unit(unit(l - x) - unit(x)) (geometry.reflection_normals).
-            # One division per norm (a reciprocal, then products): equal to the quotients
-            # to an ulp, at a third of the cost of nine divisions.
-            vx, vy, vz = lx - px, ly - py, lz - pz
-            iv = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
-            ip = 1.0 / math.sqrt(px * px + py * py + pz * pz)
-            mx, my, mz = vx * iv - px * ip, vy * iv - py * ip, vz * iv - pz * ip
-            im = 1.0 / math.sqrt(mx * mx + my * my + mz * mz)
-            nx, ny, nz = mx * im, my * im, mz * im
-            # Part frame: (p - o) @ R and n @ R; slopes -n_x / n_z, -n_y / n_z.
+            # The screen point (screen mm), its normal in the camera and the part frame.
+            px, py, pz, nx, ny, nz, ax, ay, az = _mirror_normal(px, py, pz, sxy[i, j, 0] * pitch[0],
+                                                                sxy[i, j, 1] * pitch[1], SR, St, R)
+            # Part frame: (p - o) @ R; slopes -n_x / n_z, -n_y / n_z.
             qx, qy, qz = px - o[0], py - o[1], pz - o[2]
-            ax = nx * R[0, 0] + ny * R[1, 0] + nz * R[2, 0]
-            ay = nx * R[0, 1] + ny * R[1, 1] + nz * R[2, 1]
-            az = nx * R[0, 2] + ny * R[1, 2] + nz * R[2, 2]
             iz = -1.0 / az
             s0 = ax * iz
             s1 = ay * iz
@@ -265,27 +274,6 @@ def feature_camera_planes(valid, slopes, pos, o, R, refl, mod, want_refl, mask, 
             for j in range(W):
                 br[4 * j + 1] = br[4 * j + 2] = br[4 * j + 3] = 0.0
                 cr[j] = 0.0
-
-
-@njit(cache=True, error_model="numpy", nogil=True, inline="always")
-def _mirror_normal(px, py, pz, a, b, SR, St, R):
-    """The two vectorizing passes' shared arithmetic: the unit normal that mirrors the
-    sight ray to the surface point ``p`` (camera mm) onto the screen point at ``a, b``
-    (screen mm; the screen's rotation columns ``SR`` and origin ``St``), and that normal
-    in the part frame (``R``'s columns). Inlined, so each pass stays one loop body."""
-    lx = a * SR[0, 0] + b * SR[0, 1] + St[0]
-    ly = a * SR[1, 0] + b * SR[1, 1] + St[1]
-    lz = a * SR[2, 0] + b * SR[2, 1] + St[2]
-    vx, vy, vz = lx - px, ly - py, lz - pz
-    iv = 1.0 / math.sqrt(vx * vx + vy * vy + vz * vz)
-    ip = 1.0 / math.sqrt(px * px + py * py + pz * pz)
-    mx, my, mz = vx * iv - px * ip, vy * iv - py * ip, vz * iv - pz * ip
-    im = 1.0 / math.sqrt(mx * mx + my * my + mz * mz)
-    nx, ny, nz = mx * im, my * im, mz * im
-    ax = nx * R[0, 0] + ny * R[1, 0] + nz * R[2, 0]
-    ay = nx * R[0, 1] + ny * R[1, 1] + nz * R[2, 1]
-    az = nx * R[0, 2] + ny * R[1, 2] + nz * R[2, 2]
-    return px, py, pz, nx, ny, nz, ax, ay, az
 
 
 @njit(cache=True, error_model="numpy", nogil=True)

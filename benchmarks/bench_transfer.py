@@ -21,7 +21,8 @@ Intervals: 95 % bootstrap over the parts for AUCs and their gap (paired within a
 independent between the two sets); Clopper-Pearson for rates. Training and test sizes
 are printed with every row.
 
-Run: ``python benchmarks/bench_transfer.py [--train 120] [--test 60]``.
+Run: ``python benchmarks/bench_transfer.py [--train 120] [--test 200]`` (issue 15 asks for
+at least 200 parts per row: each row's transfer set has 200, beside 200 in-distribution).
 """
 
 from __future__ import annotations
@@ -78,7 +79,7 @@ def _ci(values):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train", type=int, default=120, help="training captures per row")
-    ap.add_argument("--test", type=int, default=60, help="captures per test set (two per row)")
+    ap.add_argument("--test", type=int, default=200, help="captures per test set (two per row)")
     ap.add_argument("--rows", default=",".join(ROWS), help="comma-separated row names")
     ap.add_argument("--workers", type=int, default=None)
     args = ap.parse_args(argv)

@@ -42,8 +42,17 @@ __all__ = ["FEATURES_VERSION", "FAMILIES", "FeatureSpec", "FeatureMaps", "TileFe
 #: 4: the matched filter fills holes by biharmonic interpolation and extends the border
 #: smoothly (value and slope), where it mirrored the border and filled holes to first
 #: order; every other feature is version 3's.
-FEATURES_VERSION = 4
+#: 5: the texture families (AR, LBP, GLCM) are scored against the part's own mean tile
+#: (``FeatureSpec.relative_to_part``): a tile's departure from its own surface, so an
+#: orange peel of another spectrum moves the whole part, not the defect tiles (issue 15's
+#: texture transfer row); every other feature is version 4's.
+FEATURES_VERSION = 5
 FAMILIES = ("inclination", "curvature", "ar", "lbp", "glcm", "reflectance", "matched")
+#: Families whose tile features can be taken relative to the part (``relative_to_part``).
+TEXTURE_FAMILIES = ("ar", "lbp", "glcm")
+#: Tiles at least this valid form the part's reference (the model card's default
+#: ``min_valid_fraction``: the tiles a model judges).
+REFERENCE_VALID_FRACTION = 0.5
 
 
 class FeatureSpec(StrictModel):
@@ -57,12 +66,17 @@ class FeatureSpec(StrictModel):
     serve only the scale a model was trained at). The ``matched`` family is the whitened
     matched filter of bowl-shaped defects on the base curvature (``features._matched``),
     with templates of ``matched_sigmas_mm``: the physical detector beside the learned
-    statistics, given to the model as two tile features (max and mean of its z-score). The defaults are the one default spec:
+    statistics, given to the model as two tile features (max and mean of its z-score).
+    The families in ``relative_to_part`` (texture: AR, LBP, GLCM) are given as each
+    tile's difference from the part's mean tile, the homogeneity of the seed's texture
+    analysis: the maps are z-scores of the part's own spread already, but a peel of
+    another correlation length shifts every tile's LBP and GLCM statistics alike, which
+    an absolute feature reads as a defect on every tile of a good part. The defaults are the one default spec:
     training and teach-in use it unless told otherwise, and the shipped model
     (``models/default``) records exactly these values.
     """
 
-    version: Literal[4] = FEATURES_VERSION
+    version: Literal[5] = FEATURES_VERSION
     grid_mm: Optional[float] = Field(0.3, gt=0.0, le=10.0)
     tile_px: int = Field(16, ge=4, le=1024)
     families: tuple[Literal["inclination", "curvature", "ar", "lbp", "glcm", "reflectance", "matched"], ...] = FAMILIES
@@ -77,6 +91,7 @@ class FeatureSpec(StrictModel):
     glcm_angles_deg: tuple[float, ...] = (0.0, 45.0, 90.0, 135.0)
     glcm_range_z: float = Field(4.0, gt=0)
     matched_sigmas_mm: tuple[float, ...] = DEFAULT_SIGMAS_MM
+    relative_to_part: tuple[Literal["ar", "lbp", "glcm"], ...] = TEXTURE_FAMILIES
     # Least scale of each robust z-score: a texture-free surface must not turn the
     # measurement's last digits into huge scores. Physical resolutions, not tuning.
     floor_curvature_per_mm: float = Field(2e-5, gt=0)
@@ -367,8 +382,42 @@ def _tile_stats(z, tiles, stats):
     return out
 
 
+def part_reference(X, valid_fraction) -> np.ndarray:
+    """The part's own level of each tile feature: the mean over its judged tiles.
+
+    Parameters
+    ----------
+    X : (n_tiles, n_features) array
+    valid_fraction : (n_tiles,) array
+        Valid share of each tile's pixels.
+
+    Returns
+    -------
+    (n_features,) array
+        Mean over the tiles at least ``REFERENCE_VALID_FRACTION`` valid, each weighted
+        by its valid fraction (over every tile with a valid pixel where none is; zeros
+        where no tile has one): the part's texture as its pixels give it. A defect moves
+        it by its share of the part's area. The median was measured too: on the
+        texture-transfer row (200 + 200 parts) both read the unseen peel without a false
+        call, but on small parts (a few tiles, where the median follows a defect tile)
+        the mean kept more recall (issue 15's note of stop 18).
+    """
+    ok = valid_fraction >= REFERENCE_VALID_FRACTION
+    if not ok.any():
+        ok = valid_fraction > 0
+    if not ok.any():
+        return np.zeros(X.shape[1])
+    w = valid_fraction[ok]
+    return (w[:, None] * X[ok]).sum(axis=0) / w.sum()
+
+
 def tile_features(fmaps: FeatureMaps, *, spec: FeatureSpec | None = None) -> TileFeatures:
-    """Per-tile statistics of the maps, LBP histograms and GLCM properties."""
+    """Per-tile statistics of the maps, LBP histograms and GLCM properties.
+
+    The families of ``spec.relative_to_part`` are returned as differences from the part's
+    mean tile (:func:`part_reference`), so they need the whole part's tiles: a window
+    of the part would have another reference.
+    """
     spec = spec or FeatureSpec()
     t = spec.tile_px
     H, W = fmaps.mask.shape
@@ -380,29 +429,31 @@ def tile_features(fmaps: FeatureMaps, *, spec: FeatureSpec | None = None) -> Til
     gidx, cidx, grid, boxes = tile_layout(gm, t)
     tiles = _Tiles(gidx, grid)
     tile_area = float(t * t * gm.scale[0] * gm.scale[1])
-    cols, names = [], []
+    cols, names, family = [], [], []
 
-    def add(key, stats):
+    def add(key, stats, fam_name):
         st = _tile_stats(fmaps.maps[key], tiles, stats)
         for s in stats:
             cols.append(st[s])
             names.append(f"{key}_{s}")
+            family.append(fam_name)
 
     fam = set(spec.families)
     if "inclination" in fam:
-        add("incl_dev", ("mean", "max"))
+        add("incl_dev", ("mean", "max"), "inclination")
     if "curvature" in fam:
         for s in spec.scales_mm:
-            add(f"curv_s{_scale_key(s)}", ("min", "max", "std"))
-            add(f"curvedness_s{_scale_key(s)}", ("max",))
+            add(f"curv_s{_scale_key(s)}", ("min", "max", "std"), "curvature")
+            add(f"curvedness_s{_scale_key(s)}", ("max",), "curvature")
     if "ar" in fam:
-        add("ar_energy", ("mean", "max"))
-        add("contrast", ("max",))
+        add("ar_energy", ("mean", "max"), "ar")
+        add("contrast", ("max",), "ar")
     base_key = f"curv_s{_scale_key(spec.scales_mm[0])}"
     if "lbp" in fam:
         h, n = lbp_histograms(fmaps.maps[base_key], fmaps.mask, t, radii=spec.lbp_radii)
         cols += list(h.T)
         names += n
+        family += ["lbp"] * len(n)
     if "glcm" in fam:
         r = spec.glcm_range_z
         q = quantize(fmaps.maps[base_key], fmaps.mask, spec.glcm_levels, lo=-r, hi=r)
@@ -416,14 +467,18 @@ def tile_features(fmaps: FeatureMaps, *, spec: FeatureSpec | None = None) -> Til
             for di, d in enumerate(spec.glcm_distances):
                 cols.append(props[p][:, di, :].mean(axis=1))   # mean over angles: rotation-robust
                 names.append(f"glcm_{p}_d{d}")
+                family.append("glcm")
     if "reflectance" in fam:
-        add("reflectance", ("mean", "min"))
-        add("modulation", ("mean", "min"))
+        add("reflectance", ("mean", "min"), "reflectance")
+        add("modulation", ("mean", "min"), "reflectance")
     if "matched" in fam:
-        add("matched", ("max", "mean"))
+        add("matched", ("max", "mean"), "matched")
     X = np.stack(cols, axis=1) if cols else np.zeros((grid[0] * grid[1], 0))
     X = np.nan_to_num(X, nan=0.0, posinf=0.0, neginf=0.0)
     vf = tiles.sum(fmaps.mask.astype(np.float64)) / tiles.counts
+    rel = [i for i, f in enumerate(family) if f in spec.relative_to_part]
+    if rel:
+        X[:, rel] -= part_reference(X[:, rel], vf)
     return TileFeatures(X=X, names=tuple(names), boxes=boxes, grid=grid, valid_fraction=vf, spec=spec,
                         index=cidx, tile_area_px=tile_area)
 

@@ -395,6 +395,37 @@ def test_matched_family_marks_the_dent_tile_and_leaves_the_others_unchanged(dent
     assert mx[k] > 100.0 and mx[k] > 20.0 * np.max(mx[far]) and np.median(mx[far]) < 5.0
 
 
+def test_texture_families_are_relative_to_the_part(dented_capture):
+    # Features version 5: AR, LBP and GLCM tile features are each tile's difference from
+    # the part's mean judged tile (weighted by valid fraction); every other feature is the
+    # absolute one, unchanged.
+    from defectkit.features._extraction import REFERENCE_VALID_FRACTION, part_reference
+
+    cap, dec, nf = dented_capture
+    spec = FeatureSpec()
+    assert spec.relative_to_part == ("ar", "lbp", "glcm")
+    rel = extract(dec, nf, spec=spec)
+    ab = extract(dec, nf, spec=spec.model_copy(update={"relative_to_part": ()}))
+    assert rel.names == ab.names
+    tex = np.array([n.startswith(("ar_", "contrast_", "lbp_", "glcm_")) for n in rel.names])
+    assert tex.sum() == 3 + (8 + 2) + (16 + 2) + 2 * len(GLCM_PROPERTIES) and (~tex).sum() == 2 + 3 * 4 + 4 + 2
+    assert_allclose(rel.X[:, ~tex], ab.X[:, ~tex], rtol=0, atol=0)
+    judged = ab.valid_fraction >= REFERENCE_VALID_FRACTION
+    assert judged.sum() >= 10
+    w = ab.valid_fraction[judged]
+    ref = (w[:, None] * ab.X[judged][:, tex]).sum(axis=0) / w.sum()
+    assert_allclose(rel.X[:, tex], ab.X[:, tex] - ref, rtol=1e-12, atol=1e-12)
+    assert_allclose((w[:, None] * rel.X[judged][:, tex]).sum(axis=0), 0.0, rtol=0, atol=1e-9)
+    # The absolute level is far from zero (a uniform LBP share of the part, a GLCM
+    # homogeneity): the shift is real, not a no-op.
+    assert np.max(np.abs(ref)) > 0.3
+    # Edge cases: no tile judged -> the tiles with any valid pixel; none -> no shift.
+    X = np.arange(12.0).reshape(4, 3)
+    assert_allclose(part_reference(X, np.array([0.1, 0.3, 0.0, 0.0])), [2.25, 3.25, 4.25], rtol=1e-12, atol=0)
+    assert_allclose(part_reference(X, np.zeros(4)), [0.0, 0.0, 0.0], rtol=0, atol=0)
+    assert_allclose(part_reference(X, np.array([1.0, 0.5, 1.0, 0.0])), [3.0, 4.0, 5.0], rtol=1e-12, atol=0)
+
+
 def test_a_card_recorded_before_a_new_spec_field_still_loads(tmp_path):
     import json
     import shutil

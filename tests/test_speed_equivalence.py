@@ -1,5 +1,5 @@
 """The feature speed-ups keep every feature of FEATURES_VERSION 2, which version 3 computes
-unchanged on the camera pixels (``FeatureSpec(grid_mm=None, families=V2_FAMILIES)``; version 3's default resamples
+unchanged on the camera pixels (``FeatureSpec(grid_mm=None, families=V2_FAMILIES, relative_to_part=())``; version 3's default resamples
 onto its canonical grid first, ``tests/test_feature_grid.py``).
 
 ``tests/data/features_v2_reference.npz`` holds the tile feature matrices and samples of
@@ -71,7 +71,7 @@ V2_FAMILIES = ("inclination", "curvature", "ar", "lbp", "glcm", "reflectance")
 
 def compute(H, W, px_mm, seed):
     from defectkit.features import FeatureSpec, feature_maps, tile_features
-    spec = FeatureSpec(grid_mm=None, families=V2_FAMILIES)             # on the camera pixels: version 2's maps
+    spec = FeatureSpec(grid_mm=None, families=V2_FAMILIES, relative_to_part=())   # on the camera pixels: version 2's maps, absolute
     dec, nf = make_field(H, W, px_mm, seed)
     fm = feature_maps(dec, nf, spec=spec)
     tf = tile_features(fm, spec=spec)
@@ -203,7 +203,7 @@ def test_defect_regions_on_boxes_equal_whole_frame():
     from defectkit import measure
     from defectkit.features import FeatureSpec, feature_maps, tile_features
     dec, nf = make_field(357, 449, 0.079, 2)
-    spec = FeatureSpec(grid_mm=None, families=V2_FAMILIES)             # camera-pixel maps: the tile index is the camera's
+    spec = FeatureSpec(grid_mm=None, families=V2_FAMILIES, relative_to_part=())   # camera-pixel maps: the tile index is the camera's
     fm = feature_maps(dec, nf, spec=spec)
     tf = tile_features(fm, spec=spec)
     ny, nx = tf.grid

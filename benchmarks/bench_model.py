@@ -6,7 +6,9 @@ are rendered (mirrors traced exactly, rough conductors and paints by Mitsuba), t
 pixel-level ROC AUC, false alarms on good parts, recall per defect type, and latency per
 capture beside the cost of reading the capture from disk (same run).
 
-Run: ``python benchmarks/bench_model.py [--n 200] [--plots DIR]``.
+Run: ``python benchmarks/bench_model.py [--n 200] [--plots DIR] [--data DIR]``; with ``--data``
+the renders are kept there and reused by a later run whose ``--n`` and ``--seed`` they match
+(the synthesiser is deterministic per seed: the same captures, to the manifest's sha256).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--seed", type=int, default=2)
+    ap.add_argument("--data", type=Path, default=None, help="keep the renders here (reused when they match)")
     add_plot_option(ap)
     args = ap.parse_args(argv)
     from defectkit.classifiers import default_model_dir, load
@@ -34,16 +37,19 @@ def main(argv=None):
     from defectkit.synth.dataset import generate
 
     tmp = Path(tempfile.mkdtemp())
+    data = args.data if args.data is not None else tmp / "eval"
     try:
         t0 = time.perf_counter()
-        generate(tmp / "eval", args.n, seed=args.seed, progress=False)
-        t_gen = time.perf_counter() - t0
-        res = evaluate(tmp / "eval", default_model_dir(), out=tmp / "out", progress=False)
-        first = sorted((tmp / "eval").glob("*/capture.json"))[0].parent
+        if _matches(data, args.n, args.seed):
+            how = f"renders reused from an earlier run ({data})"
+        else:
+            generate(data, args.n, seed=args.seed, progress=False)
+            how = f"rendered in {time.perf_counter() - t0:.0f} s"
+        res = evaluate(data, default_model_dir(), out=tmp / "out", progress=False)
+        first = sorted(data.glob("*/capture.json"))[0].parent
         t_read, _ = timed(lambda: defectkit.read_capture(first), 5)
         card = load(default_model_dir()).card
-        print(f"# bench_model: shipped model `{card.name}` on {args.n} new captures (seed {args.seed}, "
-              f"rendered in {t_gen:.0f} s)\n")
+        print(f"# bench_model: shipped model `{card.name}` on {args.n} new captures (seed {args.seed}, {how})\n")
         lat = res["latency_ms_per_capture"]
         f = lambda k: f"{res[k]:.3f}" if res.get(k) is not None else "-"  # noqa: E731
         ci = lambda k: "[{:.3f}, {:.3f}]".format(*res[k]) if res.get(k) else ""  # noqa: E731
@@ -78,5 +84,22 @@ def main(argv=None):
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-if __name__ == "__main__":
-    main()
+def _matches(folder, n, seed) -> bool:
+    """Whether ``folder`` holds the ``n`` captures that ``generate(folder, n, seed=seed)``
+    renders: the default distribution, every scene the one ``sample_scene`` draws for
+    ``(seed, index)``, and every capture present."""
+    import json
+
+    from defectkit.synth.dataset import Distribution, default_distribution, sample_scene
+
+    folder = Path(folder)
+    man, dj = folder / "manifest.jsonl", folder / "distribution.json"
+    if not (man.exists() and dj.exists()):
+        return False
+    dist = default_distribution()
+    if Distribution.model_validate_json(dj.read_text()) != dist:
+        return False
+    rows = sorted((json.loads(x) for x in man.read_text().splitlines() if x.strip()), key=lambda r: r["id"])
+    return len(rows) == n and all(
+        r["id"] == i and r["scene"] == sample_scene(dist, seed, i).model_dump(mode="json")
+        and (folder / r["path"] / "capture.json").exists() for i, r in enumerate(rows))

@@ -30,7 +30,8 @@ from defectkit import checks
 from defectkit._errors import CannotJudge, InputError
 from defectkit._progress import progress as _progress
 from defectkit.decoding import decode
-from defectkit.features import FeatureSpec, RobustZScaler, feature_maps, matched_filter_z, tile_features
+from defectkit.features import (FeatureSpec, RobustZScaler, feature_maps, localised_score_map, matched_filter_z,
+                                 tile_features)
 from defectkit.checks import part_core, part_mask, prior_footprint_mm
 from defectkit.geometry import INLINE_BLOCK_MM, normals_from_decoded
 from defectkit.io import read_capture
@@ -538,7 +539,9 @@ def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:
         s = np.where(tf.valid_fraction >= model.card.min_valid_fraction, s, -np.inf)
         img_scores.append(float(np.max(s)))
         img_truth.append(0 if r["good"] else 1)
-        smap = s[tf.index]
+        # The localised map (the tile's score times the pixel's surface anomaly), as
+        # ``inspect`` gives it: pixel metrics judge where in a tile the defect lies.
+        smap = localised_score_map(s[tf.index], fm)
         m = cap.truth.defect_mask
         valid = np.isfinite(smap)
         pix_s.append(smap[valid][::7])

@@ -31,7 +31,7 @@ from ._errors import CannotJudge, DefectkitError, InputError
 from ._version import __version__
 from .classifiers import default_model_dir, load
 from .decoding import NO_SIGNAL, decode
-from .features import feature_maps, tile_features
+from .features import feature_maps, localised_score_map, tile_features
 from .geometry import INLINE_BLOCK_MM, normals_from_decoded
 from .io import read_capture
 from .zones import default_zones, judge_defect, load_zones, min_judged_fraction, rasterize_zones, zones_sha256
@@ -53,7 +53,10 @@ class Verdict:
     ``category`` says why a part could not be judged (``error`` only; one of
     :data:`defectkit._errors.CATEGORIES`). ``judged_fraction`` is the share of the part's
     pixels that were judged. ``score_map`` (H, W) holds the per-pixel score (higher = less
-    homogeneous, NaN where not judged); it is written by ``--score-map``, not into the JSON.
+    homogeneous, NaN where not judged): the tile's score times the pixel's surface anomaly
+    (``features.localised_score_map``), so it falls to the defect's own pixels within a
+    tile and never exceeds the tile's score, whose largest is ``score``. It is written by
+    ``--score-map``, not into the JSON.
     """
 
     verdict: str
@@ -364,9 +367,13 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     # light without a fringe (scattered by a scratch, a pore) are evidence, and stay
     # judged as the pockets measure.scatter_regions reports.
     dark = part & (dec.reason == NO_SIGNAL)
-    smap = np.where(part & ~dark, score[tf.index], np.nan)
-    run["score_map"] = smap
-    judged = ~np.isnan(smap)            # +inf: a tile beyond the model's fitted range, judged a defect
+    tmap = np.where(part & ~dark, score[tf.index], np.nan)
+    judged = ~np.isnan(tmap)            # +inf: a tile beyond the model's fitted range, judged a defect
+    top = float(np.nanmax(tmap)) if judged.any() else float("nan")
+    # Within a tile the map falls to the defect's own pixels; it never rises above its tile
+    # (the verdict's score and every decision stay the tiles').
+    smap = run["score_map"] = localised_score_map(tmap, fm)
+    del tmap
     judged_fraction = run["judged_fraction"] = float(judged.sum() / part.sum())
     prov["unjudged"] = _unjudged(part, judged, dark)
     clock.lap("classify")
@@ -430,7 +437,6 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     clock.lap("zones")
 
     rejected = [d for d in defects if d["severity"] == "reject"]
-    top = float(np.nanmax(smap)) if judged.any() else float("nan")
     extras = {"decoded": dec, "normals": nf, "features": fm, "zone_label": zlab, "zones": zlist, "part": part}
     if unjudged and not rejected:
         # A defect found is a fail whatever else went unjudged; without one, a part with a

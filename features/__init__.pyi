@@ -1,6 +1,7 @@
 from ._ar import ARModel, ar_residual, fit_ar, local_contrast, local_energy, neighbourhood
 from ._curvature import Curvature, curvature, curvature_scales
 from ._extraction import (FAMILIES, FEATURES_VERSION, FeatureMaps, FeatureSpec, TileFeatures, extract, feature_maps,
+                          localised_score_map,
                           robust_z, tile_features)
 from ._inclination import Inclination, inclination
 from ._matched import matched_filter_z

@@ -14,6 +14,7 @@ import hashlib
 import json
 from typing import Literal, Optional
 
+import cv2
 import numpy as np
 from pydantic import Field
 
@@ -31,7 +32,7 @@ from ._matched import DEFAULT_SIGMAS_MM, matched_filter_z
 from ._texture import GLCM_PROPERTIES, glcm_properties, glcm_tiles, lbp_histograms, quantize
 
 __all__ = ["FEATURES_VERSION", "FAMILIES", "FeatureSpec", "FeatureMaps", "TileFeatures", "feature_maps",
-           "tile_features", "extract", "robust_z"]
+           "tile_features", "extract", "robust_z", "localised_score_map"]
 
 #: Bumped whenever a feature's definition changes; models record it and refuse others.
 #: 2: curvature through the true inverse footprint Jacobian (1 used its transpose), the
@@ -150,6 +151,71 @@ class FeatureMaps:
         """Map ``key`` (a z-score, or its physical value with ``raw``) on the camera pixels."""
         a = (self.raw if raw else self.maps)[key]
         return a if self.grid is None else to_camera(self.grid, a)
+
+    def surface_anomaly(self) -> np.ndarray:
+        """How far each camera pixel's surface departs from the part's own, in [0, 1].
+
+        ``tanh(z / ANOMALY_Z_SCALE)`` of the larger robust z-score of the inclination
+        deviation and of the curvedness at the finest smoothing scale above zero (the
+        defect's slope and its bending, the two geometric reads of a dent, a bump or a
+        scratch); 1 where neither map is defined (no normal there: a pore or a scratch
+        that scatters the fringes, which the tile score has already judged).
+
+        It localises a tile's score (:func:`localised_score_map`): a tile is 4.8 mm wide,
+        most defects are smaller. Returns ones when the maps hold neither family.
+
+        Returns
+        -------
+        (H, W) float64 array on the camera pixels
+        """
+        keys = [k for k in ("incl_dev", _finest_curvedness(self.maps)) if k is not None and k in self.maps]
+        if not keys:
+            return np.ones(self.mask.shape if self.grid is None else self.grid.camera_shape)
+        z = np.abs(self.maps[keys[0]])
+        for k in keys[1:]:
+            z = np.fmax(z, np.abs(self.maps[k]))
+        a = np.tanh(z / ANOMALY_Z_SCALE)
+        a[np.isnan(a)] = 1.0
+        if self.grid is None or self.grid.identity:
+            return a
+        H, W = self.grid.camera_shape
+        return cv2.resize(a, (W, H), interpolation=cv2.INTER_LINEAR)
+
+
+#: The robust z-score at which :meth:`FeatureMaps.surface_anomaly` reads tanh(1) = 0.76:
+#: the good surface's own z (within about 4) reads below 0.4, a defect's tens near 1.
+ANOMALY_Z_SCALE = 10.0
+
+
+def _finest_curvedness(maps) -> str | None:
+    scales = sorted((float(k[len("curvedness_s"):]), k) for k in maps if k.startswith("curvedness_s"))
+    above = [k for s, k in scales if s > 0]
+    return above[0] if above else (scales[0][1] if scales else None)
+
+
+def localised_score_map(tile_map, fmaps) -> np.ndarray:
+    """Each pixel's tile score times its :meth:`FeatureMaps.surface_anomaly`.
+
+    The image verdict stays the tiles' (a pixel never scores above its tile, so the map is
+    above the threshold only inside a tile that is); within a tile the map falls to the
+    defect's own pixels. ``+inf`` (a tile beyond the model's fitted range) and NaN
+    (unjudged) stay as they are.
+
+    Parameters
+    ----------
+    tile_map : (H, W) array
+        The tile scores on the camera pixels (``score[tf.index]``).
+    fmaps : FeatureMaps
+
+    Returns
+    -------
+    (H, W) float64 array
+    """
+    t = np.asarray(tile_map, np.float64)
+    out = t * fmaps.surface_anomaly()
+    inf = np.isinf(t)
+    out[inf] = t[inf]
+    return out
 
 
 def _scale_key(s: float) -> str:

@@ -426,6 +426,51 @@ def test_texture_families_are_relative_to_the_part(dented_capture):
     assert_allclose(part_reference(X, np.array([1.0, 0.5, 1.0, 0.0])), [3.0, 4.0, 5.0], rtol=1e-12, atol=0)
 
 
+def test_localised_score_map_falls_to_the_dent_within_its_tile(dented_capture):
+    from defectkit.features import localised_score_map
+    from defectkit.geometry import project_points
+
+    cap, dec, nf = dented_capture
+    fm = feature_maps(dec, nf, spec=FeatureSpec())
+    a = fm.surface_anomaly()
+    assert a.shape == dec.valid.shape and np.all((a >= 0) & (a <= 1))
+    u, v = (int(round(float(c))) for c in project_points(cap.camera, nf.frame.to_camera(np.array([5.0, 3.0, 0.0]))))
+    vv, uu = np.mgrid[0:a.shape[0], 0:a.shape[1]]
+    r = np.hypot(uu - u, vv - v)
+    # The 3 µm dent (sigma 0.8 mm, ~5 px here) against a texture-free sphere: its ring of
+    # largest slope reads near 1, the surface three sigmas and more away near 0.
+    assert np.max(a[r < 8]) > 0.95
+    # On a textured surface (z of N(0, 1), the robust z's good surface) a defect's z of 30
+    # reads tanh(3) = 0.995 and the surface itself tanh(|z| / 10), below 0.33 for |z| < 3.4.
+    rng = np.random.default_rng(0)
+    zi, zc = rng.standard_normal((2, 60, 80))
+    zi[20:24, 30:34] = 30.0
+    zc[40:42, 10:12] = -30.0
+    zc[0, 0] = zi[0, 0] = np.nan
+    syn = type(fm)(maps={"incl_dev": zi, "curvedness_s0": 50 + zc, "curvedness_s0.5": zc}, raw={},
+                   mask=np.ones((60, 80), bool))
+    sa = syn.surface_anomaly()
+    expect = np.tanh(np.fmax(np.abs(zi), np.abs(zc)) / 10.0)
+    expect[0, 0] = 1.0
+    assert_allclose(sa, expect, rtol=1e-12, atol=0)
+    assert np.all(sa[20:24, 30:34] > 0.99) and np.all(sa[40:42, 10:12] > 0.99)
+    assert np.quantile(sa[30:, 40:], 0.99) < 0.33
+    # The map never exceeds the tile's score; +inf and NaN tiles stay as they are; where
+    # no normal exists the tile's score is kept.
+    t = np.full(a.shape, 0.7)
+    t[:10] = np.inf
+    t[10:20] = np.nan
+    loc = localised_score_map(t, fm)
+    assert np.isinf(loc[:10]).all() and np.isnan(loc[10:20]).all()
+    assert np.all(loc[20:] <= 0.7) and np.all(loc[20:] >= 0)
+    assert_allclose(loc[20:], 0.7 * a[20:], rtol=1e-12, atol=0)
+    holes = ~np.isfinite(fm.on_camera("incl_dev")) & ~np.isfinite(fm.on_camera("curvedness_s0.5"))
+    inner = holes.copy()
+    inner[:25] = False
+    if inner.any():
+        assert np.all(a[inner] > 0.99)
+
+
 def test_a_card_recorded_before_a_new_spec_field_still_loads(tmp_path):
     import json
     import shutil

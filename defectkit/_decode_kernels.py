@@ -353,6 +353,110 @@ def period_power(amplitude, s2, c_noise):
     return out, low
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _finite32(x):
+    # np.isfinite: NaN and +-inf are not
+    return x == x and x != np.inf and x != -np.inf
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _box3_line(src, n, out):
+    """scipy.ndimage's ``uniform_filter1d(size=3, mode='constant', cval=0)`` of one line, as
+    its C loop forms it: a running float64 sum over the zero-padded line, started as
+    ``((0 + e0) + e1) + e2`` and moved by ``+ (e[l+2] - e[l-1])``, each output the sum over
+    3.0 rounded to float32."""
+    x0 = np.float64(src[0])
+    x1 = np.float64(src[1]) if n > 1 else 0.0
+    t = 0.0
+    t += 0.0
+    t += x0
+    t += x1
+    out[0] = np.float32(t / 3.0)
+    for i in range(1, n):
+        add = np.float64(src[i + 1]) if i + 1 < n else 0.0
+        sub = np.float64(src[i - 2]) if i >= 2 else 0.0
+        t += add - sub
+        out[i] = np.float32(t / 3.0)
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def local_power_into(B2u, H, W, out):
+    """``decoding``'s 3 x 3 local fringe power (see ``_local_power`` in
+    ``tests/test_decode_kernel_math.py``, the numpy and scipy formulation it replaced) into
+    ``out`` (P,) float32, row by row with line buffers only, bit for bit the same.
+
+    Over the finite values of ``B2u`` (P,) float32 (the others count as 0, with weight 0):
+    the 3 x 3 box mean of the values over the box mean of the weights, each formed as
+    scipy's ``uniform_filter(..., 3, mode='constant')`` forms it (axis 0, rounded to float32,
+    then axis 1); where a pixel's own value is below a tenth of that mean it is kept; NaN
+    where it is not finite.
+    """
+    # running sums down the columns (scipy's axis-0 pass), float64 as in its line buffers
+    ta = np.zeros(W)
+    tn = np.zeros(W)
+    va = np.empty(W, np.float32)
+    vn = np.empty(W, np.float32)
+    ha = np.empty(W, np.float32)
+    hn = np.empty(W, np.float32)
+    for r in range(H):
+        base = r * W
+        if r == 0:
+            for j in range(W):
+                x0 = B2u[j]
+                ok0 = _finite32(x0)
+                a0 = np.float64(x0) if ok0 else 0.0
+                n0 = 1.0 if ok0 else 0.0
+                a1 = 0.0
+                n1 = 0.0
+                if H > 1:
+                    x1 = B2u[W + j]
+                    if _finite32(x1):
+                        a1 = np.float64(x1)
+                        n1 = 1.0
+                t = 0.0
+                t += 0.0
+                t += a0
+                t += a1
+                ta[j] = t
+                t = 0.0
+                t += 0.0
+                t += n0
+                t += n1
+                tn[j] = t
+        else:
+            for j in range(W):
+                aa = 0.0
+                na = 0.0
+                if r + 1 < H:
+                    x = B2u[base + W + j]
+                    if _finite32(x):
+                        aa = np.float64(x)
+                        na = 1.0
+                asub = 0.0
+                nsub = 0.0
+                if r >= 2:
+                    x = B2u[base - 2 * W + j]
+                    if _finite32(x):
+                        asub = np.float64(x)
+                        nsub = 1.0
+                ta[j] += aa - asub
+                tn[j] += na - nsub
+        for j in range(W):
+            va[j] = np.float32(ta[j] / 3.0)
+            vn[j] = np.float32(tn[j] / 3.0)
+        _box3_line(va, W, ha)
+        _box3_line(vn, W, hn)
+        for j in range(W):
+            x = B2u[base + j]
+            if not _finite32(x):
+                out[base + j] = np.nan
+                continue
+            nn = hn[j]
+            nn = nn if nn >= np.float32(1e-6) else np.float32(1e-6)
+            loc = np.float32(ha[j] / nn)
+            out[base + j] = x if np.float64(x) < 0.1 * np.float64(loc) else loc
+
+
 @njit(cache=True, error_model="numpy", nogil=True)
 def period_variance_into(amplitude, var_unit, phase, s2, B2e, c_noise, c_var, scale, uninformative, c, v):
     """``period_variance`` into the outputs ``c, v`` the caller allocated."""

@@ -31,7 +31,6 @@ from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-from scipy.ndimage import uniform_filter
 
 from . import _diagnosis
 from ._errors import CaptureError
@@ -826,14 +825,18 @@ def _local_power(B2u, shape):
     One pixel's B^2 is noisy at low modulation and its phase variance with it; the mean over
     its neighbours is the better estimate of the true amplitude, except where the pixel's
     own power is far below it (a scratch, an edge): there its own value is kept.
+
+    One compiled pass with line buffers (:func:`defectkit._decode_kernels.local_power_into`),
+    bit for bit scipy's ``uniform_filter`` formulation it replaced (kept in
+    ``tests/test_decode_kernel_math.py``): that one made some twenty whole-field passes, at
+    1 MP 50-60 ms a period, every period of a capture with dark holes.
     """
+    from . import _decode_kernels as kern
 
     H, W = shape
-    ok = np.isfinite(B2u)
-    a = np.where(ok, B2u, 0.0).astype(np.float32).reshape(H, W)
-    n = uniform_filter(ok.reshape(H, W).astype(np.float32), 3, mode="constant")
-    loc = (uniform_filter(a, 3, mode="constant") / np.maximum(n, 1e-6)).reshape(-1).astype(np.float64)
-    return np.where(~ok, np.nan, np.where(B2u < 0.1 * loc, B2u, loc)).astype(np.float32)
+    out = np.empty(H * W, np.float32)
+    kern.local_power_into(np.ascontiguousarray(B2u, dtype=np.float32), H, W, out)
+    return out
 
 
 def _level(fits, black, size, compiled=False):

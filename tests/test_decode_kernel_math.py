@@ -185,3 +185,36 @@ def test_every_nth_true_is_flatnonzero_strided():
         m = rng.random(n) < 0.3
         for step in (1, 3, 16):
             assert_array_equal(kern.every_nth_true(m, step), np.flatnonzero(m)[::step])
+
+
+def _local_power_numpy(B2u, shape):
+    """The formulation ``decoding._local_power`` had before its compiled pass (the reference)."""
+    from scipy.ndimage import uniform_filter
+
+    H, W = shape
+    ok = np.isfinite(B2u)
+    a = np.where(ok, B2u, 0.0).astype(np.float32).reshape(H, W)
+    n = uniform_filter(ok.reshape(H, W).astype(np.float32), 3, mode="constant")
+    loc = (uniform_filter(a, 3, mode="constant") / np.maximum(n, 1e-6)).reshape(-1).astype(np.float64)
+    return np.where(~ok, np.nan, np.where(B2u < 0.1 * loc, B2u, loc)).astype(np.float32)
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 7), (7, 1), (2, 2), (3, 5), (17, 31), (64, 48), (257, 130)])
+def test_local_power_kernel_equals_the_scipy_formulation_bit_for_bit(shape):
+    """The 3 x 3 local power: scipy's running sums (axis 0, float32, then axis 1) reproduced
+    to the bit, with NaN, infinities, zeros and negative powers (noise-corrected B^2) in."""
+    from defectkit.decoding import _local_power
+
+    H, W = shape
+    rng = np.random.default_rng(H * 1000 + W)
+    for _ in range(6):
+        B = (rng.lognormal(3.0, 2.5, H * W) * rng.choice([1.0, -1.0], H * W, p=[0.9, 0.1])).astype(np.float32)
+        m = rng.random(H * W)
+        B[m < 0.05] = np.nan
+        B[(m >= 0.05) & (m < 0.06)] = np.inf
+        B[(m >= 0.06) & (m < 0.065)] = -np.inf
+        B[(m >= 0.1) & (m < 0.2)] = 0.0
+        want = _local_power_numpy(B, shape)
+        got = _local_power(B, shape)
+        assert got.dtype == np.float32
+        assert_array_equal(got.view(np.uint32), want.view(np.uint32))

@@ -27,7 +27,7 @@ import numpy as np
 
 from ._errors import CaptureError
 from ._phase import _design, fit_phase, rss_without_harmonic
-from .geometry import prior_screen_xy
+from .geometry import _unit, camera_to_screen, intersect_plane, part_frame, sight_rays
 
 _TWO_PI = 2.0 * np.pi
 
@@ -257,6 +257,31 @@ def _phase_grad(f, shape):
     return gu.reshape(-1), gv.reshape(-1)
 
 
+def _prior_screen_at(camera, screen, prior, idx):
+    """``geometry.prior_screen_xy(camera, screen, prior).reshape(-1, 2)[idx]``: the screen
+    points the prior predicts at the flat pixel indices ``idx`` only, (N, 2).
+
+    The same arithmetic per pixel on the bands' rays alone: the whole field's was most of the
+    sequence check (at 1 MP some 150 ms for the 16 k pixels the check reads).
+    ``tests/test_decode_diagnosis.py`` compares the two.
+    """
+    W, H = camera.width, camera.height
+    idx = np.asarray(idx, dtype=np.int64)
+    if idx.size and (idx.min() < 0 or idx.max() >= H * W):
+        raise IndexError("pixel index outside the camera")
+    pixels = np.stack([(idx % W).astype(np.float64), (idx // W).astype(np.float64)], axis=-1)
+    frame = part_frame(prior, camera)
+    n = frame.normal
+    d = _unit(sight_rays(camera, pixels))
+    x = intersect_plane(d, frame.origin, n)
+    r = d - 2.0 * (d @ n)[..., None] * n
+    sn = screen.R_array[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mu = ((screen.t_array - x) @ sn) / (r @ sn)
+    hit = x + r * np.where(mu > 0, mu, np.nan)[..., None]
+    return camera_to_screen(screen, hit)
+
+
 def _check_directions(src, capture, plans, Xb, idx, shape, fits=None):
     """Reversed shifts (one period against the others, or an axis against the geometry), x/y swapped.
 
@@ -309,7 +334,7 @@ def _check_directions(src, capture, plans, Xb, idx, shape, fits=None):
         return
 
     try:
-        pred = prior_screen_xy(capture.meta.camera, capture.meta.screen, capture.meta.prior).reshape(-1, 2)[idx]
+        pred = _prior_screen_at(capture.meta.camera, capture.meta.screen, capture.meta.prior, idx)
     except Exception:
         return
     nb, rows, W = shape

@@ -156,3 +156,23 @@ def test_a_period_that_aliases_between_pixels_is_not_called_reversed():
     dec = defectkit.decode(cap)
     assert dec.valid.mean() > 0.99
     np.testing.assert_allclose(dec.screen_xy[dec.valid], xy[dec.valid], rtol=0, atol=0.5)
+
+
+@pytest.mark.parametrize("dist", [None, [-0.2, 0.05, 0.001, -0.002, 0.01]])
+def test_band_prior_points_equal_the_whole_field_prediction(dist):
+    """The direction check's prior screen points, formed on the bands' pixels only, are the
+    whole field's ``prior_screen_xy`` at those pixels (the formulation it replaced), with
+    and without lens distortion."""
+    from defectkit._diagnosis import _bands, _prior_screen_at
+
+    cam, scr, _ = station(60, 80)
+    if dist is not None:
+        cam = dict(cam, dist=dist)
+    probe = capture_from_screen_xy(np.zeros((60, 80, 2)), phase_sequence((1024,), steps=3), camera=cam, screen=scr,
+                                   sensor=SENSOR, prior=PRIOR, noise=False)
+    whole = prior_screen_xy(probe.meta.camera, probe.meta.screen, probe.meta.prior).reshape(-1, 2)
+    for idx in (_bands(60, 80)[0], np.array([0, 79, 4799, 1234]), np.arange(4800)):
+        np.testing.assert_array_equal(_prior_screen_at(probe.meta.camera, probe.meta.screen, probe.meta.prior, idx),
+                                      whole[idx])
+    with pytest.raises(IndexError):
+        _prior_screen_at(probe.meta.camera, probe.meta.screen, probe.meta.prior, np.array([4800]))

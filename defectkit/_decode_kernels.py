@@ -657,7 +657,12 @@ def tile_median_sigma(d, sel, H, W, t, s, min_count, g_med, g_sig):
 @njit(cache=True, error_model="numpy", nogil=True)
 def tile_mean(a, b, ok, H, W, t, min_count):
     """Per-tile mean of the float32 sum ``a + b`` where ``ok`` and the sum is finite and
-    below 1e29 (the field's mean where a tile has too few); returns (tiles, field mean)."""
+    below 1e29 (the field's mean where a tile has too few); returns (tiles, field mean).
+
+    Each row's pixels tile by tile (no division per pixel for the tile index: at 1 MP that
+    was most of the pass); every tile's sum in the same order as pixel by pixel, so the
+    result is bit for bit the same (``tests/test_unwrap_kernels.py`` keeps that form).
+    """
     nty = -(-H // t)
     ntx = -(-W // t)
     sa = np.zeros((nty, ntx))
@@ -665,14 +670,18 @@ def tile_mean(a, b, ok, H, W, t, min_count):
     for ty in range(nty):
         for r in range(ty * t, min(H, (ty + 1) * t)):
             base = r * W
-            for c in range(W):
-                i = base + c
-                if ok[i]:
-                    v = np.float64(a[i] + b[i])
-                    if abs(v) < 1e29:
-                        tx = c // t
-                        sa[ty, tx] += v
-                        sn[ty, tx] += 1.0
+            for tx in range(ntx):
+                s_a = sa[ty, tx]
+                s_n = sn[ty, tx]
+                for c in range(tx * t, min(W, (tx + 1) * t)):
+                    i = base + c
+                    if ok[i]:
+                        v = np.float64(a[i] + b[i])
+                        if abs(v) < 1e29:
+                            s_a += v
+                            s_n += 1.0
+                sa[ty, tx] = s_a
+                sn[ty, tx] = s_n
     cnt = sn.sum()
     out = np.empty((nty, ntx))
     if cnt == 0:
@@ -687,7 +696,13 @@ def tile_mean(a, b, ok, H, W, t, min_count):
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def upsample_into(m, H, W, t, out):
-    """``upsample`` into the outputs ``out`` the caller allocated."""
+    """``upsample`` into the outputs ``out`` the caller allocated.
+
+    Per row, the two tile rows it lies between are blended once per tile column (the
+    values every pixel of the row then reads: ``m[r0, i] (1 - fr) + m[r1, i] fr``, the same
+    products and sums as per pixel), then each pixel blends its two tile columns: bit for
+    bit the per-pixel form ``tests/test_unwrap_kernels.py`` keeps, with half its gathers.
+    """
     nty, ntx = m.shape
     c0 = np.empty(W, np.int64)
     c1 = np.empty(W, np.int64)
@@ -698,6 +713,7 @@ def upsample_into(m, H, W, t, out):
         i1 = min(i0 + 1, ntx - 1)
         f = min(max(cc - i0, 0.0), 1.0)
         c0[c], c1[c], fc[c] = i0, i1, (0.0 if i1 == i0 else f)
+    row = np.empty(ntx)
     for r in range(H):
         rr = (r + 0.5) / t - 0.5
         r0 = min(max(int(math.floor(rr)), 0), nty - 1)
@@ -705,11 +721,11 @@ def upsample_into(m, H, W, t, out):
         fr = min(max(rr - r0, 0.0), 1.0)
         if r1 == r0:
             fr = 0.0
+        for i in range(ntx):
+            row[i] = m[r0, i] * (1 - fr) + m[r1, i] * fr
         base = r * W
         for c in range(W):
-            a = m[r0, c0[c]] * (1 - fr) + m[r1, c0[c]] * fr
-            b = m[r0, c1[c]] * (1 - fr) + m[r1, c1[c]] * fr
-            out[base + c] = a * (1 - fc[c]) + b * fc[c]
+            out[base + c] = row[c0[c]] * (1 - fc[c]) + row[c1[c]] * fc[c]
 
 
 @njit(cache=True, error_model="numpy", nogil=True)

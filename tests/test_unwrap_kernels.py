@@ -175,3 +175,84 @@ def test_local_offset_power_equals_a_direct_window_mean():
     full = kern.local_offset_power(a, xa, vp, vmin, np.ones(H * W, bool), H, W, True)
     assert_allclose(full, kern.local_offset_power(a, xa, vp, vmin, np.ones(H * W, bool), H, W, False),
                     rtol=1e-12, atol=1e-14)
+
+
+# The per-pixel forms of tile_mean and upsample_into before their row-wise passes (tile
+# index by a division per pixel; four gathers per pixel): the kernels must equal them to
+# the bit.
+from numba import njit  # noqa: E402
+
+
+@njit(cache=False)
+def _tile_mean_per_pixel(a, b, ok, H, W, t, min_count):
+    nty = -(-H // t)
+    ntx = -(-W // t)
+    sa = np.zeros((nty, ntx))
+    sn = np.zeros((nty, ntx))
+    for ty in range(nty):
+        for r in range(ty * t, min(H, (ty + 1) * t)):
+            base = r * W
+            for c in range(W):
+                i = base + c
+                if ok[i]:
+                    v = np.float64(a[i] + b[i])
+                    if abs(v) < 1e29:
+                        tx = c // t
+                        sa[ty, tx] += v
+                        sn[ty, tx] += 1.0
+    cnt = sn.sum()
+    out = np.empty((nty, ntx))
+    if cnt == 0:
+        out[:] = np.nan
+        return out, np.nan
+    g = sa.sum() / cnt
+    for ty in range(nty):
+        for tx in range(ntx):
+            out[ty, tx] = sa[ty, tx] / sn[ty, tx] if sn[ty, tx] >= min_count else g
+    return out, g
+
+
+@njit(cache=False)
+def _upsample_per_pixel(m, H, W, t):
+    out = np.empty(H * W)
+    nty, ntx = m.shape
+    c0 = np.empty(W, np.int64)
+    c1 = np.empty(W, np.int64)
+    fc = np.empty(W)
+    for c in range(W):
+        cc = (c + 0.5) / t - 0.5
+        i0 = min(max(int(np.floor(cc)), 0), ntx - 1)
+        i1 = min(i0 + 1, ntx - 1)
+        f = min(max(cc - i0, 0.0), 1.0)
+        c0[c], c1[c], fc[c] = i0, i1, (0.0 if i1 == i0 else f)
+    for r in range(H):
+        rr = (r + 0.5) / t - 0.5
+        r0 = min(max(int(np.floor(rr)), 0), nty - 1)
+        r1 = min(r0 + 1, nty - 1)
+        fr = min(max(rr - r0, 0.0), 1.0)
+        if r1 == r0:
+            fr = 0.0
+        base = r * W
+        for c in range(W):
+            a = m[r0, c0[c]] * (1 - fr) + m[r1, c0[c]] * fr
+            b = m[r0, c1[c]] * (1 - fr) + m[r1, c1[c]] * fr
+            out[base + c] = a * (1 - fc[c]) + b * fc[c]
+    return out
+
+
+@pytest.mark.parametrize("H, W, t", [(1, 1, 2), (5, 7, 2), (70, 90, 16), (64, 48, 16), (33, 129, 8), (100, 37, 13)])
+def test_tile_mean_and_upsample_equal_their_per_pixel_forms_bit_for_bit(H, W, t):
+    rng = np.random.default_rng(H * 131 + W)
+    a = rng.normal(0, 3, H * W).astype(np.float32)
+    b = rng.random(H * W).astype(np.float32)
+    a[rng.random(H * W) < 0.02] = np.nan
+    a[rng.random(H * W) < 0.01] = np.float32(1e30)
+    ok = rng.random(H * W) > 0.2
+    for min_count in (1, 12):
+        m_k, g_k = kern.tile_mean(a, b, ok, H, W, t, min_count)
+        m_r, g_r = _tile_mean_per_pixel(a, b, ok, H, W, t, min_count)
+        np.testing.assert_array_equal(m_k, m_r)
+        np.testing.assert_array_equal(g_k, g_r)
+    m = rng.normal(0, 1, (-(-H // t), -(-W // t)))
+    m[rng.random(m.shape) < 0.1] = np.nan
+    np.testing.assert_array_equal(kern.upsample(m, H, W, t), _upsample_per_pixel(m, H, W, t))

@@ -301,6 +301,129 @@ def add_offset_level(level, offset, black):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
+def mean_offset_level_into(offsets, black, out):
+    """``decoding._level``'s mean black-corrected offset over the periods in one pass:
+    per pixel ``sum_k nan_to_num(offset_k - black) / n`` (``offsets`` a tuple of the
+    periods' (P,) arrays; each difference in the offset's precision, the sum in float64 in
+    period order, as :func:`add_offset_level` period by period then the division)."""
+    n = len(offsets)
+    b = offsets[0].dtype.type(black)
+    big = np.finfo(offsets[0].dtype).max
+    nn = np.float64(max(n, 1))
+    for i in range(out.shape[0]):
+        lv = 0.0
+        for k in range(n):
+            v = offsets[k][i] - b
+            if v != v:
+                v = 0.0
+            elif v == np.inf:
+                v = big
+            elif v == -np.inf:
+                v = -big
+            lv += v
+        out[i] = lv / nn
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _interp_interval(x, xp, j):
+    """The knot interval of ``x`` for :func:`_interp_value` from the guess ``j`` (the
+    previous pixel's: the level is smooth): the last knot at or below ``x``, as numpy's
+    search finds it, ties included; ``j`` unchanged where ``x`` is NaN or off the knots."""
+    n = xp.shape[0]
+    if not (x >= xp[0] and x <= xp[n - 1]):
+        return j
+    while j + 1 < n and x >= xp[j + 1]:
+        j += 1
+    while j > 0 and x < xp[j]:
+        j -= 1
+    return j
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _interp_value(x, xp, fp, slopes, j):
+    """``np.interp(x, xp, fp)`` of one value, ``j`` from :func:`_interp_interval`, as numpy's
+    C loop forms it (slopes precomputed, the knot's own value at a knot, the other end where
+    the slope gives NaN; one knot: ``fp[0]`` for every ``x``, NaN included)."""
+    n = xp.shape[0]
+    if n == 1:
+        return fp[0]
+    if x != x:
+        return x
+    if x > xp[n - 1]:
+        return fp[n - 1]
+    if x < xp[0]:
+        return fp[0]
+    if j == n - 1 or xp[j] == x:
+        return fp[j]
+    # numpy: r = slope (x - xp[j]) + fp[j]; where NaN, from the other end; where still
+    # NaN and the ends are equal, fp[j]. As selects (a branch on the NaN test made the
+    # pass three times slower).
+    s = slopes[j]
+    r = s * (x - xp[j]) + fp[j]
+    r2 = s * (x - xp[j + 1]) + fp[j + 1]
+    r3 = fp[j] if fp[j] == fp[j + 1] else r2
+    r2 = r2 if r2 == r2 else r3
+    return r if r == r else r2
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _slopes(xp, fp):
+    n = xp.shape[0]
+    slopes = np.empty(max(n - 1, 0))
+    for k in range(n - 1):
+        slopes[k] = (fp[k + 1] - fp[k]) / (xp[k + 1] - xp[k])
+    return slopes
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def interp(x, xp, fp):
+    """``np.interp(x, xp, fp)`` (the tests' form of :func:`_interp_value`)."""
+    slopes = _slopes(xp, fp)
+    out = np.empty(x.shape[0])
+    j = 0
+    for i in range(x.shape[0]):
+        j = _interp_interval(x[i], xp, j)
+        out[i] = _interp_value(x[i], xp, fp, slopes, j)
+    return out
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def sigma_from_level_into(level, xp, fp, constant, q2, floor, out):
+    """Intensity noise sigma_I (P,) from the level by a residual noise model, in one pass:
+    ``max(sqrt(max(model(level), 0) + q2), floor)`` with ``model`` ``np.interp(., xp, fp)``
+    (``fp[0]`` everywhere where ``constant``), NaN propagating as numpy's maxima."""
+    slopes = _slopes(xp, fp)
+    j = 0
+    for i in range(out.shape[0]):
+        x = level[i]
+        if constant:
+            v = fp[0]
+        else:
+            j = _interp_interval(x, xp, j)
+            v = _interp_value(x, xp, fp, slopes, j)
+        v = v if (v != v or v >= 0.0) else 0.0
+        s = math.sqrt(v + q2)
+        out[i] = s if (s != s or not (s < floor)) else floor
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def sigma_radiometry_into(level, r2, e_per_dn, q2, factor, floor, out):
+    """Intensity noise sigma_I (P,) from the level by the stated radiometry, in one pass:
+    ``max(sqrt(r2 + max(level, 0) / e_per_dn + q2) * factor, floor)`` (no shot term where
+    ``e_per_dn`` is 0), the sums in numpy's order."""
+    shot_on = e_per_dn != 0.0
+    for i in range(out.shape[0]):
+        lv = level[i]
+        if shot_on:
+            m = lv if (lv != lv or lv >= 0.0) else 0.0
+            t = r2 + m / e_per_dn
+        else:
+            t = r2 + 0.0
+        s = math.sqrt(t + q2) * factor
+        out[i] = s if (s != s or not (s < floor)) else floor
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
 def signal_flags(offsets, saturated, black, sigma, min_snr, reason, saturated_code, no_signal_code):
     """Reasons 3 (saturated in any period) and 1 (no signal) in one pass, where ``reason``
     is still 0: the smallest black-corrected offset over the periods (NaN where any is

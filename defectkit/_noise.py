@@ -21,8 +21,38 @@ def _chi2_median_ratio(dof: np.ndarray) -> np.ndarray:
     return (2.0 * gammaincinv(vals / 2.0, 0.5) / vals)[inv].reshape(dof.shape)
 
 
+class LevelModel:
+    """sigma_I^2 (DN^2) as a function of the black-corrected level (DN): ``np.interp`` over
+    the knots ``(centres, meds)``, a constant where there is one knot.
+
+    Callable as the lambdas it replaced (``np.interp(x, centres, meds)``, or
+    ``np.full(np.shape(x), med)``); the decoder's whole-field noise reads the knots in a
+    compiled pass (:func:`defectkit._decode_kernels.sigma_from_level_into`) that forms the
+    same values.
+    """
+
+    def __init__(self, centres, meds):
+        self.centres = np.ascontiguousarray(centres, dtype=np.float64).reshape(-1)
+        self.meds = np.ascontiguousarray(meds, dtype=np.float64).reshape(-1)
+        if self.centres.size != self.meds.size or self.centres.size == 0:
+            raise ValueError("a level model needs as many centres as values, at least one")
+        self.constant = self.centres.size == 1
+
+    @classmethod
+    def constant_of(cls, value: float) -> "LevelModel":
+        return cls([0.0], [float(value)])
+
+    def __call__(self, x):
+        if self.constant:
+            return np.full(np.shape(x), self.meds[0])
+        return np.interp(x, self.centres, self.meds)
+
+
 def _noise_from_residuals(level, rss, dof, usable):
-    """sigma_I(level) from pooled residuals: medians in level bins, interpolated (DN)."""
+    """sigma_I(level) from pooled residuals: medians in level bins, interpolated (DN).
+
+    Returns a :class:`LevelModel` (DN^2 by level), or None with too few usable pixels.
+    """
     sel = usable & (dof > 0) & np.isfinite(rss) & np.isfinite(level)
     if np.count_nonzero(sel) < 16:
         return None
@@ -31,8 +61,7 @@ def _noise_from_residuals(level, rss, dof, usable):
     nb = int(min(16, max(1, np.count_nonzero(sel) // 2000)))
     edges = np.unique(np.quantile(lv, np.linspace(0, 1, nb + 1)))
     if len(edges) < 2:
-        med = float(np.median(s2))
-        return lambda x: np.full(np.shape(x), med)
+        return LevelModel.constant_of(float(np.median(s2)))
     idx = np.clip(np.searchsorted(edges, lv, side="right") - 1, 0, len(edges) - 2)
     centres, meds = [], []
     for i in range(len(edges) - 1):
@@ -41,13 +70,12 @@ def _noise_from_residuals(level, rss, dof, usable):
             centres.append(float(np.median(lv[m])))
             meds.append(float(np.median(s2[m])))
     if not centres:
-        med = float(np.median(s2))
-        return lambda x: np.full(np.shape(x), med)
+        return LevelModel.constant_of(float(np.median(s2)))
     # Shot noise makes variance grow with level; keep the fit monotone so a noisy bin
     # cannot make bright pixels look quieter than dark ones.
     meds = np.maximum.accumulate(np.array(meds))
     centres = np.array(centres)
-    return lambda x: np.interp(x, centres, meds)
+    return LevelModel(centres, meds)
 
 
 def _noise_spatial(frames) -> float:

@@ -35,7 +35,7 @@ import numpy as np
 from . import _diagnosis
 from ._errors import CaptureError
 from ._graycode import _gray_decode, _gray_reference, _gray_span, gray_to_phase, weak_bits
-from ._noise import _chi2_median_ratio, _noise_from_residuals, _noise_spatial  # noqa: F401  (re-exported)
+from ._noise import LevelModel, _chi2_median_ratio, _noise_from_residuals, _noise_spatial  # noqa: F401  (re-exported)
 from ._phase import (_BLOCK, _PhaseFit, _design, _profile_at, _projector, fit_from_projection, fit_phase,  # noqa: F401  (re-exported)
                      gamma_from_ratio, harmonic_evidence, profile_harmonic_ratio,
                      refit_clipped, rss_without_harmonic)
@@ -469,7 +469,7 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
             noise_source = "residuals (sample)" if level_model is not None else "spatial"
             if level_model is None:
                 spatial = math.hypot(_noise_spatial(frames), math.sqrt(q2))
-                level_model = lambda x: np.full(np.shape(x), spatial ** 2)  # noqa: E731
+                level_model = LevelModel.constant_of(spatial ** 2)
 
     # Each sample's noise variance by its grey value (DN -> DN^2): a response-model fit
     # weighs the samples that carry the phase by their own noise (shot noise grows with
@@ -485,16 +485,32 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
     fits, frame_sum = _fit_field(flat, plans, dict(fit_kwargs, noise_var=noise_var), precision)
 
     if given is not None:
-        sigma = given.astype(np.float64)
+        sigma = np.broadcast_to(np.maximum(given.astype(np.float64), math.sqrt(q2)), (P,)).astype(np.float64)
+    elif fits and len({f.offset.dtype for f in fits.values()}) == 1:
+        # The level and the noise in two compiled passes (the same values as the numpy
+        # formulation ``tests/test_decode_noise.py`` keeps: _level's sum, the interpolation
+        # of the residual model or the radiometry, the floor at the quantisation noise).
+        from . import _decode_kernels as kern
+
+        level = np.empty(P)
+        kern.mean_offset_level_into(tuple(f.offset for f in fits.values()), black, level)
+        sigma = np.empty(P)
+        if noise_source.startswith("radiometry"):
+            kern.sigma_radiometry_into(level, float(rad.read_noise_dn ** 2), float(rad.e_per_dn or 0.0), q2,
+                                       float(noise_factor), math.sqrt(q2), sigma)
+        else:
+            kern.sigma_from_level_into(level, level_model.centres, level_model.meds, level_model.constant, q2,
+                                       math.sqrt(q2), sigma)
+        level = None
     else:
-        level = _level(fits, black, P, compiled=bool(fits))
+        level = _level(fits, black, P)
         if noise_source.startswith("radiometry"):
             shot = np.maximum(level, 0.0) / rad.e_per_dn if rad.e_per_dn else 0.0
             sigma = np.sqrt(rad.read_noise_dn ** 2 + shot + q2) * noise_factor
         else:
             sigma = np.sqrt(np.maximum(level_model(level), 0.0) + q2)
         level = shot = None
-    sigma = np.broadcast_to(np.maximum(sigma, math.sqrt(q2)), (P,)).astype(np.float64)
+        sigma = np.broadcast_to(np.maximum(sigma, math.sqrt(q2)), (P,)).astype(np.float64)
 
     if frame_sum is None:
         frame_sum = np.sum(flat, axis=0, dtype=np.float32 if F <= 256 else np.float64)

@@ -39,7 +39,7 @@ from ._noise import LevelModel, _chi2_median_ratio, _noise_from_residuals, _nois
 from ._phase import (_BLOCK, _PhaseFit, _design, _profile_at, _projector, fit_from_projection, fit_phase,  # noqa: F401  (re-exported)
                      gamma_from_ratio, harmonic_evidence, profile_harmonic_ratio,
                      refit_clipped, rss_without_harmonic)
-from ._unwrap import region_offsets, unwrap_spatial, unwrap_temporal
+from ._unwrap import region_offsets, split_pixels, unwrap_spatial, unwrap_temporal
 from .capture import Capture, GrayPattern, PhasePattern, UniformPattern
 from .geometry import prior_screen_xy  # noqa: F401  (re-exported: the tests and diagnoses use it)
 from .patterns import ScreenResponse
@@ -490,18 +490,25 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         # The level and the noise in two compiled passes (the same values as the numpy
         # formulation ``tests/test_decode_noise.py`` keeps: _level's sum, the interpolation
         # of the residual model or the radiometry, the floor at the quantisation noise).
+        # Pointwise: the threads share the pixels (contiguous ranges, the same values).
         from . import _decode_kernels as kern
 
-        level = np.empty(P)
-        kern.mean_offset_level_into(tuple(f.offset for f in fits.values()), black, level)
         sigma = np.empty(P)
-        if noise_source.startswith("radiometry"):
-            kern.sigma_radiometry_into(level, float(rad.read_noise_dn ** 2), float(rad.e_per_dn or 0.0), q2,
-                                       float(noise_factor), math.sqrt(q2), sigma)
-        else:
-            kern.sigma_from_level_into(level, level_model.centres, level_model.meds, level_model.constant, q2,
-                                       math.sqrt(q2), sigma)
-        level = None
+        offs = tuple(f.offset for f in fits.values())
+        by_radiometry = noise_source.startswith("radiometry")
+
+        def noise_range(lo, hi):
+            level = np.empty(hi - lo)
+            kern.mean_offset_level_into(tuple(o[lo:hi] for o in offs), black, level)
+            if by_radiometry:
+                kern.sigma_radiometry_into(level, float(rad.read_noise_dn ** 2), float(rad.e_per_dn or 0.0), q2,
+                                           float(noise_factor), math.sqrt(q2), sigma[lo:hi])
+            else:
+                kern.sigma_from_level_into(level, level_model.centres, level_model.meds, level_model.constant, q2,
+                                           math.sqrt(q2), sigma[lo:hi])
+
+        split_pixels(noise_range, P, AXIS_THREADS)
+        offs = None
     else:
         level = _level(fits, black, P)
         if noise_source.startswith("radiometry"):
@@ -527,8 +534,11 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         # Saturated in any period (3), else the least offset below min_signal_snr sigma (1).
         from . import _decode_kernels as kern
 
-        kern.signal_flags(tuple(f.offset for f in fits.values()), tuple(f.saturated for f in fits.values()), black,
-                          sigma, float(opts.min_signal_snr), reason, SATURATED, NO_SIGNAL)
+        offs, sats = tuple(f.offset for f in fits.values()), tuple(f.saturated for f in fits.values())
+        split_pixels(lambda lo, hi: kern.signal_flags(tuple(o[lo:hi] for o in offs), tuple(m[lo:hi] for m in sats),
+                                                      black, sigma[lo:hi], float(opts.min_signal_snr), reason[lo:hi],
+                                                      SATURATED, NO_SIGNAL), P, AXIS_THREADS)
+        offs = sats = None
     else:
         flag(~(mean - black >= opts.min_signal_snr * sigma), NO_SIGNAL)
     if any(plan.phases for plan in plans.values()):

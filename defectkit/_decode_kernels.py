@@ -521,6 +521,8 @@ def local_power_into(B2u, H, W, out):
     vn = np.empty(W, np.float32)
     ha = np.empty(W, np.float32)
     hn = np.empty(W, np.float32)
+    ra = np.empty(W)
+    rn = np.empty(W)
     for r in range(H):
         base = r * W
         if r == 0:
@@ -547,37 +549,40 @@ def local_power_into(B2u, H, W, out):
                 t += n1
                 tn[j] = t
         else:
-            for j in range(W):
-                aa = 0.0
-                na = 0.0
-                if r + 1 < H:
+            # the rows entering and leaving the column windows (none beyond the field);
+            # selects, not branches: the loops then vectorise
+            if r + 1 < H:
+                for j in range(W):
                     x = B2u[base + W + j]
-                    if _finite32(x):
-                        aa = np.float64(x)
-                        na = 1.0
-                asub = 0.0
-                nsub = 0.0
-                if r >= 2:
+                    f = _finite32(x)
+                    ra[j] = np.float64(x) if f else 0.0
+                    rn[j] = 1.0 if f else 0.0
+            else:
+                ra[:] = 0.0
+                rn[:] = 0.0
+            if r >= 2:
+                for j in range(W):
                     x = B2u[base - 2 * W + j]
-                    if _finite32(x):
-                        asub = np.float64(x)
-                        nsub = 1.0
-                ta[j] += aa - asub
-                tn[j] += na - nsub
+                    f = _finite32(x)
+                    ta[j] += ra[j] - (np.float64(x) if f else 0.0)
+                    tn[j] += rn[j] - (1.0 if f else 0.0)
+            else:
+                for j in range(W):
+                    ta[j] += ra[j] - 0.0
+                    tn[j] += rn[j] - 0.0
         for j in range(W):
             va[j] = np.float32(ta[j] / 3.0)
             vn[j] = np.float32(tn[j] / 3.0)
         _box3_line(va, W, ha)
         _box3_line(vn, W, hn)
         for j in range(W):
+            # selects, not branches: the loop then vectorises
             x = B2u[base + j]
-            if not _finite32(x):
-                out[base + j] = np.nan
-                continue
             nn = hn[j]
             nn = nn if nn >= np.float32(1e-6) else np.float32(1e-6)
             loc = np.float32(ha[j] / nn)
-            out[base + j] = x if np.float64(x) < 0.1 * np.float64(loc) else loc
+            o = x if np.float64(x) < 0.1 * np.float64(loc) else loc
+            out[base + j] = o if _finite32(x) else np.float32(np.nan)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)

@@ -301,6 +301,129 @@ def add_offset_level(level, offset, black):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
+def mean_offset_level_into(offsets, black, out):
+    """``decoding._level``'s mean black-corrected offset over the periods in one pass:
+    per pixel ``sum_k nan_to_num(offset_k - black) / n`` (``offsets`` a tuple of the
+    periods' (P,) arrays; each difference in the offset's precision, the sum in float64 in
+    period order, as :func:`add_offset_level` period by period then the division)."""
+    n = len(offsets)
+    b = offsets[0].dtype.type(black)
+    big = np.finfo(offsets[0].dtype).max
+    nn = np.float64(max(n, 1))
+    for i in range(out.shape[0]):
+        lv = 0.0
+        for k in range(n):
+            v = offsets[k][i] - b
+            if v != v:
+                v = 0.0
+            elif v == np.inf:
+                v = big
+            elif v == -np.inf:
+                v = -big
+            lv += v
+        out[i] = lv / nn
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _interp_interval(x, xp, j):
+    """The knot interval of ``x`` for :func:`_interp_value` from the guess ``j`` (the
+    previous pixel's: the level is smooth): the last knot at or below ``x``, as numpy's
+    search finds it, ties included; ``j`` unchanged where ``x`` is NaN or off the knots."""
+    n = xp.shape[0]
+    if not (x >= xp[0] and x <= xp[n - 1]):
+        return j
+    while j + 1 < n and x >= xp[j + 1]:
+        j += 1
+    while j > 0 and x < xp[j]:
+        j -= 1
+    return j
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _interp_value(x, xp, fp, slopes, j):
+    """``np.interp(x, xp, fp)`` of one value, ``j`` from :func:`_interp_interval`, as numpy's
+    C loop forms it (slopes precomputed, the knot's own value at a knot, the other end where
+    the slope gives NaN; one knot: ``fp[0]`` for every ``x``, NaN included)."""
+    n = xp.shape[0]
+    if n == 1:
+        return fp[0]
+    if x != x:
+        return x
+    if x > xp[n - 1]:
+        return fp[n - 1]
+    if x < xp[0]:
+        return fp[0]
+    if j == n - 1 or xp[j] == x:
+        return fp[j]
+    # numpy: r = slope (x - xp[j]) + fp[j]; where NaN, from the other end; where still
+    # NaN and the ends are equal, fp[j]. As selects (a branch on the NaN test made the
+    # pass three times slower).
+    s = slopes[j]
+    r = s * (x - xp[j]) + fp[j]
+    r2 = s * (x - xp[j + 1]) + fp[j + 1]
+    r3 = fp[j] if fp[j] == fp[j + 1] else r2
+    r2 = r2 if r2 == r2 else r3
+    return r if r == r else r2
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _slopes(xp, fp):
+    n = xp.shape[0]
+    slopes = np.empty(max(n - 1, 0))
+    for k in range(n - 1):
+        slopes[k] = (fp[k + 1] - fp[k]) / (xp[k + 1] - xp[k])
+    return slopes
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def interp(x, xp, fp):
+    """``np.interp(x, xp, fp)`` (the tests' form of :func:`_interp_value`)."""
+    slopes = _slopes(xp, fp)
+    out = np.empty(x.shape[0])
+    j = 0
+    for i in range(x.shape[0]):
+        j = _interp_interval(x[i], xp, j)
+        out[i] = _interp_value(x[i], xp, fp, slopes, j)
+    return out
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def sigma_from_level_into(level, xp, fp, constant, q2, floor, out):
+    """Intensity noise sigma_I (P,) from the level by a residual noise model, in one pass:
+    ``max(sqrt(max(model(level), 0) + q2), floor)`` with ``model`` ``np.interp(., xp, fp)``
+    (``fp[0]`` everywhere where ``constant``), NaN propagating as numpy's maxima."""
+    slopes = _slopes(xp, fp)
+    j = 0
+    for i in range(out.shape[0]):
+        x = level[i]
+        if constant:
+            v = fp[0]
+        else:
+            j = _interp_interval(x, xp, j)
+            v = _interp_value(x, xp, fp, slopes, j)
+        v = v if (v != v or v >= 0.0) else 0.0
+        s = math.sqrt(v + q2)
+        out[i] = s if (s != s or not (s < floor)) else floor
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def sigma_radiometry_into(level, r2, e_per_dn, q2, factor, floor, out):
+    """Intensity noise sigma_I (P,) from the level by the stated radiometry, in one pass:
+    ``max(sqrt(r2 + max(level, 0) / e_per_dn + q2) * factor, floor)`` (no shot term where
+    ``e_per_dn`` is 0), the sums in numpy's order."""
+    shot_on = e_per_dn != 0.0
+    for i in range(out.shape[0]):
+        lv = level[i]
+        if shot_on:
+            m = lv if (lv != lv or lv >= 0.0) else 0.0
+            t = r2 + m / e_per_dn
+        else:
+            t = r2 + 0.0
+        s = math.sqrt(t + q2) * factor
+        out[i] = s if (s != s or not (s < floor)) else floor
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
 def signal_flags(offsets, saturated, black, sigma, min_snr, reason, saturated_code, no_signal_code):
     """Reasons 3 (saturated in any period) and 1 (no signal) in one pass, where ``reason``
     is still 0: the smallest black-corrected offset over the periods (NaN where any is
@@ -351,6 +474,115 @@ def period_power(amplitude, s2, c_noise):
     out = np.empty(amplitude.shape[0], np.float32)
     low = period_power_into(amplitude, s2, c_noise, out)
     return out, low
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _finite32(x):
+    # np.isfinite: NaN and +-inf are not
+    return x == x and x != np.inf and x != -np.inf
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _box3_line(src, n, out):
+    """scipy.ndimage's ``uniform_filter1d(size=3, mode='constant', cval=0)`` of one line, as
+    its C loop forms it: a running float64 sum over the zero-padded line, started as
+    ``((0 + e0) + e1) + e2`` and moved by ``+ (e[l+2] - e[l-1])``, each output the sum over
+    3.0 rounded to float32."""
+    x0 = np.float64(src[0])
+    x1 = np.float64(src[1]) if n > 1 else 0.0
+    t = 0.0
+    t += 0.0
+    t += x0
+    t += x1
+    out[0] = np.float32(t / 3.0)
+    for i in range(1, n):
+        add = np.float64(src[i + 1]) if i + 1 < n else 0.0
+        sub = np.float64(src[i - 2]) if i >= 2 else 0.0
+        t += add - sub
+        out[i] = np.float32(t / 3.0)
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def local_power_into(B2u, H, W, out):
+    """``decoding``'s 3 x 3 local fringe power (see ``_local_power`` in
+    ``tests/test_decode_kernel_math.py``, the numpy and scipy formulation it replaced) into
+    ``out`` (P,) float32, row by row with line buffers only, bit for bit the same.
+
+    Over the finite values of ``B2u`` (P,) float32 (the others count as 0, with weight 0):
+    the 3 x 3 box mean of the values over the box mean of the weights, each formed as
+    scipy's ``uniform_filter(..., 3, mode='constant')`` forms it (axis 0, rounded to float32,
+    then axis 1); where a pixel's own value is below a tenth of that mean it is kept; NaN
+    where it is not finite.
+    """
+    # running sums down the columns (scipy's axis-0 pass), float64 as in its line buffers
+    ta = np.zeros(W)
+    tn = np.zeros(W)
+    va = np.empty(W, np.float32)
+    vn = np.empty(W, np.float32)
+    ha = np.empty(W, np.float32)
+    hn = np.empty(W, np.float32)
+    ra = np.empty(W)
+    rn = np.empty(W)
+    for r in range(H):
+        base = r * W
+        if r == 0:
+            for j in range(W):
+                x0 = B2u[j]
+                ok0 = _finite32(x0)
+                a0 = np.float64(x0) if ok0 else 0.0
+                n0 = 1.0 if ok0 else 0.0
+                a1 = 0.0
+                n1 = 0.0
+                if H > 1:
+                    x1 = B2u[W + j]
+                    if _finite32(x1):
+                        a1 = np.float64(x1)
+                        n1 = 1.0
+                t = 0.0
+                t += 0.0
+                t += a0
+                t += a1
+                ta[j] = t
+                t = 0.0
+                t += 0.0
+                t += n0
+                t += n1
+                tn[j] = t
+        else:
+            # the rows entering and leaving the column windows (none beyond the field);
+            # selects, not branches: the loops then vectorise
+            if r + 1 < H:
+                for j in range(W):
+                    x = B2u[base + W + j]
+                    f = _finite32(x)
+                    ra[j] = np.float64(x) if f else 0.0
+                    rn[j] = 1.0 if f else 0.0
+            else:
+                ra[:] = 0.0
+                rn[:] = 0.0
+            if r >= 2:
+                for j in range(W):
+                    x = B2u[base - 2 * W + j]
+                    f = _finite32(x)
+                    ta[j] += ra[j] - (np.float64(x) if f else 0.0)
+                    tn[j] += rn[j] - (1.0 if f else 0.0)
+            else:
+                for j in range(W):
+                    ta[j] += ra[j] - 0.0
+                    tn[j] += rn[j] - 0.0
+        for j in range(W):
+            va[j] = np.float32(ta[j] / 3.0)
+            vn[j] = np.float32(tn[j] / 3.0)
+        _box3_line(va, W, ha)
+        _box3_line(vn, W, hn)
+        for j in range(W):
+            # selects, not branches: the loop then vectorises
+            x = B2u[base + j]
+            nn = hn[j]
+            nn = nn if nn >= np.float32(1e-6) else np.float32(1e-6)
+            loc = np.float32(ha[j] / nn)
+            o = x if np.float64(x) < 0.1 * np.float64(loc) else loc
+            out[base + j] = o if _finite32(x) else np.float32(np.nan)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -553,7 +785,12 @@ def tile_median_sigma(d, sel, H, W, t, s, min_count, g_med, g_sig):
 @njit(cache=True, error_model="numpy", nogil=True)
 def tile_mean(a, b, ok, H, W, t, min_count):
     """Per-tile mean of the float32 sum ``a + b`` where ``ok`` and the sum is finite and
-    below 1e29 (the field's mean where a tile has too few); returns (tiles, field mean)."""
+    below 1e29 (the field's mean where a tile has too few); returns (tiles, field mean).
+
+    Each row's pixels tile by tile (no division per pixel for the tile index: at 1 MP that
+    was most of the pass); every tile's sum in the same order as pixel by pixel, so the
+    result is bit for bit the same (``tests/test_unwrap_kernels.py`` keeps that form).
+    """
     nty = -(-H // t)
     ntx = -(-W // t)
     sa = np.zeros((nty, ntx))
@@ -561,14 +798,18 @@ def tile_mean(a, b, ok, H, W, t, min_count):
     for ty in range(nty):
         for r in range(ty * t, min(H, (ty + 1) * t)):
             base = r * W
-            for c in range(W):
-                i = base + c
-                if ok[i]:
-                    v = np.float64(a[i] + b[i])
-                    if abs(v) < 1e29:
-                        tx = c // t
-                        sa[ty, tx] += v
-                        sn[ty, tx] += 1.0
+            for tx in range(ntx):
+                s_a = sa[ty, tx]
+                s_n = sn[ty, tx]
+                for c in range(tx * t, min(W, (tx + 1) * t)):
+                    i = base + c
+                    if ok[i]:
+                        v = np.float64(a[i] + b[i])
+                        if abs(v) < 1e29:
+                            s_a += v
+                            s_n += 1.0
+                sa[ty, tx] = s_a
+                sn[ty, tx] = s_n
     cnt = sn.sum()
     out = np.empty((nty, ntx))
     if cnt == 0:
@@ -583,7 +824,13 @@ def tile_mean(a, b, ok, H, W, t, min_count):
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def upsample_into(m, H, W, t, out):
-    """``upsample`` into the outputs ``out`` the caller allocated."""
+    """``upsample`` into the outputs ``out`` the caller allocated.
+
+    Per row, the two tile rows it lies between are blended once per tile column (the
+    values every pixel of the row then reads: ``m[r0, i] (1 - fr) + m[r1, i] fr``, the same
+    products and sums as per pixel), then each pixel blends its two tile columns: bit for
+    bit the per-pixel form ``tests/test_unwrap_kernels.py`` keeps, with half its gathers.
+    """
     nty, ntx = m.shape
     c0 = np.empty(W, np.int64)
     c1 = np.empty(W, np.int64)
@@ -594,6 +841,7 @@ def upsample_into(m, H, W, t, out):
         i1 = min(i0 + 1, ntx - 1)
         f = min(max(cc - i0, 0.0), 1.0)
         c0[c], c1[c], fc[c] = i0, i1, (0.0 if i1 == i0 else f)
+    row = np.empty(ntx)
     for r in range(H):
         rr = (r + 0.5) / t - 0.5
         r0 = min(max(int(math.floor(rr)), 0), nty - 1)
@@ -601,11 +849,11 @@ def upsample_into(m, H, W, t, out):
         fr = min(max(rr - r0, 0.0), 1.0)
         if r1 == r0:
             fr = 0.0
+        for i in range(ntx):
+            row[i] = m[r0, i] * (1 - fr) + m[r1, i] * fr
         base = r * W
         for c in range(W):
-            a = m[r0, c0[c]] * (1 - fr) + m[r1, c0[c]] * fr
-            b = m[r0, c1[c]] * (1 - fr) + m[r1, c1[c]] * fr
-            out[base + c] = a * (1 - fc[c]) + b * fc[c]
+            out[base + c] = row[c0[c]] * (1 - fc[c]) + row[c1[c]] * fc[c]
 
 
 @njit(cache=True, error_model="numpy", nogil=True)

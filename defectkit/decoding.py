@@ -31,16 +31,15 @@ from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-from scipy.ndimage import uniform_filter
 
 from . import _diagnosis
 from ._errors import CaptureError
 from ._graycode import _gray_decode, _gray_reference, _gray_span, gray_to_phase, weak_bits
-from ._noise import _chi2_median_ratio, _noise_from_residuals, _noise_spatial  # noqa: F401  (re-exported)
+from ._noise import LevelModel, _chi2_median_ratio, _noise_from_residuals, _noise_spatial  # noqa: F401  (re-exported)
 from ._phase import (_BLOCK, _PhaseFit, _design, _profile_at, _projector, fit_from_projection, fit_phase,  # noqa: F401  (re-exported)
                      gamma_from_ratio, harmonic_evidence, profile_harmonic_ratio,
                      refit_clipped, rss_without_harmonic)
-from ._unwrap import region_offsets, unwrap_spatial, unwrap_temporal
+from ._unwrap import region_offsets, split_pixels, unwrap_spatial, unwrap_temporal
 from .capture import Capture, GrayPattern, PhasePattern, UniformPattern
 from .geometry import prior_screen_xy  # noqa: F401  (re-exported: the tests and diagnoses use it)
 from .patterns import ScreenResponse
@@ -470,7 +469,7 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
             noise_source = "residuals (sample)" if level_model is not None else "spatial"
             if level_model is None:
                 spatial = math.hypot(_noise_spatial(frames), math.sqrt(q2))
-                level_model = lambda x: np.full(np.shape(x), spatial ** 2)  # noqa: E731
+                level_model = LevelModel.constant_of(spatial ** 2)
 
     # Each sample's noise variance by its grey value (DN -> DN^2): a response-model fit
     # weighs the samples that carry the phase by their own noise (shot noise grows with
@@ -486,16 +485,39 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
     fits, frame_sum = _fit_field(flat, plans, dict(fit_kwargs, noise_var=noise_var), precision)
 
     if given is not None:
-        sigma = given.astype(np.float64)
+        sigma = np.broadcast_to(np.maximum(given.astype(np.float64), math.sqrt(q2)), (P,)).astype(np.float64)
+    elif fits and len({f.offset.dtype for f in fits.values()}) == 1:
+        # The level and the noise in two compiled passes (the same values as the numpy
+        # formulation ``tests/test_decode_noise.py`` keeps: _level's sum, the interpolation
+        # of the residual model or the radiometry, the floor at the quantisation noise).
+        # Pointwise: the threads share the pixels (contiguous ranges, the same values).
+        from . import _decode_kernels as kern
+
+        sigma = np.empty(P)
+        offs = tuple(f.offset for f in fits.values())
+        by_radiometry = noise_source.startswith("radiometry")
+
+        def noise_range(lo, hi):
+            level = np.empty(hi - lo)
+            kern.mean_offset_level_into(tuple(o[lo:hi] for o in offs), black, level)
+            if by_radiometry:
+                kern.sigma_radiometry_into(level, float(rad.read_noise_dn ** 2), float(rad.e_per_dn or 0.0), q2,
+                                           float(noise_factor), math.sqrt(q2), sigma[lo:hi])
+            else:
+                kern.sigma_from_level_into(level, level_model.centres, level_model.meds, level_model.constant, q2,
+                                           math.sqrt(q2), sigma[lo:hi])
+
+        split_pixels(noise_range, P, AXIS_THREADS)
+        offs = None
     else:
-        level = _level(fits, black, P, compiled=bool(fits))
+        level = _level(fits, black, P)
         if noise_source.startswith("radiometry"):
             shot = np.maximum(level, 0.0) / rad.e_per_dn if rad.e_per_dn else 0.0
             sigma = np.sqrt(rad.read_noise_dn ** 2 + shot + q2) * noise_factor
         else:
             sigma = np.sqrt(np.maximum(level_model(level), 0.0) + q2)
         level = shot = None
-    sigma = np.broadcast_to(np.maximum(sigma, math.sqrt(q2)), (P,)).astype(np.float64)
+        sigma = np.broadcast_to(np.maximum(sigma, math.sqrt(q2)), (P,)).astype(np.float64)
 
     if frame_sum is None:
         frame_sum = np.sum(flat, axis=0, dtype=np.float32 if F <= 256 else np.float64)
@@ -512,8 +534,11 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         # Saturated in any period (3), else the least offset below min_signal_snr sigma (1).
         from . import _decode_kernels as kern
 
-        kern.signal_flags(tuple(f.offset for f in fits.values()), tuple(f.saturated for f in fits.values()), black,
-                          sigma, float(opts.min_signal_snr), reason, SATURATED, NO_SIGNAL)
+        offs, sats = tuple(f.offset for f in fits.values()), tuple(f.saturated for f in fits.values())
+        split_pixels(lambda lo, hi: kern.signal_flags(tuple(o[lo:hi] for o in offs), tuple(m[lo:hi] for m in sats),
+                                                      black, sigma[lo:hi], float(opts.min_signal_snr), reason[lo:hi],
+                                                      SATURATED, NO_SIGNAL), P, AXIS_THREADS)
+        offs = sats = None
     else:
         flag(~(mean - black >= opts.min_signal_snr * sigma), NO_SIGNAL)
     if any(plan.phases for plan in plans.values()):
@@ -826,14 +851,18 @@ def _local_power(B2u, shape):
     One pixel's B^2 is noisy at low modulation and its phase variance with it; the mean over
     its neighbours is the better estimate of the true amplitude, except where the pixel's
     own power is far below it (a scratch, an edge): there its own value is kept.
+
+    One compiled pass with line buffers (:func:`defectkit._decode_kernels.local_power_into`),
+    bit for bit scipy's ``uniform_filter`` formulation it replaced (kept in
+    ``tests/test_decode_kernel_math.py``): that one made some twenty whole-field passes, at
+    1 MP 50-60 ms a period, every period of a capture with dark holes.
     """
+    from . import _decode_kernels as kern
 
     H, W = shape
-    ok = np.isfinite(B2u)
-    a = np.where(ok, B2u, 0.0).astype(np.float32).reshape(H, W)
-    n = uniform_filter(ok.reshape(H, W).astype(np.float32), 3, mode="constant")
-    loc = (uniform_filter(a, 3, mode="constant") / np.maximum(n, 1e-6)).reshape(-1).astype(np.float64)
-    return np.where(~ok, np.nan, np.where(B2u < 0.1 * loc, B2u, loc)).astype(np.float32)
+    out = np.empty(H * W, np.float32)
+    kern.local_power_into(np.ascontiguousarray(B2u, dtype=np.float32), H, W, out)
+    return out
 
 
 def _level(fits, black, size, compiled=False):

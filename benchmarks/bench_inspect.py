@@ -1,11 +1,14 @@
 """Inline latency per stage on a 1 MP, 48-frame capture, against the decode floor.
 
-The capture (1024 x 1024, 8-step x 3 periods x 2 axes, 8-bit, a sphere with orange peel
-and a dent) is rendered with the exact mirror tracer in the run; ``defectkit.inspect``
-runs with the shipped model where its card accepts the capture's pixel footprint, and
-otherwise with a teach-in model fitted in the run on three good captures of the same
-station (what a station at another scale does). The floor is one pass reading the stack
-into float32 and summing it, measured in the same run.
+The capture (1024 x 1024, 8-step x 3 periods x 2 axes, 8-bit, a sphere with orange peel,
+a 4 µm dent and a 1.5 µm deep, 0.15 mm wide, 7.2 mm long scratch 20 mm from it; the scene
+is :func:`bench_scene`) is rendered with the exact mirror tracer in the run;
+``defectkit.inspect`` runs with the shipped model where its card accepts the capture's
+pixel footprint, and otherwise with a teach-in model fitted in the run on three good
+captures of the same station (what a station at another scale does). Every size keeps the
+1 MP capture's footprint, so the shipped model judges each. The floor is one pass reading
+the stack into float32 and summing it, measured in the same run. Each table says how many
+defect regions lie on the dent, how many on the scratch and how many off both (false calls).
 
 The table ends with two refusals of the same capture for its scale (the model's card moved
 to 4-5x the capture's pixel footprint): the whole ``inspect`` call without a part mask
@@ -16,15 +19,24 @@ a lattice of at most 16384 part pixels of the finest period's frames).
 A second table times the same capture with its radiometry stripped and 12 dark 24 px
 blocks that do not decode (issue 17's harder case), against its own float32 floor.
 
-Run: ``python benchmarks/bench_inspect.py [--size 1024] [--repeat 3] [--plots DIR] [--cache DIR]``.
-``--cache DIR`` writes the rendered capture there (``bench_inspect_<size>``, capture
-format, truth included) on the first run and reads it back on later ones: rendering the
-1 MP capture takes some 40 s of a run whose inspections take a few.
+``--child-size 2236`` adds issue 17's 5 MP row: the same scene at 2236 x 2236 (5.0 MP, 48
+8-bit frames) inspected in a child process after a 256 px warm-up, with its time per stage
+and its peak resident memory (Linux ``VmHWM``, reset before the capture is read) next to
+its RSS after the imports; ``--child-only`` prints only that.
+
+Run: ``python benchmarks/bench_inspect.py [--size 1024] [--repeat 3] [--plots DIR] [--cache DIR]
+[--child-size 2236] [--child-only]``.
+``--cache DIR`` writes each rendered capture there (``bench_inspect_<size>_<scene hash>``,
+capture format, truth included) on the first run and reads it back on later ones:
+rendering the 1 MP capture takes some 40-70 s of a run whose inspections take a few.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -42,17 +54,25 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--cache", type=Path, default=None,
                     help="folder to keep the rendered capture in between runs (written once, then read)")
+    ap.add_argument("--child-size", type=int, nargs="*", default=[],
+                    help="also inspect an N x N capture of the same scene in a child process: time per stage "
+                         "and the child's peak RSS (2236: 5.0 MP; needs Linux /proc)")
+    ap.add_argument("--child-only", action="store_true", help="only the --child-size tables")
+    ap.add_argument("--rss-child", type=int, default=None, help=argparse.SUPPRESS)
     add_plot_option(ap)
     args = ap.parse_args(argv)
+    if args.rss_child is not None:
+        print(json.dumps(_rss_child(args.rss_child, args.cache, args.repeat)))
+        return
+    if not args.child_only:
+        _main_tables(args)
+    for m in args.child_size:
+        _child_table(m, args.cache, args.repeat)
+
+
+def _main_tables(args):
     n = args.size
-    base = {
-        "camera": {"width": n, "height": n, "field_mm": 60.0},
-        "part": {"shape": "sphere", "radius_mm": 2500.0, "size_mm": [80.0, 80.0]},
-        "screen": {"size_px": [2560, 1440], "pitch_mm": [0.2, 0.2]},
-        "textures": [{"type": "orange_peel", "amplitude_um": 0.1, "scale_mm": 1.2, "seed": 1}],
-        "defects": [{"type": "dent", "center_mm": [5.0, 4.0], "radius_mm": 1.5, "depth_um": 4.0}],
-        "sequence": {"periods_px": [4096, 512, 64], "steps": 8, "uniform": False},
-        "supersample": 1, "seed": 2}
+    base = bench_scene(n)
     t0 = time.perf_counter()
     cap, source = _capture(base, args.cache, n)
     t_render = time.perf_counter() - t0
@@ -64,8 +84,8 @@ def main(argv=None):
     runs, cpu = _timed_runs(cap, model, args.repeat)
     best = min(runs, key=lambda v: v.timing_ms["total"])
     print(f"# bench_inspect: {n} x {n}, 48 frames, {model_note} (capture {source} in {t_render:.1f} s)\n")
-    hits, n_def = _on_truth(best, cap)
-    print(f"verdict: {best.verdict}; {n_def} defect region(s), {hits} of them on the true dent"
+    counts = _on_truth(best, cap)
+    print(f"verdict: {best.verdict}; {len(best.defects)} defect region(s): {_truth_line(counts)}"
           + (f" ({best.reason})" if best.verdict == "error" else "") + "\n")
     print("| stage | time (ms) | ratio to the floor |")
     print("|---|---|---|")
@@ -81,7 +101,7 @@ def main(argv=None):
     print(f"\nAt {n} x {n} the two costliest stages are {top[0]} ({best.timing_ms[top[0]] / 1e3:.2f} s) and "
           f"{top[1]} ({best.timing_ms[top[1]] / 1e3:.2f} s); the whole inspection is "
           f"{best.timing_ms['total'] / 1e3 / floor_copy:.0f}x reading the stack into float32 and summing it. "
-          f"The capture has one 4 µm dent; {n_def - hits} region(s) off it are false calls"
+          f"The capture has a 4 µm dent and a 1.5 µm scratch; {counts['off']} region(s) off both are false calls"
           + (" of a few-part teach-in (see `defectkit teach`'s resolvable false-call rate): this benchmark "
              "measures the chain's cost, `bench_model.py` the shipped model's quality." if "teach-in" in model_note
              else ".")
@@ -94,11 +114,39 @@ def main(argv=None):
     save(fig, args.plots, "inline-stages.png", "inline latency per stage")
 
 
+def bench_scene(n: int) -> dict:
+    """The bench scene at ``n`` x ``n`` pixels: a sphere with orange peel, a 4 µm dent and a
+    1.5 µm deep, 0.15 mm wide, 7.2 mm long scratch 20 mm away from it.
+
+    Every size keeps the 1 MP capture's pixel footprint (the camera's field and the part grow
+    with ``n``), so the shipped model judges each; above 1 MP the screen is a 3840 x 2160
+    one at the same 0.2 mm pitch, which the larger field's reflection needs to stay covered.
+    """
+    k = n / 1024
+    return {
+        "camera": {"width": n, "height": n, "field_mm": 60.0 * k},
+        "part": {"shape": "sphere", "radius_mm": 2500.0, "size_mm": [80.0 * k, 80.0 * k]},
+        "screen": {"size_px": [2560, 1440] if n <= 1024 else [3840, 2160], "pitch_mm": [0.2, 0.2]},
+        "textures": [{"type": "orange_peel", "amplitude_um": 0.1, "scale_mm": 1.2, "seed": 1}],
+        "defects": [{"type": "dent", "center_mm": [5.0, 4.0], "radius_mm": 1.5, "depth_um": 4.0},
+                    {"type": "scratch", "start_mm": [-16.0, -8.0], "end_mm": [-10.0, -12.0], "width_mm": 0.15,
+                     "depth_um": 1.5}],
+        "sequence": {"periods_px": [4096, 512, 64], "steps": 8, "uniform": False},
+        "supersample": 1, "seed": 2}
+
+
+def _scene_key(base) -> str:
+    import hashlib
+    import json
+
+    return hashlib.sha256(json.dumps(base, sort_keys=True).encode()).hexdigest()[:8]
+
+
 def _capture(base, cache, n):
     """The bench capture and how it was obtained: rendered, or read from ``cache`` (where
     a first run with the option wrote it)."""
     if cache is not None:
-        folder = Path(cache) / f"bench_inspect_{n}"
+        folder = Path(cache) / f"bench_inspect_{n}_{_scene_key(base)}"     # a changed scene renders anew
         if (folder / "capture.json").exists():
             return defectkit.read_capture(folder), f"read from {folder}"
     cap = render(Scene.model_validate(base)).capture
@@ -165,10 +213,10 @@ def _hard_run(cap, model, floor_ref, repeat):
     defectkit.inspect(hard, model=model)
     runs, cpu = _timed_runs(hard, model, repeat)
     best = min(runs, key=lambda v: v.timing_ms["total"])
-    hits, n_def = _on_truth(best, hard)
+    counts = _on_truth(best, hard)
     u = best.provenance.get("unjudged") or {}
-    print(f"\n## Without stated radiometry, 12 undecodable 24 px blocks\n\nverdict: {best.verdict}; {n_def} "
-          f"defect region(s), {hits} on the true dent" + (f" ({best.reason})" if best.verdict == "error" else "")
+    print(f"\n## Without stated radiometry, 12 undecodable 24 px blocks\n\nverdict: {best.verdict}; "
+          f"{len(best.defects)} defect region(s): {_truth_line(counts)}" + (f" ({best.reason})" if best.verdict == "error" else "")
           + f"; judged {best.judged_fraction:.5f} of the part, {u.get('no_signal_areas')} area(s) without signal "
           "unjudged\n")
     print("| stage | time (ms) | ratio to the float32 floor |")
@@ -182,15 +230,100 @@ def _hard_run(cap, model, floor_ref, repeat):
 
 
 def _on_truth(verdict, cap):
-    """(regions whose centroid lies on the rendered defect mask, within 3 px; all regions)."""
+    """Regions per rendered defect: ``{"dent": k, "scratch": k, ...}`` (a region counts for
+    the defect whose mask, dilated by 3 px, holds its centroid; the first in the truth's list
+    where two do) and ``"off"``, the false calls (regions off every defect). The keys are the
+    truth's defect types, numbered where a type repeats."""
     from scipy.ndimage import binary_dilation
 
-    mask = binary_dilation(cap.truth.defect_mask > 0, iterations=3)
-    hits = 0
+    labels = cap.truth.defect_mask
+    names = _defect_names(cap)
+    near = [binary_dilation(labels == k + 1, iterations=3) for k in range(len(names))]
+    counts = dict.fromkeys(names, 0) | {"off": 0}
     for d in verdict.defects:
         u, v = (int(round(c)) for c in d["centroid_px"])
-        hits += bool(mask[min(max(v, 0), mask.shape[0] - 1), min(max(u, 0), mask.shape[1] - 1)])
-    return hits, len(verdict.defects)
+        v, u = min(max(v, 0), labels.shape[0] - 1), min(max(u, 0), labels.shape[1] - 1)
+        on = [name for name, m in zip(names, near) if m[v, u]]
+        counts[on[0] if on else "off"] += 1
+    return counts
+
+
+def _defect_names(cap):
+    types = [str(d.get("type", "defect")) for d in cap.truth.defects]
+    return [t if types.count(t) == 1 else f"{t} {types[:i + 1].count(t)}" for i, t in enumerate(types)]
+
+
+def _truth_line(counts):
+    """``1 region on the dent, 1 on the scratch, 0 false calls (off both)``."""
+    names = [k for k in counts if k != "off"]
+    parts = [f"{counts[k]} on the {k}" for k in names]
+    return ", ".join(parts) + f", {counts['off']} false call(s) (off {'both' if len(names) == 2 else 'all'})"
+
+
+def _status_mb(key):
+    with open("/proc/self/status", encoding="ascii") as fh:
+        for line in fh:
+            if line.startswith(key):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _rss_child(n, cache, repeat):
+    """In its own process: inspect the ``n`` x ``n`` bench capture (from ``cache`` when it
+    is there) after a warm-up on a 256 px one; the peak resident memory of the read and the
+    inspection (``VmHWM`` reset to the current RSS before the read) and per-stage times."""
+    import gc
+
+    from defectkit.classifiers import default_model_dir, load
+
+    model = load(default_model_dir())
+    small, _ = _capture(bench_scene(256), cache, 256)
+    defectkit.inspect(small, model=model)              # kernels compiled or loaded, ONNX session built
+    del small
+    gc.collect()
+    base_mb = _status_mb("VmRSS")
+    with open("/proc/self/clear_refs", "w", encoding="ascii") as fh:
+        fh.write("5")                                  # the peak (VmHWM) from the current RSS on
+    t0 = time.perf_counter()
+    cap, source = _capture(bench_scene(n), cache, n)
+    t_read = time.perf_counter() - t0
+    after_read_mb = _status_mb("VmRSS")
+    runs, cpu = _timed_runs(cap, model, repeat)
+    best = min(runs, key=lambda v: v.timing_ms["total"])
+    return {"n": n, "source": source, "read_s": t_read, "stack_mb": cap.frames.nbytes / 2 ** 20,
+            "dtype": str(cap.frames.dtype), "frames": int(cap.frames.shape[0]),
+            "radiometry": cap.meta.camera.radiometry is not None, "base_mb": base_mb,
+            "after_read_mb": after_read_mb, "peak_mb": _status_mb("VmHWM"), "timing_ms": best.timing_ms,
+            "cpu_s": cpu, "verdict": best.verdict, "reason": best.reason, "regions": len(best.defects),
+            "counts": _on_truth(best, cap), "footprint_mm": best.provenance.get("pixel_footprint_mm")}
+
+
+def _child_table(n, cache, repeat):
+    """:func:`_rss_child` in a fresh interpreter, printed as a table."""
+    if not Path("/proc/self/clear_refs").exists():
+        print(f"\n(no /proc: the {n} x {n} row needs Linux)")
+        return
+    cmd = [sys.executable, __file__, "--rss-child", str(n), "--repeat", str(repeat)]
+    if cache is not None:
+        cmd += ["--cache", str(cache)]
+    t0 = time.perf_counter()
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    wall = time.perf_counter() - t0
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    mp = n * n / 1e6
+    print(f"\n## {n} x {n} ({mp:.1f} MP) in its own process\n\n{r['frames']} frames, {r['dtype']}, "
+          f"radiometry {'stated' if r['radiometry'] else 'not stated'}, {r['footprint_mm']} mm per pixel, "
+          f"the shipped model; capture {r['source']} ({r['read_s']:.1f} s; the child's whole run {wall:.0f} s). "
+          f"verdict: {r['verdict']}; {r['regions']} defect region(s): {_truth_line(r['counts'])}\n")
+    print("| stage | time (ms) |")
+    print("|---|---|")
+    for k, v in r["timing_ms"].items():
+        print(f"| {k} | {v:.1f} |")
+    print(f"\nPeak RSS of the child while reading the capture and inspecting it: {r['peak_mb']:.0f} MB "
+          f"({r['peak_mb'] - r['base_mb']:.0f} MB above its {r['base_mb']:.0f} MB after imports and a 256 px "
+          f"warm-up; the {r['stack_mb']:.0f} MB stack included). The inspection's total is "
+          f"{r['timing_ms']['total'] / 1e3 / mp:.2f} s per megapixel (best of {repeat}); the process's CPU time "
+          f"per call (all threads), min of {repeat}: {r['cpu_s'] * 1e3:.0f} ms.")
 
 
 def _model_for(cap, base):

@@ -213,6 +213,12 @@ def offset_change_rows(r0, r1, hraw, h0, ok, hprev, hout):
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def feature_camera_planes(valid, slopes, pos, o, R, refl, mod, want_refl, mask, ok, A, B, C):
+    """:func:`feature_camera_planes_rows` over every row (one call, one thread)."""
+    feature_camera_planes_rows(0, valid.shape[0], valid, slopes, pos, o, R, refl, mod, want_refl, mask, ok, A, B, C)
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def feature_camera_planes_rows(r0, r1, valid, slopes, pos, o, R, refl, mod, want_refl, mask, ok, A, B, C):
     """The camera fields :func:`defectkit.features.feature_maps` resamples onto its grid,
     in one pass over the pixels instead of some twenty whole-field numpy passes.
 
@@ -227,6 +233,9 @@ def feature_camera_planes(valid, slopes, pos, o, R, refl, mod, want_refl, mask, 
     ``want_refl`` the weight of ``refl`` (``ok`` and finite) and ``refl`` there, and the
     weight of ``mod``'s NaN-ignoring minimum over its last axis (``np.fmin.reduce``);
     ``C`` (H, W): that minimum where its weight is 1. Zeros where unused.
+
+    Rows ``r0:r1`` only: each pixel's values depend on that pixel alone, so row ranges in
+    threads (the kernel releases the GIL) write the same values as one call.
     """
     H, W = valid.shape
     K = mod.shape[2]
@@ -237,7 +246,7 @@ def feature_camera_planes(valid, slopes, pos, o, R, refl, mod, want_refl, mask, 
     mk = mod.reshape(mod.shape[0], mod.shape[1] * K)
     o0, o1, o2 = o[0], o[1], o[2]
     R00, R01, R10, R11, R20, R21 = R[0, 0], R[0, 1], R[1, 0], R[1, 1], R[2, 0], R[2, 1]
-    for i in range(H):
+    for i in range(r0, r1):
         sr, pr, vr, ar, br = sl2[i], p3[i], valid[i], a4[i], b4[i]
         mr, okr, cr = mask[i], ok[i], C[i]
         # One loop for both callers: a branch in the body would keep it scalar.
@@ -438,3 +447,22 @@ def block_gradient_rows_vec(b0, b1, f, xp, yp, sl2, ok, su, sv, cnt):
                     su[bi, bj] += gu[j]
                     sv[bi, bj] += gv[j]
                     cnt[bi, bj] += 1.0
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def part_xy_points(points, o, R, out):
+    """Part-frame x, y of camera-frame points, ``out[..., 0:2]`` of ``(points - o) @ R``
+    for an (h, w, 3) window of points (any strides: a slice of the frame) into ``out``
+    (h, w, 2): ``measure._part_xy``'s sums of products, term for term in its order, so
+    the values are its numpy passes' bit for bit (``tests/test_speed_equivalence.py``),
+    in one read of the window instead of five whole-window passes and a copy."""
+    h, w = points.shape[0], points.shape[1]
+    o0, o1, o2 = o[0], o[1], o[2]
+    R00, R01, R10, R11, R20, R21 = R[0, 0], R[0, 1], R[1, 0], R[1, 1], R[2, 0], R[2, 1]
+    for i in range(h):
+        for j in range(w):
+            q0 = points[i, j, 0] - o0
+            q1 = points[i, j, 1] - o1
+            q2 = points[i, j, 2] - o2
+            out[i, j, 0] = q0 * R00 + q1 * R10 + q2 * R20
+            out[i, j, 1] = q0 * R01 + q1 * R11 + q2 * R21

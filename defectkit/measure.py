@@ -57,6 +57,20 @@ def _part_xy(frame, points) -> np.ndarray:
     R, o = getattr(frame, "R", None), getattr(frame, "origin", None)
     if R is None or o is None:
         return frame.to_part(points)[..., :2]
+    points = np.asarray(points)
+    if points.ndim == 3 and points.shape[-1] == 3 and points.dtype == np.float64:
+        # A window of the frame's points: one compiled read of it, the same sums of
+        # products term for term (_part_xy_numpy's values bit for bit).
+        from ._normal_kernels import part_xy_points
+
+        out = np.empty(points.shape[:-1] + (2,))
+        part_xy_points(points, np.asarray(o, np.float64), np.asarray(R, np.float64), out)
+        return out
+    return _part_xy_numpy(R, o, points)
+
+
+def _part_xy_numpy(R, o, points) -> np.ndarray:
+    """:func:`_part_xy`'s numpy passes (the formulation the compiled window kernel keeps)."""
     q = np.asarray(points, np.float64) - o
     q0, q1, q2 = q[..., 0], q[..., 1], q[..., 2]
     out = np.empty(q.shape[:-1] + (2,))

@@ -213,7 +213,12 @@ def _on_grid_fused(decoded, normals, spec):
         return None                          # not a decoded field's layout: the numpy path says why
     mask, ok = np.empty((H, W), bool), np.empty((H, W), bool)
     A, B, C = np.empty((H, W, 4)), np.empty((H, W, 4)), np.empty((H, W))
-    nk.feature_camera_planes(valid, slopes, pos, o, R, refl, mod, want, mask, ok, A, B, C)
+    # Row ranges in two threads (the kernel releases the GIL; each pixel's values are its
+    # own, so the planes are those of one call, tests/test_speed_equivalence.py).
+    from defectkit.geometry import _row_chunks, _run_chunks
+
+    _run_chunks(lambda a, b: nk.feature_camera_planes_rows(a, b, valid, slopes, pos, o, R, refl, mod, want, mask, ok,
+                                                           A, B, C), _row_chunks(H, 2))
     gm = grid_map(mask.shape, camera_density((A[..., 3], B[..., 0]), ok), spec.grid_mm)
     if gm.identity:
         return None

@@ -247,3 +247,59 @@ def test_part_core_equals_scipy_erosion():
     part[20:25, 10:30] = False                             # a hole
     for p in (part, part[5:50, 1:40], np.ones((7, 3), bool), np.zeros((4, 4), bool)):
         np.testing.assert_array_equal(part_core(p), ndimage.binary_erosion(p, border_value=1))
+
+
+def _frame_points(seed=8, H=120, W=150):
+    """Camera-frame points of a tilted, curved surface with NaN holes, and its part frame."""
+    from defectkit.geometry import PartFrame
+    rng = np.random.default_rng(seed)
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    pos = np.stack([0.06 * (u - W / 2), 0.06 * (v - H / 2), 500.0 + 0.01 * u + 1e-4 * (u - 70) ** 2], -1)
+    pos += 1e-6 * rng.standard_normal(pos.shape)
+    pos[rng.random((H, W)) < 0.02] = np.nan
+    a = 0.17
+    R = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
+    return pos, PartFrame(origin=np.array([0.3, -0.2, 501.0]), R=R)
+
+
+def test_part_xy_kernel_equals_numpy_passes_bit_for_bit():
+    """measure._part_xy's compiled window read is its numpy sums of products, value for
+    value, on the whole frame and on strided windows of it."""
+    from defectkit.measure import _part_xy, _part_xy_numpy
+    pos, frame = _frame_points()
+    for win in ((slice(None), slice(None)), (slice(10, 90), slice(33, 140)), (slice(5, 6), slice(0, 1)),
+                (slice(None, None, 3), slice(1, None, 2))):
+        got = _part_xy(frame, pos[win])
+        want = _part_xy_numpy(frame.R, frame.origin, pos[win])
+        np.testing.assert_array_equal(got, want)
+        assert got.tobytes() == want.tobytes()          # NaNs included, bit for bit
+
+
+def test_feature_camera_planes_in_row_threads_equal_one_call():
+    """The feature pass's camera planes written by row ranges (in threads) are those of one
+    call over every row, bit for bit."""
+    from defectkit import _normal_kernels as nk
+    from defectkit.geometry import _row_chunks, _run_chunks
+    pos, frame = _frame_points(9)
+    H, W = pos.shape[:2]
+    rng = np.random.default_rng(10)
+    valid = rng.random((H, W)) > 0.05
+    slopes = 1e-3 * rng.standard_normal((H, W, 2))
+    slopes[rng.random((H, W)) < 0.01] = np.nan
+    refl = 0.6 + 0.01 * rng.standard_normal((H, W))
+    refl[rng.random((H, W)) < 0.01] = np.nan
+    mod = 0.3 + 0.02 * rng.standard_normal((H, W, 2))
+    mod[rng.random((H, W, 2)) < 0.02] = np.nan
+    o, R = np.asarray(frame.origin, float), np.ascontiguousarray(frame.R)
+    for want in (True, False):
+        outs = []
+        for parts in (None, 2, 5):
+            mask, ok = np.empty((H, W), bool), np.empty((H, W), bool)
+            A, B, C = np.empty((H, W, 4)), np.empty((H, W, 4)), np.empty((H, W))
+            if parts is None:
+                nk.feature_camera_planes(valid, slopes, pos, o, R, refl, mod, want, mask, ok, A, B, C)
+            else:
+                _run_chunks(lambda a, b: nk.feature_camera_planes_rows(a, b, valid, slopes, pos, o, R, refl, mod, want,
+                                                                       mask, ok, A, B, C), _row_chunks(H, parts))
+            outs.append([x.tobytes() for x in (mask, ok, A, B, C)])
+        assert outs[0] == outs[1] == outs[2]

@@ -269,3 +269,28 @@ def stack_peak_and_means(frames, members, counts, saturation, r0, r1, peak, mean
             mr = means[g, i]
             for j in range(W):
                 mr[j] = acc[j] / nn
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def every_nth_true(mask, step, xy, v_out, u_out, xy_out):
+    """Row, column and ``xy`` (H, W, 2) values of every ``step``-th True pixel of ``mask``
+    in row-major order (the first, the ``step + 1``-th, ...): ``np.nonzero(mask)``'s index
+    arrays sliced ``[::step]`` and ``xy`` read at them, without the full index arrays.
+    ``v_out``, ``u_out`` (n,) and ``xy_out`` (n, 2) hold ``ceil(count / step)`` entries;
+    returns how many were written."""
+    H, W = mask.shape
+    c = 0
+    k = 0
+    for i in range(H):
+        for j in range(W):
+            if mask[i, j]:
+                if c == 0:
+                    v_out[k] = i
+                    u_out[k] = j
+                    xy_out[k, 0] = xy[i, j, 0]
+                    xy_out[k, 1] = xy[i, j, 1]
+                    k += 1
+                c += 1
+                if c == step:
+                    c = 0
+    return k

@@ -553,6 +553,32 @@ def predicted_screen_xy(capture, pixels) -> np.ndarray:
     return np.stack([local[:, 0] / scr.pitch_mm[0], local[:, 1] / scr.pitch_mm[1]], axis=-1)
 
 
+def _screen_sample(use, step, screen_xy, n_use):
+    """(v, u, screen_xy[v, u]) of every ``step``-th pixel of ``use`` in row-major order:
+    :func:`_screen_sample_numpy`'s arrays, from :func:`._check_kernels.every_nth_true`."""
+    from ._check_kernels import every_nth_true
+
+    n = -(-n_use // step)
+    xy = np.asarray(screen_xy)
+    v, u, got = np.empty(n, np.int64), np.empty(n, np.int64), np.empty((n, 2), xy.dtype)
+    k = every_nth_true(np.ascontiguousarray(use, dtype=bool), step, xy, v, u, got)
+    return v[:k], u[:k], got[:k]
+
+
+def _screen_sample_numpy(use, step, screen_xy):
+    """The formulation :func:`_screen_sample` keeps: ``np.nonzero``, sliced, then indexed."""
+    v, u = np.nonzero(use)
+    v, u = v[::step], u[::step]
+    return v, u, screen_xy[v, u]
+
+
+def _spread(a):
+    """The 10th to 90th percentile span of each column: both percentiles from one
+    ``np.percentile`` call (one partition), the values of two calls."""
+    lo, hi = np.percentile(a, [10, 90], axis=0)
+    return hi - lo
+
+
 def check_screen_region(capture, decoded, part=None) -> None:
     """The decoded screen region must fit the stated screen's size and pose.
 
@@ -580,22 +606,22 @@ def check_screen_region(capture, decoded, part=None) -> None:
                                       f"lit pixels decode to screen points beyond the stated {SW} x {SH} px screen: "
                                       "check screen.size_px")
     use = decoded.valid if part is None else decoded.valid & part
-    if use.sum() < 50 or capture.prior is None:
+    n_use = int(np.count_nonzero(use))
+    if n_use < 50 or capture.prior is None:
         return
-    v, u = np.nonzero(use)
     # The spread's percentiles from a regular subsample: tracing every sight ray of a
-    # 1 MP part cost a third of a second for a check whose tolerance is a factor.
-    step = max(1, v.size // 65536)
-    v, u = v[::step], u[::step]
+    # 1 MP part cost a third of a second for a check whose tolerance is a factor. Every
+    # step-th pixel of ``np.nonzero(use)`` and its decoded point, read in one compiled
+    # pass without the frame's index arrays (_screen_sample_numpy's arrays exactly).
+    step = max(1, n_use // 65536)
+    v, u, got = _screen_sample(use, step, decoded.screen_xy, n_use)
     pred = predicted_screen_xy(capture, np.stack([u, v], axis=-1))
-    got = decoded.screen_xy[v, u]
     ok = np.isfinite(pred).all(axis=1)
     if ok.mean() < 0.5:
         raise CannotJudge("geometry", "sight rays reflected off the prior plane miss the stated screen plane: check "
                                       "screen.R and screen.t (and the prior)")
     pred, got = pred[ok], got[ok]
-    spread = lambda a: np.percentile(a, 90, axis=0) - np.percentile(a, 10, axis=0)  # noqa: E731
-    sp_got, sp_pred = spread(got), spread(pred)
+    sp_got, sp_pred = _spread(got), _spread(pred)
     for j, axis in enumerate("xy"):
         if sp_got[j] < 1.0 and sp_pred[j] < 1.0:
             continue      # both under a screen pixel: nothing to compare

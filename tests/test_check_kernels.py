@@ -292,3 +292,23 @@ def test_motion_px_is_the_numpy_formulation(shift):
     ref_peak, ref_means = checks._peak_and_means_numpy(moved)
     np.testing.assert_array_equal(peak, ref_peak)
     np.testing.assert_array_equal(means, ref_means)
+
+
+def test_screen_sample_equals_nonzero_sliced_and_indexed():
+    """check_screen_region's subsample (every step-th pixel of the mask and its decoded
+    screen point, one compiled pass) is np.nonzero's arrays sliced [::step] and indexed."""
+    from defectkit.checks import _screen_sample, _screen_sample_numpy, _spread
+    rng = np.random.default_rng(11)
+    for H, W, p in ((300, 400, 0.9), (64, 1024, 0.97), (7, 5, 0.3), (50, 50, 0.0005), (9, 9, 0.0)):
+        use = rng.random((H, W)) < p
+        for dtype in (np.float64, np.float32):
+            xy = rng.standard_normal((H, W, 2)).astype(dtype)
+            xy[rng.random((H, W)) < 0.01] = np.nan
+            n = int(use.sum())
+            for step in (1, 2, 3, 15, n + 1):
+                got = _screen_sample(use, step, xy, n)
+                want = _screen_sample_numpy(use, step, xy)
+                for a, b in zip(got, want):
+                    assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+    g = 50 * rng.standard_normal((65536, 2))
+    assert _spread(g).tobytes() == (np.percentile(g, 90, axis=0) - np.percentile(g, 10, axis=0)).tobytes()

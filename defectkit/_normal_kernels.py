@@ -466,3 +466,81 @@ def part_xy_points(points, o, R, out):
             q2 = points[i, j, 2] - o2
             out[i, j, 0] = q0 * R00 + q1 * R10 + q2 * R20
             out[i, j, 1] = q0 * R01 + q1 * R11 + q2 * R21
+
+
+@njit(cache=True, error_model="numpy", nogil=True, inline="always")
+def _grid_diff(f, i, j, H, W, axis):
+    """``_grid._diff2(f, axis)`` at pixel (i, j), value for value: the central difference
+    ``0.5 * (a + b)`` of the forward differences on either side, the one that is not NaN
+    where it is NaN (``a`` unless ``a`` is NaN), one-sided at the edges, NaN under 2 px."""
+    n = W if axis == 1 else H
+    k = j if axis == 1 else i
+    if n < 2:
+        return _NAN
+    if k == 0:
+        return (f[i, 1] - f[i, 0]) if axis == 1 else (f[1, j] - f[0, j])
+    if k == n - 1:
+        return (f[i, W - 1] - f[i, W - 2]) if axis == 1 else (f[H - 1, j] - f[H - 2, j])
+    if axis == 1:
+        a = f[i, j + 1] - f[i, j]
+        b = f[i, j] - f[i, j - 1]
+    else:
+        a = f[i + 1, j] - f[i, j]
+        b = f[i, j] - f[i - 1, j]
+    c = (a + b) * 0.5
+    if c != c:
+        c = b if a != a else a
+    return c
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def masked_xy_planes(xy, mask, x, y):
+    """``x``, ``y`` (H, W): ``np.where(mask, xy[..., k], nan)`` for k = 0, 1."""
+    H, W = mask.shape
+    for i in range(H):
+        for j in range(W):
+            if mask[i, j]:
+                x[i, j] = xy[i, j, 0]
+                y[i, j] = xy[i, j, 1]
+            else:
+                x[i, j] = _NAN
+                y[i, j] = _NAN
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def footprint_gradient_planes(slopes, x, y, gu, gv):
+    """``geometry.footprint_gradients``' ``dh/du = h_x x_u + h_y y_u`` and ``dh/dv`` from
+    the masked part-frame planes ``x``, ``y`` (:func:`masked_xy_planes`) and ``slopes``
+    (H, W, 2), the grid derivatives as ``_grid._diff2``'s: its numpy passes' values bit
+    for bit (``tests/test_speed_equivalence.py``)."""
+    H, W = x.shape
+    for i in range(H):
+        for j in range(W):
+            xu = _grid_diff(x, i, j, H, W, 1)
+            xv = _grid_diff(x, i, j, H, W, 0)
+            yu = _grid_diff(y, i, j, H, W, 1)
+            yv = _grid_diff(y, i, j, H, W, 0)
+            s0, s1 = slopes[i, j, 0], slopes[i, j, 1]
+            gu[i, j] = s0 * xu + s1 * yu
+            gv[i, j] = s0 * xv + s1 * yv
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def pixel_area_planes(x, y, out):
+    """``_grid.pixel_area_mm2(_grid.jacobian_planes(...))`` from the masked part-frame
+    planes ``x``, ``y``: ``1 / |i00 i11 - i01 i10|`` of the inverse Jacobian
+    ``(yv, -xv, -yu, xu) / det``, ``det = xu yv - xv yu``, term for term in the numpy
+    passes' order (bit for bit, ``tests/test_speed_equivalence.py``)."""
+    H, W = x.shape
+    for i in range(H):
+        for j in range(W):
+            xu = _grid_diff(x, i, j, H, W, 1)
+            xv = _grid_diff(x, i, j, H, W, 0)
+            yu = _grid_diff(y, i, j, H, W, 1)
+            yv = _grid_diff(y, i, j, H, W, 0)
+            det = xu * yv - xv * yu
+            i00 = yv / det
+            i01 = -xv / det
+            i10 = -yu / det
+            i11 = xu / det
+            out[i, j] = 1.0 / abs(i00 * i11 - i01 * i10)

@@ -341,6 +341,23 @@ def footprint_gradients(slopes, xy_part, mask) -> tuple[np.ndarray, np.ndarray]:
     coordinates' own derivatives along the grid. Integrating these with unit spacing gives
     the height at each pixel's surface point.
     """
+    sl, xy, m = np.asarray(slopes), np.asarray(xy_part), np.asarray(mask)
+    if sl.ndim == 3 and sl.shape[-1] == 2 and xy.shape[:2] == m.shape and xy.ndim == 3 and m.ndim == 2 \
+            and sl.shape[:2] == m.shape and sl.dtype == xy.dtype == np.float64 and m.dtype == bool:
+        # One compiled pass per plane (a window of the frame in the measure stage),
+        # _footprint_gradients_numpy's values bit for bit.
+        from . import _normal_kernels as nk
+
+        H, W = m.shape
+        x, y, gu, gv = np.empty((H, W)), np.empty((H, W)), np.empty((H, W)), np.empty((H, W))
+        nk.masked_xy_planes(xy, m, x, y)
+        nk.footprint_gradient_planes(sl, x, y, gu, gv)
+        return gu, gv
+    return _footprint_gradients_numpy(slopes, xy_part, mask)
+
+
+def _footprint_gradients_numpy(slopes, xy_part, mask) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`footprint_gradients` as numpy passes (the formulation its kernel keeps)."""
     x = np.where(mask, xy_part[..., 0], np.nan)
     y = np.where(mask, xy_part[..., 1], np.nan)
     xu, xv = grid_gradient(x)

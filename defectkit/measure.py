@@ -79,10 +79,33 @@ def _part_xy_numpy(R, o, points) -> np.ndarray:
     return out
 
 
+def _pixel_area(xy, valid) -> np.ndarray:
+    """``pixel_area_mm2(jacobian_planes(xy, valid))``: each pixel's footprint (mm²) from
+    its part-frame x, y (h, w, 2) and validity, in two compiled passes (the masked planes,
+    then the grid derivatives and the inverse Jacobian's determinant per pixel), the
+    numpy passes' values bit for bit (:func:`_pixel_area_numpy`, the tests compare)."""
+    xy, valid = np.asarray(xy), np.asarray(valid)
+    if not (xy.ndim == 3 and xy.shape[-1] == 2 and xy.dtype == np.float64 and valid.shape == xy.shape[:2]
+            and valid.dtype == bool):
+        return _pixel_area_numpy(xy, valid)
+    from ._normal_kernels import masked_xy_planes, pixel_area_planes
+
+    H, W = valid.shape
+    x, y, out = np.empty((H, W)), np.empty((H, W)), np.empty((H, W))
+    masked_xy_planes(xy, valid, x, y)
+    pixel_area_planes(x, y, out)
+    return out
+
+
+def _pixel_area_numpy(xy, valid) -> np.ndarray:
+    """:func:`_pixel_area`'s numpy formulation."""
+    return pixel_area_mm2(jacobian_planes(xy, valid))
+
+
 def pixel_area_map(normals) -> np.ndarray:
     """Each valid pixel's footprint on the part, mm² (NaN where invalid)."""
     xy = _part_xy(normals.frame, normals.position)
-    return pixel_area_mm2(jacobian_planes(xy, np.asarray(normals.valid, bool)))
+    return _pixel_area(xy, np.asarray(normals.valid, bool))
 
 
 class Footprints:
@@ -116,7 +139,7 @@ class Footprints:
         g0, g1, h0, h1 = max(0, v0 - 1), min(H, v1 + 1), max(0, u0 - 1), min(W, u1 + 1)
         grown = (slice(g0, g1), slice(h0, h1))
         xy = _part_xy(self.normals.frame, self.normals.position[grown])
-        a = pixel_area_mm2(jacobian_planes(xy, np.asarray(self.normals.valid[grown], bool)))
+        a = _pixel_area(xy, np.asarray(self.normals.valid[grown], bool))
         return a[v0 - g0:v1 - g0, u0 - h0:u1 - h0]
 
     def median(self) -> float | None:
@@ -128,7 +151,7 @@ class Footprints:
         step = max(1, min(H, W) // 128)
         sub = (slice(None, None, step), slice(None, None, step))
         xy = _part_xy(self.normals.frame, self.normals.position[sub])
-        a = pixel_area_mm2(jacobian_planes(xy, np.asarray(self.normals.valid[sub], bool))) / (step * step)
+        a = _pixel_area(xy, np.asarray(self.normals.valid[sub], bool)) / (step * step)
         return float(np.nanmedian(a)) if np.isfinite(a).any() else None
 
     def __getitem__(self, key):
@@ -464,7 +487,7 @@ def defect_profile(normals, region, cls: str = "", area_map=None, *, fraction: f
     # mm -> px by the pixel pitch on the part around the seed.
     box = _window(region.shape, region, max(margin_px, int(2 * _half_width_px(region))))
     xy0 = _part_xy(normals.frame, normals.position[box])
-    am = pixel_area_mm2(jacobian_planes(xy0, np.asarray(normals.valid[box], bool)))
+    am = _pixel_area(xy0, np.asarray(normals.valid[box], bool))
     pitch = float(np.sqrt(np.nanmedian(am))) if np.isfinite(am).any() else 1.0
     m = max(margin_px / 2.0, margin_mm / pitch)
     for it in range(max_iter):
@@ -544,7 +567,7 @@ def defect_profile(normals, region, cls: str = "", area_map=None, *, fraction: f
         peak = lo                     # no profile: a dark class's depth, as its deepest point
     # Footprints: undecodable pixels inside the extent take the window's median footprint.
     if area_map is None:
-        fa = pixel_area_mm2(jacobian_planes(xy, np.asarray(normals.valid[win], bool)))
+        fa = _pixel_area(xy, np.asarray(normals.valid[win], bool))
     else:
         fa = area_map[win]
     fa = np.where(np.isfinite(fa), fa, np.nanmedian(fa) if np.isfinite(fa).any() else np.nan)

@@ -303,3 +303,29 @@ def test_feature_camera_planes_in_row_threads_equal_one_call():
                                                                        mask, ok, A, B, C), _row_chunks(H, parts))
             outs.append([x.tobytes() for x in (mask, ok, A, B, C)])
         assert outs[0] == outs[1] == outs[2]
+
+
+def test_footprint_gradients_and_pixel_area_kernels_equal_numpy_passes_bit_for_bit():
+    """geometry.footprint_gradients and measure._pixel_area (compiled per-pixel passes)
+    are their numpy formulations value for value: holes, NaN points, masks, strided
+    windows and the degenerate 1- and 2-pixel shapes included."""
+    from defectkit.geometry import _footprint_gradients_numpy, footprint_gradients
+    from defectkit.measure import _part_xy, _pixel_area, _pixel_area_numpy
+    pos, frame = _frame_points(12)
+    H, W = pos.shape[:2]
+    rng = np.random.default_rng(13)
+    xy_all = _part_xy(frame, pos)
+    slopes_all = 1e-3 * rng.standard_normal((H, W, 2))
+    slopes_all[rng.random((H, W)) < 0.01] = np.nan
+    valid_all = rng.random((H, W)) > 0.04
+    valid_all[40:52, 60:75] = False
+    for win in ((slice(None), slice(None)), (slice(10, 90), slice(33, 140)), (slice(5, 6), slice(0, 40)),
+                (slice(0, 30), slice(7, 8)), (slice(3, 5), slice(3, 5)), (slice(8, 9), slice(8, 9))):
+        xy, sl, valid = xy_all[win], slopes_all[win], valid_all[win]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            want = _footprint_gradients_numpy(sl, xy, valid)
+            area_want = _pixel_area_numpy(xy, valid)
+        got = footprint_gradients(sl, xy, valid)
+        for a, b in zip(got, want):
+            assert a.tobytes() == b.tobytes()
+        assert _pixel_area(xy, valid).tobytes() == area_want.tobytes()

@@ -280,12 +280,21 @@ def _rss_child(n, cache, repeat):
     small, _ = _capture(bench_scene(256), cache, 256)
     defectkit.inspect(small, model=model)              # kernels compiled or loaded, ONNX session built
     del small
+    cap, source = None, None
+    if cache is None or not (Path(cache) / f"bench_inspect_{n}_{_scene_key(bench_scene(n))}" / "capture.json").exists():
+        # Rendered (and written to the cache) before the peak is reset: what is measured
+        # is the capture's read, where there is a cache, and its inspection.
+        cap, source = _capture(bench_scene(n), cache, n)
+        if cache is not None:
+            cap = None
     gc.collect()
     base_mb = _status_mb("VmRSS")
     with open("/proc/self/clear_refs", "w", encoding="ascii") as fh:
         fh.write("5")                                  # the peak (VmHWM) from the current RSS on
     t0 = time.perf_counter()
-    cap, source = _capture(bench_scene(n), cache, n)
+    if cap is None:
+        cap, read = _capture(bench_scene(n), cache, n)
+        source = read if source is None else f"{source}, then {read}"
     t_read = time.perf_counter() - t0
     after_read_mb = _status_mb("VmRSS")
     runs, cpu = _timed_runs(cap, model, repeat)
@@ -319,9 +328,11 @@ def _child_table(n, cache, repeat):
     print("|---|---|")
     for k, v in r["timing_ms"].items():
         print(f"| {k} | {v:.1f} |")
-    print(f"\nPeak RSS of the child while reading the capture and inspecting it: {r['peak_mb']:.0f} MB "
+    what = "reading the capture and inspecting it" if cache is not None else "inspecting the capture it rendered"
+    print(f"\nPeak RSS of the child while {what}: {r['peak_mb']:.0f} MB "
           f"({r['peak_mb'] - r['base_mb']:.0f} MB above its {r['base_mb']:.0f} MB after imports and a 256 px "
-          f"warm-up; the {r['stack_mb']:.0f} MB stack included). The inspection's total is "
+          f"warm-up{'' if cache is not None else ', the rendered stack included there'}; the {r['stack_mb']:.0f} MB "
+          "stack). The inspection's total is "
           f"{r['timing_ms']['total'] / 1e3 / mp:.2f} s per megapixel (best of {repeat}); the process's CPU time "
           f"per call (all threads), min of {repeat}: {r['cpu_s'] * 1e3:.0f} ms.")
 

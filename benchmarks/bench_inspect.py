@@ -149,11 +149,56 @@ def _capture(base, cache, n):
         folder = Path(cache) / f"bench_inspect_{n}_{_scene_key(base)}"     # a changed scene renders anew
         if (folder / "capture.json").exists():
             return defectkit.read_capture(folder), f"read from {folder}"
-    cap = render(Scene.model_validate(base)).capture
+    cap = _render(base, n)
     if cache is None:
         return cap, "rendered"
     defectkit.write_capture(folder, cap, overwrite=True)
     return cap, f"rendered (and written to {folder})"
+
+
+def _render(base, n):
+    """``render`` of the scene; above 1 MP with the mirror trace run in blocks of 128 rows
+    (:func:`_trace_in_row_blocks`).
+
+    The trace's Newton iteration stops when its worst ray has converged (or after 60
+    steps): a whole-frame render of the 5 MP scene was still tracing when stopped after
+    48 min (21 of them CPU, on two shared cores), where a lattice of every 4th pixel's
+    rays converged in 5 steps (some 18 s CPU a step at 5 MP). The same rays and the same iteration per ray; where a whole frame stops at
+    the same step (the 256 px scene) the trace is its bit for bit, and elsewhere it differs
+    by the steps the frame took past a block's convergence (relative step < 1e-15). At
+    1 MP and below the whole frame, as before.
+    """
+    if n <= 1024:
+        return render(Scene.model_validate(base)).capture
+    import defectkit.synth.rendering as rendering
+    from defectkit.synth.mirror import trace_mirror
+
+    rendering.trace_mirror = _trace_in_row_blocks
+    try:
+        return rendering.render(Scene.model_validate(base)).capture
+    finally:
+        rendering.trace_mirror = trace_mirror
+
+
+def _trace_in_row_blocks(camera, screen, frame, surface, *, pixels=None, extent_mm=None, iterations=60, rows=128):
+    """``synth.mirror.trace_mirror`` of every pixel, ``rows`` image rows at a time (each
+    block's sight rays given as ``pixels``); a call with ``pixels`` goes through as is.
+    At 256 px its trace is the whole frame's bit for bit (tests/test_bench_inspect_truth.py)."""
+    from defectkit.synth.mirror import Trace, trace_mirror
+
+    if pixels is not None:
+        return trace_mirror(camera, screen, frame, surface, pixels=pixels, extent_mm=extent_mm, iterations=iterations)
+    H, W = camera.height, camera.width
+    out = None
+    for r0 in range(0, H, rows):
+        v, u = np.mgrid[r0:min(H, r0 + rows), 0:W].astype(np.float64)
+        t = trace_mirror(camera, screen, frame, surface, pixels=np.stack([u, v], -1), extent_mm=extent_mm,
+                         iterations=iterations)
+        if out is None:
+            out = {k: np.empty((H, W) + getattr(t, k).shape[2:]) for k in ("screen_xy", "normal", "position")}
+        for k in out:
+            out[k][r0:r0 + rows] = getattr(t, k)
+    return Trace(**out)
 
 
 def _timed_runs(cap, model, repeat):

@@ -37,3 +37,22 @@ def test_bench_scene_holds_a_dent_and_a_scratch_at_every_size():
         # the 1 MP capture's footprint at every size: the shipped model judges each
         assert scene["camera"]["field_mm"] / n == 60.0 / 1024
     assert bench_scene(1024)["screen"]["size_px"] == [2560, 1440]
+
+
+def test_trace_in_row_blocks_equals_the_whole_frame_trace():
+    """The 5 MP bench render's mirror trace by blocks of rows is the whole frame's."""
+    from bench_inspect import _trace_in_row_blocks
+
+    from defectkit.geometry import Camera, PlanePrior, Screen, part_frame
+    from defectkit.synth import Scene
+    from defectkit.synth.mirror import trace_mirror
+    scene = Scene.model_validate(bench_scene(256))
+    st = scene.station()
+    cam, scr = Camera(**st["camera"]), Screen(**st["screen"])
+    frame = part_frame(PlanePrior(**st["prior"]), cam)
+    surface = scene.surface()
+    ext = (scene.part.size_mm[0] / 2, scene.part.size_mm[1] / 2)
+    whole = trace_mirror(cam, scr, frame, surface, extent_mm=ext)
+    blocks = _trace_in_row_blocks(cam, scr, frame, surface, extent_mm=ext, rows=37)
+    for k in ("screen_xy", "normal", "position"):
+        assert getattr(whole, k).tobytes() == getattr(blocks, k).tobytes()

@@ -21,8 +21,10 @@ blocks that do not decode (issue 17's harder case), against its own float32 floo
 
 ``--child-size 2236`` adds issue 17's 5 MP row: the same scene at 2236 x 2236 (5.0 MP, 48
 8-bit frames) inspected in a child process after a 256 px warm-up, with its time per stage
-and its peak resident memory (Linux ``VmHWM``, reset before the capture is read) next to
-its RSS after the imports; ``--child-only`` prints only that.
+and the peak resident memory of one inspection (Linux ``VmHWM``, reset once the
+capture's frames are in memory, the truth's rendered fields dropped) next to the RSS
+before it; ``--child-only`` prints only that. Above 1 MP the render traces blocks of rows
+(:func:`_render`): the 5 MP capture renders in some 12 min on two shared cores (390 s CPU).
 
 Run: ``python benchmarks/bench_inspect.py [--size 1024] [--repeat 3] [--plots DIR] [--cache DIR]
 [--child-size 2236] [--child-only]``.
@@ -315,8 +317,10 @@ def _status_mb(key):
 
 def _rss_child(n, cache, repeat):
     """In its own process: inspect the ``n`` x ``n`` bench capture (from ``cache`` when it
-    is there) after a warm-up on a 256 px one; the peak resident memory of the read and the
-    inspection (``VmHWM`` reset to the current RSS before the read) and per-stage times."""
+    is there, else rendered) after a warm-up on a 256 px one; the peak resident memory of
+    one inspection (``VmHWM`` reset to the current RSS, the capture's frames in memory),
+    the RSS before it, and per-stage times."""
+    import dataclasses
     import gc
 
     from defectkit.classifiers import default_model_dir, load
@@ -325,31 +329,54 @@ def _rss_child(n, cache, repeat):
     small, _ = _capture(bench_scene(256), cache, 256)
     defectkit.inspect(small, model=model)              # kernels compiled or loaded, ONNX session built
     del small
-    cap, source = None, None
-    if cache is None or not (Path(cache) / f"bench_inspect_{n}_{_scene_key(bench_scene(n))}" / "capture.json").exists():
-        # Rendered (and written to the cache) before the peak is reset: what is measured
-        # is the capture's read, where there is a cache, and its inspection.
-        cap, source = _capture(bench_scene(n), cache, n)
-        if cache is not None:
-            cap = None
+    t0 = time.perf_counter()
+    cap, source = _capture(bench_scene(n), cache, n)
+    t_read = time.perf_counter() - t0
+    # What a station holds when a capture comes in: its frames. The truth's rendered
+    # screen points, normals and surface points (some 320 MB at 5 MP) are dropped; its
+    # defect mask stays for the tally. Freed heap goes back to the system (malloc_trim)
+    # so that the RSS before the inspection is what is live.
+    empty = np.zeros((0,))
+    cap = dataclasses.replace(cap, truth=dataclasses.replace(cap.truth, screen_xy=empty, normal=empty, position=empty))
     gc.collect()
+    _trim()
     base_mb = _status_mb("VmRSS")
     with open("/proc/self/clear_refs", "w", encoding="ascii") as fh:
         fh.write("5")                                  # the peak (VmHWM) from the current RSS on
-    t0 = time.perf_counter()
-    if cap is None:
-        cap, read = _capture(bench_scene(n), cache, n)
-        source = read if source is None else f"{source}, then {read}"
-    t_read = time.perf_counter() - t0
-    after_read_mb = _status_mb("VmRSS")
-    runs, cpu = _timed_runs(cap, model, repeat)
-    best = min(runs, key=lambda v: v.timing_ms["total"])
+    after_read_mb = base_mb
+    # The peak of one inspection; then the timed ones, each verdict dropped
+    # before the next (a verdict holds its decode, normals and maps: kept, three 5 MP
+    # verdicts would be the peak).
+    first = _summary(defectkit.inspect(cap, model=model), cap)
+    peak_mb = _status_mb("VmHWM")
+    best, cpu = first, float("inf")
+    for _ in range(repeat):
+        c0 = time.process_time()
+        v = _summary(defectkit.inspect(cap, model=model), cap)
+        cpu = min(cpu, time.process_time() - c0)
+        best = v if v["timing_ms"]["total"] < best["timing_ms"]["total"] else best
     return {"n": n, "source": source, "read_s": t_read, "stack_mb": cap.frames.nbytes / 2 ** 20,
             "dtype": str(cap.frames.dtype), "frames": int(cap.frames.shape[0]),
             "radiometry": cap.meta.camera.radiometry is not None, "base_mb": base_mb,
-            "after_read_mb": after_read_mb, "peak_mb": _status_mb("VmHWM"), "timing_ms": best.timing_ms,
-            "cpu_s": cpu, "verdict": best.verdict, "reason": best.reason, "regions": len(best.defects),
-            "counts": _on_truth(best, cap), "footprint_mm": best.provenance.get("pixel_footprint_mm")}
+            "after_read_mb": after_read_mb, "peak_mb": peak_mb, "first_ms": first["timing_ms"]["total"],
+            "cpu_s": cpu, **best}
+
+
+def _trim():
+    """glibc's ``malloc_trim(0)`` where there is one (freed heap back to the system)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
+def _summary(verdict, cap) -> dict:
+    """What the 5 MP row prints of a verdict (the verdict itself, with its arrays, dropped)."""
+    return {"timing_ms": verdict.timing_ms, "verdict": verdict.verdict, "reason": verdict.reason,
+            "regions": len(verdict.defects), "counts": _on_truth(verdict, cap),
+            "footprint_mm": verdict.provenance.get("pixel_footprint_mm")}
 
 
 def _child_table(n, cache, repeat):
@@ -373,12 +400,13 @@ def _child_table(n, cache, repeat):
     print("|---|---|")
     for k, v in r["timing_ms"].items():
         print(f"| {k} | {v:.1f} |")
-    what = "reading the capture and inspecting it" if cache is not None else "inspecting the capture it rendered"
-    print(f"\nPeak RSS of the child while {what}: {r['peak_mb']:.0f} MB "
-          f"({r['peak_mb'] - r['base_mb']:.0f} MB above its {r['base_mb']:.0f} MB after imports and a 256 px "
-          f"warm-up{'' if cache is not None else ', the rendered stack included there'}; the {r['stack_mb']:.0f} MB "
-          "stack). The inspection's total is "
-          f"{r['timing_ms']['total'] / 1e3 / mp:.2f} s per megapixel (best of {repeat}); the process's CPU time "
+    print(f"\nPeak RSS of the child while inspecting the capture once: {r['peak_mb']:.0f} MB, "
+          f"{r['peak_mb'] - r['base_mb']:.0f} MB above its {r['base_mb']:.0f} MB before the inspection (imports, a "
+          f"256 px warm-up and the {r['stack_mb']:.0f} MB stack in memory; the truth's rendered fields dropped, freed "
+          f"heap trimmed); {r['peak_mb'] - r['base_mb'] + r['stack_mb']:.0f} MB for the stack and the inspection. "
+          "The inspection's total is "
+          f"{r['timing_ms']['total'] / 1e3 / mp:.2f} s per megapixel (best of {repeat}; the first, the peak's, "
+          f"{r['first_ms'] / 1e3:.1f} s); the process's CPU time "
           f"per call (all threads), min of {repeat}: {r['cpu_s'] * 1e3:.0f} ms.")
 
 

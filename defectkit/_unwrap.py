@@ -55,6 +55,53 @@ def split_pixels(fn, P, threads):
         return list(pool.map(lambda r: fn(*r), zip(cuts[:-1], cuts[1:])))
 
 
+class Scratch:
+    """Whole-field float64 work arrays handed out as rows of one pool, and taken back.
+
+    ``unwrap_temporal``'s temporaries (some 22 float64 per pixel an axis, at most 13 at
+    once with three periods) come from the pool in turn: a row given back is handed out
+    again, and a pool shared by the axes that run one after the other serves both. Fresh
+    whole-field arrays fault in every page (at 5 MP on this class of machine the first
+    touch of memory the system had reclaimed cost several times the arithmetic); rows of
+    the pool are touched once. Where no run of free rows fits, a fresh array: the result
+    never depends on the pool, only the memory it faults in does.
+    """
+
+    def __init__(self, P, rows):
+        self.P = P
+        self.pool = np.empty((rows, P)) if rows else None
+        self.free = [True] * rows
+
+    @staticmethod
+    def rows_for(K):
+        """Pool rows that hold ``unwrap_temporal``'s temporaries of ``K`` levels at their peak."""
+        return 4 * K + 1
+
+    def take(self, n, fill=None, last=False):
+        """(n, P) float64 rows (uninitialised, or ``fill``): the first free run that fits, or
+        with ``last`` the last one."""
+        out = None
+        starts = range(len(self.free) - n + 1)
+        for i in (reversed(starts) if last else starts):
+            if all(self.free[i:i + n]):
+                self.free[i:i + n] = [False] * n
+                out = self.pool[i:i + n]
+                break
+        if out is None:
+            out = np.empty((n, self.P))
+        if fill is not None:
+            out.fill(fill)
+        return out
+
+    def give(self, *arrays):
+        """Take back rows handed out by :meth:`take` (fresh arrays are left to be freed)."""
+        for a in arrays:
+            if self.pool is not None and a.base is self.pool:
+                i = (a.__array_interface__["data"][0] - self.pool.__array_interface__["data"][0]) // self.pool.strides[0]
+                n = a.shape[0] if a.ndim == 2 else 1
+                self.free[i:i + n] = [True] * n
+
+
 def _rows(arrays, dtype):
     """The (P,) ``arrays`` as one (n, P) array: a view where they are consecutive rows of
     one C-contiguous array of ``dtype`` (the decoder's periods are), else a stacked copy."""
@@ -90,7 +137,7 @@ def _level_name(periods, j):
     return f"{periods[j]:g}" if j else ("reference" if periods[0] is None else f"{periods[0]:g}")
 
 
-def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, threads=1):
+def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, threads=1, scratch=None):
     """Orders from the empirical errors, then the fused coordinate; see the module text.
 
     Parameters
@@ -112,6 +159,9 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, thr
     threads : int
         Threads that share the pointwise passes, each a contiguous range of pixels (the
         result does not depend on it).
+    scratch : Scratch, optional
+        The pool the whole-field temporaries come from (all given back on return; the
+        returned arrays are never its rows); default one of this call's own.
 
     Returns
     -------
@@ -143,12 +193,16 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, thr
     # Whole-field outputs are numpy's (large ones on transparent huge pages where the system
     # offers them): the kernels' own allocations fault in every 4 kB page, which at 1 MP
     # cost as much system time as their arithmetic.
-    D, fin = np.empty((f, P)), np.empty(P)
+    # The temporaries from the pool, in an order that lets each fit the rows the ones
+    # before gave back (with three levels 13 rows at the peak; ``extra`` at the top, so
+    # that its rows and the last free one take ``b_loc2`` later).
+    sc = scratch if scratch is not None else Scratch(P, Scratch.rows_for(K))
+    D, fin = sc.take(f), sc.take(1)[0]
     split_pixels(lambda lo, hi: kern.chain_differences_into(c0, Vpred[0], C, Vpred[1:], per, lo, hi, D, fin),
                  P, threads)
     ok = use & np.isfinite(fin)
-    bias = np.zeros((f, P))
-    extra = np.zeros((f, P))
+    bias = sc.take(f, fill=0.0)
+    extra = sc.take(f, fill=0.0, last=True)
     for j in range(f):
         d = D[j]
         g_med, g_sig, n = _field_median_sigma(d, ok)
@@ -169,21 +223,26 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, thr
                 "predicted_px": round(float(np.sqrt(gp)), 4),
                 "excess_share": round(float(np.mean(ex_t > 0)), 3),
             }
-    del D
+    sc.give(D, fin)
+    del D, fin
     # Pass 2: bias-corrected coordinates, empirical variances, joint maximum likelihood.
     zz = z_order * z_order
-    abs_raw, x, V, dchi2, dx = np.empty((K, P)), np.empty(P), np.empty(P), np.empty(P), np.empty(P)
+    abs_raw = sc.take(K)
+    x, V, dchi2, dx = (sc.take(1)[0] for _ in range(4))
     split_pixels(lambda lo, hi: kern.ml_orders_into(c0, Vpred[0], C, Vpred[1:], per, bias, extra, zz, lo, hi,
                                                     abs_raw, x, V, dchi2, dx), P, threads)
     del C       # memory: at 5 MP every (levels, P) float64 array is 80 MB per level
     uncertain = dchi2 < zz
     resolved, contradicted = _neighbour_evidence(x, V, dx, uncertain, use, shape, z_order, dchi2=dchi2)
+    sc.give(x, V, dchi2, dx)
     del x, V, dchi2, dx
     info["orders_by_neighbours"] = {"resolved": int(np.count_nonzero(resolved)),
                                     "contradicted": int(np.count_nonzero(contradicted))}
     uncertain = (uncertain & ~resolved) | contradicted
     if not fuse:
-        return abs_raw[f], np.sqrt(Vpred[f].astype(np.float64)), uncertain, dict(info, fusion="finest period only")
+        xf = abs_raw[f].copy()       # not a row of the pool: the next axis may reuse them
+        sc.give(abs_raw, bias, extra)
+        return xf, np.sqrt(Vpred[f].astype(np.float64)), uncertain, dict(info, fusion="finest period only")
     # Fusion: empirical weights. The anchor at each pixel is its most precise period (the
     # finest, as a rule). Every other period's error is its predicted noise, the excess
     # spread its tile shows, and its offset to the anchor measured locally (the mean of the
@@ -192,14 +251,16 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, thr
     # small against one pixel's noise, takes the period's weight away there. A period that
     # disagrees with the anchor beyond z sigma at a pixel is left out there.
     okf = use & ~uncertain & np.isfinite(abs_raw[f])
-    vp, v_min, x_a = np.empty((K, P)), np.empty(P), np.empty(P)
+    vp = sc.take(K)
+    v_min, x_a = sc.take(1)[0], sc.take(1)[0]
     parts = split_pixels(lambda lo, hi: kern.variances_and_anchor_into(Vpred, extra, abs_raw, okf, lo, hi,
                                                                        vp, v_min, x_a), P, threads)
     rmax = np.max([r for r, _ in parts], axis=0)
     finest_everywhere = all(a for _, a in parts)
+    sc.give(extra)
     del Vpred, extra
     all_valid = bool(okf.all())
-    b_loc2 = np.zeros((K, P))
+    b_loc2 = sc.take(K, fill=0.0)
     has_loc = np.zeros(K, dtype=bool)
     for j in range(K):
         # Local offsets only for the periods that can pull the coordinate: weight above
@@ -215,6 +276,7 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, thr
     msub = kern.every_nth_true(m, 16)
     # The weights only on the sample info reads (a (K, P) array of them was 12 B per pixel).
     shares = kern.fuse_weights_at(msub, abs_raw, vp, v_min, bias, b_loc2, has_loc, zz)
+    sc.give(abs_raw, vp, v_min, x_a, bias, b_loc2)
     del abs_raw, vp, v_min, x_a, bias, b_loc2, m
     dsub = den[msub]
     for j in range(f):

@@ -39,7 +39,7 @@ from ._noise import LevelModel, _chi2_median_ratio, _noise_from_residuals, _nois
 from ._phase import (_BLOCK, _PhaseFit, _design, _profile_at, _projector, fit_from_projection, fit_phase,  # noqa: F401  (re-exported)
                      gamma_from_ratio, harmonic_evidence, profile_harmonic_ratio,
                      refit_clipped, rss_without_harmonic)
-from ._unwrap import region_offsets, split_pixels, unwrap_spatial, unwrap_temporal
+from ._unwrap import Scratch, region_offsets, split_pixels, unwrap_spatial, unwrap_temporal
 from .capture import Capture, GrayPattern, PhasePattern, UniformPattern
 from .geometry import prior_screen_xy  # noqa: F401  (re-exported: the tests and diagnoses use it)
 from .patterns import ScreenResponse
@@ -587,6 +587,16 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
                           sigma=sigma, capture=capture, opts=opts, shape=(H, W), size=screen_size[axis],
                           threads=AXIS_THREADS if P >= SERIAL_AXES_PX else 1)
     per = None
+    serial = not (threads and P < SERIAL_AXES_PX)
+    if serial and work:
+        # One after the other, the axes' unwrapping temporaries come from one pool: the
+        # second axis reuses the rows the first touched instead of faulting in fresh pages
+        # (at 5 MP, memory freed a second or two before is reclaimed by the system, and
+        # its first touch again cost more than the arithmetic); see _unwrap.Scratch.
+        shared = Scratch(P, max(Scratch.rows_for(len(plans[a].phases)) for a in work))
+        for w in work.values():
+            w["scratch"] = shared
+        shared = None
     done = {}
 
     def run_axis(w):
@@ -602,7 +612,7 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         sigma_xy[:, j] = s
         done[w["axis"]] = (axis_flags, extra_info)
 
-    _map(run_axis, work.values(), threads and P < SERIAL_AXES_PX)
+    _map(run_axis, work.values(), not serial)
     del work
     for axis, (kind, per, flags) in prepared.items():
         j = {"x": 0, "y": 1}[axis]
@@ -690,10 +700,12 @@ def _period_levels(axis, plan, fits, s2_32, shape):
     return per
 
 
-def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, opts, shape, size, threads=1):
+def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, opts, shape, size, threads=1,
+                 scratch=None):
     """Unwrap and fuse one axis. Returns (coordinate (P,), sigma (P,), [(mask, reason code)]
     in the order they apply, info). ``use``: the pixels not flagged before this axis;
-    ``threads`` share its pointwise passes."""
+    ``threads`` share its pointwise passes; ``scratch``: the pool of unwrap_temporal's
+    temporaries (shared by axes that run one after the other)."""
     H, W = shape
     P = H * W
     S = size
@@ -712,7 +724,7 @@ def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, o
             c0, bad = gray_to_phase(code, cw, v0, p0, opts.z_order, threads=threads)
             flag(bad, ORDER)
             x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
-                                               tile=opts.tile, fuse=opts.fuse, threads=threads)
+                                               tile=opts.tile, fuse=opts.fuse, threads=threads, scratch=scratch)
             flag(weak_bits(code, x, opts.z_order, phase_resolves=True, shape=(H, W), threads=threads), ORDER)
         else:
             x, s = _gray_reference(code)
@@ -731,7 +743,7 @@ def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, o
         for mask, _ in flags:
             use &= ~mask
         x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
-                                           tile=opts.tile, fuse=opts.fuse, threads=threads)
+                                           tile=opts.tile, fuse=opts.fuse, threads=threads, scratch=scratch)
         flag(unc, ORDER)
         srcs = sorted(set(sources.values()))
         info.update(offset_source="+".join(srcs) if srcs else "none", regions=len(sources))
@@ -741,7 +753,7 @@ def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, o
         # in place: the coarsest period's wrapped coordinate is not read again
         c0 = np.subtract(c0w, p0, out=c0w, where=c0w >= lo + p0)
         x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
-                                           tile=opts.tile, fuse=opts.fuse, threads=threads)
+                                           tile=opts.tile, fuse=opts.fuse, threads=threads, scratch=scratch)
         flag(unc, ORDER)
     if x is None:
         x, s = np.full(P, np.nan), np.full(P, np.nan)

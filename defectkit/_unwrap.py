@@ -260,7 +260,10 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, thr
     sc.give(extra)
     del Vpred, extra
     all_valid = bool(okf.all())
-    b_loc2 = sc.take(K, fill=0.0)
+    # No fill (the zeros it replaced): a row with has_loc is written whole below, and the
+    # others' values are never used (fuse_into, fuse_weights_at); the finest's row, as a
+    # rule, is then never touched.
+    b_loc2 = sc.take(K)
     has_loc = np.zeros(K, dtype=bool)
     for j in range(K):
         # Local offsets only for the periods that can pull the coordinate: weight above

@@ -545,9 +545,12 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         mean = None         # the offset comes from the fits: 8 B per pixel less from here on
 
     s2_32 = (sigma * sigma).astype(np.float32)
-    screen_xy = np.full((P, 2), np.nan)
-    sigma_xy = np.full((P, 2), np.nan)
-    modulation = np.full((P, 2), np.nan)
+    # The (P, 2) float64 outputs are formed at the end from each axis's own arrays (its
+    # modulation in the fits' precision, its coordinate and sigma as they come): formed
+    # here, 48 B per pixel sat in memory through the unwrapping, at its peak (at 5 MP some
+    # 160-240 MB more, faulted in early; the values are the same, the casts exact).
+    axis_mod = {}
+    axis_xs = {}
     offsets = []
     absolute = np.ones(2, dtype=bool)
     axes_info = {}
@@ -568,7 +571,7 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         per = levels[axis]
         if plan.phases:
             finest = fits[(axis, plan.phases[-1][0])]
-            modulation[:, j] = finest.amplitude / (finest.offset - black)
+            axis_mod[j] = finest.amplitude / (finest.offset - black)
             offsets.append(finest.offset - black)
             inv = sum(1.0 / v for _, _, v in per)
             q_eff = plan.phases[-1][0] / (_TWO_PI * np.sqrt(1.0 / inv))
@@ -600,16 +603,14 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
     done = {}
 
     def run_axis(w):
-        # each axis's coordinate goes into the outputs as soon as it is made (one axis's
-        # pair of float64 fields less at the peak when they run one after the other)
+        # each axis's coordinate and sigma are kept as they come (one pair of (P,) fields
+        # per axis, not the (P, 2) outputs for both all along)
         x, s, axis_flags, extra_info = _decode_axis(**w)
         axis = w["axis"]
         # its periods' coordinates are not read again: freed before the next axis
         w["per"] = levels[axis] = None
         prepared[axis] = prepared[axis][:1] + (None,) + prepared[axis][2:]
-        j = {"x": 0, "y": 1}[axis]
-        screen_xy[:, j] = x
-        sigma_xy[:, j] = s
+        axis_xs[{"x": 0, "y": 1}[axis]] = (x, s)
         done[w["axis"]] = (axis_flags, extra_info)
 
     _map(run_axis, work.values(), not serial)
@@ -623,6 +624,13 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         absolute[j] = kind != "spatial"
 
     offset = (sum(offsets) / len(offsets)) if offsets else mean - black
+    screen_xy = np.full((P, 2), np.nan)
+    sigma_xy = np.full((P, 2), np.nan)
+    modulation = np.full((P, 2), np.nan)
+    for j in sorted(axis_xs):
+        screen_xy[:, j], sigma_xy[:, j] = axis_xs.pop(j)
+    for j in sorted(axis_mod):
+        modulation[:, j] = axis_mod.pop(j)
     bad = reason != 0
     screen_xy[bad] = np.nan
     sigma_xy[bad] = np.nan

@@ -137,7 +137,7 @@ def _level_name(periods, j):
     return f"{periods[j]:g}" if j else ("reference" if periods[0] is None else f"{periods[0]:g}")
 
 
-def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, threads=1, scratch=None):
+def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, threads=1, scratch=None, handed=None):
     """Orders from the empirical errors, then the fused coordinate; see the module text.
 
     Parameters
@@ -162,6 +162,12 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, thr
     scratch : Scratch, optional
         The pool the whole-field temporaries come from (all given back on return; the
         returned arrays are never its rows); default one of this call's own.
+    handed : list, optional
+        Instead of ``c0, v0, levels`` (then None): the list ``[(period, c0, v0), *levels]``,
+        which is emptied, so that each input is freed as soon as it is read for the last
+        time (the reference and the levels' coordinates after the orders, the variances
+        after the fusion's weights: at 5 MP an axis's 120 + 60 MB less at the peak) where
+        the caller holds no other reference.
 
     Returns
     -------
@@ -174,6 +180,9 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, thr
     """
     from . import _decode_kernels as kern   # numba: compiled (or loaded) on the first decode
 
+    if handed is not None:
+        (_, c0, v0), levels = handed[0], handed[1:]
+        handed.clear()
     K = len(levels) + 1
     periods = [None] + [p for p, _, _ in levels]
     info = {}
@@ -187,6 +196,7 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, thr
     C = _rows([c for _, c, _ in levels], np.float64)
     Vpred = _rows([v0] + [v for _, _, v in levels], np.float32)
     c0 = np.asarray(c0, dtype=np.float64)
+    del levels, v0          # their arrays are read as C, Vpred from here on
     use = np.ascontiguousarray(use, dtype=bool)
     # Pass 1: greedy rounding with the predicted variances gives every period's coordinate;
     # each coarser period's difference to the finest, per tile: its offset and excess spread.
@@ -231,7 +241,7 @@ def unwrap_temporal(c0, v0, levels, shape, *, use, z_order, tile, fuse=True, thr
     x, V, dchi2, dx = (sc.take(1)[0] for _ in range(4))
     split_pixels(lambda lo, hi: kern.ml_orders_into(c0, Vpred[0], C, Vpred[1:], per, bias, extra, zz, lo, hi,
                                                     abs_raw, x, V, dchi2, dx), P, threads)
-    del C       # memory: at 5 MP every (levels, P) float64 array is 80 MB per level
+    del C, c0   # memory: at 5 MP every (levels, P) float64 array is 80 MB per level
     uncertain = dchi2 < zz
     resolved, contradicted = _neighbour_evidence(x, V, dx, uncertain, use, shape, z_order, dchi2=dchi2)
     sc.give(x, V, dchi2, dx)

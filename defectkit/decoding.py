@@ -599,17 +599,20 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         shared = Scratch(P, max(Scratch.rows_for(len(plans[a].phases)) for a in work))
         for w in work.values():
             w["scratch"] = shared
-        shared = None
+        shared = w = None       # the pool goes with work (480 MB touched at 5 MP)
     done = {}
 
     def run_axis(w):
         # each axis's coordinate and sigma are kept as they come (one pair of (P,) fields
         # per axis, not the (P, 2) outputs for both all along)
-        x, s, axis_flags, extra_info = _decode_axis(**w)
         axis = w["axis"]
-        # its periods' coordinates are not read again: freed before the next axis
-        w["per"] = levels[axis] = None
+        # its periods' coordinates are not read again: only w["per"] refers to them from
+        # here, which the temporal route empties (each freed as the unwrapping is done
+        # with it), or freed with w before the next axis
+        levels[axis] = None
         prepared[axis] = prepared[axis][:1] + (None,) + prepared[axis][2:]
+        x, s, axis_flags, extra_info = _decode_axis(**w)
+        w["per"] = None
         axis_xs[{"x": 0, "y": 1}[axis]] = (x, s)
         done[w["axis"]] = (axis_flags, extra_info)
 
@@ -756,12 +759,16 @@ def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, o
         srcs = sorted(set(sources.values()))
         info.update(offset_source="+".join(srcs) if srcs else "none", regions=len(sources))
     elif per:
-        p0, c0w, v0 = per[0]
+        p0, c0w = per[0][:2]
         lo = (S - 1) / 2.0 - p0 / 2.0
         # in place: the coarsest period's wrapped coordinate is not read again
-        c0 = np.subtract(c0w, p0, out=c0w, where=c0w >= lo + p0)
-        x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
-                                           tile=opts.tile, fuse=opts.fuse, threads=threads, scratch=scratch)
+        np.subtract(c0w, p0, out=c0w, where=c0w >= lo + p0)
+        del c0w
+        # handed over (per is emptied): the periods' arrays are freed as unwrap_temporal is
+        # done with them, where the caller keeps no other reference (see run_axis)
+        x, s, unc, uinfo = unwrap_temporal(None, None, None, (H, W), use=use, z_order=opts.z_order,
+                                           tile=opts.tile, fuse=opts.fuse, threads=threads, scratch=scratch,
+                                           handed=per)
         flag(unc, ORDER)
     if x is None:
         x, s = np.full(P, np.nan), np.full(P, np.nan)

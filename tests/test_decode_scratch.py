@@ -92,3 +92,23 @@ def test_decode_with_axes_sharing_a_pool_is_bit_identical(make_capture, monkeypa
     for k in ("screen_xy", "sigma_xy", "valid", "reason", "modulation", "reflectance", "offset", "noise_dn"):
         assert_array_equal(getattr(d, k), getattr(ref, k), err_msg=k)
     assert json.dumps(d.info, sort_keys=True, default=str) == json.dumps(ref.info, sort_keys=True, default=str)
+
+
+@pytest.mark.parametrize("fuse", [True, False])
+def test_unwrap_temporal_handed_inputs_are_the_same_and_let_go(fuse):
+    """``handed=[(period, c0, v0), *levels]``: the same result as the positional inputs, and
+    the list emptied (its arrays are then the call's alone, freed as it is done with them)."""
+    import weakref
+
+    H, W = 67, 93
+    c0, v0, levels, use = tuk._field(H, W, seed=1, **tuk.CASES["paint bias"])
+    kw = dict(use=use, z_order=3.0, tile=16, fuse=fuse)
+    ref = _unwrap.unwrap_temporal(c0, v0, levels, (H, W), **kw)
+    handed = [(None, c0.copy(), v0.copy())] + [(p, c.copy(), v.copy()) for p, c, v in levels]
+    gone = [weakref.ref(a) for _, c, v in handed for a in (c, v)]
+    out = _unwrap.unwrap_temporal(None, None, None, (H, W), handed=handed, **kw)
+    assert handed == []
+    assert all(r() is None for r in gone)
+    for a, b in zip(out[:3], ref[:3]):
+        assert_array_equal(a, b)
+    assert json.dumps(out[3], sort_keys=True) == json.dumps(ref[3], sort_keys=True)

@@ -39,7 +39,7 @@ from ._noise import LevelModel, _chi2_median_ratio, _noise_from_residuals, _nois
 from ._phase import (_BLOCK, _PhaseFit, _design, _profile_at, _projector, fit_from_projection, fit_phase,  # noqa: F401  (re-exported)
                      gamma_from_ratio, harmonic_evidence, profile_harmonic_ratio,
                      refit_clipped, rss_without_harmonic)
-from ._unwrap import region_offsets, split_pixels, unwrap_spatial, unwrap_temporal
+from ._unwrap import Scratch, region_offsets, split_pixels, unwrap_spatial, unwrap_temporal
 from .capture import Capture, GrayPattern, PhasePattern, UniformPattern
 from .geometry import prior_screen_xy  # noqa: F401  (re-exported: the tests and diagnoses use it)
 from .patterns import ScreenResponse
@@ -545,9 +545,12 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         mean = None         # the offset comes from the fits: 8 B per pixel less from here on
 
     s2_32 = (sigma * sigma).astype(np.float32)
-    screen_xy = np.full((P, 2), np.nan)
-    sigma_xy = np.full((P, 2), np.nan)
-    modulation = np.full((P, 2), np.nan)
+    # The (P, 2) float64 outputs are formed at the end from each axis's own arrays (its
+    # modulation in the fits' precision, its coordinate and sigma as they come): formed
+    # here, 48 B per pixel sat in memory through the unwrapping, at its peak (at 5 MP some
+    # 160-240 MB more, faulted in early; the values are the same, the casts exact).
+    axis_mod = {}
+    axis_xs = {}
     offsets = []
     absolute = np.ones(2, dtype=bool)
     axes_info = {}
@@ -568,7 +571,7 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         per = levels[axis]
         if plan.phases:
             finest = fits[(axis, plan.phases[-1][0])]
-            modulation[:, j] = finest.amplitude / (finest.offset - black)
+            axis_mod[j] = finest.amplitude / (finest.offset - black)
             offsets.append(finest.offset - black)
             inv = sum(1.0 / v for _, _, v in per)
             q_eff = plan.phases[-1][0] / (_TWO_PI * np.sqrt(1.0 / inv))
@@ -587,22 +590,33 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
                           sigma=sigma, capture=capture, opts=opts, shape=(H, W), size=screen_size[axis],
                           threads=AXIS_THREADS if P >= SERIAL_AXES_PX else 1)
     per = None
+    serial = not (threads and P < SERIAL_AXES_PX)
+    if serial and work:
+        # One after the other, the axes' unwrapping temporaries come from one pool: the
+        # second axis reuses the rows the first touched instead of faulting in fresh pages
+        # (at 5 MP, memory freed a second or two before is reclaimed by the system, and
+        # its first touch again cost more than the arithmetic); see _unwrap.Scratch.
+        shared = Scratch(P, max(Scratch.rows_for(len(plans[a].phases)) for a in work))
+        for w in work.values():
+            w["scratch"] = shared
+        shared = w = None       # the pool goes with work (480 MB touched at 5 MP)
     done = {}
 
     def run_axis(w):
-        # each axis's coordinate goes into the outputs as soon as it is made (one axis's
-        # pair of float64 fields less at the peak when they run one after the other)
-        x, s, axis_flags, extra_info = _decode_axis(**w)
+        # each axis's coordinate and sigma are kept as they come (one pair of (P,) fields
+        # per axis, not the (P, 2) outputs for both all along)
         axis = w["axis"]
-        # its periods' coordinates are not read again: freed before the next axis
-        w["per"] = levels[axis] = None
+        # its periods' coordinates are not read again: only w["per"] refers to them from
+        # here, which the temporal route empties (each freed as the unwrapping is done
+        # with it), or freed with w before the next axis
+        levels[axis] = None
         prepared[axis] = prepared[axis][:1] + (None,) + prepared[axis][2:]
-        j = {"x": 0, "y": 1}[axis]
-        screen_xy[:, j] = x
-        sigma_xy[:, j] = s
+        x, s, axis_flags, extra_info = _decode_axis(**w)
+        w["per"] = None
+        axis_xs[{"x": 0, "y": 1}[axis]] = (x, s)
         done[w["axis"]] = (axis_flags, extra_info)
 
-    _map(run_axis, work.values(), threads and P < SERIAL_AXES_PX)
+    _map(run_axis, work.values(), not serial)
     del work
     for axis, (kind, per, flags) in prepared.items():
         j = {"x": 0, "y": 1}[axis]
@@ -613,6 +627,13 @@ def _decode(capture, opts: DecodeOptions, noise_dn):
         absolute[j] = kind != "spatial"
 
     offset = (sum(offsets) / len(offsets)) if offsets else mean - black
+    screen_xy = np.full((P, 2), np.nan)
+    sigma_xy = np.full((P, 2), np.nan)
+    modulation = np.full((P, 2), np.nan)
+    for j in sorted(axis_xs):
+        screen_xy[:, j], sigma_xy[:, j] = axis_xs.pop(j)
+    for j in sorted(axis_mod):
+        modulation[:, j] = axis_mod.pop(j)
     bad = reason != 0
     screen_xy[bad] = np.nan
     sigma_xy[bad] = np.nan
@@ -690,10 +711,12 @@ def _period_levels(axis, plan, fits, s2_32, shape):
     return per
 
 
-def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, opts, shape, size, threads=1):
+def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, opts, shape, size, threads=1,
+                 scratch=None):
     """Unwrap and fuse one axis. Returns (coordinate (P,), sigma (P,), [(mask, reason code)]
     in the order they apply, info). ``use``: the pixels not flagged before this axis;
-    ``threads`` share its pointwise passes."""
+    ``threads`` share its pointwise passes; ``scratch``: the pool of unwrap_temporal's
+    temporaries (shared by axes that run one after the other)."""
     H, W = shape
     P = H * W
     S = size
@@ -712,7 +735,7 @@ def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, o
             c0, bad = gray_to_phase(code, cw, v0, p0, opts.z_order, threads=threads)
             flag(bad, ORDER)
             x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
-                                               tile=opts.tile, fuse=opts.fuse, threads=threads)
+                                               tile=opts.tile, fuse=opts.fuse, threads=threads, scratch=scratch)
             flag(weak_bits(code, x, opts.z_order, phase_resolves=True, shape=(H, W), threads=threads), ORDER)
         else:
             x, s = _gray_reference(code)
@@ -731,17 +754,21 @@ def _decode_axis(*, axis, plan, kind, per, use, flat, uniform, sigma, capture, o
         for mask, _ in flags:
             use &= ~mask
         x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
-                                           tile=opts.tile, fuse=opts.fuse, threads=threads)
+                                           tile=opts.tile, fuse=opts.fuse, threads=threads, scratch=scratch)
         flag(unc, ORDER)
         srcs = sorted(set(sources.values()))
         info.update(offset_source="+".join(srcs) if srcs else "none", regions=len(sources))
     elif per:
-        p0, c0w, v0 = per[0]
+        p0, c0w = per[0][:2]
         lo = (S - 1) / 2.0 - p0 / 2.0
         # in place: the coarsest period's wrapped coordinate is not read again
-        c0 = np.subtract(c0w, p0, out=c0w, where=c0w >= lo + p0)
-        x, s, unc, uinfo = unwrap_temporal(c0, v0, per[1:], (H, W), use=use, z_order=opts.z_order,
-                                           tile=opts.tile, fuse=opts.fuse, threads=threads)
+        np.subtract(c0w, p0, out=c0w, where=c0w >= lo + p0)
+        del c0w
+        # handed over (per is emptied): the periods' arrays are freed as unwrap_temporal is
+        # done with them, where the caller keeps no other reference (see run_axis)
+        x, s, unc, uinfo = unwrap_temporal(None, None, None, (H, W), use=use, z_order=opts.z_order,
+                                           tile=opts.tile, fuse=opts.fuse, threads=threads, scratch=scratch,
+                                           handed=per)
         flag(unc, ORDER)
     if x is None:
         x, s = np.full(P, np.nan), np.full(P, np.nan)

@@ -103,3 +103,7 @@ def _matches(folder, n, seed) -> bool:
     return len(rows) == n and all(
         r["id"] == i and r["scene"] == sample_scene(dist, seed, i).model_dump(mode="json")
         and (folder / r["path"] / "capture.json").exists() for i, r in enumerate(rows))
+
+
+if __name__ == "__main__":
+    main()

@@ -22,6 +22,16 @@ def test_every_benchmark_script_is_listed():
     assert on_disk == set(BENCHMARKS)
 
 
+def test_every_benchmark_script_runs_as_a_script():
+    """A script whose ``__main__`` guard went missing exits 0 and prints nothing: its
+    section would be empty, not failed (bench_model at 8eeebad)."""
+    with_main = {name: (SCRIPTS / name).read_text() for name in BENCHMARKS}
+    with_main = {k: v for k, v in with_main.items() if re.search(r"^def main\(", v, re.M)}
+    assert len(with_main) >= 15
+    missing = [k for k, v in with_main.items() if not re.search(r'^if __name__ == "__main__":\n    main\(\)', v, re.M)]
+    assert missing == []
+
+
 @pytest.mark.slow
 def test_bench_quick(tmp_path):
     out = tmp_path / "report" / "benchmarks.md"

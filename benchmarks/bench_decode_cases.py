@@ -53,7 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import timed  # noqa: E402  (benchmarks/ is the script's folder)
+from _common import status_mb, timed  # noqa: E402  (benchmarks/ is the script's folder)
 
 import defectkit
 from defectkit.capture import Capture
@@ -240,24 +240,16 @@ def run_timing(n, repeat, baseline):
     return rows
 
 
-def _status_mb(key):
-    with open("/proc/self/status", encoding="ascii") as fh:
-        for line in fh:
-            if line.startswith(key):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
-
-
 def _rss_child(n, kind):
     """In its own process: peak resident memory of one decode (Linux /proc), MB."""
     label, cap = timing_captures(n)[kind]
     defectkit.decode(timing_captures(256)[kind][1])          # kernels compiled or loaded first
-    before = _status_mb("VmRSS")
+    before = status_mb("VmRSS")
     with open("/proc/self/clear_refs", "w", encoding="ascii") as fh:
         fh.write("5")                                        # reset the peak (VmHWM) to the current RSS
     defectkit.decode(cap)
     return {"label": label, "stack_mb": cap.frames.nbytes / 2 ** 20, "before_mb": before,
-            "peak_mb": _status_mb("VmHWM")}
+            "peak_mb": status_mb("VmHWM")}
 
 
 def decode_peak_rss(n, kind):

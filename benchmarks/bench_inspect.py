@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import add_plot_option, figure, save, timed  # noqa: E402  (benchmarks/ is the script's folder)
+from _common import add_plot_option, figure, save, status_mb, timed  # noqa: E402  (benchmarks/ is the script's folder)
 
 import defectkit
 from defectkit.synth import Scene, render
@@ -307,14 +307,6 @@ def _truth_line(counts):
     return ", ".join(parts) + f", {counts['off']} false call(s) (off {'both' if len(names) == 2 else 'all'})"
 
 
-def _status_mb(key):
-    with open("/proc/self/status", encoding="ascii") as fh:
-        for line in fh:
-            if line.startswith(key):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
-
-
 def _rss_child(n, cache, repeat):
     """In its own process: inspect the ``n`` x ``n`` bench capture (from ``cache`` when it
     is there, else rendered) after a warm-up on a 256 px one; the peak resident memory of
@@ -340,7 +332,7 @@ def _rss_child(n, cache, repeat):
     cap = dataclasses.replace(cap, truth=dataclasses.replace(cap.truth, screen_xy=empty, normal=empty, position=empty))
     gc.collect()
     _trim()
-    base_mb = _status_mb("VmRSS")
+    base_mb = status_mb("VmRSS")
     with open("/proc/self/clear_refs", "w", encoding="ascii") as fh:
         fh.write("5")                                  # the peak (VmHWM) from the current RSS on
     after_read_mb = base_mb
@@ -348,7 +340,7 @@ def _rss_child(n, cache, repeat):
     # before the next (a verdict holds its decode, normals and maps: kept, three 5 MP
     # verdicts would be the peak).
     first = _summary(defectkit.inspect(cap, model=model), cap)
-    peak_mb = _status_mb("VmHWM")
+    peak_mb = status_mb("VmHWM")
     best, cpu = first, float("inf")
     for _ in range(repeat):
         c0 = time.process_time()

@@ -27,7 +27,7 @@ import numpy as np
 
 from ._errors import CaptureError
 from ._phase import _design, fit_phase, rss_without_harmonic
-from .geometry import _unit, camera_to_screen, intersect_plane, part_frame, sight_rays
+from .geometry import _unit, prior_screen_of_rays, sight_rays
 
 _TWO_PI = 2.0 * np.pi
 
@@ -270,16 +270,7 @@ def _prior_screen_at(camera, screen, prior, idx):
     if idx.size and (idx.min() < 0 or idx.max() >= H * W):
         raise IndexError("pixel index outside the camera")
     pixels = np.stack([(idx % W).astype(np.float64), (idx // W).astype(np.float64)], axis=-1)
-    frame = part_frame(prior, camera)
-    n = frame.normal
-    d = _unit(sight_rays(camera, pixels))
-    x = intersect_plane(d, frame.origin, n)
-    r = d - 2.0 * (d @ n)[..., None] * n
-    sn = screen.R_array[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        mu = ((screen.t_array - x) @ sn) / (r @ sn)
-    hit = x + r * np.where(mu > 0, mu, np.nan)[..., None]
-    return camera_to_screen(screen, hit)
+    return prior_screen_of_rays(camera, screen, prior, _unit(sight_rays(camera, pixels)))
 
 
 def _check_directions(src, capture, plans, Xb, idx, shape, fits=None):

@@ -243,9 +243,17 @@ def prior_screen_xy(camera: Camera, screen: Screen, prior) -> np.ndarray:
     NaN where the plane or the screen lies behind the ray. The decoder takes a relative
     decode's whole-period offset from it, and its diagnoses the expected axis orientation.
     """
+    return prior_screen_of_rays(camera, screen, prior, _unit(sight_rays(camera)))
+
+
+def prior_screen_of_rays(camera: Camera, screen: Screen, prior, d) -> np.ndarray:
+    """:func:`prior_screen_xy` for given unit sight rays ``d`` (..., 3): screen px (..., 2).
+
+    One copy of the reflection arithmetic, for the whole field and for a subset of its
+    pixels (the decoder's sequence check reads a few bands).
+    """
     frame = part_frame(prior, camera)
     n = frame.normal
-    d = _unit(sight_rays(camera))
     x = intersect_plane(d, frame.origin, n)
     r = d - 2.0 * (d @ n)[..., None] * n
     sn = screen.R_array[:, 2]

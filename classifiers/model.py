@@ -30,7 +30,7 @@ from defectkit.checks import accepted_pixel_mm
 from defectkit._errors import InputError
 from defectkit._validation import StrictModel, field_path, load_document
 from defectkit.features import FEATURES_VERSION, FeatureSpec
-from defectkit.features._extraction import spec_fingerprint
+from defectkit.features._extraction import REFERENCE_VALID_FRACTION, spec_fingerprint
 from defectkit.models import MODELS_DIR
 
 __all__ = ["ModelCard", "OnnxModel", "load", "export_model", "sha256_file", "MODEL_FORMAT"]
@@ -55,7 +55,8 @@ class ModelCard(StrictModel):
     feature_names: tuple[str, ...]
     threshold: float
     threshold_rule: str
-    min_valid_fraction: float = 0.5
+    # The tiles a model judges by default are the ones tile_features' texture reference averages.
+    min_valid_fraction: float = REFERENCE_VALID_FRACTION
     # Range of the training (or teach-in) captures' pixel footprints on the part, mm:
     # tiles and filter widths are in pixels, so a model judges only near this scale.
     pixel_mm: Optional[tuple[float, float]] = None

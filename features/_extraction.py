@@ -51,8 +51,8 @@ FEATURES_VERSION = 5
 FAMILIES = ("inclination", "curvature", "ar", "lbp", "glcm", "reflectance", "matched")
 #: Families whose tile features can be taken relative to the part (``relative_to_part``).
 TEXTURE_FAMILIES = ("ar", "lbp", "glcm")
-#: Tiles at least this valid form the part's reference (the model card's default
-#: ``min_valid_fraction``: the tiles a model judges).
+#: Tiles at least this valid form the part's reference; the model card's default
+#: ``min_valid_fraction`` (the tiles a model judges) is this constant.
 REFERENCE_VALID_FRACTION = 0.5
 
 

@@ -50,7 +50,7 @@ def _scores(folder, model):
     """Per capture: model image score, filter image score, and per defect (type, model
     hit score, filter hit score) as the largest score over the defect's truth pixels."""
     from defectkit import read_capture
-    from defectkit.classifiers.training import capture_maps, matched_image_score
+    from defectkit.classifiers.training import capture_maps, matched_image_score, part_score
     from defectkit.features import tile_features
 
     rows = sorted((json.loads(x) for x in (Path(folder) / "manifest.jsonl").read_text().splitlines() if x.strip()),
@@ -60,8 +60,8 @@ def _scores(folder, model):
         cap = read_capture(Path(folder) / r["path"])
         fm, _, _ = capture_maps(cap, model.spec)
         tf = tile_features(fm, spec=model.spec)
-        s = np.where(tf.valid_fraction >= model.card.min_valid_fraction, model.score(tf.X), -np.inf)
-        smap = s[tf.index]
+        ps = part_score(model, tf)
+        smap = ps.tiles[tf.index]
         z = fm.on_camera("matched", raw=True) if "matched" in fm.raw else None
         m = cap.truth.defect_mask
         defects = []
@@ -70,8 +70,10 @@ def _scores(folder, model):
             if not on.any():
                 continue
             zs = float(np.nanmax(z[on])) if z is not None and np.isfinite(z[on]).any() else 0.0
-            defects.append((d["type"], float(np.max(smap[on])), zs))
-        out.append(dict(good=bool(r["good"]), model=min(float(np.max(s)), 2.0),
+            # At the card's reference tile count, as the part's score is.
+            defects.append((d["type"], float(model.card.count_adjusted(min(float(np.max(smap[on])), 2.0), ps.n_tiles)),
+                            zs))
+        out.append(dict(good=bool(r["good"]), model=ps.adjusted,
                         matched=matched_image_score(fm, model.spec), defects=defects))
     return out
 

@@ -45,7 +45,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=3)
     args = ap.parse_args(argv)
     from defectkit.classifiers import default_model_dir, load
-    from defectkit.classifiers.training import capture_maps, matched_image_score
+    from defectkit.classifiers.training import capture_maps, matched_image_score, part_score
     from defectkit.features import tile_features
     from defectkit.synth import render
     from defectkit.synth.dataset import MaterialChoice, default_distribution, sample_scene
@@ -68,9 +68,9 @@ def main(argv=None):
             cap = render(scene).capture
             t_render[s] += time.perf_counter() - t1
             fm, _, _ = capture_maps(cap, model.spec)
-            tf = tile_features(fm, spec=model.spec)
-            sc = np.where(tf.valid_fraction >= card.min_valid_fraction, model.score(tf.X), -np.inf)
-            scores[s].append(min(float(np.max(sc)), 2.0))      # +inf (beyond the fitted range) ranks first
+            # At the card's reference tile count: above its threshold exactly when the part is
+            # called (+inf, beyond the fitted range, capped at 2: it ranks first).
+            scores[s].append(part_score(model, tile_features(fm, spec=model.spec)).adjusted)
             baseline[s].append(matched_image_score(fm, model.spec))
         truth.append(int(bool(scene.defects)))
     y = np.array(truth)

@@ -52,7 +52,7 @@ def _scores(folder, model):
     import json
 
     from defectkit import read_capture
-    from defectkit.classifiers.training import capture_maps, matched_image_score
+    from defectkit.classifiers.training import capture_maps, matched_image_score, part_score
     from defectkit.features import tile_features
 
     rows = [json.loads(x) for x in (Path(folder) / "manifest.jsonl").read_text().splitlines() if x.strip()]
@@ -60,11 +60,10 @@ def _scores(folder, model):
     for r in sorted(rows, key=lambda r: r["id"]):
         cap = read_capture(Path(folder) / r["path"])
         fm, _, _ = capture_maps(cap, model.spec)
-        tf = tile_features(fm, spec=model.spec)
-        s = np.where(tf.valid_fraction >= model.card.min_valid_fraction, model.score(tf.X), -np.inf)
-        # +inf: a tile beyond the model's fitted range, judged a defect; ranks above every
-        # probability (roc_auc_score takes finite scores only).
-        ms.append(min(float(np.max(s)), 2.0))
+        # The part's score at the card's reference tile count (+inf, a tile beyond the
+        # fitted range, capped at 2: it ranks first): above the card's threshold exactly
+        # when inspect calls the part.
+        ms.append(part_score(model, tile_features(fm, spec=model.spec)).adjusted)
         bs.append(matched_image_score(fm, model.spec))
         y.append(0 if r["good"] else 1)
     return np.array(ms), np.array(bs), np.array(y)

@@ -74,11 +74,51 @@ class ModelCard(StrictModel):
     # (``matched_threshold_rule`` says how). None: the SVM's score alone.
     matched_threshold: Optional[float] = Field(None, gt=0)
     matched_threshold_rule: str = ""
+    # The part's threshold by its number of judged tiles (training.threshold_count_law):
+    # ``threshold`` holds at ``threshold_tiles``; the logit of a supervised model's
+    # threshold grows by ``threshold_log_slope`` per unit log of the count above it, and
+    # stays at its value at ``threshold_min_tiles`` below that. None / 0: one threshold
+    # for every part (teach-in models, cards before stop 19).
+    threshold_tiles: Optional[float] = Field(None, gt=0)
+    threshold_min_tiles: Optional[int] = Field(None, ge=1)
+    threshold_log_slope: float = Field(0.0, ge=0)
     training_manifest_sha256: Optional[str] = None
     metrics: dict = {}
     packages: dict = {}
     created: str = ""
     command: str = ""
+
+    def threshold_at(self, n_tiles) -> float:
+        """The part-level threshold for a part of ``n_tiles`` judged tiles (its score is
+        its largest tile's): ``threshold`` where the card states no count law."""
+        if self.threshold_tiles is None or self.threshold_log_slope == 0:
+            return float(self.threshold)
+        law = (self.threshold_tiles, self.threshold_min_tiles or 1, self.threshold_log_slope)
+        return float(threshold_at(self.threshold, law, n_tiles))
+
+    def count_adjusted(self, score, n_tiles):
+        """A part's score (its largest tile's) moved to the card's reference tile count,
+        so that ``count_adjusted(s, n) > threshold`` exactly when ``s > threshold_at(n)``:
+        one scale on which parts of different tile counts rank (ROC curves across
+        stations). ``score`` unchanged where the card states no count law; +inf stays."""
+        if self.threshold_tiles is None or self.threshold_log_slope == 0:
+            return score
+        law = (self.threshold_tiles, self.threshold_min_tiles or 1, -self.threshold_log_slope)
+        s = np.asarray(score, dtype=np.float64)
+        with np.errstate(invalid="ignore"):
+            out = np.where(np.isfinite(s) & (s > 0) & (s < 1), threshold_at(s, law, n_tiles), s)
+        return float(out) if np.ndim(out) == 0 else out
+
+
+def threshold_at(threshold, law, n_tiles):
+    """``threshold`` moved to ``n_tiles`` judged tiles by ``law`` = (n_ref, n_min, slope):
+    its logit plus ``slope * log(max(n, n_min) / n_ref)`` (scalar or array in, same out)."""
+    n_ref, n_min, slope = law
+    n = np.maximum(np.asarray(n_tiles, dtype=np.float64), float(n_min))
+    t = np.clip(np.asarray(threshold, dtype=np.float64), 1e-9, 1 - 1e-9)
+    z = np.log(t) - np.log1p(-t) + slope * np.log(n / float(n_ref))
+    out = 1.0 / (1.0 + np.exp(-z))
+    return float(out) if np.ndim(out) == 0 else out
 
 
 def _feature_range(tiles):
@@ -220,6 +260,9 @@ def load(model_dir) -> OnnxModel:
     if card.matched_threshold is not None and "matched_max" not in card.feature_names:
         raise InputError(str(card_path), "matched_threshold",
                          "is set, but the model has no 'matched_max' feature (the spec's 'matched' family) to apply it to")
+    if card.threshold_log_slope > 0 and (card.threshold_tiles is None or card.score_rule == "negate"):
+        raise InputError(str(card_path), "threshold_log_slope",
+                         "is set, but needs threshold_tiles and a probability score (a supervised model)")
     onnx_path = d / card.onnx_file
     if not onnx_path.is_file():
         raise InputError(str(onnx_path), "", "missing (named by model.json onnx_file)")
@@ -271,7 +314,8 @@ def _register_converters() -> None:
 
 def export_model(estimator, out_dir, *, kind, spec, feature_names, threshold, threshold_rule, name="model",
                  classes=(), metrics=None, manifest_sha256=None, command="", overwrite=False,
-                 pixel_mm=None, fitted_tiles=None, matched_threshold=None, matched_threshold_rule="") -> Path:
+                 pixel_mm=None, fitted_tiles=None, matched_threshold=None, matched_threshold_rule="",
+                 threshold_count_law=None) -> Path:
     """Convert a fitted scikit-learn pipeline to ONNX and write the model directory.
 
     ``kind='supervised'``: a classifier with ``predict_proba`` whose first class is
@@ -282,6 +326,8 @@ def export_model(estimator, out_dir, *, kind, spec, feature_names, threshold, th
     (n, features) matrix the model was fitted on; its range per feature goes into the card,
     and tiles far outside it score +inf. ``matched_threshold``: the matched filter's z at
     which a tile is called besides the model's own score (``ModelCard.matched_threshold``).
+    ``threshold_count_law``: (n_ref, n_min, slope) of ``training.threshold_count_law``, the
+    threshold's growth with a part's tile count (``ModelCard.threshold_at``).
     """
     from skl2onnx import to_onnx     # optional: exporting is offline (the 'train' extra)
 
@@ -313,6 +359,10 @@ def export_model(estimator, out_dir, *, kind, spec, feature_names, threshold, th
                      feature_range=_feature_range(fitted_tiles),
                      matched_threshold=None if matched_threshold is None else float(matched_threshold),
                      matched_threshold_rule=matched_threshold_rule,
+                     **({} if threshold_count_law is None else {
+                         "threshold_tiles": float(threshold_count_law[0]),
+                         "threshold_min_tiles": int(threshold_count_law[1]),
+                         "threshold_log_slope": float(threshold_count_law[2])}),
                      training_manifest_sha256=manifest_sha256, metrics=metrics or {}, packages=_package_versions(),
                      created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                      command=command)

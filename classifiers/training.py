@@ -38,9 +38,10 @@ from defectkit.io import read_capture
 
 from .homogeneity import OneClassHomogeneity
 from .metrics import bootstrap_auc, clopper_pearson
-from .model import export_model, load
+from .model import export_model, load, threshold_at
 
-__all__ = ["capture_maps", "capture_tiles", "matched_image_score", "dataset_tiles", "train", "teach", "evaluate", "tile_labels"]
+__all__ = ["capture_maps", "capture_tiles", "matched_image_score", "dataset_tiles", "train", "teach", "evaluate", "tile_labels",
+           "part_score", "PartScore", "threshold_count_law"]
 
 
 
@@ -106,6 +107,50 @@ def capture_tiles(capture, spec, *, checked: bool = False):
     (``capture_maps``, then ``features.tile_features``)."""
     fm, dec, nf = capture_maps(capture, spec, checked=checked)
     return tile_features(fm, spec=spec), dec, nf
+
+
+@dataclasses.dataclass(frozen=True)
+class PartScore:
+    """One capture's tile scores and its part-level score, as a model's card judges them.
+
+    Attributes
+    ----------
+    tiles : (n_tiles,) array
+        Each tile's score; -inf on the tiles the card does not judge (valid fraction under
+        ``min_valid_fraction``), +inf beyond the model's fitted range.
+    top : float
+        The largest tile score, capped at 2 (+inf ranks first; ROC code takes finite scores).
+    n_tiles : int
+        The judged tiles.
+    threshold : float
+        The card's threshold for a part of ``n_tiles`` tiles (``ModelCard.threshold_at``).
+    adjusted : float
+        ``top`` moved to the card's reference tile count (``ModelCard.count_adjusted``): it
+        exceeds the card's ``threshold`` exactly when ``top`` exceeds ``threshold``; the
+        scale on which parts of different tile counts rank.
+    """
+
+    tiles: np.ndarray
+    top: float
+    n_tiles: int
+    threshold: float
+    adjusted: float
+
+    @property
+    def called(self) -> bool:
+        return self.top > self.threshold
+
+
+def part_score(model, tf) -> PartScore:
+    """Score one capture's tile features (``TileFeatures``) with ``model`` as its card
+    judges a part (``inspect``'s decision, for evaluation and the benchmarks)."""
+    card = model.card
+    judged = tf.valid_fraction >= card.min_valid_fraction
+    s = np.where(judged, model.score(tf.X), -np.inf)
+    n = int(judged.sum())
+    top = min(float(np.max(s)), 2.0) if s.size else float("-inf")
+    return PartScore(tiles=s, top=top, n_tiles=n, threshold=card.threshold_at(n),
+                     adjusted=float(card.count_adjusted(top, n)))
 
 
 def matched_image_score(fmaps, spec) -> float:
@@ -233,6 +278,88 @@ def _extreme_value_threshold(per_part, false_call_rate: float, min_parts: int = 
     loc, scale = gumbel_r.fit(per_part)
     return (float(gumbel_r.ppf(1 - false_call_rate, loc, scale)),
             f"the quantile of a Gumbel law fitted to them (location {loc:.3g}, scale {scale:.3g})")
+
+
+#: Least spread of good parts' tile counts (largest over smallest) from which the threshold's
+#: growth with the count is fitted: over a narrower range the slope is noise.
+COUNT_LAW_MIN_SPREAD = 2.0
+
+
+def _tiles_per_part(caps, good_caps) -> np.ndarray:
+    """Each good capture's number of judged tiles, in ``_worst_per_part``'s order."""
+    return np.array([int(np.sum(caps == c)) for c in good_caps if np.any(caps == c)])
+
+
+def _logit(p):
+    p = np.clip(np.asarray(p, dtype=np.float64), 1e-9, 1 - 1e-9)
+    return np.log(p) - np.log1p(-p)
+
+
+def threshold_count_law(per_part, n_tiles):
+    """How a part-level threshold on ``1 - P(good)`` grows with the part's tile count.
+
+    A part is called when its largest tile score exceeds the threshold, and the largest of
+    n scores grows with n: a threshold set on parts of 4-35 tiles false-calls good parts
+    of 80-190 more often than on its own (bench_transfer's scale band). The slope does not
+    depend on the rate: a Gumbel law's quantiles all move with its location. For scores
+    with an exponential upper tail the largest of n follows a Gumbel law whose location
+    grows with log n. Here the good parts' largest scores (as logits) are fitted, by
+    maximum likelihood, to a Gumbel law of location ``a + c log(n / n_ref)`` and scale
+    ``beta``; ``c`` is at most ``beta`` (independent tiles) and at least 0, and less than
+    ``beta`` where neighbouring tiles are correlated.
+
+    Parameters
+    ----------
+    per_part : (n_parts,) array
+        Each good part's largest out-of-fold tile score, in [0, 1].
+    n_tiles : (n_parts,) int array
+        Each part's number of judged tiles.
+
+    Returns
+    -------
+    n_ref : float
+        The median tile count: the card's ``threshold`` holds there.
+    n_min : int
+        The least tile count fitted; below it the threshold stays at its value there.
+    slope : float
+        ``c``: the threshold's logit grows by ``slope * log(n / n_ref)``; 0 where the
+        counts span less than ``COUNT_LAW_MIN_SPREAD`` (nothing to fit a slope on).
+    words : str
+        The rule, for the card.
+    """
+    from scipy.optimize import minimize
+    from scipy.stats import gumbel_r
+
+    m = np.asarray(per_part, dtype=np.float64)
+    n = np.asarray(n_tiles, dtype=np.float64)
+    ok = np.isfinite(m) & (n > 0)
+    m, n = m[ok], n[ok]
+    if m.size < 20 or n.max() < COUNT_LAW_MIN_SPREAD * n.min():
+        return (float(np.median(n)) if n.size else 1.0), int(n.min()) if n.size else 1, 0.0, \
+            "no growth with the tile count fitted (too few good parts, or their tile counts too alike)"
+    z, ln = _logit(m), np.log(n / np.median(n))
+    # A calibrated probability has a floor: parts whose every tile sits at the model's most
+    # confident "good" share one lowest score. Those parts' largest scores are censored
+    # there (at most the floor), not Gumbel draws at it.
+    floor = float(z.min()) + 0.05
+    cens = z <= floor
+    a0, b0 = gumbel_r.fit(z[~cens]) if (~cens).sum() >= 10 else gumbel_r.fit(z)
+
+    def nll(p):
+        a, c, lb = p
+        loc, b = a + c * ln, np.exp(lb)
+        return -(np.sum(gumbel_r.logpdf(z[~cens], loc[~cens], b)) + np.sum(gumbel_r.logcdf(floor, loc[cens], b)))
+
+    res = minimize(nll, x0=[a0, 0.5 * b0, np.log(b0)], method="Nelder-Mead",
+                   options={"xatol": 1e-6, "fatol": 1e-9, "maxiter": 4000})
+    a, c, lb = res.x
+    beta = float(np.exp(lb))
+    slope = float(np.clip(c, 0.0, beta))
+    return float(np.median(n)), int(n.min()), slope, (
+        f"its logit grows by {slope:.3g} per unit log of the part's tile count above {np.median(n):g} tiles "
+        f"(a Gumbel law of the {m.size} good parts' largest logits, location growing with log tiles, "
+        f"fitted: slope {c:.3g}, scale {beta:.3g}, {int(cens.sum())} parts at the score's floor taken as censored; "
+        f"tile counts {int(n.min())}-{int(n.max())})")
 
 
 def _out_of_fold_good_scores(model, X, y, caps, n_splits=4):
@@ -389,6 +516,14 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
         thr_rule = (f"the {1 - rate:.3f} quantile (upper) of the largest tile score "
                     f"1 - P(good) of each of {len(held_good)} held-back good captures: a "
                     f"part-level false-call rate of {share}")
+    # The threshold's growth with the part's tile count, from the same out-of-fold maxima
+    # (a probability scale: not with the matched filter's z mapped onto it).
+    count_law = None
+    if oof is not None and zt is None:
+        n_ref, n_min, slope, words = threshold_count_law(_worst_per_part(oof, y == 0, caps, all_good),
+                                                         _tiles_per_part(caps, all_good))
+        count_law = (n_ref, n_min, slope)
+        thr_rule += f"; at {n_ref:g} judged tiles, and {words}"
     if zt is not None:
         # The card's score (OnnxModel._with_matched): either detector calls the tile.
         zcol = data["names"].index("matched_max")
@@ -416,6 +551,10 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
     if oof is not None:
         worst = _worst_per_part(oof, y == 0, caps, all_good)
         metrics["rates_with_intervals"]["part_false_call_out_of_fold"] = _rate(int(np.sum(worst > thr)), len(worst))
+        if count_law is not None and count_law[2] > 0:
+            at_n = threshold_at(thr, count_law, _tiles_per_part(caps, all_good))
+            metrics["rates_with_intervals"]["part_false_call_out_of_fold_count_law"] = _rate(
+                int(np.sum(worst > at_n)), len(worst))
     metrics["n_support_vectors"] = int(model[-1].calibrated_classifiers_[0].estimator.n_support_.sum())
     metrics["train_seconds"] = round(time.perf_counter() - t0, 1)
     metrics["trained_defects"] = trained_defects(data["rows"])
@@ -430,7 +569,8 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
                         # from every fitted tile: the card keeps the range (train and held-back
                         # tiles) beyond which a tile scores +inf. A one-class model needs no
                         # such guard: its decision falls on its own far from the good tiles.
-                        fitted_tiles=X, matched_threshold=zt, matched_threshold_rule=zt_rule)
+                        fitted_tiles=X, matched_threshold=zt, matched_threshold_rule=zt_rule,
+                        threshold_count_law=count_law)
 
 
 def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str = "teach-in",
@@ -525,6 +665,7 @@ def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:
     spec = model.spec
     d, rows, sha = _manifest(dataset)
     img_scores, img_truth, pix_s, pix_t, lat, base_scores, materials = [], [], [], [], [], [], []
+    img_adjusted, img_thresholds = [], []
     per_type = {}
     for r in _progress(rows, desc="evaluate", unit="capture", enable=progress):
         cap = read_capture(d / r["path"])
@@ -532,12 +673,14 @@ def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:
         fm, _, _ = capture_maps(cap, spec)
         tf = tile_features(fm, spec=spec)
         model.check_names(tf.names)
-        s = model.score(tf.X)
+        ps = part_score(model, tf)
         lat.append(time.perf_counter() - t0)
         base_scores.append(matched_image_score(fm, spec))
         materials.append(str(r.get("material", "?")))
-        s = np.where(tf.valid_fraction >= model.card.min_valid_fraction, s, -np.inf)
+        s, thr_n = ps.tiles, ps.threshold
         img_scores.append(float(np.max(s)))
+        img_adjusted.append(ps.adjusted if np.isfinite(np.max(s)) else float(np.max(s)))
+        img_thresholds.append(thr_n)
         img_truth.append(0 if r["good"] else 1)
         # The localised map (the tile's score times the pixel's surface anomaly), as
         # ``inspect`` gives it: pixel metrics judge where in a tile the defect lies.
@@ -547,11 +690,13 @@ def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:
         pix_s.append(smap[valid][::7])
         pix_t.append((m[valid] > 0)[::7])
         for k, dd in enumerate(cap.truth.defects, start=1):
-            hit = bool(np.any(smap[m == k] > model.card.threshold)) if (m == k).any() else False
+            hit = bool(np.any(smap[m == k] > thr_n)) if (m == k).any() else False
             size = defect_size_mm(dd)
             depth = dd.get("depth_um", dd.get("height_um", 0.0))
             per_type.setdefault(dd["type"], []).append((hit, size, depth))
-    img_scores = np.array(img_scores)
+    # Ranked on the count-adjusted score (ModelCard.count_adjusted): the decision's scale,
+    # so that parts of different tile counts order as their verdicts do.
+    img_raw, img_scores = np.array(img_scores), np.array(img_adjusted)
     img_truth = np.array(img_truth)
     finite = np.isfinite(img_scores)
     ps, pt = np.concatenate(pix_s), np.concatenate(pix_t)
@@ -570,7 +715,9 @@ def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:
         res["pixel_roc_auc"] = float(roc_auc_score(pt[fin], ps[fin]))
         res["pixel_average_precision"] = float(average_precision_score(pt[fin], ps[fin]))
     good = img_truth == 0
-    called = img_scores > model.card.threshold
+    called = img_raw > np.array(img_thresholds)
+    if model.card.threshold_log_slope > 0:
+        res["threshold_per_capture"] = {"min": float(np.min(img_thresholds)), "max": float(np.max(img_thresholds))}
     res["n_good"], res["n_defective"] = int(good.sum()), int((~good).sum())
     res["false_alarm_rate"] = float(np.mean(called[good])) if good.any() else None
     res["false_alarm_rate_ci"] = list(clopper_pearson(int(called[good].sum()), int(good.sum())))

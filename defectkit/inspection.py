@@ -360,6 +360,10 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     full = tf.valid_fraction * tile_px >= 0.5 * tf.tile_area_px
     score, cls = mdl.classify(tf.X, guard=full)
     judged_t, sliver_t = _judged_tiles(tf, part, nf.valid, mdl.card)
+    # The part's score is its largest tile's, and the largest of n grows with n: the
+    # threshold is the card's for this part's count of judged tiles (ModelCard.threshold_at).
+    prov["judged_tiles"] = n_judged = int(judged_t.sum())
+    run["threshold"] = threshold = mdl.card.threshold_at(n_judged)
     score, cls = _slivers_join(np.where(judged_t, score, np.nan), np.asarray(cls), sliver_t & ~judged_t, tf.grid)
     # Where no light comes back at all (dust on the optics, a dead area of the sensor, a
     # shadow) the capture holds nothing of the surface: unjudged, not a defect, and it

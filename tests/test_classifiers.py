@@ -322,3 +322,84 @@ def test_the_matched_threshold_is_a_fitted_gumbel_quantile():
     # Under 20 parts there is too little to fit: the empirical quantile, said so.
     t, how = _extreme_value_threshold(x[:10], 0.01)
     assert t == np.max(x[:10]) and how == "the empirical quantile"
+
+
+def _parts_of_iid_tiles(n_tiles, loc, scale, rng):
+    """Each part's largest tile score, its tiles' logits iid Gumbel(loc, scale): the
+    largest of n is then Gumbel(loc + scale log n, scale) exactly."""
+    from scipy.special import expit
+
+    return np.array([expit(rng.gumbel(loc, scale, size=int(k)).max()) for k in n_tiles])
+
+
+def test_the_threshold_grows_with_the_tile_count_as_the_largest_of_n_does():
+    """Parts of 6-48 iid tiles (a training set's spread): the fitted slope is the tiles'
+    Gumbel scale, and at 130 tiles (bench_transfer's coarse parts) the moved threshold
+    false-calls at the stated rate, where the one at the reference count calls far more."""
+    from defectkit.classifiers.model import threshold_at
+    from defectkit.classifiers.training import threshold_count_law
+
+    rng = np.random.default_rng(3)
+    loc, scale, rate = -4.0, 0.6, 0.02
+    n = rng.integers(6, 49, size=400)
+    worst = _parts_of_iid_tiles(n, loc, scale, rng)
+    n_ref, n_min, slope, words = threshold_count_law(worst, n)
+    assert n_ref == np.median(n) and n_min == n.min() and "Gumbel" in words
+    assert_allclose(slope, scale, rtol=0.15, atol=0)
+    # The card's threshold at the reference count, as train sets it (the empirical quantile
+    # of parts near that count), then moved to 130 tiles.
+    from scipy.stats import gumbel_r
+
+    thr = 1 / (1 + np.exp(-gumbel_r.ppf(1 - rate, loc + scale * np.log(n_ref), scale)))
+    big = _parts_of_iid_tiles(np.full(3000, 130), loc, scale, rng)
+    moved = threshold_at(thr, (n_ref, n_min, slope), 130)
+    assert moved > thr
+    assert_allclose(np.mean(big > moved), rate, rtol=0.5, atol=0.005)
+    assert np.mean(big > thr) > 4 * rate
+    # Below the least count fitted the threshold stays at its value there.
+    assert threshold_at(thr, (n_ref, n_min, slope), 1) == threshold_at(thr, (n_ref, n_min, slope), n_min)
+
+
+def test_no_count_law_without_a_spread_of_tile_counts():
+    from defectkit.classifiers.training import threshold_count_law
+
+    rng = np.random.default_rng(4)
+    n = rng.integers(30, 40, size=200)            # one station: counts within 1.3x
+    _, _, slope, words = threshold_count_law(_parts_of_iid_tiles(n, -4.0, 0.6, rng), n)
+    assert slope == 0.0 and "no growth" in words
+    _, _, slope, _ = threshold_count_law(_parts_of_iid_tiles(n[:10], -4.0, 0.6, rng), n[:10] * np.tile([1, 4], 5))
+    assert slope == 0.0                             # 10 parts: too few to fit
+
+
+def test_card_threshold_at_and_count_adjusted_agree(tmp_path):
+    """A part is called exactly when its count-adjusted score exceeds the card's threshold;
+    cards without a law judge every count alike; a law on a one-class card is refused."""
+    from defectkit.classifiers import default_model_dir
+    from defectkit.classifiers.model import ModelCard
+
+    card = load(default_model_dir()).card.model_copy(
+        update={"threshold_tiles": 20.0, "threshold_min_tiles": 6, "threshold_log_slope": 0.5})
+    rng = np.random.default_rng(5)
+    s, n = rng.uniform(0.01, 0.999, 500), rng.integers(1, 300, 500)
+    called = np.array([a > card.threshold_at(k) for a, k in zip(s, n)])
+    adjusted = card.count_adjusted(s, n)
+    away = np.abs(adjusted - card.threshold) > 1e-9
+    assert np.array_equal(called[away], (adjusted > card.threshold)[away]) and away.mean() > 0.99
+    assert card.threshold_at(20) == pytest.approx(card.threshold, rel=1e-12, abs=0)
+    t = card.threshold
+    assert_allclose(np.log(card.threshold_at(200) / (1 - card.threshold_at(200))) - np.log(t / (1 - t)),
+                    0.5 * np.log(10), rtol=1e-9, atol=1e-12)
+    assert card.count_adjusted(np.inf, 500) == np.inf
+    flat = card.model_copy(update={"threshold_log_slope": 0.0})
+    assert flat.threshold_at(500) == flat.threshold and flat.count_adjusted(0.7, 500) == 0.7
+    # A law on a card whose score is not a probability (a teach-in model) is refused at load.
+    d = tmp_path / "m"
+    import shutil
+
+    shutil.copytree(default_model_dir(), d)
+    raw = json.loads((d / "model.json").read_text())
+    raw.update(score_rule="negate", kind="one_class", threshold_log_slope=0.5, threshold_tiles=20.0)
+    (d / "model.json").write_text(json.dumps(raw))
+    with pytest.raises(defectkit.InputError, match="threshold_log_slope"):
+        load(d)
+    assert ModelCard.model_validate(json.loads((default_model_dir() / "model.json").read_text())).threshold_log_slope >= 0

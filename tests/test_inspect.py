@@ -68,6 +68,33 @@ def test_dent_found_located_and_depth_within_20_percent(depth_um, centre):
     assert best["class"] in ("dent", "crater", "pore")
 
 
+def test_the_verdicts_threshold_is_the_cards_for_the_parts_tile_count(good_capture):
+    """The shipped card's threshold grows with a part's count of judged tiles; the verdict
+    applies and reports the one for this part, and a card whose law is steep enough to put
+    it above the part's score passes a part the flat threshold would call."""
+    import dataclasses
+
+    from defectkit.classifiers import default_model_dir, load
+
+    model = load(default_model_dir())
+    assert model.card.threshold_log_slope > 0
+    v = defectkit.inspect(good_capture, model=model)
+    n = v.provenance["judged_tiles"]
+    assert n > 0
+    assert v.threshold == pytest.approx(model.card.threshold_at(n), rel=1e-12, abs=0)
+    assert v.score <= v.threshold
+    # A card whose flat threshold sits just under this part's score calls it; with a law
+    # that lifts the threshold at this count (reference count n / 4) it passes.
+    low = dataclasses.replace(model, card=model.card.model_copy(
+        update={"threshold": 0.9 * v.score, "threshold_log_slope": 0.0}))
+    assert defectkit.inspect(good_capture, model=low).verdict == "fail"
+    lifted = dataclasses.replace(model, card=model.card.model_copy(
+        update={"threshold": 0.9 * v.score, "threshold_tiles": n / 4, "threshold_min_tiles": 1,
+                "threshold_log_slope": 3.0}))
+    w = defectkit.inspect(good_capture, model=lifted)
+    assert w.verdict == "pass" and w.threshold > w.score, (w.reason, w.threshold, w.score)
+
+
 def test_zone_polygon_lands_within_one_pixel(good_capture):
     cap = good_capture
     poly = [[-9.0, -6.5], [11.0, -7.0], [8.0, 9.0], [-7.5, 6.0]]

@@ -66,7 +66,10 @@ def main(argv=None):
             f"{m} {v['false_alarms']} of {v['n_good']}" for m, v in res["false_alarms_per_material"].items()
             if v["n_good"]) + ".")
         print("\nRecall per defect type: " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(res["recall_per_type"].items()))
-              + f" (threshold {res['threshold']:.3f}, set in training for a 2 % part-level false-call rate). "
+              + f" (threshold {res['threshold']:.3f}, set in training for a 2 % part-level false-call rate"
+              + (f" at {card.threshold_tiles:g} judged tiles and moved with each part's count: "
+                 f"{res['threshold_per_capture']['min']:.3f}-{res['threshold_per_capture']['max']:.3f} over these parts"
+                 if "threshold_per_capture" in res else "") + "). "
               "The matched filter is the textbook baseline (`features.matched_filter_z`, whitened by the part's own "
               "curvature spectrum), which the shipped model also reads as its `matched` feature family; rates carry "
               "Clopper-Pearson intervals, AUCs bootstrap intervals over the parts. The set is the training "

@@ -68,8 +68,9 @@ def main(argv=None):
             cap = render(scene).capture
             t_render[s] += time.perf_counter() - t1
             fm, _, _ = capture_maps(cap, model.spec)
-            # At the card's reference tile count: above its threshold exactly when the part is
-            # called (+inf, beyond the fitted range, capped at 2: it ranks first).
+            # At the card's reference tile count: above its threshold when the part's largest
+            # tile is above the one for its count (+inf, beyond the fitted range, capped at 2:
+            # it ranks first).
             scores[s].append(part_score(model, tile_features(fm, spec=model.spec)).adjusted)
             baseline[s].append(matched_image_score(fm, model.spec))
         truth.append(int(bool(scene.defects)))

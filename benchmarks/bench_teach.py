@@ -130,7 +130,9 @@ def main(argv=None):
     for material, r in results.items():
         ng, nb = len(r["good"]), len(r["bad"])
         for name, key, thr in ((f"teach-in ({args.teach} parts)", "taught", f"{r['thr']:.3g}"),
-                               ("shipped model", "shipped", f"{shipped.card.threshold:.3g}")):
+                               ("shipped model", "shipped", f"{shipped.card.threshold:.3g}" + (
+                                   f" at {shipped.card.threshold_tiles:g} tiles (moved with the part's count)"
+                                   if shipped.card.threshold_log_slope > 0 else ""))):
             passed = sum(g[key] == "pass" for g in r["good"])
             fails = sum(g[key] == "fail" for g in r["good"])
             errors = sum(g[key] == "error" for g in r["good"])

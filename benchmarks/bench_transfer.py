@@ -61,8 +61,8 @@ def _scores(folder, model):
         cap = read_capture(Path(folder) / r["path"])
         fm, _, _ = capture_maps(cap, model.spec)
         # The part's score at the card's reference tile count (+inf, a tile beyond the
-        # fitted range, capped at 2: it ranks first): above the card's threshold exactly
-        # when inspect calls the part.
+        # fitted range, capped at 2: it ranks first): above the card's threshold when its
+        # largest tile is above the threshold for its count (training.part_score).
         ms.append(part_score(model, tile_features(fm, spec=model.spec)).adjusted)
         bs.append(matched_image_score(fm, model.spec))
         y.append(0 if r["good"] else 1)

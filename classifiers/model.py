@@ -74,11 +74,12 @@ class ModelCard(StrictModel):
     # (``matched_threshold_rule`` says how). None: the SVM's score alone.
     matched_threshold: Optional[float] = Field(None, gt=0)
     matched_threshold_rule: str = ""
-    # The part's threshold by its number of judged tiles (training.threshold_count_law):
+    # The part's threshold by its number of judged tiles n (training.threshold_count_law):
     # ``threshold`` holds at ``threshold_tiles``; the logit of a supervised model's
-    # threshold grows by ``threshold_log_slope`` per unit log of the count above it, and
-    # stays at its value at ``threshold_min_tiles`` below that. None / 0: one threshold
-    # for every part (teach-in models, cards before stop 19).
+    # threshold moves by ``threshold_log_slope * ln(max(n, threshold_min_tiles) /
+    # threshold_tiles)``, up above the reference count and down below it. None / 0: one
+    # threshold for every part (teach-in and matched-filter cards, training sets of one
+    # part size, cards before stop 19).
     threshold_tiles: Optional[float] = Field(None, gt=0)
     threshold_min_tiles: Optional[int] = Field(None, ge=1)
     threshold_log_slope: float = Field(0.0, ge=0)
@@ -92,15 +93,16 @@ class ModelCard(StrictModel):
         """The part-level threshold for a part of ``n_tiles`` judged tiles (its score is
         its largest tile's): ``threshold`` where the card states no count law."""
         if self.threshold_tiles is None or self.threshold_log_slope == 0:
-            return float(self.threshold)
+            return float(self.threshold) if np.ndim(n_tiles) == 0 else np.full(np.shape(n_tiles), float(self.threshold))
         law = (self.threshold_tiles, self.threshold_min_tiles or 1, self.threshold_log_slope)
-        return float(threshold_at(self.threshold, law, n_tiles))
+        return threshold_at(self.threshold, law, n_tiles)
 
     def count_adjusted(self, score, n_tiles):
         """A part's score (its largest tile's) moved to the card's reference tile count,
         so that ``count_adjusted(s, n) > threshold`` exactly when ``s > threshold_at(n)``:
         one scale on which parts of different tile counts rank (ROC curves across
-        stations). ``score`` unchanged where the card states no count law; +inf stays."""
+        stations), up to rounding at the threshold itself. ``score`` unchanged where the card
+        states no count law; scores outside (0, 1) (+inf, the benchmarks' cap of 2) stay."""
         if self.threshold_tiles is None or self.threshold_log_slope == 0:
             return score
         law = (self.threshold_tiles, self.threshold_min_tiles or 1, -self.threshold_log_slope)
@@ -260,9 +262,11 @@ def load(model_dir) -> OnnxModel:
     if card.matched_threshold is not None and "matched_max" not in card.feature_names:
         raise InputError(str(card_path), "matched_threshold",
                          "is set, but the model has no 'matched_max' feature (the spec's 'matched' family) to apply it to")
-    if card.threshold_log_slope > 0 and (card.threshold_tiles is None or card.score_rule == "negate"):
+    if card.threshold_log_slope > 0 and (card.threshold_tiles is None or card.score_rule == "negate"
+                                         or card.matched_threshold is not None):
         raise InputError(str(card_path), "threshold_log_slope",
-                         "is set, but needs threshold_tiles and a probability score (a supervised model)")
+                         "is set, but needs threshold_tiles and a probability score (a supervised model without "
+                         "matched_threshold, whose mapped z would not move with it)")
     onnx_path = d / card.onnx_file
     if not onnx_path.is_file():
         raise InputError(str(onnx_path), "", "missing (named by model.json onnx_file)")

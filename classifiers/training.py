@@ -32,6 +32,7 @@ from defectkit._progress import progress as _progress
 from defectkit.decoding import decode
 from defectkit.features import (FeatureSpec, RobustZScaler, feature_maps, localised_score_map, matched_filter_z,
                                  tile_features)
+from defectkit.features._extraction import REFERENCE_VALID_FRACTION
 from defectkit.checks import part_core, part_mask, prior_footprint_mm
 from defectkit.geometry import INLINE_BLOCK_MM, normals_from_decoded
 from defectkit.io import read_capture
@@ -41,7 +42,7 @@ from .metrics import bootstrap_auc, clopper_pearson
 from .model import export_model, load, threshold_at
 
 __all__ = ["capture_maps", "capture_tiles", "matched_image_score", "dataset_tiles", "train", "teach", "evaluate", "tile_labels",
-           "part_score", "PartScore", "threshold_count_law"]
+           "part_score", "PartScore", "threshold_count_law", "counted_threshold"]
 
 
 
@@ -126,8 +127,8 @@ class PartScore:
         The card's threshold for a part of ``n_tiles`` tiles (``ModelCard.threshold_at``).
     adjusted : float
         ``top`` moved to the card's reference tile count (``ModelCard.count_adjusted``): it
-        exceeds the card's ``threshold`` exactly when ``top`` exceeds ``threshold``; the
-        scale on which parts of different tile counts rank.
+        exceeds the card's ``threshold`` when ``top`` exceeds ``threshold`` (up to rounding
+        at the threshold itself); the scale on which parts of different tile counts rank.
     """
 
     tiles: np.ndarray
@@ -142,8 +143,10 @@ class PartScore:
 
 
 def part_score(model, tf) -> PartScore:
-    """Score one capture's tile features (``TileFeatures``) with ``model`` as its card
-    judges a part (``inspect``'s decision, for evaluation and the benchmarks)."""
+    """Score one capture's tile features (``TileFeatures``) with ``model`` as evaluation
+    judges a part: the tiles at least ``min_valid_fraction`` valid, the count the card's
+    law was fitted on (``inspect`` also judges the part's rim tiles on their part pixels,
+    and counts the same way for its threshold)."""
     card = model.card
     judged = tf.valid_fraction >= card.min_valid_fraction
     s = np.where(judged, model.score(tf.X), -np.inf)
@@ -197,7 +200,7 @@ def dataset_tiles(dataset, spec, *, progress=None):
             continue          # a capture with no valid pixel teaches nothing
         footprints.append(prior_footprint_mm(cap))
         label, ty = tile_labels(cap.truth, tf)
-        keep = (label >= 0) & (tf.valid_fraction >= 0.5)
+        keep = (label >= 0) & (tf.valid_fraction >= REFERENCE_VALID_FRACTION)
         Xs.append(tf.X[keep])
         types.append(ty[keep])
         cap_ids.append(np.full(int(keep.sum()), r["id"]))
@@ -305,8 +308,11 @@ def threshold_count_law(per_part, n_tiles):
     with an exponential upper tail the largest of n follows a Gumbel law whose location
     grows with log n. Here the good parts' largest scores (as logits) are fitted, by
     maximum likelihood, to a Gumbel law of location ``a + c log(n / n_ref)`` and scale
-    ``beta``; ``c`` is at most ``beta`` (independent tiles) and at least 0, and less than
-    ``beta`` where neighbouring tiles are correlated.
+    ``beta``, with ``0 <= c <= beta``: ``c = beta`` is the growth of the largest of n
+    independent tiles with an exponential tail (correlated neighbours shift the location,
+    not the slope), a lighter tail grows slower, and a steeper growth would be a
+    difference between the parts of different sizes (other stations), which a law of the
+    count should not extrapolate.
 
     Parameters
     ----------
@@ -338,28 +344,46 @@ def threshold_count_law(per_part, n_tiles):
         return (float(np.median(n)) if n.size else 1.0), int(n.min()) if n.size else 1, 0.0, \
             "no growth with the tile count fitted (too few good parts, or their tile counts too alike)"
     z, ln = _logit(m), np.log(n / np.median(n))
-    # A calibrated probability has a floor: parts whose every tile sits at the model's most
-    # confident "good" share one lowest score. Those parts' largest scores are censored
-    # there (at most the floor), not Gumbel draws at it.
-    floor = float(z.min()) + 0.05
+    # The threshold lives in the upper tail, and a calibrated probability has a floor
+    # (parts whose every tile sits at the model's most confident "good" share one lowest
+    # score): the parts below the lower fifth of the maxima are taken as censored there
+    # (at most that value), so neither the floor nor a low outlier bends the fit.
+    floor = float(np.quantile(z, 0.2))
     cens = z <= floor
-    a0, b0 = gumbel_r.fit(z[~cens]) if (~cens).sum() >= 10 else gumbel_r.fit(z)
+    a0, b0 = gumbel_r.fit(z[~cens])
 
     def nll(p):
-        a, c, lb = p
-        loc, b = a + c * ln, np.exp(lb)
+        # c = beta * expit(u): the slope stays within [0, beta] in the fit itself
+        a, u, lb = p
+        b = np.exp(lb)
+        loc = a + b / (1.0 + np.exp(-u)) * ln
         return -(np.sum(gumbel_r.logpdf(z[~cens], loc[~cens], b)) + np.sum(gumbel_r.logcdf(floor, loc[cens], b)))
 
-    res = minimize(nll, x0=[a0, 0.5 * b0, np.log(b0)], method="Nelder-Mead",
-                   options={"xatol": 1e-6, "fatol": 1e-9, "maxiter": 4000})
-    a, c, lb = res.x
+    res = minimize(nll, x0=[a0, 0.0, np.log(b0)], method="Nelder-Mead",
+                   options={"xatol": 1e-7, "fatol": 1e-10, "maxiter": 6000})
+    a, u, lb = res.x
     beta = float(np.exp(lb))
-    slope = float(np.clip(c, 0.0, beta))
+    slope = float(beta / (1.0 + np.exp(-u)))
     return float(np.median(n)), int(n.min()), slope, (
-        f"its logit grows by {slope:.3g} per unit log of the part's tile count above {np.median(n):g} tiles "
-        f"(a Gumbel law of the {m.size} good parts' largest logits, location growing with log tiles, "
-        f"fitted: slope {c:.3g}, scale {beta:.3g}, {int(cens.sum())} parts at the score's floor taken as censored; "
-        f"tile counts {int(n.min())}-{int(n.max())})")
+        f"its logit moves by {slope:.3g} x ln(max(n, {int(n.min())}) / {np.median(n):g}) for a part of n judged "
+        f"tiles (a Gumbel law of the {m.size} good parts' largest logits, its location growing with ln n, "
+        f"fitted by maximum likelihood: scale {beta:.3g}, the lower fifth of the parts censored; tile counts "
+        f"{int(n.min())}-{int(n.max())})")
+
+
+def counted_threshold(per_part, n_tiles, false_call_rate: float):
+    """A part-level threshold that holds at every tile count: (threshold at the law's
+    reference count, (n_ref, n_min, slope), words).
+
+    The law is :func:`threshold_count_law`'s; the threshold is the upper
+    ``1 - false_call_rate`` quantile of the parts' largest scores each moved to the
+    reference count (a quantile pooled over parts of 4-165 tiles would hold at none of
+    them). Without a law (slope 0) the plain quantile.
+    """
+    per_part = np.asarray(per_part, dtype=np.float64)
+    n_ref, n_min, slope, words = threshold_count_law(per_part, n_tiles)
+    moved = threshold_at(per_part, (n_ref, n_min, -slope), n_tiles) if slope > 0 else per_part
+    return float(np.quantile(moved, 1 - false_call_rate, method="higher")), (n_ref, n_min, slope), words
 
 
 def _out_of_fold_good_scores(model, X, y, caps, n_splits=4):
@@ -520,10 +544,17 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
     # (a probability scale: not with the matched filter's z mapped onto it).
     count_law = None
     if oof is not None and zt is None:
-        n_ref, n_min, slope, words = threshold_count_law(_worst_per_part(oof, y == 0, caps, all_good),
-                                                         _tiles_per_part(caps, all_good))
-        count_law = (n_ref, n_min, slope)
-        thr_rule += f"; at {n_ref:g} judged tiles, and {words}"
+        worst, counts = _worst_per_part(oof, y == 0, caps, all_good), _tiles_per_part(caps, all_good)
+        thr_law, count_law, words = counted_threshold(worst, counts, rate)
+        if count_law[2] > 0:
+            n_ref = count_law[0]
+            thr = thr_law
+            thr_rule = (f"the {1 - rate:.3f} quantile (upper) of the largest out-of-fold tile score 1 - P(good) "
+                        f"of each of {len(all_good)} good captures (4-fold, grouped by capture), each moved to "
+                        f"{n_ref:g} judged tiles by the count law: a part-level false-call rate of {share} at any "
+                        f"count; {words}")
+        else:
+            thr_rule += f"; {words}"
     if zt is not None:
         # The card's score (OnnxModel._with_matched): either detector calls the tile.
         zcol = data["names"].index("matched_max")
@@ -535,7 +566,13 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
                "cv_balanced_accuracy": float(grid.best_score_), "C": best["svc__C"], "gamma": str(best["svc__gamma"])}
     if len(np.unique(yh > 0)) == 2:
         metrics["tile_roc_auc"] = float(roc_auc_score(yh > 0, score))
-    pred = np.where(score > thr, 1 + np.argmax(proba[:, 1:], axis=1), 0)
+    # Each held-back tile against its part's threshold (the card's for its capture's count).
+    if count_law is not None and count_law[2] > 0:
+        n_of = dict(zip(*np.unique(caps, return_counts=True)))
+        thr_tiles = threshold_at(thr, count_law, np.array([n_of[c] for c in caps[held]]))
+    else:
+        thr_tiles = thr
+    pred = np.where(score > thr_tiles, 1 + np.argmax(proba[:, 1:], axis=1), 0)
     metrics["tile_false_call_rate"] = float(np.mean(pred[yh == 0] > 0)) if (yh == 0).any() else None
     metrics["recall_per_type"] = {c: float(np.mean(pred[yh == k] > 0)) for k, c in enumerate(classes) if k and (yh == k).any()}
     metrics["class_accuracy_per_type"] = {c: float(np.mean(pred[yh == k] == k)) for k, c in enumerate(classes)
@@ -550,11 +587,9 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
     }
     if oof is not None:
         worst = _worst_per_part(oof, y == 0, caps, all_good)
-        metrics["rates_with_intervals"]["part_false_call_out_of_fold"] = _rate(int(np.sum(worst > thr)), len(worst))
-        if count_law is not None and count_law[2] > 0:
-            at_n = threshold_at(thr, count_law, _tiles_per_part(caps, all_good))
-            metrics["rates_with_intervals"]["part_false_call_out_of_fold_count_law"] = _rate(
-                int(np.sum(worst > at_n)), len(worst))
+        at_n = threshold_at(thr, count_law, _tiles_per_part(caps, all_good)) \
+            if count_law is not None and count_law[2] > 0 else thr
+        metrics["rates_with_intervals"]["part_false_call_out_of_fold"] = _rate(int(np.sum(worst > at_n)), len(worst))
     metrics["n_support_vectors"] = int(model[-1].calibrated_classifiers_[0].estimator.n_support_.sum())
     metrics["train_seconds"] = round(time.perf_counter() - t0, 1)
     metrics["trained_defects"] = trained_defects(data["rows"])
@@ -609,7 +644,7 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
         except CannotJudge as exc:
             raise InputError(str(p), "", f"inspect would refuse this capture ({exc.category}: {exc}); teach-in "
                                          "learns only from captures it can judge") from None
-        keep = tf.valid_fraction >= 0.5
+        keep = tf.valid_fraction >= REFERENCE_VALID_FRACTION
         if not keep.any():
             raise InputError(str(p), "", "no tile of this capture is at least half valid: it cannot teach what a "
                                          "good part looks like (check the capture with 'defectkit decode')")
@@ -701,7 +736,7 @@ def evaluate(dataset, model_dir, out=None, *, progress=None) -> dict:
     finite = np.isfinite(img_scores)
     ps, pt = np.concatenate(pix_s), np.concatenate(pix_t)
     res = {"model": model.card.name, "model_sha256": model.sha256, "dataset_manifest_sha256": sha,
-           "captures": len(rows), "threshold": model.card.threshold}
+           "captures": len(rows), "threshold": model.card.threshold, "threshold_tiles": model.card.threshold_tiles}
     if len(np.unique(img_truth[finite])) == 2:
         res["image_roc_auc"] = float(roc_auc_score(img_truth[finite], img_scores[finite]))
         a, lo, hi = bootstrap_auc(img_truth, img_scores)

@@ -361,8 +361,10 @@ def _inspect(capture, model, zones, part_mask, clock, run) -> Verdict:
     score, cls = mdl.classify(tf.X, guard=full)
     judged_t, sliver_t = _judged_tiles(tf, part, nf.valid, mdl.card)
     # The part's score is its largest tile's, and the largest of n grows with n: the
-    # threshold is the card's for this part's count of judged tiles (ModelCard.threshold_at).
-    prov["judged_tiles"] = n_judged = int(judged_t.sum())
+    # threshold is the card's for this part's count of tiles (ModelCard.threshold_at), counted
+    # as the law was fitted (tiles at least min_valid_fraction valid, training.part_score);
+    # the rim tiles judged on their part pixels alone do not add to it.
+    prov["judged_tiles"] = n_judged = int(np.sum(judged_t & (tf.valid_fraction >= mdl.card.min_valid_fraction)))
     run["threshold"] = threshold = mdl.card.threshold_at(n_judged)
     score, cls = _slivers_join(np.where(judged_t, score, np.nan), np.asarray(cls), sliver_t & ~judged_t, tf.grid)
     # Where no light comes back at all (dust on the optics, a dead area of the sensor, a

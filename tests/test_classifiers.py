@@ -346,8 +346,8 @@ def test_the_threshold_grows_with_the_tile_count_as_the_largest_of_n_does():
     n_ref, n_min, slope, words = threshold_count_law(worst, n)
     assert n_ref == np.median(n) and n_min == n.min() and "Gumbel" in words
     assert_allclose(slope, scale, rtol=0.15, atol=0)
-    # The card's threshold at the reference count, as train sets it (the empirical quantile
-    # of parts near that count), then moved to 130 tiles.
+    # The law's own quantile at the reference count (train takes the empirical quantile of
+    # the parts' maxima moved there), then moved to 130 tiles.
     from scipy.stats import gumbel_r
 
     thr = 1 / (1 + np.exp(-gumbel_r.ppf(1 - rate, loc + scale * np.log(n_ref), scale)))
@@ -402,4 +402,35 @@ def test_card_threshold_at_and_count_adjusted_agree(tmp_path):
     (d / "model.json").write_text(json.dumps(raw))
     with pytest.raises(defectkit.InputError, match="threshold_log_slope"):
         load(d)
-    assert ModelCard.model_validate(json.loads((default_model_dir() / "model.json").read_text())).threshold_log_slope >= 0
+    # ... and on a card with the matched filter's rule, whose mapped z would not move with it.
+    raw.update(score_rule="one_minus_first_probability", kind="supervised", matched_threshold=5.0)
+    (d / "model.json").write_text(json.dumps(raw))
+    with pytest.raises(defectkit.InputError, match="threshold_log_slope"):
+        load(d)
+    # Arrays in, arrays out, on either kind of card.
+    assert card.threshold_at(np.array([6, 24])).shape == (2,) and flat.threshold_at(np.array([6, 24])).shape == (2,)
+    assert ModelCard.model_validate(json.loads((default_model_dir() / "model.json").read_text())).threshold_tiles > 0
+
+
+def test_the_count_law_is_not_bent_by_low_outliers_and_its_threshold_holds_at_every_count():
+    """Six parts at the probability's floor or below (1e-7, 1e-5) leave the slope where the
+    clean parts put it (the lower fifth is censored); the threshold train takes (the
+    quantile of the maxima moved to the reference count) false-calls fresh parts of 8 and
+    of 150 tiles at the stated rate alike."""
+    from defectkit.classifiers.model import threshold_at
+    from defectkit.classifiers.training import counted_threshold, threshold_count_law
+
+    rng = np.random.default_rng(7)
+    loc, scale, rate = -4.0, 0.6, 0.05
+    n = np.exp(rng.uniform(np.log(4), np.log(165), size=400)).astype(int)
+    worst = _parts_of_iid_tiles(n, loc, scale, rng)
+    _, _, clean, _ = threshold_count_law(worst, n)
+    bad = worst.copy()
+    bad[:3], bad[3:6] = 1e-7, 1e-5
+    _, _, bent, _ = threshold_count_law(bad, n)
+    assert_allclose([clean, bent], scale, rtol=0.15, atol=0)
+    assert_allclose(bent, clean, rtol=0.05, atol=0)
+    thr, law, _ = counted_threshold(worst, n, rate)
+    for k in (8, 150):
+        fresh = _parts_of_iid_tiles(np.full(2000, k), loc, scale, rng)
+        assert_allclose(np.mean(fresh > threshold_at(thr, law, k)), rate, rtol=0.4, atol=0.005)

@@ -95,6 +95,31 @@ def test_the_verdicts_threshold_is_the_cards_for_the_parts_tile_count(good_captu
     assert w.verdict == "pass" and w.threshold > w.score, (w.reason, w.threshold, w.score)
 
 
+@pytest.mark.parametrize("radius", [0.3, 0.42])
+def test_inspect_counts_tiles_for_its_threshold_as_the_law_was_fitted(good_capture, radius):
+    """A round part that does not fill the frame: inspect also judges rim tiles on their
+    part pixels, but the count it moves the threshold by is the one training and
+    evaluation count (tiles at least min_valid_fraction valid), the count the law was
+    fitted on."""
+    import dataclasses
+
+    from defectkit.classifiers import default_model_dir, load
+    from defectkit.classifiers.training import capture_maps, part_score
+    from defectkit.features import tile_features
+
+    model = load(default_model_dir())
+    h, w = good_capture.frames.shape[1:]
+    v, u = np.mgrid[0:h, 0:w]
+    mask = (u - w / 2) ** 2 + (v - h / 2) ** 2 < (radius * w) ** 2
+    cap = dataclasses.replace(good_capture, part_mask=mask)
+    fm, _, _ = capture_maps(cap, model.spec)
+    expected = part_score(model, tile_features(fm, spec=model.spec)).n_tiles
+    verdict = defectkit.inspect(cap, model=model)
+    assert 0 < expected < 35
+    assert verdict.provenance["judged_tiles"] == expected
+    assert verdict.threshold == pytest.approx(model.card.threshold_at(expected), rel=1e-12, abs=0)
+
+
 def test_zone_polygon_lands_within_one_pixel(good_capture):
     cap = good_capture
     poly = [[-9.0, -6.5], [11.0, -7.0], [8.0, 9.0], [-7.5, 6.0]]

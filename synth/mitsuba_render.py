@@ -135,7 +135,12 @@ def _build(mi, scene, station, surface, frame, spp, bsdf, divisor=1):
     W, H = max(1, W // divisor), max(1, H // divisor)
     fx = cam["K"][0][0] / divisor
     fov = float(np.degrees(2 * np.arctan(W / 2.0 / fx)))
-    look = T().look_at(origin=[0, 0, 0], target=[0, 0, 1], up=[0, -1, 0])
+    # Mitsuba's world origin sits at the part's centre, not at the camera: a ray leaving a
+    # surface starts (1 + max |p|) * 8.9e-5 along the normal (float32 ray epsilon), which is
+    # 0.045 mm 500 mm from the origin and shifted a 10 degree mirror's screen point by
+    # 0.031 px in y (measured); at the part's centre it is ~100x smaller.
+    o = np.asarray(frame.origin, np.float64)
+    look = T().translate((-o).tolist()) @ T().look_at(origin=[0, 0, 0], target=[0, 0, 1], up=[0, -1, 0])
     if scene.camera.model == "thin_lens":
         focus = scene.camera.focus_distance_mm or scene.camera.distance_mm
         sensor = {"type": "thinlens", "fov": fov, "fov_axis": "x", "to_world": look,
@@ -155,7 +160,7 @@ def _build(mi, scene, station, surface, frame, spp, bsdf, divisor=1):
     M[:3, 0] = R[:, 0] * Ws * px / 2
     M[:3, 1] = R[:, 1] * Hs * py / 2
     M[:3, 2] = R[:, 2]
-    M[:3, 3] = centre
+    M[:3, 3] = centre - o
     tex = mi.TensorXf(np.zeros((Hs, Ws, 1), np.float32))
     d = {"type": "scene", "integrator": {"type": "path", "max_depth": 4},
          "sensor": sensor,
@@ -167,7 +172,7 @@ def _build(mi, scene, station, surface, frame, spp, bsdf, divisor=1):
     X, Y = np.meshgrid(xs, ys)
     Z = surface.height(X, Y)
     gx, gy = surface.gradient(X, Y)
-    P = frame.to_camera(np.stack([X, Y, Z], -1)).reshape(-1, 3)
+    P = frame.to_camera(np.stack([X, Y, Z], -1)).reshape(-1, 3) - o
     N = np.stack([-gx, -gy, np.ones_like(gx)], -1)
     N = (N / np.linalg.norm(N, axis=-1, keepdims=True)) @ frame.R.T
     ny, nx = X.shape

@@ -162,10 +162,14 @@ def _build(mi, scene, station, surface, frame, spp, bsdf, divisor=1):
     M[:3, 2] = R[:, 2]
     M[:3, 3] = centre - o
     tex = mi.TensorXf(np.zeros((Hs, Ws, 1), np.float32))
+    # Bilinear: the screen is the continuous pattern the exact tracer evaluates (texel i's
+    # centre is screen px i, as in Mitsuba's lookup). A nearest lookup is a staircase that
+    # a camera pixel's 1.25 screen px footprint does not average out: 0.055 px RMS of bias
+    # on bench_synth's mirror at any spp (measured), and noisier Monte Carlo.
     d = {"type": "scene", "integrator": {"type": "path", "max_depth": 4},
          "sensor": sensor,
          "screen": {"type": "rectangle", "to_world": T(M.tolist()),
-                    "emitter": {"type": "area", "radiance": {"type": "bitmap", "data": tex, "filter_type": "nearest",
+                    "emitter": {"type": "area", "radiance": {"type": "bitmap", "data": tex, "filter_type": "bilinear",
                                                              "raw": True, "wrap_mode": "clamp"}}}}
     # The part: a height-field mesh in the part frame, carried into the camera frame.
     xs, ys = _mesh_grid(scene, frame)

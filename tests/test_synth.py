@@ -307,3 +307,34 @@ def test_free_form_height_map_part(tmp_path):
                           "heightmap_spacing_mm": [0.5, 0.5]})
     with pytest.raises(defectkit.InputError, match="nope.npy"):
         render(missing)
+
+
+@pytest.mark.slow
+def test_mitsuba_mirror_has_no_bias_against_the_exact_tracer():
+    """Mitsuba's mirror agrees with the exact tracer to within its Monte Carlo noise.
+
+    A camera pixel sees 1.25 screen px here (bench_synth's 256² geometry at 64²), where a
+    nearest-neighbour screen texture left 0.055 px of bias at any spp, and Mitsuba's ray
+    epsilon 500 mm from the world origin a -0.031 px offset in y. Bias is what the mean of
+    two seeds keeps beyond their noise: sqrt(mean sq - noise² / 2), noise = RMS(A - B) / sqrt 2.
+    """
+    def scene(seed):
+        return small(camera={"width": 64, "height": 64, "field_mm": 10.0}, sensor=QUIET16, spp=16, seed=seed)
+
+    truth = render(scene(0), "analytic").capture.truth.screen_xy
+    xy = []
+    for seed in (0, 1):
+        r = render(scene(seed), "mitsuba")
+        xy.append(defectkit.decode(r.capture, noise_dn=0.01 * float(np.median(r.capture.frames))).screen_xy)
+    a, b = xy
+    assert np.isfinite(a).mean() > 0.99 and np.isfinite(b).mean() > 0.99
+    noise = np.sqrt(np.nanmean((a - b) ** 2) / 2)
+    err = (a + b) / 2 - truth
+    bias = np.sqrt(max(0.0, np.nanmean(err ** 2) - noise ** 2 / 2))
+    mean_xy = np.nanmean(err.reshape(-1, 2), axis=0)
+    print(f"noise {noise:.4f} px, bias {bias:.4f} px, mean signed x {mean_xy[0]:+.4f} y {mean_xy[1]:+.4f}")
+    assert noise < 0.03                     # the split means something
+    # Measured: noise 0.0048 px, bias 0.0003, mean y -0.0002; with the nearest texture and
+    # the camera at the world origin, noise 0.024, bias 0.056, mean y -0.031.
+    assert_allclose(bias, 0.0, rtol=0, atol=0.005)
+    assert_allclose(mean_xy, 0.0, rtol=0, atol=0.003)

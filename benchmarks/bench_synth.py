@@ -30,12 +30,27 @@ def scene(n, material, spp, **kw):
                                  **kw})
 
 
-def phase_error_px(r):
+def decoded_xy(r):
     # Noise-free 16-bit frames: tell the decoder the render's own noise level (about 1 % of
     # the signal at low spp), so its checks neither reject everything nor accept order errors.
     d = defectkit.decode(r.capture, noise_dn=0.01 * float(np.median(r.capture.frames)))
-    e = d.screen_xy - r.capture.truth.screen_xy
-    return float(np.sqrt(np.nanmean(e ** 2))), float(d.valid.mean())
+    return d.screen_xy, d.valid
+
+
+def phase_error_px(r):
+    xy, valid = decoded_xy(r)
+    e = xy - r.capture.truth.screen_xy
+    return float(np.sqrt(np.nanmean(e ** 2))), float(valid.mean())
+
+
+def noise_bias_px(a, b, truth):
+    """Split the error of two renders that differ only in Mitsuba's seed: noise is
+    RMS(a - b) / sqrt 2; bias is what the mean of the two keeps against the exact truth
+    beyond its own share of the noise (noise² / 2). Also the mean signed error (x, y)."""
+    noise = float(np.sqrt(np.nanmean((a - b) ** 2) / 2))
+    m = (a + b) / 2 - truth
+    bias = float(np.sqrt(max(0.0, np.nanmean(m ** 2) - noise ** 2 / 2)))
+    return noise, bias, np.nanmean(m.reshape(-1, 2), axis=0)
 
 
 def main(argv=None):
@@ -73,20 +88,32 @@ def main(argv=None):
               "diffuse base separately. The exact tracer traces 4 rays per pixel footprint.\n")
     n = min(args.sizes)
     print(f"## Samples per pixel against the renderer's screen-coordinate error ({n}², noise-free sensor)\n")
-    print("| material | spp | s / capture | RMS error vs exact truth (screen px) | valid |")
-    print("|---|---|---|---|---|")
+    print("| material | spp | s / capture | RMS error vs exact truth (screen px) | valid | noise (A vs B) | "
+          "bias (vs exact tracer) | mean signed x, y |")
+    print("|---|---|---|---|---|---|---|---|")
     r = render(scene(n, MATERIALS["mirror"], 1), "analytic")
     e, v = phase_error_px(r)
     analytic = (r.seconds, e)
-    print(f"| mirror, analytic (4 rays per pixel footprint) | - | {r.seconds:.2f} | {e:.4f} | {v:.3f} |")
+    print(f"| mirror, analytic (4 rays per pixel footprint) | - | {r.seconds:.2f} | {e:.4f} | {v:.3f} | 0 | "
+          f"{e:.4f} | - |")
     curves = {}
+    split = {}
     for name, mat in MATERIALS.items():
         for spp in args.spp:
+            # Seed A (the scene's default) is the timed render; seed B only splits its error.
             r = render(scene(n, mat, spp), "mitsuba", variant=var)
-            e, v = phase_error_px(r)
+            a, valid = decoded_xy(r)
+            truth = r.capture.truth.screen_xy
+            e, v = float(np.sqrt(np.nanmean((a - truth) ** 2))), float(valid.mean())
+            b, _ = decoded_xy(render(scene(n, mat, spp, seed=1), "mitsuba", variant=var))
+            noise, bias, mxy = noise_bias_px(a, b, truth)
             curves.setdefault(name, []).append((spp, r.seconds, e, v))
-            print(f"| {name} | {spp} | {r.seconds:.2f} | {e:.4f} | {v:.3f} |")
+            split.setdefault(name, []).append((spp, noise, bias))
+            print(f"| {name} | {spp} | {r.seconds:.2f} | {e:.4f} | {v:.3f} | {noise:.4f} | {bias:.4f} | "
+                  f"{mxy[0]:+.4f}, {mxy[1]:+.4f} |")
     print()
+    print("Noise is RMS(A - B) / sqrt 2 of two renders that differ only in Mitsuba's seed; bias is "
+          "sqrt(max(0, mean((A + B) / 2 - truth)² - noise² / 2)), the error more samples do not remove.\n")
     mir = curves["mirror"]
     print("Reading the tables:")
     if speed:
@@ -96,6 +123,10 @@ def main(argv=None):
     print(f"- Mitsuba's mirror error falls from {mir[0][2]:.3f} px at {mir[0][0]} spp to {mir[-1][2]:.3f} px at "
           f"{mir[-1][0]} spp ({mir[-1][1] / mir[0][1]:.1f}x the time); the exact tracer's is {analytic[1]:.4f} px "
           f"in {analytic[0]:.2f} s, which is why mirrors through a pinhole never go to Mitsuba.")
+    ms = split["mirror"]
+    print(f"- Split: the mirror's noise is {ms[0][1]:.4f} px at {ms[0][0]} spp and {ms[-1][1]:.4f} at {ms[-1][0]}; "
+          f"its bias {ms[0][2]:.4f} and {ms[-1][2]:.4f} (the screen texture looked up nearest-neighbour and the "
+          "world origin at the camera gave 0.056 px of bias at any spp until both were fixed).")
     rc = curves["rough conductor (alpha 0.001)"]
     print(f"- A rough conductor decodes on {100 * rc[0][3]:.0f} % of the pixels at {rc[0][0]} spp and "
           f"{100 * rc[-1][3]:.0f} % at {rc[-1][0]} spp: its Monte Carlo noise, not the sensor, limits it.\n")

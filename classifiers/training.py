@@ -596,6 +596,7 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
     n_thr = len(all_good) if oof is not None else len(held_good)
     metrics["threshold_good_captures"] = n_thr
     metrics["resolvable_false_call_rate"] = 1.0 / (n_thr + 1)
+    metrics["warnings"] = teach_warnings(n_thr, rate, training=True)
     return export_model(model, out, kind="supervised", spec=spec, feature_names=data["names"], threshold=thr,
                         threshold_rule=thr_rule,
                         name=name, classes=classes, metrics=metrics, manifest_sha256=data["sha256"],
@@ -674,18 +675,24 @@ def teach(captures, out, *, false_call_rate: float = 0.01, spec=None, name: str 
                         pixel_mm=(float(np.nanmin(footprints)), float(np.nanmax(footprints))))
 
 
-def teach_warnings(n_captures: int, false_call_rate: float) -> list[str]:
-    """What a teach-in of ``n_captures`` good parts cannot promise at ``false_call_rate``.
+def teach_warnings(n_captures: int, false_call_rate: float, *, training: bool = False) -> list[str]:
+    """What a threshold from ``n_captures`` good parts cannot promise at ``false_call_rate``.
 
-    A new good part's worst tile beats all N taught parts' with probability 1 / (N + 1), so
-    N parts resolve a part-level false-call rate of 1 / (N + 1) at best; the card records
-    the warning and the CLI prints it.
+    A new good part's worst tile beats all N parts' with probability 1 / (N + 1), so N
+    parts resolve a part-level false-call rate of 1 / (N + 1) at best; the card records
+    the warning and the CLI prints it. ``training``: the words for ``train``, whose
+    threshold rests on the dataset's good captures (``teach``: on the taught parts).
     """
     resolvable = 1.0 / (n_captures + 1)
     if resolvable <= false_call_rate:
         return []
+    need = math.ceil(1 / false_call_rate) - 1
+    if training:
+        return [f"the threshold rests on {n_captures} good captures, which resolve a part-level false-call rate of "
+                f"{resolvable:.2g} at best; for {false_call_rate:g} the dataset needs at least {need} good captures "
+                "(synthesise more, or a larger share of good parts)"]
     return [f"{n_captures} captures resolve a part-level false-call rate of {resolvable:.2g} at best; for "
-            f"{false_call_rate:g} teach at least {math.ceil(1 / false_call_rate) - 1} good parts"]
+            f"{false_call_rate:g} teach at least {need} good parts"]
 
 
 def _frames_sha256(capture) -> str:

@@ -273,6 +273,10 @@ def train(dataset: Path = typer.Argument(..., help="dataset folder written by 'd
     folder = _guard(training.train, dataset, out, false_call_rate=false_call_rate, name=name,
                     command=" ".join(["defectkit"] + sys.argv[1:]))
     typer.echo(f"model -> {folder}")
+    import json
+
+    for w in json.loads((Path(folder) / "model.json").read_text(encoding="utf-8"))["metrics"].get("warnings", []):
+        typer.echo(f"note: {w}", err=True)
 
 
 @app.command()

@@ -81,6 +81,9 @@ def test_training_separates_dents_and_scratches(trained):
     card = json.loads((model_dir / "model.json").read_text())
     assert card["classes"][0] == "good" and {"dent", "scratch"} <= set(card["classes"])
     assert card["metrics"]["tile_roc_auc"] > 0.9
+    # 24 captures hold too few good ones to resolve the threshold's rate: the card says so.
+    n_good = card["metrics"]["threshold_good_captures"]
+    assert 1 / (n_good + 1) > 0.01 and any(f"{n_good} good captures" in w for w in card["metrics"]["warnings"])
     test = _tiny_dataset(tmp, n=16, seed=7, types=("dent", "scratch"))
     res = training.evaluate(test, model_dir, tmp / "eval", progress=False)
     assert res["image_roc_auc"] > 0.85

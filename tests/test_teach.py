@@ -71,3 +71,8 @@ def test_the_card_records_what_n_parts_cannot_resolve(tmp_path, good_folders):
     # 19 parts resolve 1/20 = 0.05: nothing to warn of; 48 do not resolve 2 %, 49 do.
     assert teach_warnings(19, 0.05) == [] and teach_warnings(49, 0.02) == []
     assert teach_warnings(48, 0.02) and "at least 49" in teach_warnings(48, 0.02)[0]
+    # train's threshold rests on the dataset's good captures: the same bound, its own words
+    # (bench_transfer's rows have 45: 1/46 does not resolve 2 %).
+    w = teach_warnings(45, 0.02, training=True)
+    assert len(w) == 1 and "45 good captures" in w[0] and "0.022 at best" in w[0] and "at least 49" in w[0]
+    assert teach_warnings(94, 0.02, training=True) == []

@@ -37,8 +37,10 @@ def decoded_xy(r):
     return d.screen_xy, d.valid
 
 
-def phase_error_px(r):
-    xy, valid = decoded_xy(r)
+def phase_error_px(r, decoded=None):
+    """RMS screen-coordinate error against the render's truth and the valid share; of
+    ``decoded`` (``decoded_xy(r)``) where given, else decoded here."""
+    xy, valid = decoded if decoded is not None else decoded_xy(r)
     e = xy - r.capture.truth.screen_xy
     return float(np.sqrt(np.nanmean(e ** 2))), float(valid.mean())
 
@@ -102,11 +104,10 @@ def main(argv=None):
         for spp in args.spp:
             # Seed A (the scene's default) is the timed render; seed B only splits its error.
             r = render(scene(n, mat, spp), "mitsuba", variant=var)
-            a, valid = decoded_xy(r)
-            truth = r.capture.truth.screen_xy
-            e, v = float(np.sqrt(np.nanmean((a - truth) ** 2))), float(valid.mean())
+            dec_a = decoded_xy(r)
+            e, v = phase_error_px(r, dec_a)
             b, _ = decoded_xy(render(scene(n, mat, spp, seed=1), "mitsuba", variant=var))
-            noise, bias, mxy = noise_bias_px(a, b, truth)
+            noise, bias, mxy = noise_bias_px(dec_a[0], b, r.capture.truth.screen_xy)
             curves.setdefault(name, []).append((spp, r.seconds, e, v))
             split.setdefault(name, []).append((spp, noise, bias))
             print(f"| {name} | {spp} | {r.seconds:.2f} | {e:.4f} | {v:.3f} | {noise:.4f} | {bias:.4f} | "

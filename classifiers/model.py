@@ -89,12 +89,19 @@ class ModelCard(StrictModel):
     created: str = ""
     command: str = ""
 
+    @property
+    def count_law(self):
+        """(n_ref, n_min, slope) of the card's count law, or None where it states none."""
+        if self.threshold_tiles is None or self.threshold_log_slope == 0:
+            return None
+        return self.threshold_tiles, self.threshold_min_tiles or 1, self.threshold_log_slope
+
     def threshold_at(self, n_tiles) -> float:
         """The part-level threshold for a part of ``n_tiles`` judged tiles (its score is
         its largest tile's): ``threshold`` where the card states no count law."""
-        if self.threshold_tiles is None or self.threshold_log_slope == 0:
+        law = self.count_law
+        if law is None:
             return float(self.threshold) if np.ndim(n_tiles) == 0 else np.full(np.shape(n_tiles), float(self.threshold))
-        law = (self.threshold_tiles, self.threshold_min_tiles or 1, self.threshold_log_slope)
         return threshold_at(self.threshold, law, n_tiles)
 
     def count_adjusted(self, score, n_tiles):
@@ -103,9 +110,10 @@ class ModelCard(StrictModel):
         one scale on which parts of different tile counts rank (ROC curves across
         stations), up to rounding at the threshold itself. ``score`` unchanged where the card
         states no count law; scores outside (0, 1) (+inf, the benchmarks' cap of 2) stay."""
-        if self.threshold_tiles is None or self.threshold_log_slope == 0:
+        if self.count_law is None:
             return score
-        law = (self.threshold_tiles, self.threshold_min_tiles or 1, -self.threshold_log_slope)
+        n_ref, n_min, slope = self.count_law
+        law = (n_ref, n_min, -slope)
         s = np.asarray(score, dtype=np.float64)
         with np.errstate(invalid="ignore"):
             out = np.where(np.isfinite(s) & (s > 0) & (s < 1), threshold_at(s, law, n_tiles), s)

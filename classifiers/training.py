@@ -542,12 +542,12 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
                     f"part-level false-call rate of {share}")
     # The threshold's growth with the part's tile count, from the same out-of-fold maxima
     # (a probability scale: not with the matched filter's z mapped onto it).
-    count_law = None
+    count_law = law = None           # law: the count law where its slope is not 0
+    counts = _tiles_per_part(caps, all_good)
     if oof is not None and zt is None:
-        worst, counts = _worst_per_part(oof, y == 0, caps, all_good), _tiles_per_part(caps, all_good)
-        thr_law, count_law, words = counted_threshold(worst, counts, rate)
+        thr_law, count_law, words = counted_threshold(_worst_per_part(oof, y == 0, caps, all_good), counts, rate)
         if count_law[2] > 0:
-            n_ref = count_law[0]
+            law, n_ref = count_law, count_law[0]
             thr = thr_law
             thr_rule = (f"the {1 - rate:.3f} quantile (upper) of the largest out-of-fold tile score 1 - P(good) "
                         f"of each of {len(all_good)} good captures (4-fold, grouped by capture), each moved to "
@@ -567,9 +567,9 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
     if len(np.unique(yh > 0)) == 2:
         metrics["tile_roc_auc"] = float(roc_auc_score(yh > 0, score))
     # Each held-back tile against its part's threshold (the card's for its capture's count).
-    if count_law is not None and count_law[2] > 0:
+    if law is not None:
         n_of = dict(zip(*np.unique(caps, return_counts=True)))
-        thr_tiles = threshold_at(thr, count_law, np.array([n_of[c] for c in caps[held]]))
+        thr_tiles = threshold_at(thr, law, np.array([n_of[c] for c in caps[held]]))
     else:
         thr_tiles = thr
     pred = np.where(score > thr_tiles, 1 + np.argmax(proba[:, 1:], axis=1), 0)
@@ -586,9 +586,9 @@ def train(dataset, out, *, spec=None, false_call_rate: float = 0.02, seed: int =
            for k, c in enumerate(classes) if k and (yh == k).any()},
     }
     if oof is not None:
+        # from the card's score: with the matched filter, oof now holds the two combined
         worst = _worst_per_part(oof, y == 0, caps, all_good)
-        at_n = threshold_at(thr, count_law, _tiles_per_part(caps, all_good)) \
-            if count_law is not None and count_law[2] > 0 else thr
+        at_n = threshold_at(thr, law, counts) if law is not None else thr
         metrics["rates_with_intervals"]["part_false_call_out_of_fold"] = _rate(int(np.sum(worst > at_n)), len(worst))
     metrics["n_support_vectors"] = int(model[-1].calibrated_classifiers_[0].estimator.n_support_.sum())
     metrics["train_seconds"] = round(time.perf_counter() - t0, 1)
